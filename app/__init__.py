@@ -1,0 +1,110 @@
+"""Application factory (STYLE 1): `create_app()` binds extensions late and wires blueprints."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+from apiflask import APIFlask
+from flask import Response, request
+from flask.typing import ResponseReturnValue
+
+from app import config as config_module
+from app.extensions import db
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+class AvregFlask(APIFlask):
+    """APIFlask whose request boundary commits (STYLE 3): a view returns, the unit of work
+    commits; an exception anywhere rolls it back (app/errors.py)."""
+
+    def dispatch_request(self) -> ResponseReturnValue:
+        rv = super().dispatch_request()
+        db.commit()
+        return rv
+
+
+def create_app(test_config: dict[str, Any] | None = None) -> AvregFlask:
+    instance_path = Path(
+        (test_config or {}).get("INSTANCE_PATH")
+        or os.environ.get("AVREG_INSTANCE_PATH")
+        or ROOT / "instance"
+    )
+    app = AvregFlask(
+        __name__,
+        instance_path=str(instance_path),
+        instance_relative_config=True,
+        title="avreg: augmented-virtuality registration server",
+        version="0.1.0",
+        spec_path="/api/v1/openapi.json",
+        docs_path="/api/v1/docs",
+        static_folder=str(ROOT / "static"),
+    )
+    _configure(app, test_config)
+    from app.logging import configure_logging
+
+    configure_logging(app)
+    db.init_app(app)
+    _configure_blueprints(app)
+    _configure_errors(app)
+    _configure_openapi(app)
+    _configure_cli(app)
+    return app
+
+
+def _configure(app: APIFlask, test_config: dict[str, Any] | None) -> None:
+    instance = Path(app.instance_path)
+    instance.mkdir(parents=True, exist_ok=True)
+    app.config.update(config_module.defaults(instance))
+    app.config.update(config_module.from_environment(os.environ))
+    app.config.from_pyfile("config.py", silent=True)
+    if test_config:
+        app.config.update(test_config)
+    config_module.finalise(app.config)  # type: ignore[arg-type]
+
+
+def _configure_blueprints(app: APIFlask) -> None:
+    from app.api import bp as api_bp
+    from app.api.health import health_status
+
+    app.register_blueprint(api_bp)
+
+    @app.get("/health")
+    @app.doc(hide=True)
+    def root_health() -> tuple[dict[str, str], int]:
+        return health_status()
+
+    @api_bp.before_request
+    def _json_bodies_only() -> Response | None:
+        # 415 for bodies that are not JSON; an empty body is an empty object, so the
+        # validator names every missing field (instead of a bare 400).
+        from app.errors import problem
+
+        if request.method in ("POST", "PUT", "PATCH"):
+            if not request.content_length and not request.get_data(cache=True):
+                request._cached_json = ({}, {})  # type: ignore[attr-defined]
+            elif not request.is_json:
+                return problem(
+                    415, f"send application/json, not {request.mimetype or 'no content type'}"
+                )
+        return None
+
+
+def _configure_errors(app: APIFlask) -> None:
+    from app.errors import register_error_handlers
+
+    register_error_handlers(app)
+
+
+def _configure_openapi(app: APIFlask) -> None:
+    from app.openapi import finish_spec
+
+    app.spec_processor(finish_spec)
+
+
+def _configure_cli(app: APIFlask) -> None:
+    from app.cli import register_commands
+
+    register_commands(app)

@@ -1,0 +1,153 @@
+"""Cameras, their keypoints, calibration and registrations."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from flask import current_app
+
+from app.api import bp, presenters
+from app.api.schemas import (
+    CalibrateIn,
+    CameraIn,
+    CameraListQuery,
+    CameraOut,
+    CameraPage,
+    CameraPatch,
+    FramePageQuery,
+    FrameQuery,
+    KeypointList,
+    KeypointsIn,
+    QualityIn,
+    QualityOut,
+    RegistrationOut,
+    RegistrationPage,
+)
+from app.auth import current_principal, token_auth
+from app.extensions import db
+from services import catalog, registration
+from services.registration import CalibrationRequest, Viewer
+
+VIEW = {"roles": ["viewer"]}
+EDIT = {"roles": ["operator"]}
+
+
+@bp.post("/assets/<int:asset_id>/cameras")
+@bp.auth_required(token_auth, **EDIT)
+@bp.input(CameraIn, location="json", arg_name="body")
+@bp.output(CameraOut, status_code=201)
+def create_camera(asset_id: int, body: CameraIn) -> dict[str, Any]:
+    """Create a camera (one fixed view; a PTZ preset is its own camera) of an asset."""
+    data = body.model_dump()
+    return presenters.camera(catalog.create_camera(db.session, asset_id, **data))
+
+
+@bp.get("/cameras")
+@bp.auth_required(token_auth, **VIEW)
+@bp.input(CameraListQuery, location="query", arg_name="query")
+@bp.output(CameraPage)
+def list_cameras(query: CameraListQuery) -> dict[str, Any]:
+    """List cameras, optionally of one asset or site."""
+    page = catalog.list_cameras(
+        db.session,
+        limit=query.limit,
+        cursor=query.cursor,
+        asset_id=query.asset_id,
+        site_id=query.site_id,
+    )
+    return presenters.page(page, presenters.camera)
+
+
+@bp.get("/cameras/<int:camera_id>")
+@bp.auth_required(token_auth, **VIEW)
+@bp.output(CameraOut)
+def get_camera(camera_id: int) -> dict[str, Any]:
+    """One camera."""
+    return presenters.camera(catalog.get_camera(db.session, camera_id))
+
+
+@bp.patch("/cameras/<int:camera_id>")
+@bp.auth_required(token_auth, **EDIT)
+@bp.input(CameraPatch, location="json", arg_name="body")
+@bp.output(CameraOut)
+def update_camera(camera_id: int, body: CameraPatch) -> dict[str, Any]:
+    """Change a camera; `intrinsics: null` goes back to finding f."""
+    changes = body.model_dump(exclude_unset=True)
+    for key in ("name", "mode", "width", "height", "dav_threshold_px"):
+        if key in changes and changes[key] is None:
+            changes.pop(key)
+    return presenters.camera(catalog.update_camera(db.session, camera_id, changes))
+
+
+@bp.put("/cameras/<int:camera_id>/keypoints")
+@bp.auth_required(token_auth, **EDIT)
+@bp.input(KeypointsIn, location="json", arg_name="body")
+@bp.output(KeypointList)
+def put_keypoints(camera_id: int, body: KeypointsIn) -> dict[str, Any]:
+    """Replace the camera's keypoints: pixels named like the asset's model keypoints."""
+    points = [(p.name, p.x, p.y) for p in body.root]
+    limit = current_app.config["MAX_KEYPOINTS"]
+    return {"items": catalog.replace_keypoints(db.session, camera_id, points, max_keypoints=limit)}
+
+
+@bp.get("/cameras/<int:camera_id>/keypoints")
+@bp.auth_required(token_auth, **VIEW)
+@bp.output(KeypointList)
+def get_keypoints(camera_id: int) -> dict[str, Any]:
+    """The camera's keypoints."""
+    return {"items": catalog.keypoints(db.session, camera_id)}
+
+
+@bp.post("/cameras/<int:camera_id>/calibrate")
+@bp.auth_required(token_auth, **EDIT)
+@bp.input(FrameQuery, location="query", arg_name="query")
+@bp.input(CalibrateIn, location="json", arg_name="body")
+@bp.output(RegistrationOut, status_code=201)
+def calibrate(camera_id: int, query: FrameQuery, body: CalibrateIn) -> dict[str, Any]:
+    """Find f and the pose from the keypoints; the result becomes the current registration."""
+    reg = registration.calibrate_camera(
+        db.session,
+        camera_id,
+        CalibrationRequest(**body.model_dump()),
+        created_by=current_principal().name,
+    )
+    return registration.present_registration(reg, query.frame)
+
+
+@bp.get("/cameras/<int:camera_id>/registration")
+@bp.auth_required(token_auth, **VIEW)
+@bp.input(FrameQuery, location="query", arg_name="query")
+@bp.output(RegistrationOut)
+def get_registration(camera_id: int, query: FrameQuery) -> dict[str, Any]:
+    """The current registration, posed in the requested frame (default unity)."""
+    reg = registration.current_registration(db.session, camera_id)
+    return registration.present_registration(reg, query.frame)
+
+
+@bp.get("/cameras/<int:camera_id>/registrations")
+@bp.auth_required(token_auth, **VIEW)
+@bp.input(FramePageQuery, location="query", arg_name="query")
+@bp.output(RegistrationPage)
+def list_registrations(camera_id: int, query: FramePageQuery) -> dict[str, Any]:
+    """Every calibration run of the camera, newest first."""
+    page = registration.list_registrations(
+        db.session, camera_id, limit=query.limit, cursor=query.cursor
+    )
+    return presenters.page(page, lambda r: registration.present_registration(r, query.frame))
+
+
+@bp.post("/cameras/<int:camera_id>/registration/quality")
+@bp.auth_required(token_auth, **VIEW)
+@bp.input(QualityIn, location="json", arg_name="body")
+@bp.output(QualityOut)
+def registration_quality(camera_id: int, body: QualityIn) -> dict[str, Any]:
+    """d_av, dx_pct, dy_pct (paper 001 eqs. 19–21) for a viewer camera."""
+    v = body.viewer
+    viewer = Viewer(
+        position=(v.position.x, v.position.y, v.position.z),
+        rotation=(v.rotation.x, v.rotation.y, v.rotation.z, v.rotation.w),
+        vertical_fov_deg=v.vertical_fov_deg,
+        viewport_width=v.viewport.width,
+        viewport_height=v.viewport.height,
+    )
+    return registration.registration_quality(db.session, camera_id, body.frame, viewer)

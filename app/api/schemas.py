@@ -1,0 +1,434 @@
+"""Request and response schemas (pydantic 2). Names are the API contract (DESIGN §6)."""
+
+from __future__ import annotations
+
+import datetime as dt
+import zoneinfo
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, RootModel, StringConstraints, field_validator
+
+Name = Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=120)]
+KeypointName = Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=64)]
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Frame = Literal["unity", "gltf", "wcs"]
+SiteKind = Literal["substation", "tunnel", "building", "other"]
+CameraMode = Literal["color", "thermal"]
+Role = Literal["viewer", "operator", "admin", "uploader", "scada"]
+
+
+class In(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class Out(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+
+# ---- query strings ----------------------------------------------------------------------
+
+
+class PageQuery(In):
+    limit: int = Field(50, ge=1, le=500, description="page size")
+    cursor: str | None = Field(None, max_length=200, description="next_cursor of the last page")
+
+
+class CameraListQuery(PageQuery):
+    asset_id: int | None = Field(None, ge=1)
+    site_id: int | None = Field(None, ge=1)
+
+
+class FrameQuery(In):
+    frame: Frame = Field("unity", description="unity (default), gltf or wcs (DESIGN §4)")
+
+
+class FramePageQuery(PageQuery):
+    frame: Frame = "unity"
+
+
+# ---- sites and assets --------------------------------------------------------------------
+
+
+class AxisMappingIn(In):
+    matrix: list[list[int]] = Field(
+        ..., description="S, a signed 3×3 permutation with det(S) = −1: unity = S·w + o"
+    )
+    offset: list[Finite] = Field(default_factory=lambda: [0.0, 0.0, 0.0])
+
+    @field_validator("matrix")
+    @classmethod
+    def _shape(cls, v: list[list[int]]) -> list[list[int]]:
+        if len(v) != 3 or any(len(row) != 3 for row in v):
+            raise ValueError("matrix must be 3×3")
+        return v
+
+    @field_validator("offset")
+    @classmethod
+    def _offset(cls, v: list[float]) -> list[float]:
+        if len(v) != 3:
+            raise ValueError("offset must have 3 numbers")
+        return v
+
+
+def _check_tz(v: str | None) -> str | None:
+    if v is None:
+        return v
+    try:
+        zoneinfo.ZoneInfo(v)
+    except (zoneinfo.ZoneInfoNotFoundError, ValueError) as exc:
+        raise ValueError("unknown IANA time zone") from exc
+    return v
+
+
+class SiteIn(In):
+    name: Name
+    kind: SiteKind
+    description: str | None = Field(None, max_length=4000)
+    timezone: str = Field("UTC", min_length=1, max_length=64)
+    axis_mapping: AxisMappingIn | None = None
+
+    _tz = field_validator("timezone")(classmethod(lambda cls, v: _check_tz(v)))
+
+
+class SitePatch(In):
+    name: Name | None = None
+    kind: SiteKind | None = None
+    description: str | None = Field(None, max_length=4000)
+    timezone: str | None = Field(None, min_length=1, max_length=64)
+    axis_mapping: AxisMappingIn | None = None
+
+    _tz = field_validator("timezone")(classmethod(lambda cls, v: _check_tz(v)))
+
+
+class SiteOut(Out):
+    id: int
+    name: str
+    kind: str
+    description: str | None
+    timezone: str
+    axis_mapping: str = Field(description="the engine mapping in words, e.g. unity = (x, z, y)")
+    axis_mapping_matrix: dict[str, Any]
+    created_at: dt.datetime
+
+
+class SitePage(Out):
+    items: list[SiteOut]
+    next_cursor: str | None
+
+
+class AssetIn(In):
+    name: Name
+    kind: Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=40)]
+    scada_tag: (
+        Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=120)]
+        | None
+    ) = None
+
+
+class AssetOut(Out):
+    id: int
+    site_id: int
+    name: str
+    kind: str
+    scada_tag: str | None
+    n_model_keypoints: int
+    created_at: dt.datetime
+
+
+class AssetPage(Out):
+    items: list[AssetOut]
+    next_cursor: str | None
+
+
+class ModelKeypointIn(In):
+    name: KeypointName
+    x: Finite
+    y: Finite
+    z: Finite
+
+
+class ModelKeypointsIn(RootModel[list[ModelKeypointIn]]):
+    root: list[ModelKeypointIn] = Field(max_length=20000)
+
+
+class ModelKeypointOut(Out):
+    name: str
+    x: float
+    y: float
+    z: float
+
+
+class ModelKeypointList(Out):
+    items: list[ModelKeypointOut]
+
+
+# ---- cameras -------------------------------------------------------------------------------
+
+
+class IntrinsicsIn(In):
+    fx: Annotated[float, Field(gt=0, allow_inf_nan=False)]
+    fy: Annotated[float, Field(gt=0, allow_inf_nan=False)]
+    cx: Finite
+    cy: Finite
+
+
+PixelSize = Annotated[int, Field(ge=1, le=65535)]
+
+
+class CameraIn(In):
+    name: Name
+    mode: CameraMode
+    width: PixelSize
+    height: PixelSize
+    device: str | None = Field(None, max_length=120)
+    preset: str | None = Field(None, max_length=64)
+    intrinsics: IntrinsicsIn | None = Field(
+        None, description="known intrinsics in pixels; omit to find f (paper 001 §4)"
+    )
+    dav_threshold_px: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
+
+
+class CameraPatch(In):
+    name: Name | None = None
+    mode: CameraMode | None = None
+    width: PixelSize | None = None
+    height: PixelSize | None = None
+    device: str | None = Field(None, max_length=120)
+    preset: str | None = Field(None, max_length=64)
+    intrinsics: IntrinsicsIn | None = None
+    dav_threshold_px: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
+
+
+class CameraOut(Out):
+    id: int
+    asset_id: int
+    site_id: int
+    name: str
+    mode: str
+    width: int
+    height: int
+    device: str | None
+    preset: str | None
+    intrinsics: dict[str, float] | None
+    dav_threshold_px: float
+    n_keypoints: int
+    current_registration_id: int | None
+    created_at: dt.datetime
+
+
+class CameraPage(Out):
+    items: list[CameraOut]
+    next_cursor: str | None
+
+
+class KeypointIn(In):
+    name: KeypointName
+    x: Finite = Field(description="pixels from the left edge of the image")
+    y: Finite = Field(description="pixels from the top edge of the image")
+
+
+class KeypointsIn(RootModel[list[KeypointIn]]):
+    root: list[KeypointIn] = Field(max_length=20000)
+
+
+class KeypointOut(Out):
+    name: str
+    x: float
+    y: float
+    xn: float
+    yn: float
+
+
+class KeypointList(Out):
+    items: list[KeypointOut]
+
+
+# ---- registration --------------------------------------------------------------------------
+
+
+class CalibrateIn(In):
+    method: Literal["auto", "ternary"] = Field(
+        "auto", description="ternary: paper 001 Algorithm 1; auto: faster and robust to outliers"
+    )
+    f_min: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] = 0.4
+    f_max: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] = 4.0
+    max_iterations: int = Field(50, ge=1, le=1000)
+    epsilon: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] = 1e-5
+    overlay_width: Annotated[float, Field(gt=0, le=1e5, allow_inf_nan=False)] | None = Field(
+        None, description="metres; default puts the overlay at the keypoints' median depth"
+    )
+
+
+class Vec3(Out):
+    x: float
+    y: float
+    z: float
+
+
+class Quat(Out):
+    x: float
+    y: float
+    z: float
+    w: float
+
+
+class Vec2(Out):
+    x: float
+    y: float
+
+
+class IntrinsicsOut(Out):
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+
+class ResidualOut(Out):
+    name: str
+    x: float
+    y: float
+    dx: float = Field(description="reprojected − observed, px")
+    dy: float
+    rejected: bool
+
+
+class PosedCameraOut(Out):
+    position: Vec3
+    rotation: Quat
+    rotation_matrix: list[list[float]]
+    vertical_fov_deg: float
+    horizontal_fov_deg: float
+    lens_shift: Vec2
+    axis_mapping: str
+
+
+class PosedOverlayOut(Out):
+    position: Vec3
+    rotation: Quat
+    rotation_matrix: list[list[float]]
+    width: float
+    height: float
+    distance: float
+    corners: list[Vec3]
+
+
+class WcsPoseOut(Out):
+    R_cam_from_world: list[list[float]]
+    t_cam_from_world: list[float]
+    camera_center: list[float]
+
+
+class RegistrationOut(Out):
+    id: int
+    camera_id: int
+    method: str
+    created_at: dt.datetime
+    created_by: str | None
+    current: bool
+    elapsed_ms: float
+    focal_length_scale: float
+    intrinsics: IntrinsicsOut
+    d_pnp: float
+    ex_pct: float
+    ey_pct: float
+    n_keypoints: int
+    n_inliers: int
+    residuals: list[ResidualOut]
+    rejected_keypoints: list[str]
+    unmatched_keypoints: list[str]
+    params: dict[str, Any]
+    search_trace: list[list[float]]
+    frame: Frame
+    axis_mapping: str
+    camera: PosedCameraOut
+    overlay: PosedOverlayOut
+    wcs: WcsPoseOut
+
+
+class RegistrationPage(Out):
+    items: list[RegistrationOut]
+    next_cursor: str | None
+
+
+class Vec3In(In):
+    x: Finite
+    y: Finite
+    z: Finite
+
+
+class QuatIn(In):
+    x: Finite
+    y: Finite
+    z: Finite
+    w: Finite
+
+
+class ViewportIn(In):
+    width: PixelSize
+    height: PixelSize
+
+
+class ViewerIn(In):
+    position: Vec3In
+    rotation: QuatIn
+    vertical_fov_deg: Annotated[float, Field(gt=0, lt=180, allow_inf_nan=False)]
+    viewport: ViewportIn
+
+
+class QualityIn(In):
+    frame: Frame = "unity"
+    viewer: ViewerIn
+
+
+class QualityPointOut(Out):
+    name: str | None
+    model: Vec2
+    overlay: Vec2
+    visible: bool
+
+
+class QualityOut(Out):
+    camera_id: int
+    registration_id: int
+    frame: Frame
+    d_av: float
+    dx_pct: float
+    dy_pct: float
+    dav_threshold_px: float
+    overlay_visible: bool
+    points: list[QualityPointOut]
+
+
+# ---- tokens ------------------------------------------------------------------------------
+
+
+class TokenIn(In):
+    name: Name
+    role: Role
+
+
+class TokenOut(Out):
+    id: int
+    name: str
+    role: str
+    prefix: str
+    created_at: dt.datetime
+    last_used_at: dt.datetime | None
+    revoked_at: dt.datetime | None
+
+
+class TokenCreatedOut(TokenOut):
+    token: str = Field(description="shown once; only its SHA-256 is stored")
+
+
+class TokenList(Out):
+    items: list[TokenOut]
+
+
+class HealthOut(Out):
+    status: Literal["ok", "degraded"]
+    database: Literal["ok", "unavailable"]
+    version: str

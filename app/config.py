@@ -1,0 +1,92 @@
+"""Configuration in layers (STYLE 1): code defaults → environment → instance file → test override.
+
+Only `SECRET_KEY` has no default: outside development and tests the app refuses to start
+without one, so a production deployment can never run on a key that is written down here.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import secrets
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+# Environment variables read verbatim (DESIGN §12 names them without a prefix).
+ENV_KEYS = ("DATABASE_URL", "REDIS_URL", "STORAGE_URL", "JOBS_URL", "SECRET_KEY")
+# Further settings may come from AVREG_<NAME> variables.
+ENV_PREFIX = "AVREG_"
+
+
+class ConfigError(RuntimeError):
+    pass
+
+
+def defaults(instance_path: Path) -> dict[str, Any]:
+    return {
+        "ENV": "production",
+        "DATABASE_URL": f"sqlite:///{instance_path / 'avreg.sqlite3'}",
+        "SQLITE_BUSY_TIMEOUT_MS": 5000,
+        "STORAGE_URL": f"file://{instance_path / 'photos'}",
+        "MAX_CONTENT_LENGTH": 64 * 1024 * 1024,
+        "MAX_KEYPOINTS": 20000,
+        "PAGE_LIMIT_DEFAULT": 50,
+        "PAGE_LIMIT_MAX": 500,
+        "LOG_LEVEL": "INFO",
+        "JSON_LOGS": True,
+        # APIFlask: OpenAPI 3.1 served at /api/v1/openapi.json
+        "OPENAPI_VERSION": "3.1.0",
+        "VALIDATION_ERROR_STATUS_CODE": 422,
+        "AUTH_ERROR_STATUS_CODE": 401,
+        "SPEC_FORMAT": "json",
+        "SYNC_LOCAL_SPEC": False,
+        "INFO": {
+            "description": (
+                "Registers fixed field cameras onto 3D digital twins and serves Unity-ready "
+                "poses. Errors are RFC 9457 application/problem+json."
+            ),
+        },
+    }
+
+
+def _coerce(value: str) -> Any:
+    low = value.lower()
+    if low in ("true", "false"):
+        return low == "true"
+    for cast in (int, float):
+        try:
+            return cast(value)
+        except ValueError:
+            pass
+    return value
+
+
+def from_environment(environ: os._Environ[str] | dict[str, str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key in ENV_KEYS:
+        if environ.get(key):
+            out[key] = environ[key]
+    for key, value in environ.items():
+        if key.startswith(ENV_PREFIX):
+            out[key[len(ENV_PREFIX) :]] = _coerce(value)
+    return out
+
+
+def finalise(config: dict[str, Any]) -> None:
+    """Checks that need every layer applied."""
+    env = config.get("ENV", "production")
+    if env not in ("production", "development", "testing"):
+        raise ConfigError(f"AVREG_ENV must be production, development or testing, not {env!r}")
+    config["TESTING"] = config.get("TESTING", env == "testing")
+    if not config.get("SECRET_KEY"):
+        if env in ("development", "testing") or config["TESTING"]:
+            # A throw-away key: sessions do not survive a restart, which is fine here.
+            config["SECRET_KEY"] = secrets.token_hex(32)
+            log.warning("no SECRET_KEY set; using an ephemeral one (%s mode)", env)
+        else:
+            raise ConfigError(
+                "SECRET_KEY must be set (environment variable SECRET_KEY, or "
+                "instance/config.py) outside development and tests"
+            )

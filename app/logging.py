@@ -1,0 +1,68 @@
+"""Structured logs to stdout, configured once in the factory, a request id on every line
+(STYLE 14)."""
+
+from __future__ import annotations
+
+import logging
+import sys
+import time
+import uuid
+
+import structlog
+from flask import Flask, Response, g, request
+
+_configured = False
+
+
+def configure_logging(app: Flask) -> None:
+    global _configured
+    level = getattr(logging, str(app.config["LOG_LEVEL"]).upper(), logging.INFO)
+    if not _configured:
+        renderer = (
+            structlog.processors.JSONRenderer()
+            if app.config["JSON_LOGS"]
+            else structlog.dev.ConsoleRenderer(colors=False)
+        )
+        shared = [
+            structlog.contextvars.merge_contextvars,
+            structlog.processors.add_log_level,
+            structlog.processors.TimeStamper(fmt="iso", utc=True),
+        ]
+        structlog.configure(
+            processors=[*shared, structlog.stdlib.ProcessorFormatter.wrap_for_formatter],
+            logger_factory=structlog.stdlib.LoggerFactory(),
+            cache_logger_on_first_use=True,
+        )
+        handler = logging.StreamHandler(sys.stdout)
+        handler.setFormatter(
+            structlog.stdlib.ProcessorFormatter(
+                foreign_pre_chain=shared,
+                processors=[structlog.stdlib.ProcessorFormatter.remove_processors_meta, renderer],
+            )
+        )
+        root = logging.getLogger()
+        root.handlers[:] = [handler]
+        _configured = True
+    logging.getLogger().setLevel(level)
+    access = structlog.get_logger("avreg.access")
+
+    @app.before_request
+    def _bind_request_id() -> None:
+        rid = request.headers.get("X-Request-ID") or uuid.uuid4().hex[:16]
+        g.request_id = rid[:64]
+        g.started = time.perf_counter()
+        structlog.contextvars.clear_contextvars()
+        structlog.contextvars.bind_contextvars(request_id=g.request_id)
+
+    @app.after_request
+    def _log_request(response: Response) -> Response:
+        response.headers["X-Request-ID"] = g.get("request_id", "")
+        if request.path not in ("/health",):
+            access.info(
+                "request",
+                method=request.method,
+                path=request.path,
+                status=response.status_code,
+                ms=round((time.perf_counter() - g.get("started", time.perf_counter())) * 1000, 2),
+            )
+        return response

@@ -1,0 +1,67 @@
+"""Post-processing of the generated OpenAPI 3.1 document: every error is problem+json."""
+
+from __future__ import annotations
+
+from typing import Any
+
+PROBLEM_SCHEMA: dict[str, Any] = {
+    "type": "object",
+    "description": "RFC 9457 problem details",
+    "required": ["type", "title", "status", "detail"],
+    "properties": {
+        "type": {"type": "string"},
+        "title": {"type": "string"},
+        "status": {"type": "integer"},
+        "detail": {"type": "string"},
+        "instance": {"type": "string"},
+        "errors": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "required": ["field", "message"],
+                "properties": {"field": {"type": "string"}, "message": {"type": "string"}},
+            },
+        },
+    },
+}
+
+_ERROR_DESCRIPTIONS = {
+    "400": "Malformed request",
+    "401": "Missing or invalid bearer token",
+    "403": "The token's role may not do this",
+    "404": "Not found",
+    "409": "Conflicts with existing data",
+    "413": "Content too large",
+    "415": "Unsupported media type",
+    "422": "Validation error; `errors` names each field",
+}
+
+
+def finish_spec(spec: dict[str, Any]) -> dict[str, Any]:
+    schemas = spec.setdefault("components", {}).setdefault("schemas", {})
+    for name in ("HTTPError", "ValidationError"):
+        schemas.pop(name, None)
+    schemas["Problem"] = PROBLEM_SCHEMA
+    problem_content = {
+        "application/problem+json": {"schema": {"$ref": "#/components/schemas/Problem"}}
+    }
+    for path, operations in spec.get("paths", {}).items():
+        for method, op in operations.items():
+            if not isinstance(op, dict) or "responses" not in op:
+                continue
+            responses = op["responses"]
+            secured = bool(op.get("security"))
+            has_body = method in ("post", "put", "patch")
+            codes = {"404"} if "{" in path else set()
+            if secured:
+                codes |= {"401", "403"}
+            if has_body:
+                codes |= {"400", "409", "413", "415", "422"}
+            if op.get("parameters"):
+                codes.add("422")
+            for code in codes | {c for c in responses if c.startswith(("4", "5"))}:
+                desc = _ERROR_DESCRIPTIONS.get(
+                    code, responses.get(code, {}).get("description", "Error")
+                )
+                responses[code] = {"description": desc, "content": problem_content}
+    return spec

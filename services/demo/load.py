@@ -1,0 +1,65 @@
+"""Load the synthetic substation into the database and calibrate every camera, so that a
+newcomer sees registrations at once (issue: Registration core, scope 5)."""
+
+from __future__ import annotations
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from models import Site
+from services import catalog, registration
+from services.demo.substation import build_substation
+
+DEMO_SITE_NAME = "Demo substation"
+
+
+def load_demo(session: Session, *, seed: int = 0) -> list[str]:
+    """Create the demo site if it is absent; returns a report, one line per camera."""
+    scene = build_substation(seed=seed)
+    name = scene.site.get("name", DEMO_SITE_NAME)
+    existing = session.scalar(select(Site).where(Site.name == name))
+    if existing is not None:
+        return [f"demo site {name!r} already loaded (site {existing.id}); nothing to do"]
+    site = catalog.create_site(
+        session,
+        name=name,
+        kind=scene.site.get("kind", "substation"),
+        description=scene.site.get("description"),
+    )
+    assets = {}
+    for spec in scene.assets:
+        asset = catalog.create_asset(
+            session, site.id, name=spec.name, kind=spec.kind, scada_tag=spec.scada_tag
+        )
+        catalog.replace_model_keypoints(
+            session,
+            asset.id,
+            [(n, float(p[0]), float(p[1]), float(p[2])) for n, p in spec.model_keypoints.items()],
+        )
+        assets[spec.name] = asset
+    report = [f"site {site.id} {name!r}: {len(scene.assets)} assets, {len(scene.cameras)} cameras"]
+    for cam in scene.cameras:
+        camera = catalog.create_camera(
+            session,
+            assets[cam.asset_name].id,
+            name=cam.name,
+            mode=cam.mode,
+            width=cam.width,
+            height=cam.height,
+            device=f"demo-{cam.mode}",
+        )
+        catalog.replace_keypoints(
+            session,
+            camera.id,
+            [(n, float(p[0]), float(p[1])) for n, p in cam.keypoints.items()],
+            max_keypoints=100000,
+        )
+        reg = registration.calibrate_camera(
+            session, camera.id, registration.CalibrationRequest(), created_by="demo"
+        )
+        report.append(
+            f"  camera {camera.id} {cam.name} ({cam.mode} {cam.width}×{cam.height}, "
+            f"{reg.n_keypoints} keypoints): f = {reg.focal_length_scale:.4f} "
+            f"(true {cam.focal_scale_true:.4f}), d_pnp = {reg.d_pnp:.3f} px"
+        )
+    return report
