@@ -27,6 +27,7 @@ class ConfigError(RuntimeError):
 def defaults(instance_path: Path) -> dict[str, Any]:
     return {
         "ENV": "production",
+        "INSTANCE_PATH": str(instance_path),
         "DATABASE_URL": f"sqlite:///{instance_path / 'avreg.sqlite3'}",
         "SQLITE_BUSY_TIMEOUT_MS": 5000,
         "STORAGE_URL": f"file://{instance_path / 'photos'}",
@@ -80,6 +81,10 @@ def finalise(config: dict[str, Any]) -> None:
     if env not in ("production", "development", "testing"):
         raise ConfigError(f"AVREG_ENV must be production, development or testing, not {env!r}")
     config["TESTING"] = config.get("TESTING", env == "testing")
+    key_file = Path(config.get("SECRET_KEY_FILE") or Path(config["INSTANCE_PATH"]) / "secret_key")
+    if not config.get("SECRET_KEY") and key_file.is_file():
+        # A key kept beside the database (created by `make demo`), never in the code.
+        config["SECRET_KEY"] = key_file.read_text().strip()
     if not config.get("SECRET_KEY"):
         if env in ("development", "testing") or config["TESTING"]:
             # A throw-away key: sessions do not survive a restart, which is fine here.

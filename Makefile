@@ -1,0 +1,46 @@
+# The README's two commands are `make demo` and `make test`; every target makes its own venv.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+FLASK := $(BIN)/flask --app wsgi
+export AVREG_INSTANCE_PATH ?= $(CURDIR)/instance
+
+.PHONY: demo test venv venv-dev serve migrate bench lint clean
+
+$(BIN)/python:
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+
+venv: $(BIN)/python
+	$(BIN)/pip install -q -r requirements.txt
+
+venv-dev: $(BIN)/python
+	$(BIN)/pip install -q -r requirements-dev.txt
+
+$(AVREG_INSTANCE_PATH)/secret_key:
+	mkdir -p $(AVREG_INSTANCE_PATH)
+	umask 077 && $(BIN)/python -c "import secrets; print(secrets.token_hex(32))" > $@
+
+migrate: venv $(AVREG_INSTANCE_PATH)/secret_key
+	$(FLASK) db upgrade
+
+## Install, migrate, load the demo substation, print an admin token, serve on :8000.
+demo: migrate
+	$(FLASK) demo
+	@echo "--- an admin API token for trying the API (a new one each run):"
+	@$(FLASK) tokens create --role admin --name "demo admin $$(date +%s)" | tail -n 1
+	@echo "--- serving on http://127.0.0.1:8000  (API: /api/v1, spec: /api/v1/openapi.json)"
+	$(BIN)/gunicorn -c gunicorn.conf.py wsgi:app
+
+## Install what the tests need and run the whole suite.
+test: venv-dev
+	$(BIN)/python -m pytest -q
+
+bench: venv-dev
+	$(BIN)/python bench/registration.py
+
+lint: venv-dev
+	$(BIN)/ruff check .
+
+clean:
+	rm -rf $(VENV) .pytest_cache

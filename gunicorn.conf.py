@@ -1,0 +1,16 @@
+"""gunicorn settings: gthread workers with enough threads for long-lived event streams.
+Override with environment variables, e.g. AVREG_BIND=0.0.0.0:8000 AVREG_WORKERS=4."""
+
+import os
+
+bind = os.environ.get("AVREG_BIND", "127.0.0.1:8000")
+workers = int(os.environ.get("AVREG_WORKERS", "2"))
+worker_class = "gthread"
+threads = int(os.environ.get("AVREG_THREADS", "16"))
+# Calibrations of thousands of keypoints and slow clients must not be killed early.
+timeout = int(os.environ.get("AVREG_TIMEOUT", "60"))
+graceful_timeout = 20
+keepalive = 5
+accesslog = None  # the app logs each request itself, structured, with its request id
+errorlog = "-"
+loglevel = os.environ.get("AVREG_GUNICORN_LOGLEVEL", "info")
