@@ -138,3 +138,20 @@ def synthetic_scene(
                     uv[i] = cand_uv
                     break
     return Scene(X, uv, uv_true, width, height, focal_scale, K, R, t, outliers)
+
+
+def focal_crlb_pct(scene: Scene, mask: np.ndarray | None = None, noise_px: float = 0.5) -> float:
+    """Cramér–Rao bound on the standard deviation of f, % of f, for this view.
+
+    The lowest spread any unbiased estimator of (f, R, t) can reach from the keypoints in
+    `mask` (all by default) with isotropic Gaussian noise of `noise_px` per axis: what the
+    geometry allows, independent of the solver.
+    """
+    from services.geometry.joint import _jacobian
+
+    m = np.ones(len(scene.points_world), dtype=bool) if mask is None else mask
+    q = scene.R_cam_from_world @ scene.points_world[m].T
+    p = q + scene.t_cam_from_world[:, None]
+    JT = _jacobian(q, p, float(scene.K[0, 0]), False)
+    cov = np.linalg.inv(JT @ JT.T) * noise_px**2
+    return float(np.sqrt(cov[0, 0]) / scene.K[0, 0] * 100.0)
