@@ -55,7 +55,7 @@ K_SIGMA = 3.5
 RANSAC_THRESHOLD_FACTOR = 2.0  # P4Pf RANSAC inlier threshold, in units of the floor
 HUBER_SIGMAS = 1.0  # Huber threshold of the robust path, in robust σ of the inlier residuals
 MIN_POINTS_FOR_OUTLIERS = 6  # P4Pf is minimal at 4; two more to tell an outlier at all
-POLISH_ITERATIONS = 2  # IRLS steps on d_pnp at the final f; the first two give most of the gain
+POLISH_ITERATIONS = 1  # IRLS steps on d_pnp at the final f: the first gives most of the gain
 RAYLEIGH_MEDIAN = float(np.sqrt(2.0 * np.log(2.0)))  # median of ‖r‖ / σ for 2D Gaussian noise
 
 
@@ -422,8 +422,9 @@ def _auto(X, uv, width, height, f_min, f_max, seed):
         iterations += fit.iterations
     # At that f, nudge the pose towards the minimum of the paper's own metric d_pnp (eq. 15)
     # over the inliers: Algorithm 1 picks f by d_pnp, so this keeps auto's d_pnp at its level.
-    polished = refine_focal_pose(X[inliers], uv_c[inliers], fit, objective="mean_distance",
-                                 fix_focal=True, max_iterations=POLISH_ITERATIONS)
+    Xi, uvi = (X, uv_c) if inliers.all() else (X[inliers], uv_c[inliers])
+    polished = refine_focal_pose(Xi, uvi, fit, objective="mean_distance", fix_focal=True,
+                                 max_iterations=POLISH_ITERATIONS)
     iterations += polished.iterations
     trace.append((polished.f_px / height, polished.mean_error_px))
     return polished, inliers, iterations, trace

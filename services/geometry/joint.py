@@ -299,7 +299,7 @@ def refine_focal_pose(
         lam = max(lam * 0.1, 1e-12)
         if rel < rel_tolerance:
             break
-    # Re-orthonormalise: many left-multiplied small rotations drift by rounding.
-    u, _, vt = np.linalg.svd(R)
+    # No re-orthonormalisation: each update is an exact rotation (Rodrigues), so a few dozen
+    # products drift from SO(3) by ~1e-15, far below anything measurable.
     norms = np.sqrt(sq)
-    return FocalPose(f, u @ vt, t, it, float(norms.sum()) / n, norms)
+    return FocalPose(f, R, t, it, float(norms.sum()) / n, norms)

@@ -33,10 +33,19 @@ class PnPSolution:
 
 
 def is_planar(points_world: np.ndarray, tolerance: float = PLANAR_TOLERANCE) -> bool:
-    """True when the points (n, 3) lie on one plane, up to `tolerance` relative to their spread."""
+    """True when the points (n, 3) lie on one plane, up to `tolerance` relative to their spread.
+
+    Compares the singular values of the centred points, s3 ≤ tolerance·s1, through the
+    eigenvalues (s²) of their 3×3 scatter matrix.
+    """
     X = np.asarray(points_world, dtype=float)
-    s = np.linalg.svd(X - X.mean(axis=0), compute_uv=False)
-    return bool(s[0] > 0.0 and s[2] <= tolerance * s[0])
+    D = X - np.ones(X.shape[0]) @ X / X.shape[0]
+    ok, eig, _ = cv2.eigen(D.T @ D)  # descending
+    if not ok:
+        s = np.linalg.svd(D, compute_uv=False)
+        return bool(s[0] > 0.0 and s[2] <= tolerance * s[0])
+    e1, e3 = float(eig[0, 0]), max(float(eig[2, 0]), 0.0)
+    return bool(e1 > 0.0 and e3 <= tolerance * tolerance * e1)
 
 
 def _evaluate(
