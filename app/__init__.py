@@ -7,7 +7,6 @@ from pathlib import Path
 from typing import Any
 
 from apiflask import APIFlask
-from flask import Response, request
 from flask.typing import ResponseReturnValue
 
 from app import config as config_module
@@ -47,6 +46,8 @@ def create_app(test_config: dict[str, Any] | None = None) -> AvregFlask:
 
     configure_logging(app)
     db.init_app(app)
+    _configure_storage(app)
+    _configure_events(app)
     _configure_blueprints(app)
     _configure_errors(app)
     _configure_openapi(app)
@@ -65,6 +66,32 @@ def _configure(app: APIFlask, test_config: dict[str, Any] | None) -> None:
     config_module.finalise(app.config)  # type: ignore[arg-type]
 
 
+def _configure_events(app: APIFlask) -> None:
+    """One event notifier per app and process; its threads start on first use (so after
+    gunicorn forks a worker)."""
+    from services import events
+
+    engine = db.engine(app)
+    notifier = events.make_notifier(
+        engine,
+        kind=app.config["EVENTS_NOTIFIER"],
+        redis_url=app.config.get("REDIS_URL") or None,
+        poll_interval_s=float(app.config["EVENTS_POLL_INTERVAL_S"]),
+        redis_channel=app.config["EVENTS_REDIS_CHANNEL"],
+        redis_fallback_interval_s=float(app.config["EVENTS_REDIS_FALLBACK_POLL_S"]),
+    )
+    events.attach(engine, notifier)
+    app.extensions["events"] = notifier
+
+
+def _configure_storage(app: APIFlask) -> None:
+    from services.photos.serving import BytesCache
+    from services.photos.storage import storage_from_url
+
+    app.extensions["storage"] = storage_from_url(app.config["STORAGE_URL"])
+    app.extensions["photo_cache"] = BytesCache(int(app.config["PHOTO_CACHE_BYTES"]))
+
+
 def _configure_blueprints(app: APIFlask) -> None:
     from app.api import bp as api_bp
     from app.api.health import health_status
@@ -75,21 +102,6 @@ def _configure_blueprints(app: APIFlask) -> None:
     @app.doc(hide=True)
     def root_health() -> tuple[dict[str, str], int]:
         return health_status()
-
-    @api_bp.before_request
-    def _json_bodies_only() -> Response | None:
-        # 415 for bodies that are not JSON; an empty body is an empty object, so the
-        # validator names every missing field (instead of a bare 400).
-        from app.errors import problem
-
-        if request.method in ("POST", "PUT", "PATCH"):
-            if not request.content_length and not request.get_data(cache=True):
-                request._cached_json = ({}, {})  # type: ignore[attr-defined]
-            elif not request.is_json:
-                return problem(
-                    415, f"send application/json, not {request.mimetype or 'no content type'}"
-                )
-        return None
 
 
 def _configure_errors(app: APIFlask) -> None:

@@ -120,6 +120,8 @@ def register_commands(app: Flask) -> None:
             raise click.ClickException(exc.detail) from exc
         click.echo(f"user {user.id} {user.username} ({user.role})")
 
+    _register_photo_commands(app)
+
     @app.cli.command("demo")
     @click.option("--seed", default=0, show_default=True)
     def demo(seed: int) -> None:
@@ -129,4 +131,132 @@ def register_commands(app: Flask) -> None:
         with db.unit_of_work() as session:
             report = load_demo(session, seed=seed)
         for line in report:
+            click.echo(line)
+
+
+def _ingest_one(camera_id: int, uploaded_by: str):  # type: ignore[no-untyped-def]
+    """Each file in its own transaction: a bad file does not undo the good ones."""
+    from app.extensions import storage
+    from services.photos.ingest import ingest_photo
+
+    cfg = current_app.config
+
+    def ingest_one(data: bytes, captured_at):  # type: ignore[no-untyped-def]
+        with db.unit_of_work() as session:
+            return ingest_photo(
+                session,
+                storage(),
+                camera_id,
+                data,
+                captured_at=captured_at,
+                uploaded_by=uploaded_by,
+                max_bytes=cfg["PHOTO_MAX_BYTES"],
+                max_pixels=cfg["PHOTO_MAX_PIXELS"],
+            )
+
+    return ingest_one
+
+
+def _register_photo_commands(app: Flask) -> None:
+    from services.errors import DomainError
+
+    @app.cli.group("photos")
+    def photos_group() -> None:
+        """Photo import, watching, replay and storage sweeps."""
+
+    @photos_group.command("import")
+    @click.argument("folder", type=click.Path(file_okay=False, path_type=Path))
+    @click.option("--camera", "camera_id", type=int, required=True)
+    @click.option("--recursive", is_flag=True)
+    def photos_import(folder: Path, camera_id: int, recursive: bool) -> None:
+        """Import every JPEG/PNG/TIFF of FOLDER as photos of a camera."""
+        from services.catalog import get_camera
+        from services.photos.importer import image_files, import_files
+
+        try:
+            get_camera(db.session, camera_id)
+            paths = image_files(folder, recursive=recursive)
+        except DomainError as exc:
+            raise click.ClickException(exc.detail) from exc
+        report = import_files(paths, _ingest_one(camera_id, f"import:{folder.name}"))
+        for line in report.lines():
+            click.echo(line)
+
+    @photos_group.command("watch")
+    @click.argument("folder", type=click.Path(file_okay=False, path_type=Path))
+    @click.option("--camera", "camera_id", type=int, required=True)
+    @click.option("--interval", default=1.0, show_default=True, help="seconds between polls")
+    @click.option(
+        "--move-to",
+        type=click.Path(file_okay=False, path_type=Path),
+        help="move each file here once it is stored (else it is left in place)",
+    )
+    def photos_watch(folder: Path, camera_id: int, interval: float, move_to: Path | None) -> None:
+        """Watch FOLDER and import each new file once it has stopped growing."""
+        from services.catalog import get_camera
+        from services.photos.importer import watch
+
+        try:
+            get_camera(db.session, camera_id)
+        except DomainError as exc:
+            raise click.ClickException(exc.detail) from exc
+
+        def after(path: Path, outcome: str) -> None:
+            if move_to is not None and not outcome.startswith("rejected"):
+                move_to.mkdir(parents=True, exist_ok=True)
+                path.replace(move_to / path.name)
+
+        click.echo(f"watching {folder} for camera {camera_id} (Ctrl-C to stop)")
+        try:
+            for path, outcome in watch(
+                folder, _ingest_one(camera_id, "watch"), interval_s=interval, after=after
+            ):
+                click.echo(f"{path.name}: {outcome}")
+        except KeyboardInterrupt:
+            click.echo("stopped")
+
+    @photos_group.command("replay")
+    @click.argument("folder", type=click.Path(file_okay=False, path_type=Path))
+    @click.option("--camera", "camera_id", type=int, required=True)
+    @click.option("--speed", default=1.0, show_default=True, help="N× real time")
+    @click.option("--keep-times", is_flag=True, help="keep the original capture times")
+    def photos_replay(folder: Path, camera_id: int, speed: float, keep_times: bool) -> None:
+        """Feed a timestamped folder in capture order at N× speed (paper 001 §6)."""
+        from services.catalog import get_camera
+        from services.photos.importer import image_files, replay
+
+        try:
+            get_camera(db.session, camera_id)
+            paths = image_files(folder)
+            for path, stamp, outcome in replay(
+                paths, _ingest_one(camera_id, "replay"), speed=speed, keep_times=keep_times
+            ):
+                click.echo(f"{stamp.isoformat()} {path.name}: {outcome}")
+        except DomainError as exc:
+            raise click.ClickException(exc.detail) from exc
+
+    @photos_group.command("sweep")
+    @click.option(
+        "--grace",
+        "grace_s",
+        type=float,
+        default=None,
+        help="seconds: younger files may belong to uploads in flight",
+    )
+    @click.option("--dry-run", is_flag=True)
+    @click.option(
+        "--delete-missing", is_flag=True, help="also delete photo rows whose file is gone"
+    )
+    def photos_sweep(grace_s: float | None, dry_run: bool, delete_missing: bool) -> None:
+        """Remove files without a photo row and stale temporary files; report rows
+        without a file."""
+        from app.extensions import storage
+        from services.photos.sweep import sweep
+
+        grace = current_app.config["PHOTO_SWEEP_GRACE_S"] if grace_s is None else grace_s
+        with db.unit_of_work() as session:
+            report = sweep(
+                session, storage(), grace_s=grace, dry_run=dry_run, delete_missing=delete_missing
+            )
+        for line in report.lines(dry_run=dry_run):
             click.echo(line)

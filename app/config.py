@@ -33,10 +33,27 @@ def defaults(instance_path: Path) -> dict[str, Any]:
         "STORAGE_URL": f"file://{instance_path / 'photos'}",
         "MAX_CONTENT_LENGTH": 64 * 1024 * 1024,
         "MAX_KEYPOINTS": 20000,
+        "PHOTO_MAX_BYTES": 50 * 1024 * 1024,
+        "PHOTO_MAX_PIXELS": 64_000_000,
+        "PHOTO_CACHE_BYTES": 128 * 1024 * 1024,  # per process, immutable photos by hash
+        "PHOTO_SWEEP_GRACE_S": 600,  # files younger than this may belong to an upload in flight
         "PAGE_LIMIT_DEFAULT": 50,
         "PAGE_LIMIT_MAX": 500,
         "LOG_LEVEL": "INFO",
         "JSON_LOGS": True,
+        # Event log notifier (services/events.py): auto = Redis when REDIS_URL is set, else
+        # the table follower that polls max(id) every EVENTS_POLL_INTERVAL_S.
+        "EVENTS_NOTIFIER": "auto",
+        "EVENTS_POLL_INTERVAL_S": 0.15,
+        "EVENTS_REDIS_CHANNEL": "avreg:events",
+        "EVENTS_REDIS_FALLBACK_POLL_S": 2.0,  # safety-net poll while Redis answers
+        "EVENTS_KEEPALIVE_S": 15.0,  # SSE comment line after this much silence
+        "EVENTS_RETRY_MS": 3000,  # SSE `retry:` sent to clients
+        "EVENTS_BATCH": 500,  # rows per replay read
+        # Caps on what a client may ask for: the stream's lifetime (clients reconnect with
+        # Last-Event-ID, losing nothing; None = unbounded) and the long-poll's wait.
+        "EVENTS_STREAM_MAX_S": None,
+        "EVENTS_WAIT_MAX_S": 30.0,
         # APIFlask: OpenAPI 3.1 served at /api/v1/openapi.json
         "OPENAPI_VERSION": "3.1.0",
         "VALIDATION_ERROR_STATUS_CODE": 422,

@@ -72,6 +72,9 @@ def problem(
     return response
 
 
+BODY_LOCATIONS = ("json", "files", "form", "form_and_files", "json_or_form")
+
+
 def _flatten_validation(detail: Any) -> list[dict[str, str]]:
     """APIFlask gives {location: {field.path: [messages]}}; RFC 9457 extension `errors`."""
     out: list[dict[str, str]] = []
@@ -80,7 +83,7 @@ def _flatten_validation(detail: Any) -> list[dict[str, str]]:
             if isinstance(fields, dict):
                 for field, messages in fields.items():
                     msgs = messages if isinstance(messages, list) else [messages]
-                    name = field if location in ("json", "files", "form") else f"{location}.{field}"
+                    name = field if location in BODY_LOCATIONS else f"{location}.{field}"
                     for message in msgs:
                         out.append({"field": str(name), "message": str(message)})
             else:
@@ -132,11 +135,8 @@ def register_error_handlers(app: APIFlask) -> None:
         db.rollback()
         status = error.code or 500
         detail = error.description or _TITLES.get(status, "Error")
-        if status == 400 and "JSON" in (error.description or ""):
-            detail = "the request body is not valid JSON"
-        headers = {}
-        if status == 405 and hasattr(error, "valid_methods") and error.valid_methods:
-            headers["Allow"] = ", ".join(error.valid_methods)
+        # Keep what the exception says about itself (Allow, Content-Range, Retry-After…).
+        headers = {k: v for k, v in error.get_headers() if k.lower() != "content-type"}
         return problem(status, detail, headers=headers)
 
     @app.errorhandler(Exception)

@@ -98,3 +98,16 @@ def _configure_sqlite(engine: Engine, busy_timeout_ms: int) -> None:
 
 
 db = Database()
+
+
+def storage() -> Any:
+    """The photo storage of the current app (services/photos/storage.py)."""
+    from flask import current_app
+
+    return current_app.extensions["storage"]
+
+
+def photo_cache() -> Any:
+    from flask import current_app
+
+    return current_app.extensions["photo_cache"]

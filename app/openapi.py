@@ -49,6 +49,7 @@ def finish_spec(spec: dict[str, Any]) -> dict[str, Any]:
         for method, op in operations.items():
             if not isinstance(op, dict) or "responses" not in op:
                 continue
+            _mark_required_body(op, schemas)
             responses = op["responses"]
             secured = bool(op.get("security"))
             has_body = method in ("post", "put", "patch")
@@ -65,3 +66,21 @@ def finish_spec(spec: dict[str, Any]) -> dict[str, Any]:
                 )
                 responses[code] = {"description": desc, "content": problem_content}
     return spec
+
+
+def _resolve(schema: dict[str, Any], schemas: dict[str, Any]) -> dict[str, Any]:
+    ref = schema.get("$ref", "")
+    if ref.startswith("#/components/schemas/"):
+        return schemas.get(ref.rsplit("/", 1)[1], {})
+    return schema
+
+
+def _mark_required_body(op: dict[str, Any], schemas: dict[str, Any]) -> None:
+    """A body is required unless every field has a default (then an empty body is `{}`)."""
+    body = op.get("requestBody")
+    if not body:
+        return
+    for media in body.get("content", {}).values():
+        schema = _resolve(media.get("schema", {}), schemas)
+        if schema.get("type") == "array" or schema.get("required"):
+            body["required"] = True

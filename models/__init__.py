@@ -4,10 +4,14 @@ model on `Base.metadata` (Alembic's env.py relies on it)."""
 from models.auth import ROLES, ApiToken, User
 from models.base import Base
 from models.camera import CAMERA_MODES, Camera, Keypoint, Registration
+from models.photo import Event, Photo, Thumbnail
 from models.site import SITE_KINDS, Asset, ModelKeypoint, Site
 
 __all__ = [
     "CAMERA_MODES",
+    "Event",
+    "Photo",
+    "Thumbnail",
     "ROLES",
     "SITE_KINDS",
     "ApiToken",

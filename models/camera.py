@@ -40,6 +40,10 @@ class Camera(Base):
     current_registration_id: Mapped[int | None] = mapped_column(
         ForeignKey("registrations.id", use_alter=True, ondelete="SET NULL")
     )
+    # The newest photo by capture time, kept so the latest-photo request is one lookup.
+    latest_photo_id: Mapped[int | None] = mapped_column(
+        ForeignKey("photos.id", use_alter=True, ondelete="SET NULL")
+    )
     created_at: Mapped[created_at_col]
 
     asset: Mapped[Asset] = relationship(back_populates="cameras")

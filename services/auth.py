@@ -80,7 +80,7 @@ def list_tokens(session: Session) -> list[ApiToken]:
 
 
 def revoke_token(session: Session, token_id: int) -> ApiToken:
-    token = session.get(ApiToken, token_id)
+    token = session.get(ApiToken, token_id) if 0 < token_id <= 2**31 - 1 else None
     if token is None:
         raise NotFound(f"token {token_id} does not exist")
     if token.revoked_at is None:

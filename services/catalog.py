@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 from sqlalchemy import delete, insert, select
 from sqlalchemy.orm import Session
@@ -17,23 +17,35 @@ from services.geometry.errors import GeometryError
 from services.geometry.frames import AxisMapping
 from services.pagination import Page, paginate
 
+T = TypeVar("T")
+
+
+MAX_ID = 2**31 - 1  # ids are 32-bit columns; anything beyond is simply not found
+
+
+def get_row(session: Session, model: type[T], row_id: int) -> T | None:
+    """session.get that answers None for ids no row can have (instead of a driver overflow)."""
+    if not 0 < row_id <= MAX_ID:
+        return None
+    return session.get(model, row_id)
+
 
 def get_site(session: Session, site_id: int) -> Site:
-    site = session.get(Site, site_id)
+    site = get_row(session, Site, site_id)
     if site is None:
         raise NotFound(f"site {site_id} does not exist")
     return site
 
 
 def get_asset(session: Session, asset_id: int) -> Asset:
-    asset = session.get(Asset, asset_id)
+    asset = get_row(session, Asset, asset_id)
     if asset is None:
         raise NotFound(f"asset {asset_id} does not exist")
     return asset
 
 
 def get_camera(session: Session, camera_id: int) -> Camera:
-    camera = session.get(Camera, camera_id)
+    camera = get_row(session, Camera, camera_id)
     if camera is None:
         raise NotFound(f"camera {camera_id} does not exist")
     return camera

@@ -35,3 +35,8 @@ class InvalidInput(DomainError):
 class Forbidden(DomainError):
     status = 403
     title = "Forbidden"
+
+
+class PayloadTooLarge(DomainError):
+    status = 413
+    title = "Content too large"

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import base64
-import binascii
 from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
 
@@ -22,18 +20,14 @@ class Page(Generic[T]):
 
 
 def encode_cursor(last_id: int) -> str:
-    return base64.urlsafe_b64encode(f"id:{last_id}".encode()).decode().rstrip("=")
+    """The cursor is the last id seen: keyset pagination, stable under inserts."""
+    return str(last_id)
 
 
 def decode_cursor(cursor: str) -> int:
-    try:
-        raw = base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4)).decode()
-        kind, _, value = raw.partition(":")
-        if kind != "id":
-            raise ValueError(raw)
-        return int(value)
-    except (binascii.Error, UnicodeDecodeError, ValueError) as exc:
-        raise InvalidInput("cursor is not one this server issued", field="cursor") from exc
+    if not cursor.isdigit() or len(cursor) > 10:
+        raise InvalidInput("cursor must be the next_cursor of a previous page", field="cursor")
+    return int(cursor)
 
 
 def paginate(

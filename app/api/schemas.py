@@ -8,8 +8,13 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, RootModel, StringConstraints, field_validator
 
-Name = Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=120)]
-KeypointName = Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=64)]
+# Names must hold something besides white space (they are stripped).
+Name = Annotated[
+    str, StringConstraints(strip_whitespace=True, min_length=1, max_length=120, pattern=r"\S")
+]
+KeypointName = Annotated[
+    str, StringConstraints(strip_whitespace=True, min_length=1, max_length=64, pattern=r"\S")
+]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Frame = Literal["unity", "gltf", "wcs"]
 SiteKind = Literal["substation", "tunnel", "building", "other"]
@@ -30,12 +35,14 @@ class Out(BaseModel):
 
 class PageQuery(In):
     limit: int = Field(50, ge=1, le=500, description="page size")
-    cursor: str | None = Field(None, max_length=200, description="next_cursor of the last page")
+    cursor: str | None = Field(
+        None, pattern=r"^[0-9]{1,10}$", description="next_cursor of the previous page"
+    )
 
 
 class CameraListQuery(PageQuery):
-    asset_id: int | None = Field(None, ge=1)
-    site_id: int | None = Field(None, ge=1)
+    asset_id: int | None = Field(None, ge=1, le=2**31 - 1)
+    site_id: int | None = Field(None, ge=1, le=2**31 - 1)
 
 
 class FrameQuery(In):
@@ -385,8 +392,8 @@ class QualityIn(In):
 
 class QualityPointOut(Out):
     name: str | None
-    model: Vec2
-    overlay: Vec2
+    model: Vec2 | None = Field(description="viewport pixels; null when behind the viewer")
+    overlay: Vec2 | None
     visible: bool
 
 
@@ -397,6 +404,7 @@ class QualityOut(Out):
     d_av: float
     dx_pct: float
     dy_pct: float
+    n_visible: int
     dav_threshold_px: float
     overlay_visible: bool
     points: list[QualityPointOut]
@@ -432,3 +440,53 @@ class HealthOut(Out):
     status: Literal["ok", "degraded"]
     database: Literal["ok", "unavailable"]
     version: str
+
+
+# ---- photos ------------------------------------------------------------------------------
+
+from apiflask.fields import UploadFile  # noqa: E402
+
+
+class PhotoUploadIn(In):
+    file: UploadFile = Field(description="JPEG, PNG or TIFF, 8 or 16 bit, the camera's size")
+    captured_at: dt.datetime | None = Field(
+        None, description="camera clock, ISO 8601; without an offset: the site's time zone"
+    )
+    exposure_s: Annotated[float, Field(gt=0, le=3600, allow_inf_nan=False)] | None = None
+
+
+class PhotoOut(Out):
+    id: int
+    camera_id: int
+    sha256: str
+    content_type: str
+    width: int
+    height: int
+    bit_depth: int
+    channels: int
+    bytes: int
+    captured_at: dt.datetime
+    captured_at_source: Literal["form", "exif", "received"]
+    received_at: dt.datetime
+    exposure_s: float | None
+    uploaded_by: str | None
+    url: str
+    thumbnails: list[int]
+
+
+class PhotoPage(Out):
+    items: list[PhotoOut]
+    next_cursor: str | None
+
+
+class PhotoListQuery(In):
+    since: dt.datetime | None = Field(None, description="captured_at ≥ since")
+    until: dt.datetime | None = Field(None, description="captured_at < until")
+    limit: int = Field(50, ge=1, le=500)
+    cursor: str | None = Field(None, pattern=r"^[0-9]{1,20}_[0-9]{1,10}$")
+
+
+class ImageQuery(In):
+    max_side: int | None = Field(
+        None, ge=16, le=8192, description="a thumbnail whose longer side is this, kept once made"
+    )

@@ -9,6 +9,22 @@ import pytest
 from openapi_spec_validator import validate
 
 
+def _spec_checks():
+    from schemathesis import checks
+
+    return [
+        checks.not_a_server_error,
+        checks.status_code_conformance,
+        checks.content_type_conformance,
+        checks.response_schema_conformance,
+        checks.response_headers_conformance,
+        checks.negative_data_rejection,
+    ]
+
+
+SPEC_CHECKS = _spec_checks()
+
+
 def test_spec_is_valid_openapi_31(api):
     spec = api.get("/api/v1/openapi.json", role=None).get_json()
     assert spec["openapi"].startswith("3.1")
@@ -54,7 +70,7 @@ def test_schemathesis_finds_no_server_errors(app, tokens, backend):
         headers=auth,
         json=[
             {"name": n, "x": float(p[0]), "y": float(p[1]), "z": float(p[2])}
-            for n, p in zip(scene.names, scene.points_world)
+            for n, p in zip(scene.names, scene.points_world, strict=True)
         ],
     )
     cam = client.post(
@@ -67,7 +83,7 @@ def test_schemathesis_finds_no_server_errors(app, tokens, backend):
         headers=auth,
         json=[
             {"name": n, "x": float(q[0]), "y": float(q[1])}
-            for n, q in zip(scene.names, scene.points_image)
+            for n, q in zip(scene.names, scene.points_image, strict=True)
         ],
     )
 
@@ -90,7 +106,9 @@ def test_schemathesis_finds_no_server_errors(app, tokens, backend):
         def run(case):
             case.headers = {**(case.headers or {}), **auth}
             response = case.call(app=app)
-            case.validate_response(response)
+            # Every check but "schema-valid data must be accepted": some rules depend on
+            # stored data (a keypoint must lie inside *this* camera's image) and are 422s.
+            case.validate_response(response, checks=SPEC_CHECKS)
 
         try:
             run()

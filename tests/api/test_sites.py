@@ -36,7 +36,7 @@ def test_site_pagination_walks_every_item_once(api):
 def test_bad_cursor_is_422_naming_cursor(api):
     r = api.get("/sites?cursor=%%%garbage", role="viewer")
     assert r.status_code == 422 and r.mimetype == PROBLEM
-    assert r.get_json()["errors"][0]["field"] == "cursor"
+    assert r.get_json()["errors"][0]["field"] == "query.cursor"
 
 
 def test_duplicate_site_name_is_409(api):

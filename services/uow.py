@@ -1,0 +1,44 @@
+"""Hooks on the unit of work: run compensations when a transaction rolls back (e.g. remove a
+photo file whose row was never committed) and follow-ups once it commits. Services register
+them; the request/job boundary that commits or rolls back triggers them."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+
+from sqlalchemy import event
+from sqlalchemy.orm import Session
+
+log = logging.getLogger(__name__)
+
+_ROLLBACK = "avreg_on_rollback"
+_COMMIT = "avreg_after_commit"
+
+
+def on_rollback(session: Session, callback: Callable[[], None]) -> None:
+    session.info.setdefault(_ROLLBACK, []).append(callback)
+
+
+def after_commit(session: Session, callback: Callable[[], None]) -> None:
+    session.info.setdefault(_COMMIT, []).append(callback)
+
+
+def _run(callbacks: list[Callable[[], None]], what: str) -> None:
+    for callback in callbacks:
+        try:
+            callback()
+        except Exception:  # noqa: BLE001  (a failed follow-up must not hide the outcome)
+            log.exception("%s hook failed", what)
+
+
+@event.listens_for(Session, "after_commit")
+def _committed(session: Session) -> None:
+    session.info.pop(_ROLLBACK, None)
+    _run(session.info.pop(_COMMIT, []), "after-commit")
+
+
+@event.listens_for(Session, "after_rollback")
+def _rolled_back(session: Session) -> None:
+    session.info.pop(_COMMIT, None)
+    _run(session.info.pop(_ROLLBACK, []), "rollback")

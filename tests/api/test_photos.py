@@ -1,0 +1,250 @@
+"""Photos: upload with validation, idempotence and atomicity; serving with ETag, 304, Range
+and thumbnails; history."""
+
+from __future__ import annotations
+
+import datetime as dt
+import io
+
+import pytest
+from PIL import Image
+from sqlalchemy import func, select
+
+from app.extensions import db
+from models import Photo, Thumbnail
+from tests.support import images
+
+PROBLEM = "application/problem+json"
+
+
+@pytest.fixture
+def camera(api):
+    site = api.post(
+        "/sites", json={"name": "S", "kind": "substation", "timezone": "Europe/Berlin"}
+    ).get_json()
+    asset = api.post(
+        f"/sites/{site['id']}/assets", json={"name": "Q1", "kind": "disconnector"}
+    ).get_json()
+    return api.post(
+        f"/assets/{asset['id']}/cameras",
+        json={"name": "C1", "mode": "color", "width": 64, "height": 48},
+    ).get_json()
+
+
+def upload(api, camera_id, data, *, role="uploader", filename="p.jpg", **form):
+    body = {"file": (io.BytesIO(data), filename), **form}
+    return api.post(
+        f"/cameras/{camera_id}/photos", data=body, content_type="multipart/form-data", role=role
+    )
+
+
+def test_upload_then_the_same_bytes_again(api, app, camera):
+    data = images.jpeg(seed=1)
+    r = upload(api, camera["id"], data)
+    assert r.status_code == 201, r.get_json()
+    photo = r.get_json()
+    assert (
+        photo["content_type"] == "image/jpeg" and photo["bit_depth"] == 8 and photo["channels"] == 3
+    )
+    assert photo["captured_at_source"] == "received" and photo["bytes"] == len(data)
+    assert r.headers["Location"] == f"/api/v1/photos/{photo['id']}"
+    again = upload(api, camera["id"], data)
+    assert again.status_code == 200 and again.get_json()["id"] == photo["id"]
+    with app.app_context():
+        assert db.session.scalar(select(func.count()).select_from(Photo)) == 1
+    meta = api.get(f"/photos/{photo['id']}/meta", role="viewer").get_json()
+    assert meta["sha256"] == photo["sha256"]
+
+
+def test_sixteen_bit_png_and_tiff(api, camera):
+    for data, ctype in ((images.png16(seed=2), "image/png"), (images.tiff16(seed=3), "image/tiff")):
+        r = upload(api, camera["id"], data)
+        assert r.status_code == 201, r.get_json()
+        assert r.get_json()["bit_depth"] == 16 and r.get_json()["content_type"] == ctype
+
+
+def test_capture_time_from_form_then_exif_then_receive_time(api, camera):
+    r = upload(api, camera["id"], images.jpeg(seed=4), captured_at="2018-01-01T10:00:00+00:00")
+    assert r.get_json()["captured_at_source"] == "form"
+    assert r.get_json()["captured_at"].startswith("2018-01-01T10:00:00")
+    # EXIF without an offset is read in the site's zone (Europe/Berlin: UTC+1 in January)
+    r = upload(api, camera["id"], images.jpeg(seed=5, when=dt.datetime(2017, 12, 31, 23, 3)))
+    assert r.get_json()["captured_at_source"] == "exif"
+    assert r.get_json()["captured_at"].startswith("2017-12-31T22:03:00")
+    r = upload(
+        api,
+        camera["id"],
+        images.jpeg(seed=6, when=dt.datetime(2018, 1, 1, 22, 46), offset="-02:00"),
+    )
+    assert r.get_json()["captured_at"].startswith("2018-01-02T00:46:00")
+
+
+@pytest.mark.parametrize(
+    "case",
+    ["wrong_size", "not_an_image", "truncated", "gif", "bomb", "empty", "no_file", "bad_time"],
+)
+def test_bad_uploads_are_422_and_leave_nothing(api, app, camera, case):
+    app.config["PHOTO_MAX_PIXELS"] = 1_000_000
+    form = {}
+    if case == "wrong_size":
+        data = images.jpeg(80, 48)
+    elif case == "not_an_image":
+        data = b"%PDF-1.4 definitely not a photo"
+    elif case == "truncated":
+        full = images.jpeg(seed=7)
+        data = full[: len(full) * 3 // 5]
+    elif case == "gif":
+        data = images.gif()
+    elif case == "bomb":
+        data = images.png_bomb(4000)
+    elif case == "empty":
+        data = b""
+    elif case == "bad_time":
+        data, form = images.jpeg(seed=8), {"captured_at": "yesterday-ish"}
+    if case == "no_file":
+        r = api.post(
+            f"/cameras/{camera['id']}/photos",
+            data={"captured_at": "2018-01-01T00:00:00Z"},
+            content_type="multipart/form-data",
+            role="uploader",
+        )
+    else:
+        r = upload(api, camera["id"], data, **form)
+    assert r.status_code == 422, (case, r.get_json())
+    assert r.mimetype == PROBLEM
+    err = r.get_json()["errors"][0]
+    assert err["field"] == ("captured_at" if case == "bad_time" else "file")
+    reason = r.get_json()["detail"]
+    expected = {
+        "wrong_size": "64×48",
+        "not_an_image": "not an image",
+        "truncated": "decoded",
+        "gif": "GIF",
+        "bomb": "decompression bomb",
+        "empty": "empty",
+    }
+    if case in expected:
+        assert expected[case] in reason, reason
+    with app.app_context():
+        assert db.session.scalar(select(func.count()).select_from(Photo)) == 0
+    assert list(app.extensions["storage"].keys("cameras/")) == []
+
+
+def test_upload_limits_roles_and_content_type(api, app, camera):
+    app.config["PHOTO_MAX_BYTES"] = 1000
+    r = upload(api, camera["id"], images.jpeg(seed=9))
+    assert r.status_code == 413 and r.mimetype == PROBLEM
+    app.config["PHOTO_MAX_BYTES"] = 10**7
+    assert upload(api, camera["id"], images.jpeg(seed=9), role="viewer").status_code == 403
+    assert upload(api, camera["id"], images.jpeg(seed=9), role="scada").status_code == 403
+    assert upload(api, camera["id"], images.jpeg(seed=9), role="operator").status_code == 201
+    r = api.post(f"/cameras/{camera['id']}/photos", json={"file": "x"}, role="uploader")
+    assert r.status_code == 415
+    assert upload(api, 999, images.jpeg(seed=10)).status_code == 404
+
+
+def test_a_failed_commit_removes_the_file(api, app, camera, monkeypatch):
+    import services.events
+
+    def boom(*args, **kwargs):
+        raise RuntimeError("the database went away")
+
+    monkeypatch.setattr(services.events, "publish", boom)
+    r = upload(api, camera["id"], images.jpeg(seed=11))
+    assert r.status_code == 500 and r.mimetype == PROBLEM
+    with app.app_context():
+        assert db.session.scalar(select(func.count()).select_from(Photo)) == 0
+    assert list(app.extensions["storage"].keys("cameras/")) == []
+
+
+def test_latest_photo_etag_304_range(api, camera):
+    assert api.get(f"/cameras/{camera['id']}/photos/latest").status_code == 404
+    data = images.jpeg(seed=12)
+    photo = upload(api, camera["id"], data, captured_at="2020-05-01T12:00:00Z").get_json()
+    r = api.get(f"/cameras/{camera['id']}/photos/latest", role="viewer")
+    assert r.status_code == 200 and r.data == data and r.mimetype == "image/jpeg"
+    assert r.headers["ETag"] == f'"{photo["sha256"]}"'
+    assert r.headers["Cache-Control"] == "private, no-cache"
+    assert r.headers["Accept-Ranges"] == "bytes" and "Last-Modified" in r.headers
+    etag, last_mod = r.headers["ETag"], r.headers["Last-Modified"]
+    r = api.get(f"/cameras/{camera['id']}/photos/latest", headers={"If-None-Match": etag})
+    assert r.status_code == 304 and r.data == b"" and r.headers["ETag"] == etag
+    r = api.get(f"/cameras/{camera['id']}/photos/latest", headers={"If-None-Match": '"other"'})
+    assert r.status_code == 200
+    r = api.get(f"/cameras/{camera['id']}/photos/latest", headers={"If-Modified-Since": last_mod})
+    assert r.status_code == 304
+    # If-None-Match wins over If-Modified-Since (RFC 9110 §13.2.2)
+    r = api.get(
+        f"/cameras/{camera['id']}/photos/latest",
+        headers={"If-Modified-Since": last_mod, "If-None-Match": '"other"'},
+    )
+    assert r.status_code == 200
+    r = api.get(f"/cameras/{camera['id']}/photos/latest", headers={"Range": "bytes=0-9"})
+    assert r.status_code == 206 and r.data == data[:10]
+    assert r.headers["Content-Range"] == f"bytes 0-9/{len(data)}"
+    r = api.get(f"/cameras/{camera['id']}/photos/latest", headers={"Range": "bytes=-5"})
+    assert r.status_code == 206 and r.data == data[-5:]
+    r = api.get(
+        f"/cameras/{camera['id']}/photos/latest", headers={"Range": f"bytes={len(data) + 10}-"}
+    )
+    assert r.status_code == 416 and r.headers["Content-Range"] == f"bytes */{len(data)}"
+    by_id = api.get(f"/photos/{photo['id']}")
+    assert by_id.data == data and "immutable" in by_id.headers["Cache-Control"]
+
+
+def test_latest_is_by_capture_time(api, camera):
+    new = upload(
+        api, camera["id"], images.jpeg(seed=13), captured_at="2021-01-01T00:00:00Z"
+    ).get_json()
+    upload(api, camera["id"], images.jpeg(seed=14), captured_at="2019-01-01T00:00:00Z")
+    r = api.get(f"/cameras/{camera['id']}/photos/latest")
+    assert r.headers["X-Photo-Id"] == str(new["id"])
+    newer = upload(
+        api, camera["id"], images.jpeg(seed=15), captured_at="2022-01-01T00:00:00Z"
+    ).get_json()
+    assert api.get(f"/cameras/{camera['id']}/photos/latest").headers["X-Photo-Id"] == str(
+        newer["id"]
+    )
+
+
+def test_thumbnails_are_made_once_and_kept(api, app, camera):
+    upload(api, camera["id"], images.jpeg(seed=16))
+    r1 = api.get(f"/cameras/{camera['id']}/photos/latest?max_side=32")
+    assert r1.status_code == 200 and r1.mimetype == "image/jpeg"
+    with Image.open(io.BytesIO(r1.data)) as img:
+        assert max(img.size) == 32 and img.size == (32, 24)
+    r2 = api.get(f"/cameras/{camera['id']}/photos/latest?max_side=32")
+    assert r2.data == r1.data and r2.headers["ETag"] == r1.headers["ETag"]
+    with app.app_context():
+        assert db.session.scalar(select(func.count()).select_from(Thumbnail)) == 1
+    big = api.get(f"/cameras/{camera['id']}/photos/latest?max_side=4096")
+    assert big.headers["ETag"] != r1.headers["ETag"]  # no upscaling: the photo itself
+    assert api.get(f"/cameras/{camera['id']}/photos/latest?max_side=3").status_code == 422
+    thermal = upload(api, camera["id"], images.png16(seed=17)).get_json()
+    r = api.get(f"/photos/{thermal['id']}?max_side=16")
+    assert r.status_code == 200 and r.mimetype == "image/jpeg"
+
+
+def test_history_since_until_cursor(api, camera):
+    ids = []
+    for i in range(5):
+        p = upload(
+            api, camera["id"], images.jpeg(seed=20 + i), captured_at=f"2020-01-0{i + 1}T00:00:00Z"
+        ).get_json()
+        ids.append(p["id"])
+    page = api.get(f"/cameras/{camera['id']}/photos?limit=2").get_json()
+    assert [p["id"] for p in page["items"]] == [ids[4], ids[3]]
+    page2 = api.get(
+        f"/cameras/{camera['id']}/photos?limit=2&cursor={page['next_cursor']}"
+    ).get_json()
+    assert [p["id"] for p in page2["items"]] == [ids[2], ids[1]]
+    ranged = api.get(
+        f"/cameras/{camera['id']}/photos?since=2020-01-02T00:00:00Z&until=2020-01-04T00:00:00Z"
+    ).get_json()
+    assert [p["id"] for p in ranged["items"]] == [ids[2], ids[1]]
+    r = api.get(
+        f"/cameras/{camera['id']}/photos?since=2020-01-04T00:00:00Z&until=2020-01-02T00:00:00Z"
+    )
+    assert r.status_code == 422
+    r = api.get(f"/cameras/{camera['id']}/photos?cursor=nonsense")
+    assert r.status_code == 422 and r.get_json()["errors"][0]["field"] == "query.cursor"
