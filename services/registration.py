@@ -13,6 +13,7 @@ from sqlalchemy.orm import Session
 from models import Camera, Registration
 from services.catalog import axis_mapping_of, get_camera
 from services.errors import InvalidInput, NotFound
+from services.events import publish
 from services.geometry.focal import CalibrationResult, calibrate
 from services.geometry.frames import posed_camera, posed_overlay, world_camera_from_frame
 from services.geometry.overlay import OverlayRect, overlay_points, overlay_rectangle
@@ -153,6 +154,17 @@ def calibrate_camera(
     session.flush()
     camera.current_registration_id = registration.id
     session.flush()
+    publish(
+        session,
+        "registration.updated",
+        {
+            "camera_id": camera.id,
+            "registration_id": registration.id,
+            "method": registration.method,
+            "d_pnp": registration.d_pnp,
+            "focal_length_scale": registration.focal_length_scale,
+        },
+    )
     return registration
 
 
