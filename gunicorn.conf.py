@@ -6,7 +6,9 @@ import os
 bind = os.environ.get("AVREG_BIND", "127.0.0.1:8000")
 workers = int(os.environ.get("AVREG_WORKERS", "2"))
 worker_class = "gthread"
-threads = int(os.environ.get("AVREG_THREADS", "16"))
+# Each open event stream (SSE) holds one thread for as long as the client listens; a VR
+# control room may keep dozens open. Idle threads cost little memory and no CPU.
+threads = int(os.environ.get("AVREG_THREADS", "64"))
 # Calibrations of thousands of keypoints and slow clients must not be killed early.
 timeout = int(os.environ.get("AVREG_TIMEOUT", "60"))
 graceful_timeout = 20

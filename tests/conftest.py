@@ -90,6 +90,9 @@ def _make_app(tmp_path: Path, url: str, **extra: Any) -> Any:
             "INSTANCE_PATH": str(tmp_path / "instance"),
             "JSON_LOGS": False,
             "LOG_LEVEL": "WARNING",
+            # Bound streams and long-polls so generated requests (schemathesis) finish fast.
+            "EVENTS_STREAM_MAX_S": 0.5,
+            "EVENTS_WAIT_MAX_S": 0.2,
             **extra,
         }
     )
