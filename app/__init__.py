@@ -47,6 +47,7 @@ def create_app(test_config: dict[str, Any] | None = None) -> AvregFlask:
     configure_logging(app)
     db.init_app(app)
     _configure_storage(app)
+    _configure_jobs(app)
     _configure_events(app)
     _configure_blueprints(app)
     _configure_errors(app)
@@ -85,11 +86,20 @@ def _configure_events(app: APIFlask) -> None:
 
 
 def _configure_storage(app: APIFlask) -> None:
+    from services.auth import PrincipalCache
     from services.photos.serving import BytesCache
     from services.photos.storage import storage_from_url
 
+    app.extensions["principal_cache"] = PrincipalCache(float(app.config["AUTH_CACHE_TTL_S"]))
     app.extensions["storage"] = storage_from_url(app.config["STORAGE_URL"])
     app.extensions["photo_cache"] = BytesCache(int(app.config["PHOTO_CACHE_BYTES"]))
+
+
+def _configure_jobs(app: APIFlask) -> None:
+    from services.jobs import JobContext, JobQueue
+
+    context = JobContext(storage=app.extensions["storage"], config=dict(app.config))
+    app.extensions["jobs"] = JobQueue(app.config["JOBS_URL"], db.session_factory(app), context)
 
 
 def _configure_blueprints(app: APIFlask) -> None:

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 from apiflask import HTTPTokenAuth
-from flask import g
+from flask import current_app, g
 
 from app.extensions import db
-from services.auth import Principal, authenticate_token
+from services.auth import Principal, PrincipalCache, authenticate_token
 
 token_auth = HTTPTokenAuth(
     scheme="Bearer",
@@ -15,9 +15,14 @@ token_auth = HTTPTokenAuth(
 )
 
 
+def principal_cache() -> PrincipalCache:
+    cache: PrincipalCache = current_app.extensions["principal_cache"]
+    return cache
+
+
 @token_auth.verify_token
 def _verify(token: str) -> Principal | None:
-    principal = authenticate_token(db.session, token)
+    principal = authenticate_token(db.session, token, principal_cache())
     if principal is not None:
         g.principal = principal
     return principal

@@ -122,6 +122,19 @@ def register_commands(app: Flask) -> None:
 
     _register_photo_commands(app)
 
+    @app.cli.command("worker")
+    @click.option("--threads", type=int, default=None, help="default: WORKER_THREADS")
+    def worker(threads: int | None) -> None:
+        """Run background jobs (state inference, trajectories, point clouds) until stopped."""
+        import services.job_handlers  # noqa: F401  (registers every handler)
+
+        queue = current_app.extensions["jobs"]
+        if queue.immediate:
+            raise click.ClickException("JOBS_URL=immediate runs jobs in-process; no worker")
+        n = threads or int(current_app.config["WORKER_THREADS"])
+        click.echo(f"worker: {n} thread(s) on {queue.url}")
+        queue.huey.create_consumer(workers=n, worker_type="thread").run()
+
     @app.cli.command("demo")
     @click.option("--seed", default=0, show_default=True)
     def demo(seed: int) -> None:

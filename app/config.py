@@ -31,8 +31,15 @@ def defaults(instance_path: Path) -> dict[str, Any]:
         "DATABASE_URL": f"sqlite:///{instance_path / 'avreg.sqlite3'}",
         "SQLITE_BUSY_TIMEOUT_MS": 5000,
         "STORAGE_URL": f"file://{instance_path / 'photos'}",
+        # Background jobs: SqliteHuey beside the database; redis://… to scale out;
+        # "immediate" runs each job in-process right after its request commits.
+        "JOBS_URL": f"sqlite:///{instance_path / 'jobs.sqlite3'}",
+        "WORKER_THREADS": 2,
         "MAX_CONTENT_LENGTH": 64 * 1024 * 1024,
         "MAX_KEYPOINTS": 20000,
+        # Seconds a verified token is remembered per process (0: check every request). A
+        # token revoked through another process stops working within this time.
+        "AUTH_CACHE_TTL_S": 5.0,
         "PHOTO_MAX_BYTES": 50 * 1024 * 1024,
         "PHOTO_MAX_PIXELS": 64_000_000,
         "PHOTO_CACHE_BYTES": 128 * 1024 * 1024,  # per process, immutable photos by hash

@@ -35,6 +35,10 @@ class Database:
         app.extensions["db"] = self
         app.teardown_appcontext(self._close_session)
 
+    def session_factory(self, app: Flask) -> sessionmaker[Session]:
+        """For workers and threads that need sessions outside a request."""
+        return self._apps[id(app)][1]
+
     def engine(self, app: Flask | None = None) -> Engine:
         from flask import current_app
 
@@ -111,3 +115,10 @@ def photo_cache() -> Any:
     from flask import current_app
 
     return current_app.extensions["photo_cache"]
+
+
+def jobs() -> Any:
+    """The job queue of the current app (services/jobs.py)."""
+    from flask import current_app
+
+    return current_app.extensions["jobs"]

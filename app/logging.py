@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import datetime as dt
+import json
 import logging
 import sys
 import time
@@ -42,9 +44,18 @@ def configure_logging(app: Flask) -> None:
         )
         root = logging.getLogger()
         root.handlers[:] = [handler]
+        # The access log is on every request's path: one json.dumps per line, same shape
+        # as the structlog lines, without the processor chain.
+        access_handler = logging.StreamHandler(sys.stdout)
+        access_handler.setFormatter(logging.Formatter("%(message)s"))
+        access_logger = logging.getLogger("avreg.access")
+        access_logger.handlers[:] = [access_handler]
+        access_logger.propagate = False
+        logging.getLogger("alembic").setLevel(logging.WARNING)
         _configured = True
     logging.getLogger().setLevel(level)
-    access = structlog.get_logger("avreg.access")
+    access = logging.getLogger("avreg.access")
+    json_lines = bool(app.config["JSON_LOGS"])
 
     @app.before_request
     def _bind_request_id() -> None:
@@ -57,12 +68,20 @@ def configure_logging(app: Flask) -> None:
     @app.after_request
     def _log_request(response: Response) -> Response:
         response.headers["X-Request-ID"] = g.get("request_id", "")
-        if request.path not in ("/health",):
-            access.info(
-                "request",
-                method=request.method,
-                path=request.path,
-                status=response.status_code,
-                ms=round((time.perf_counter() - g.get("started", time.perf_counter())) * 1000, 2),
-            )
+        if request.path != "/health" and access.isEnabledFor(logging.INFO):
+            started = g.get("started", time.perf_counter())
+            fields = {
+                "event": "request",
+                "method": request.method,
+                "path": request.path,
+                "status": response.status_code,
+                "ms": round((time.perf_counter() - started) * 1000, 2),
+                "request_id": g.get("request_id", ""),
+                "level": "info",
+                "timestamp": dt.datetime.now(dt.UTC).isoformat(),
+            }
+            if json_lines:
+                access.info(json.dumps(fields))
+            else:
+                access.info(" ".join(f"{k}={v}" for k, v in fields.items()))
         return response

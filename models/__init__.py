@@ -4,12 +4,15 @@ model on `Base.metadata` (Alembic's env.py relies on it)."""
 from models.auth import ROLES, ApiToken, User
 from models.base import Base
 from models.camera import CAMERA_MODES, Camera, Keypoint, Registration
+from models.job import JOB_STATES, Job
 from models.photo import Event, Photo, Thumbnail
 from models.site import SITE_KINDS, Asset, ModelKeypoint, Site
 
 __all__ = [
     "CAMERA_MODES",
     "Event",
+    "JOB_STATES",
+    "Job",
     "Photo",
     "Thumbnail",
     "ROLES",

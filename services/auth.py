@@ -6,11 +6,13 @@ from __future__ import annotations
 import datetime as dt
 import hashlib
 import secrets
+import threading
+import time
 from dataclasses import dataclass
 
 from argon2 import PasswordHasher
 from argon2.exceptions import VerificationError
-from sqlalchemy import select
+from sqlalchemy import select, text
 from sqlalchemy.orm import Session
 
 from models import ROLES, ApiToken, User
@@ -66,26 +68,75 @@ def create_token(session: Session, *, name: str, role: str) -> tuple[ApiToken, s
     return token, clear
 
 
-def authenticate_token(session: Session, clear: str) -> Principal | None:
+# One plain statement for the hot path (every API request): no ORM identity map and no
+# SQL compilation per call.
+_TOKEN_SQL = text(
+    "SELECT id, name, role, user_id FROM api_tokens WHERE token_hash = :h AND revoked_at IS NULL"
+)
+
+
+class PrincipalCache:
+    """Tokens seen in the last `ttl_s` seconds (per process). A revoked token keeps working
+    for at most `ttl_s` in other processes; in this one, revocation clears it at once."""
+
+    def __init__(self, ttl_s: float, max_entries: int = 10_000) -> None:
+        self.ttl_s = ttl_s
+        self.max_entries = max_entries
+        self._items: dict[str, tuple[float, Principal]] = {}
+        self._lock = threading.Lock()
+
+    def get(self, digest: str) -> Principal | None:
+        if self.ttl_s <= 0:
+            return None
+        hit = self._items.get(digest)
+        if hit is None or hit[0] < time.monotonic():
+            return None
+        return hit[1]
+
+    def put(self, digest: str, principal: Principal) -> None:
+        if self.ttl_s <= 0:
+            return
+        with self._lock:
+            if len(self._items) >= self.max_entries:
+                self._items.clear()
+            self._items[digest] = (time.monotonic() + self.ttl_s, principal)
+
+    def forget_token(self, token_id: int) -> None:
+        with self._lock:
+            for digest in [d for d, (_, p) in self._items.items() if p.token_id == token_id]:
+                del self._items[digest]
+
+
+def authenticate_token(
+    session: Session, clear: str, cache: PrincipalCache | None = None
+) -> Principal | None:
     if not clear or len(clear) > 200:
         return None
-    token = session.scalar(select(ApiToken).where(ApiToken.token_hash == _digest(clear)))
-    if token is None or token.revoked_at is not None:
+    digest = _digest(clear)
+    if cache is not None and (hit := cache.get(digest)) is not None:
+        return hit
+    row = session.connection().execute(_TOKEN_SQL, {"h": digest}).first()
+    if row is None:
         return None
-    return Principal(name=token.name, role=token.role, token_id=token.id, user_id=token.user_id)
+    principal = Principal(name=row.name, role=row.role, token_id=row.id, user_id=row.user_id)
+    if cache is not None:
+        cache.put(digest, principal)
+    return principal
 
 
 def list_tokens(session: Session) -> list[ApiToken]:
     return list(session.scalars(select(ApiToken).order_by(ApiToken.id)))
 
 
-def revoke_token(session: Session, token_id: int) -> ApiToken:
+def revoke_token(session: Session, token_id: int, cache: PrincipalCache | None = None) -> ApiToken:
     token = session.get(ApiToken, token_id) if 0 < token_id <= 2**31 - 1 else None
     if token is None:
         raise NotFound(f"token {token_id} does not exist")
     if token.revoked_at is None:
         token.revoked_at = dt.datetime.now(dt.UTC)
     session.flush()
+    if cache is not None:
+        cache.forget_token(token.id)
     return token
 
 

@@ -93,6 +93,8 @@ def _make_app(tmp_path: Path, url: str, **extra: Any) -> Any:
             # Bound streams and long-polls so generated requests (schemathesis) finish fast.
             "EVENTS_STREAM_MAX_S": 0.5,
             "EVENTS_WAIT_MAX_S": 0.2,
+            "AUTH_CACHE_TTL_S": 0,
+            "JOBS_URL": "immediate",  # revocation tests need every request checked
             **extra,
         }
     )

@@ -47,6 +47,7 @@ from app.api import (  # noqa: E402,F401  (routes register on bp)
     cameras,
     events,
     health,
+    jobs,
     photos,
     sites,
     tokens,

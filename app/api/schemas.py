@@ -490,3 +490,21 @@ class ImageQuery(In):
     max_side: int | None = Field(
         None, ge=16, le=8192, description="a thumbnail whose longer side is this, kept once made"
     )
+
+
+class JobOut(Out):
+    id: int
+    kind: str
+    status: Literal["queued", "running", "done", "failed"]
+    progress: float
+    result: dict[str, Any] | None
+    error: str | None
+    created_at: dt.datetime
+    started_at: dt.datetime | None
+    finished_at: dt.datetime | None
+    url: str
+
+
+class SelftestIn(In):
+    echo: str | None = Field(None, max_length=200)
+    fail: bool = False

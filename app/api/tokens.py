@@ -6,7 +6,7 @@ from typing import Any
 
 from app.api import bp, presenters
 from app.api.schemas import TokenCreatedOut, TokenIn, TokenList, TokenOut
-from app.auth import token_auth
+from app.auth import principal_cache, token_auth
 from app.extensions import db
 from services import auth
 
@@ -36,4 +36,4 @@ def list_tokens() -> dict[str, Any]:
 @bp.output(TokenOut)
 def revoke_token(token_id: int) -> dict[str, Any]:
     """Revoke a token."""
-    return presenters.token(auth.revoke_token(db.session, token_id))
+    return presenters.token(auth.revoke_token(db.session, token_id, principal_cache()))

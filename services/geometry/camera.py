@@ -22,8 +22,10 @@ def intrinsics_from_focal_scale(focal_scale: float, width: int, height: int) -> 
     """
     f = float(focal_scale)
     if not np.isfinite(f) or f <= 0.0:
-        raise GeometryError(f"focal_scale must be a positive finite number, got {focal_scale!r}",
-                            field="focal_length_scale")
+        raise GeometryError(
+            f"focal_scale must be a positive finite number, got {focal_scale!r}",
+            field="focal_length_scale",
+        )
     if int(width) <= 0 or int(height) <= 0:
         raise GeometryError(f"image size must be positive, got {width}×{height}", field="image")
     fx = f * float(height)
@@ -44,8 +46,9 @@ def project_points(
     """
     X = np.asarray(points_world, dtype=float)
     if X.ndim != 2 or X.shape[1] != 3:
-        raise GeometryError(f"points_world must have shape (n, 3), got {X.shape}",
-                            field="keypoints")
+        raise GeometryError(
+            f"points_world must have shape (n, 3), got {X.shape}", field="keypoints"
+        )
     p = X @ np.asarray(R_cam_from_world, dtype=float).T + np.asarray(t_cam_from_world, dtype=float)
     q = p @ np.asarray(K, dtype=float).T
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -79,11 +82,13 @@ def rotation_from_rvec(rvec: np.ndarray) -> np.ndarray:
         theta = math.sqrt(theta2)
         a = math.sin(theta) / theta
         b = (1.0 - math.cos(theta)) / theta2
-    return np.array([
-        [1.0 - b * (y * y + z * z), b * x * y - a * z, b * x * z + a * y],
-        [b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x],
-        [b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1.0 - b * (y * y + z * z), b * x * y - a * z, b * x * z + a * y],
+            [b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x],
+            [b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)],
+        ]
+    )
 
 
 def rvec_from_rotation(R: np.ndarray) -> np.ndarray:

@@ -88,14 +88,17 @@ def _as_correspondences(points_world, points_image) -> tuple[np.ndarray, np.ndar
     except (TypeError, ValueError) as exc:
         raise GeometryError(f"keypoints are not numeric arrays: {exc}", field="keypoints") from exc
     if X.ndim != 2 or X.shape[1] != 3:
-        raise GeometryError(f"points_world must have shape (n, 3), got {X.shape}",
-                            field="keypoints")
+        raise GeometryError(
+            f"points_world must have shape (n, 3), got {X.shape}", field="keypoints"
+        )
     if uv.ndim != 2 or uv.shape[1] != 2:
-        raise GeometryError(f"points_image must have shape (n, 2), got {uv.shape}",
-                            field="keypoints")
+        raise GeometryError(
+            f"points_image must have shape (n, 2), got {uv.shape}", field="keypoints"
+        )
     if X.shape[0] != uv.shape[0]:
         raise GeometryError(
-            f"{X.shape[0]} world points but {uv.shape[0]} image points", field="keypoints")
+            f"{X.shape[0]} world points but {uv.shape[0]} image points", field="keypoints"
+        )
     return X, uv
 
 
@@ -103,11 +106,13 @@ def _check_image_size(width, height) -> tuple[int, int]:
     try:
         w, h = int(width), int(height)
     except (TypeError, ValueError) as exc:
-        raise GeometryError(f"image size must be integers, got {width!r}×{height!r}",
-                            field="image") from exc
+        raise GeometryError(
+            f"image size must be integers, got {width!r}×{height!r}", field="image"
+        ) from exc
     if w <= 0 or h <= 0 or w != width or h != height:
-        raise GeometryError(f"image size must be positive integers, got {width!r}×{height!r}",
-                            field="image")
+        raise GeometryError(
+            f"image size must be positive integers, got {width!r}×{height!r}", field="image"
+        )
     return w, h
 
 
@@ -156,12 +161,17 @@ def validate_correspondences(
         raise GeometryError("keypoints contain NaN or infinite coordinates", field="keypoints")
     s3 = _singular_values(X)
     if s3[0] == 0.0 or s3[1] <= COLLINEAR_TOLERANCE * s3[0]:
-        raise GeometryError("all world keypoints are collinear (or coincide): the pose is "
-                            "undetermined", field="keypoints")
+        raise GeometryError(
+            "all world keypoints are collinear (or coincide): the pose is undetermined",
+            field="keypoints",
+        )
     s2 = _singular_values(uv)
     if s2[0] == 0.0 or s2[1] <= COLLINEAR_TOLERANCE * s2[0]:
-        raise GeometryError("all image keypoints are collinear (or coincide): the camera centre "
-                            "lies in a plane with the points", field="keypoints")
+        raise GeometryError(
+            "all image keypoints are collinear (or coincide): the camera centre "
+            "lies in a plane with the points",
+            field="keypoints",
+        )
     if focal_unknown and s3[2] <= PLANAR_TOLERANCE * s3[0]:
         uv_c = uv - np.array([width / 2.0, height / 2.0])
         spread = _relative_depth_spread(X, uv_c)
@@ -169,11 +179,14 @@ def validate_correspondences(
             raise GeometryError(
                 "the keypoints lie on a plane seen head-on (fronto-parallel, relative depth "
                 f"spread {spread:.1e}): the focal length is unobservable; add keypoints off the "
-                "plane or give the intrinsics", field="keypoints")
+                "plane or give the intrinsics",
+                field="keypoints",
+            )
 
 
-def _check_options(method: str, f_min: float, f_max: float, max_iterations: int,
-                   epsilon: float) -> None:
+def _check_options(
+    method: str, f_min: float, f_max: float, max_iterations: int, epsilon: float
+) -> None:
     if method not in METHODS:
         raise GeometryError(f"method must be one of {METHODS}, got {method!r}", field="method")
     if not (np.isfinite(f_min) and np.isfinite(f_max)) or f_min <= 0.0:
@@ -181,8 +194,10 @@ def _check_options(method: str, f_min: float, f_max: float, max_iterations: int,
     if f_min >= f_max:
         raise GeometryError(f"f_min ({f_min}) must be below f_max ({f_max})", field="f_min")
     if int(max_iterations) != max_iterations or max_iterations < 1:
-        raise GeometryError(f"max_iterations must be a positive integer, got {max_iterations!r}",
-                            field="max_iterations")
+        raise GeometryError(
+            f"max_iterations must be a positive integer, got {max_iterations!r}",
+            field="max_iterations",
+        )
     if not np.isfinite(epsilon) or epsilon <= 0.0:
         raise GeometryError(f"epsilon must be positive, got {epsilon!r}", field="epsilon")
 
@@ -192,8 +207,7 @@ def _check_K(K) -> np.ndarray:
     if Kf.shape != (3, 3) or not np.all(np.isfinite(Kf)):
         raise GeometryError("K must be a finite (3, 3) matrix", field="K")
     if Kf[0, 0] <= 0.0 or Kf[1, 1] <= 0.0 or Kf[2, 2] != 1.0 or Kf[1, 0] or Kf[2, 0] or Kf[2, 1]:
-        raise GeometryError("K must be upper triangular with fx, fy > 0 and K[2, 2] = 1",
-                            field="K")
+        raise GeometryError("K must be upper triangular with fx, fy > 0 and K[2, 2] = 1", field="K")
     return Kf
 
 
@@ -279,8 +293,9 @@ def _focal_by_scan(X, uv, width, height, f_min, f_max, planar) -> float:
             sol = solve_pnp_quick(X, uv, K, planar=planar)
         except GeometryError:
             continue
-        err = float(np.mean(_norms(X, uv_c, FocalPose(f, sol.R_cam_from_world,
-                                                      sol.t_cam_from_world))))
+        err = float(
+            np.mean(_norms(X, uv_c, FocalPose(f, sol.R_cam_from_world, sol.t_cam_from_world)))
+        )
         if err < best_err:
             best_f, best_err = float(f), err
     return best_f
@@ -333,8 +348,9 @@ def _outliers_suspected(norms: np.ndarray | None, floor_px: float) -> bool:
     if norms is None:
         return False
     median = _median(norms)
-    return median > floor_px or float(norms.max()) > max(floor_px,
-                                                          K_SIGMA * median / RAYLEIGH_MEDIAN)
+    return median > floor_px or float(norms.max()) > max(
+        floor_px, K_SIGMA * median / RAYLEIGH_MEDIAN
+    )
 
 
 def _norms(X, uv_c, fit: FocalPose) -> np.ndarray:
@@ -346,8 +362,12 @@ def _robust_fit(X, uv, uv_c, width, height, f_guess: float, floor_px, limits, se
     """P4Pf LO-RANSAC (pycolmap), then a joint Huber fit and re-classification on the
     inliers until the inlier set is stable. Returns (fit, inliers, iterations) or None."""
     f_init = float(np.clip(f_guess, limits[0], limits[1]))
-    camera = pycolmap.Camera(model="SIMPLE_PINHOLE", width=width, height=height,
-                             params=[f_init, width / 2.0, height / 2.0])
+    camera = pycolmap.Camera(
+        model="SIMPLE_PINHOLE",
+        width=width,
+        height=height,
+        params=[f_init, width / 2.0, height / 2.0],
+    )
     est = pycolmap.AbsolutePoseEstimationOptions()
     est.estimate_focal_length = True
     est.ransac.max_error = RANSAC_THRESHOLD_FACTOR * floor_px
@@ -361,8 +381,11 @@ def _robust_fit(X, uv, uv_c, width, height, f_guess: float, floor_px, limits, se
     if np.count_nonzero(mask) < 4 or not (limits[0] <= camera.params[0] <= limits[1]):
         return None
     rig = out["cam_from_world"]
-    fit = FocalPose(float(camera.params[0]), np.asarray(rig.rotation.matrix()),
-                    np.asarray(rig.translation, dtype=float))
+    fit = FocalPose(
+        float(camera.params[0]),
+        np.asarray(rig.rotation.matrix()),
+        np.asarray(rig.translation, dtype=float),
+    )
     iterations = 0
     norms = _norms(X, uv_c, fit)
     for _ in range(4):
@@ -370,9 +393,16 @@ def _robust_fit(X, uv, uv_c, width, height, f_guess: float, floor_px, limits, se
         # towards the corners, a sloppy keypoint) weigh less; costs ~10 % efficiency on pure
         # Gaussian noise, which is why the outlier-free path stays least squares.
         sigma = max(_median(norms[mask]) / RAYLEIGH_MEDIAN, 1e-6 * floor_px)
-        fit = refine_focal_pose(X[mask], uv_c[mask], fit, objective="huber",
-                                loss_scale_px=HUBER_SIGMAS * sigma, f_limits_px=limits,
-                                max_iterations=15, rel_tolerance=1e-9)
+        fit = refine_focal_pose(
+            X[mask],
+            uv_c[mask],
+            fit,
+            objective="huber",
+            loss_scale_px=HUBER_SIGMAS * sigma,
+            f_limits_px=limits,
+            max_iterations=15,
+            rel_tolerance=1e-9,
+        )
         iterations += fit.iterations
         norms = _norms(X, uv_c, fit)
         new_mask = norms <= _outlier_threshold(norms[mask], floor_px)
@@ -399,13 +429,15 @@ def _auto(X, uv, width, height, f_min, f_max, seed):
     if f0 is not None:
         # Joint least squares on (f, R, t): the maximum-likelihood f under Gaussian keypoint
         # noise, on average closer to the truth than the d_pnp-argmin of Algorithm 1.
-        fit = refine_focal_pose(X, uv_c, _start_at(X, uv, width, height, f0, planar),
-                                f_limits_px=limits)
+        fit = refine_focal_pose(
+            X, uv_c, _start_at(X, uv, width, height, f0, planar), f_limits_px=limits
+        )
         trace.append((fit.f_px / height, fit.mean_error_px))
         iterations += fit.iterations
         # An optimum outside [f_min, f_max] is also a reason to look for outliers.
-        suspect = (not (f_min * height <= fit.f_px <= f_max * height)
-                   or _outliers_suspected(fit.residual_norms, floor_px))
+        suspect = not (f_min * height <= fit.f_px <= f_max * height) or _outliers_suspected(
+            fit.residual_norms, floor_px
+        )
     robust = None
     if suspect and n >= MIN_POINTS_FOR_OUTLIERS:
         f_guess = fit.f_px if fit is not None else float(np.sqrt(f_min * f_max)) * height
@@ -416,15 +448,17 @@ def _auto(X, uv, width, height, f_min, f_max, seed):
             trace.append((fit.f_px / height, fit.mean_error_px))
     if fit is None:  # 4–5 non-coplanar points, or RANSAC found nothing: scan, then refine
         f0 = _focal_by_scan(X, uv, width, height, f_min, f_max, planar)
-        fit = refine_focal_pose(X, uv_c, _start_at(X, uv, width, height, f0, planar),
-                                f_limits_px=limits)
+        fit = refine_focal_pose(
+            X, uv_c, _start_at(X, uv, width, height, f0, planar), f_limits_px=limits
+        )
         trace.append((fit.f_px / height, fit.mean_error_px))
         iterations += fit.iterations
     # At that f, nudge the pose towards the minimum of the paper's own metric d_pnp (eq. 15)
     # over the inliers: Algorithm 1 picks f by d_pnp, so this keeps auto's d_pnp at its level.
     Xi, uvi = (X, uv_c) if inliers.all() else (X[inliers], uv_c[inliers])
-    polished = refine_focal_pose(Xi, uvi, fit, objective="mean_distance", fix_focal=True,
-                                 max_iterations=POLISH_ITERATIONS)
+    polished = refine_focal_pose(
+        Xi, uvi, fit, objective="mean_distance", fix_focal=True, max_iterations=POLISH_ITERATIONS
+    )
     iterations += polished.iterations
     trace.append((polished.f_px / height, polished.mean_error_px))
     return polished, inliers, iterations, trace
@@ -465,31 +499,74 @@ def calibrate(
         sol = solve_pnp(X, uv, Kf)
         elapsed = (time.perf_counter() - t0) * 1e3
         inliers = np.ones(X.shape[0], dtype=bool)
-        return _result("fixed", Kf, sol.R_cam_from_world, sol.t_cam_from_world, X, uv, inliers,
-                       w, h, elapsed, 0, ())
+        return _result(
+            "fixed",
+            Kf,
+            sol.R_cam_from_world,
+            sol.t_cam_from_world,
+            X,
+            uv,
+            inliers,
+            w,
+            h,
+            elapsed,
+            0,
+            (),
+        )
     _check_options(method, f_min, f_max, max_iterations, epsilon)
     validate_correspondences(X, uv, w, h, focal_unknown=True)
     f_min, f_max = float(f_min), float(f_max)
     if method == "ternary":
         t0 = time.perf_counter()
-        f, sol, iterations, trace = _ternary(X, uv, w, h, f_min, f_max, int(max_iterations),
-                                             float(epsilon))
+        f, sol, iterations, trace = _ternary(
+            X, uv, w, h, f_min, f_max, int(max_iterations), float(epsilon)
+        )
         elapsed = (time.perf_counter() - t0) * 1e3
         inliers = np.ones(X.shape[0], dtype=bool)
-        return _result("ternary", intrinsics_from_focal_scale(f, w, h), sol.R_cam_from_world,
-                       sol.t_cam_from_world, X, uv, inliers, w, h, elapsed, iterations, trace)
+        return _result(
+            "ternary",
+            intrinsics_from_focal_scale(f, w, h),
+            sol.R_cam_from_world,
+            sol.t_cam_from_world,
+            X,
+            uv,
+            inliers,
+            w,
+            h,
+            elapsed,
+            iterations,
+            trace,
+        )
     t0 = time.perf_counter()
     fit, inliers, iterations, trace = _auto(X, uv, w, h, f_min, f_max, seed)
     elapsed = (time.perf_counter() - t0) * 1e3
     f_scale = fit.f_px / h
     if f_scale < f_min:
-        raise GeometryError(f"the best focal length scale ({f_scale:.4g}) lies below f_min "
-                            f"({f_min}); lower f_min or check the keypoints", field="f_min")
+        raise GeometryError(
+            f"the best focal length scale ({f_scale:.4g}) lies below f_min "
+            f"({f_min}); lower f_min or check the keypoints",
+            field="f_min",
+        )
     if f_scale > f_max:
-        raise GeometryError(f"the best focal length scale ({f_scale:.4g}) lies above f_max "
-                            f"({f_max}); raise f_max or check the keypoints", field="f_max")
-    return _result("auto", intrinsics_from_focal_scale(f_scale, w, h), fit.R_cam_from_world,
-                   fit.t_cam_from_world, X, uv, inliers, w, h, elapsed, iterations, trace)
+        raise GeometryError(
+            f"the best focal length scale ({f_scale:.4g}) lies above f_max "
+            f"({f_max}); raise f_max or check the keypoints",
+            field="f_max",
+        )
+    return _result(
+        "auto",
+        intrinsics_from_focal_scale(f_scale, w, h),
+        fit.R_cam_from_world,
+        fit.t_cam_from_world,
+        X,
+        uv,
+        inliers,
+        w,
+        h,
+        elapsed,
+        iterations,
+        trace,
+    )
 
 
 def d_pnp_curve(

@@ -90,8 +90,9 @@ def focal_from_dlt(points_world: np.ndarray, uv_c: np.ndarray) -> float | None:
     AtA[8:12, 8:12] = Suv
     Pn = _smallest_eigenvector(AtA).reshape(3, 4)
     T_img_inv = np.array([[1 / su, 0, cu[0]], [0, 1 / su, cu[1]], [0, 0, 1]])
-    T_world = np.array([[sX, 0, 0, -sX * cX[0]], [0, sX, 0, -sX * cX[1]],
-                        [0, 0, sX, -sX * cX[2]], [0, 0, 0, 1]])
+    T_world = np.array(
+        [[sX, 0, 0, -sX * cX[0]], [0, sX, 0, -sX * cX[1]], [0, 0, sX, -sX * cX[2]], [0, 0, 0, 1]]
+    )
     P = T_img_inv @ Pn @ T_world
     m1, m2, m3 = P[0, :3], P[1, :3], P[2, :3]
     m33 = float(m3 @ m3)
@@ -148,8 +149,9 @@ def focal_from_homography(H: np.ndarray, scale: float) -> float | None:
     return float(scale / np.sqrt(inv_f2))
 
 
-def residuals(points_world: np.ndarray, uv_c: np.ndarray, f_px: float, R: np.ndarray,
-              t: np.ndarray) -> np.ndarray:
+def residuals(
+    points_world: np.ndarray, uv_c: np.ndarray, f_px: float, R: np.ndarray, t: np.ndarray
+) -> np.ndarray:
     """Reprojected − observed (n, 2), px, for K = diag(f, f, 1) in centred coordinates."""
     p = points_world @ R.T + t
     return f_px * p[:, :2] / p[:, 2:3] - uv_c

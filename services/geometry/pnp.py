@@ -130,8 +130,12 @@ def solve_pnp(points_world: np.ndarray, points_image: np.ndarray, K: np.ndarray)
             return
         key = (-ev[3], ev[2])  # all points in front first, then lowest error
         if best is None or key < best[0]:
-            best = (key, name, np.asarray(rvec, float).reshape(3, 1),
-                    np.asarray(tvec, float).reshape(3, 1))
+            best = (
+                key,
+                name,
+                np.asarray(rvec, float).reshape(3, 1),
+                np.asarray(tvec, float).reshape(3, 1),
+            )
 
     for name, flag in flags:
         out = _run(flag, X, uv, Kf)

@@ -13,11 +13,12 @@ from typing import Any
 
 import numpy as np
 from PIL import Image
-from sqlalchemy import and_, or_, select
+from sqlalchemy import and_, or_, select, text
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from models import Camera, Photo, Thumbnail
+from models import Photo, Thumbnail
+from models.base import UTCDateTime
 from services.catalog import MAX_ID, get_camera
 from services.errors import InvalidInput, NotFound
 from services.photos.storage import Storage, StorageKeyNotFound, content_key
@@ -45,19 +46,31 @@ _BLOB_COLUMNS = (
 )
 
 
+# The hot path of every VR client: one primary-key join, as a plain statement (no ORM and no
+# SQL compilation per call).
+_LATEST_SQL = text(
+    "SELECT p.id, p.storage_key, p.sha256, p.content_type, p.bytes, p.received_at "
+    "FROM cameras c JOIN photos p ON p.id = c.latest_photo_id WHERE c.id = :camera_id"
+)
+_RECEIVED_AT = UTCDateTime()
+
+
 def latest_blob(session: Session, camera_id: int) -> Blob:
     """The newest photo (by capture time) of a camera: one query on the hot path."""
     row = None
     if 0 < camera_id <= MAX_ID:
-        row = session.execute(
-            select(*_BLOB_COLUMNS)
-            .join(Camera, Camera.latest_photo_id == Photo.id)
-            .where(Camera.id == camera_id)
-        ).first()
+        row = session.connection().execute(_LATEST_SQL, {"camera_id": camera_id}).first()
     if row is None:
         get_camera(session, camera_id)  # 404 for an unknown camera
         raise NotFound(f"camera {camera_id} has no photo yet")
-    return Blob(*row)
+    pid, key, sha, ctype, size, received = row
+    received = _RECEIVED_AT.process_result_value(_as_datetime(received), None)
+    return Blob(pid, key, sha, ctype, size, received)
+
+
+def _as_datetime(value: Any) -> dt.datetime:
+    # SQLite hands back text for a plain statement; PostgreSQL a datetime.
+    return value if isinstance(value, dt.datetime) else dt.datetime.fromisoformat(value)
 
 
 def photo_blob(session: Session, photo_id: int) -> Blob:
