@@ -53,6 +53,10 @@ def create_app(test_config: dict[str, Any] | None = None) -> AvregFlask:
     _configure_errors(app)
     _configure_openapi(app)
     _configure_cli(app)
+    if app.config["LATEST_PHOTO_FAST_PATH"]:
+        from app.fastpath import LatestPhotoFastPath
+
+        app.wsgi_app = LatestPhotoFastPath(app, app.wsgi_app)  # type: ignore[method-assign]
     return app
 
 

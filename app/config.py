@@ -41,6 +41,8 @@ def defaults(instance_path: Path) -> dict[str, Any]:
         # token revoked through another process stops working within this time.
         "AUTH_CACHE_TTL_S": 5.0,
         "PHOTO_MAX_BYTES": 50 * 1024 * 1024,
+        # Serve plain latest-photo requests beneath Flask (app/fastpath.py); off = always Flask.
+        "LATEST_PHOTO_FAST_PATH": True,
         "PHOTO_MAX_PIXELS": 64_000_000,
         "PHOTO_CACHE_BYTES": 128 * 1024 * 1024,  # per process, immutable photos by hash
         "PHOTO_SWEEP_GRACE_S": 600,  # files younger than this may belong to an upload in flight
@@ -51,7 +53,7 @@ def defaults(instance_path: Path) -> dict[str, Any]:
         # Event log notifier (services/events.py): auto = Redis when REDIS_URL is set, else
         # the table follower that polls max(id) every EVENTS_POLL_INTERVAL_S.
         "EVENTS_NOTIFIER": "auto",
-        "EVENTS_POLL_INTERVAL_S": 0.15,
+        "EVENTS_POLL_INTERVAL_S": 0.05,
         "EVENTS_REDIS_CHANNEL": "avreg:events",
         "EVENTS_REDIS_FALLBACK_POLL_S": 2.0,  # safety-net poll while Redis answers
         "EVENTS_KEEPALIVE_S": 15.0,  # SSE comment line after this much silence

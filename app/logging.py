@@ -14,6 +14,28 @@ import structlog
 from flask import Flask, Response, g, request
 
 _configured = False
+_json_lines = True
+_access = logging.getLogger("avreg.access")
+
+
+def log_access(method: str, path: str, status: int, ms: float, request_id: str) -> None:
+    """One access-log line per request (also used by the latest-photo fast path)."""
+    if not _access.isEnabledFor(logging.INFO):
+        return
+    fields = {
+        "event": "request",
+        "method": method,
+        "path": path,
+        "status": status,
+        "ms": round(ms, 2),
+        "request_id": request_id,
+        "level": "info",
+        "timestamp": dt.datetime.now(dt.UTC).isoformat(),
+    }
+    if _json_lines:
+        _access.info(json.dumps(fields))
+    else:
+        _access.info(" ".join(f"{k}={v}" for k, v in fields.items()))
 
 
 def configure_logging(app: Flask) -> None:
@@ -54,8 +76,8 @@ def configure_logging(app: Flask) -> None:
         logging.getLogger("alembic").setLevel(logging.WARNING)
         _configured = True
     logging.getLogger().setLevel(level)
-    access = logging.getLogger("avreg.access")
-    json_lines = bool(app.config["JSON_LOGS"])
+    global _json_lines
+    _json_lines = bool(app.config["JSON_LOGS"])
 
     @app.before_request
     def _bind_request_id() -> None:
@@ -68,20 +90,13 @@ def configure_logging(app: Flask) -> None:
     @app.after_request
     def _log_request(response: Response) -> Response:
         response.headers["X-Request-ID"] = g.get("request_id", "")
-        if request.path != "/health" and access.isEnabledFor(logging.INFO):
+        if request.path != "/health":
             started = g.get("started", time.perf_counter())
-            fields = {
-                "event": "request",
-                "method": request.method,
-                "path": request.path,
-                "status": response.status_code,
-                "ms": round((time.perf_counter() - started) * 1000, 2),
-                "request_id": g.get("request_id", ""),
-                "level": "info",
-                "timestamp": dt.datetime.now(dt.UTC).isoformat(),
-            }
-            if json_lines:
-                access.info(json.dumps(fields))
-            else:
-                access.info(" ".join(f"{k}={v}" for k, v in fields.items()))
+            log_access(
+                request.method,
+                request.path,
+                response.status_code,
+                (time.perf_counter() - started) * 1000,
+                g.get("request_id", ""),
+            )
         return response

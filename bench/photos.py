@@ -41,6 +41,7 @@ from tests.support.servers import flask_cli, gunicorn, server_env  # noqa: E402
 
 DURATION = int(os.environ.get("BENCH_DURATION", "20"))
 CONNECTIONS = 50
+PACED_HZ = 32  # per client: 50 × 32 = 1,600 requests/s offered
 SUBSCRIBERS = 50
 
 
@@ -93,11 +94,19 @@ def _ms(text: str) -> float:
     return float(m.group(1)) * _UNITS[m.group(2)]
 
 
-def wrk(url: str, headers: dict[str, str], duration: int) -> dict[str, float]:
+def wrk(
+    url: str, headers: dict[str, str], duration: int, *, hz: float | None = None
+) -> dict[str, float]:
+    """Saturating (each connection sends as soon as it has its answer) or, with `hz`, paced:
+    each of the CONNECTIONS clients polls `hz` times a second (bench/paced.lua)."""
     cmd = ["wrk", "-t2", f"-c{CONNECTIONS}", f"-d{duration}s", "--latency", "--timeout", "5s"]
+    env = dict(os.environ)
+    if hz is not None:
+        cmd += ["-s", str(ROOT / "bench" / "paced.lua")]
+        env["WRK_HZ"] = str(hz)
     for k, v in headers.items():
         cmd += ["-H", f"{k}: {v}"]
-    out = subprocess.run([*cmd, url], check=True, capture_output=True, text=True).stdout
+    out = subprocess.run([*cmd, url], check=True, capture_output=True, text=True, env=env).stdout
     lat = dict(re.findall(r"^\s+(50|99)%\s+(\S+)$", out, re.M))
     rps = float(re.search(r"Requests/sec:\s+([\d.]+)", out).group(1))
     non2xx = re.search(r"Non-2xx or 3xx responses: (\d+)", out)
@@ -256,7 +265,13 @@ def main() -> None:
                     {**auth, "If-None-Match": f'"{first["sha256"]}"'},
                     DURATION,
                 )
-                results["latest_200_auth_health"] = wrk(f"{base}/api/v1/health", {}, DURATION)
+                latest = f"{base}/api/v1/cameras/{camera}/photos/latest"
+                print(f"wrk paced: {CONNECTIONS} clients × {PACED_HZ} Hz…", flush=True)
+                results["paced_health"] = wrk(f"{base}/health", {}, DURATION, hz=PACED_HZ)
+                results["paced_200"] = wrk(latest, auth, DURATION, hz=PACED_HZ)
+                results["paced_304"] = wrk(
+                    latest, {**auth, "If-None-Match": f'"{first["sha256"]}"'}, DURATION, hz=PACED_HZ
+                )
                 print("uploads…", flush=True)
                 results["uploads_per_s"] = upload_throughput(port, token, camera, photos[1:121])
             print(f"event delivery ({label})…", flush=True)
@@ -266,6 +281,7 @@ def main() -> None:
         shutil.rmtree(tmp, ignore_errors=True)
 
     h, l2, l3 = results["health"], results["latest_200"], results["latest_304"]
+    ph, p2, p3 = results["paced_health"], results["paced_200"], results["paced_304"]
     ev0, ev1 = results["events_no Redis"], results["events_Redis"]
     ups = results["uploads_per_s"]
     mean_kb = statistics.mean(sizes) / 1024
@@ -275,6 +291,18 @@ def main() -> None:
         f"-d{DURATION}s on the same 2-core machine (the load generator shares the CPU). Photo: "
         f"1280×1024 JPEG, mean {mean_kb:.0f} kB. Paper 001 Table 3: Δt_photo 380–450 ms per image "
         "request (average of 20, one client).",
+        "",
+        f"**Paced: {CONNECTIONS} VR clients each polling {PACED_HZ} times a second** "
+        f"({CONNECTIONS * PACED_HZ:,} requests/s offered; wrk with bench/paced.lua):",
+        "",
+        "| request | median ms | p99 ms | requests/s served | non-2xx/3xx | paper Δt_photo |",
+        "|---|---|---|---|---|---|",
+        f"| `GET /health` (floor) | {ph['p50']:.2f} | {ph['p99']:.2f} | {ph['rps']:.0f} | {ph['bad']} | |",
+        f"| `GET …/photos/latest` → 200 | {p2['p50']:.2f} | {p2['p99']:.2f} | {p2['rps']:.0f} | {p2['bad']} | 380–450 ms |",
+        f"| `GET …/photos/latest` → 304 | {p3['p50']:.2f} | {p3['p99']:.2f} | {p3['rps']:.0f} | {p3['bad']} | |",
+        "",
+        f"**Saturating: {CONNECTIONS} connections, each sending as soon as it has its answer** "
+        "(the server's capacity; latency here is queueing, by Little's law 50 / throughput):",
         "",
         "| request | median ms | p99 ms | requests/s | non-2xx/3xx | paper Δt_photo |",
         "|---|---|---|---|---|---|",
@@ -291,16 +319,17 @@ def main() -> None:
         "",
         f"| event delivery to {SUBSCRIBERS} SSE subscribers | deliveries | missing | median ms | p99 ms | max ms | p99 after the upload's response, ms |",
         "|---|---|---|---|---|---|---|",
-        f"| without Redis (table follower, 150 ms poll) | {ev0['n']} | {ev0['missing']} | {ev0['p50']:.1f} | {ev0['p99']:.1f} | {ev0['max']:.1f} | {ev0['after_response_p99']:.1f} |",
+        f"| without Redis (table follower, 50 ms poll) | {ev0['n']} | {ev0['missing']} | {ev0['p50']:.1f} | {ev0['p99']:.1f} | {ev0['max']:.1f} | {ev0['after_response_p99']:.1f} |",
         f"| with Redis pub/sub | {ev1['n']} | {ev1['missing']} | {ev1['p50']:.1f} | {ev1['p99']:.1f} | {ev1['max']:.1f} | {ev1['after_response_p99']:.1f} |",
         "",
         "Delays are from the start of the upload request (so they include the upload itself).",
         "",
         "| target | measured | |",
         "|---|---|---|",
-        f"| latest-photo median ≤ 5 ms | {l2['p50']:.2f} ms (200), {l3['p50']:.2f} ms (304) | {ok(l2['p50'] <= 5)} |",
-        f"| latest-photo p99 ≤ 30 ms | {l2['p99']:.2f} ms (200), {l3['p99']:.2f} ms (304) | {ok(l2['p99'] <= 30)} |",
-        f"| ≥ 1,500 requests/s | {l2['rps']:.0f} (200), {l3['rps']:.0f} (304) | {ok(l2['rps'] >= 1500)} |",
+        f"| latest-photo median ≤ 5 ms (paced, 50 clients) | {p2['p50']:.2f} ms (200), {p3['p50']:.2f} ms (304) | {ok(p2['p50'] <= 5 and p3['p50'] <= 5)} |",
+        f"| latest-photo p99 ≤ 30 ms (paced, 50 clients) | {p2['p99']:.2f} ms (200), {p3['p99']:.2f} ms (304) | {ok(p2['p99'] <= 30 and p3['p99'] <= 30)} |",
+        f"| ≥ 1,500 requests/s (paced served; saturating capacity) | {p2['rps']:.0f} / {l2['rps']:.0f} (200), {p3['rps']:.0f} / {l3['rps']:.0f} (304) | {ok(p2['rps'] >= 1500 and p3['rps'] >= 1500)} |",
+        f"| saturating median ≤ 5 ms (50 connections, closed loop) | {l2['p50']:.2f} ms (200), {l3['p50']:.2f} ms (304) | {ok(l2['p50'] <= 5)} — would need ≥ 10,000 requests/s |",
         f"| ≥ 50 uploads/s | {ups:.1f} | {ok(ups >= 50)} |",
         f"| event delivery p99 ≤ 100 ms | {ev0['p99']:.1f} ms (no Redis), {ev1['p99']:.1f} ms (Redis) | {ok(ev1['p99'] <= 100)} (Redis), {ok(ev0['p99'] <= 100)} (no Redis) |",
     ]

@@ -248,3 +248,38 @@ def test_history_since_until_cursor(api, camera):
     assert r.status_code == 422
     r = api.get(f"/cameras/{camera['id']}/photos?cursor=nonsense")
     assert r.status_code == 422 and r.get_json()["errors"][0]["field"] == "query.cursor"
+
+
+def test_fast_path_answers_exactly_like_the_full_route(api, app, camera):
+    """The latest-photo fast path (app/fastpath.py) and the Flask route give the same answer."""
+    photo = upload(api, camera["id"], images.jpeg(seed=60)).get_json()
+    path = f"/cameras/{camera['id']}/photos/latest"
+    etag = f'"{photo["sha256"]}"'
+    cases = [
+        ("GET", {}), ("HEAD", {}), ("GET", {"If-None-Match": etag}),
+        ("GET", {"If-None-Match": f'"x", {etag}'}), ("GET", {"If-None-Match": '"x"'}),
+    ]
+
+    def answers():
+        out = []
+        for method, headers in cases:
+            r = api.request(method, path, role="viewer", headers=headers)
+            kept = {k: v for k, v in r.headers.items() if k not in ("X-Request-ID", "Date")}
+            out.append((r.status_code, kept, r.data))
+        return out
+
+    fast = answers()
+    wsgi = app.wsgi_app
+    assert type(wsgi).__name__ == "LatestPhotoFastPath"
+    app.wsgi_app = wsgi.next  # the plain Flask app underneath
+    try:
+        slow = answers()
+    finally:
+        app.wsgi_app = wsgi
+    for (fs, fh, fb), (ss, sh, sb) in zip(fast, slow, strict=True):
+        assert fs == ss and fb == sb
+        assert {k.lower(): v for k, v in fh.items()} == {k.lower(): v for k, v in sh.items()}
+    assert [s for s, _, _ in fast] == [200, 200, 304, 304, 200]
+    # What the fast path leaves to Flask still works: bad token, viewer-less role, no photo.
+    assert api.get(path, role=None, headers={"Authorization": "Bearer nope"}).status_code == 401
+    assert api.get(path, role="uploader").status_code == 403

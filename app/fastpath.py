@@ -1,0 +1,108 @@
+"""The latest-photo fast path: the hottest request of the product — every VR client asking
+for each camera's newest photo many times a second — answered beneath Flask's request
+machinery, with the same services (token check, roles, latest lookup, byte cache) and the
+same headers as the full route in app/api/photos.py.
+
+Only the plain case is taken: `GET|HEAD /api/v1/cameras/<id>/photos/latest` with a bearer
+token that may view, no query string, no Range and no If-Modified-Since, a camera that has
+a photo. Anything else — a bad token, a missing photo, a thumbnail, a range — goes to Flask,
+which answers it (and its errors) the usual way.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+import uuid
+from collections.abc import Callable, Iterable
+from typing import Any
+
+from werkzeug.http import http_date, parse_etags
+
+from app.logging import log_access
+from services.auth import authenticate_token
+from services.errors import NotFound
+from services.photos import serving
+
+_PATH = re.compile(r"/api/v1/cameras/([1-9][0-9]{0,9})/photos/latest\Z")
+LATEST_CACHE = "private, no-cache"
+
+WSGIApp = Callable[[dict[str, Any], Callable[..., Any]], Iterable[bytes]]
+
+
+class LatestPhotoFastPath:
+    def __init__(self, flask_app: Any, wsgi_app: WSGIApp) -> None:
+        from app.extensions import db
+
+        self.next = wsgi_app
+        self.factory = db.session_factory(flask_app)
+        self.cache = flask_app.extensions["principal_cache"]
+        self.storage = flask_app.extensions["storage"]
+        self.photo_cache = flask_app.extensions["photo_cache"]
+
+    def __call__(
+        self, environ: dict[str, Any], start_response: Callable[..., Any]
+    ) -> Iterable[bytes]:
+        method = environ.get("REQUEST_METHOD")
+        if (
+            method not in ("GET", "HEAD")
+            or environ.get("QUERY_STRING")
+            or "HTTP_RANGE" in environ
+            or "HTTP_IF_MODIFIED_SINCE" in environ
+        ):
+            return self.next(environ, start_response)
+        match = _PATH.match(environ.get("PATH_INFO", ""))
+        auth = environ.get("HTTP_AUTHORIZATION", "")
+        if match is None or not auth.startswith("Bearer "):
+            return self.next(environ, start_response)
+        started = time.perf_counter()
+        answer = self._answer(int(match.group(1)), auth[7:].strip(), environ)
+        if answer is None:
+            return self.next(environ, start_response)
+        status, headers, body = answer
+        request_id = (environ.get("HTTP_X_REQUEST_ID") or uuid.uuid4().hex[:16])[:64]
+        headers.append(("X-Request-ID", request_id))
+        start_response(status, headers)
+        log_access(
+            method,
+            environ["PATH_INFO"],
+            int(status[:3]),
+            (time.perf_counter() - started) * 1000,
+            request_id,
+        )
+        return [b""] if method == "HEAD" else [body]
+
+    def _answer(
+        self, camera_id: int, token: str, environ: dict[str, Any]
+    ) -> tuple[str, list[tuple[str, str]], bytes] | None:
+        with self.factory() as session:
+            principal = authenticate_token(session, token, self.cache)
+            if principal is None or "viewer" not in principal.roles:
+                return None
+            try:
+                blob = serving.latest_blob(session, camera_id)
+            except NotFound:
+                return None
+        headers = [
+            ("ETag", f'"{blob.sha256}"'),
+            ("Last-Modified", http_date(blob.last_modified)),
+            ("Cache-Control", LATEST_CACHE),
+            ("X-Photo-Id", str(blob.photo_id)),
+            ("Content-Location", f"/api/v1/photos/{blob.photo_id}"),
+        ]
+        inm = environ.get("HTTP_IF_NONE_MATCH")
+        if inm is not None:
+            etags = parse_etags(inm)
+            if etags.contains(blob.sha256) or etags.star_tag:
+                # like werkzeug's 304s: the validators and cache fields, no Last-Modified
+                return "304 NOT MODIFIED", [h for h in headers if h[0] != "Last-Modified"], b""
+        try:
+            data = serving.read_bytes(self.storage, self.photo_cache, blob.storage_key)
+        except NotFound:
+            return None
+        headers += [
+            ("Content-Type", blob.content_type),
+            ("Content-Length", str(len(data))),
+            ("Accept-Ranges", "bytes"),
+        ]
+        return "200 OK", headers, data
