@@ -39,7 +39,10 @@ test: venv-dev
 	$(BIN)/python -m pytest -q
 
 bench: venv-dev
+	command -v wrk >/dev/null || (apt-get install -y -q wrk || sudo apt-get install -y -q wrk)
 	$(BIN)/python bench/registration.py
+	$(BIN)/python bench/api_registration.py
+	$(BIN)/python bench/photos.py
 
 lint: venv-dev
 	$(BIN)/ruff check .
