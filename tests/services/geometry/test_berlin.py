@@ -18,10 +18,11 @@ import pytest
 
 from services.geometry.camera import rotation_angle_deg, rotation_from_rvec
 from services.geometry.focal import calibrate
+from tests.support.data import data_dir
 
-REPO = Path(__file__).resolve().parents[3]
-DATA = (Path(os.environ["AVREG_DATA_DIR"]) / "opensfm-berlin" if os.environ.get("AVREG_DATA_DIR")
-        else REPO.parent / "shared" / "data" / "opensfm-berlin")
+DATA = data_dir("opensfm-berlin")
+if os.environ.get("CI") == "true" and not (DATA / "reconstruction_example.json").is_file():
+    raise RuntimeError(f"CI must run the real-data tests: no OpenSfM berlin data at {DATA}")
 SHOTS = ("01.jpg", "02.jpg", "03.jpg")
 
 pytestmark = pytest.mark.skipif(not (DATA / "reconstruction_example.json").is_file(),
