@@ -29,7 +29,7 @@ demo: migrate
 	$(FLASK) demo
 	@echo "--- an admin API token for trying the API (a new one each run):"
 	@$(FLASK) tokens create --role admin --name "demo admin $$(date +%s)" | tail -n 1
-	@echo "--- serving on http://127.0.0.1:8000  (API: /api/v1, spec: /api/v1/openapi.json)"
+	@echo "--- serving on http://$${AVREG_BIND:-127.0.0.1:8000}  (API: /api/v1, spec: /api/v1/openapi.json)"
 	@# one job worker beside gunicorn; it stops with the server
 	$(FLASK) worker & worker=$$!; trap 'kill $$worker 2>/dev/null' EXIT INT TERM; \
 	$(BIN)/gunicorn -c gunicorn.conf.py wsgi:app

@@ -53,7 +53,6 @@ FRONTO_PARALLEL_TOLERANCE = 1e-2
 INLIER_FLOOR_FRACTION = 0.005
 K_SIGMA = 3.5
 RANSAC_THRESHOLD_FACTOR = 2.0  # P4Pf RANSAC inlier threshold, in units of the floor
-HUBER_SIGMAS = 1.0  # Huber threshold of the robust path, in robust σ of the inlier residuals
 MIN_POINTS_FOR_OUTLIERS = 6  # P4Pf is minimal at 4; two more to tell an outlier at all
 POLISH_ITERATIONS = 1  # IRLS steps on d_pnp at the final f: the first gives most of the gain
 RAYLEIGH_MEDIAN = float(np.sqrt(2.0 * np.log(2.0)))  # median of ‖r‖ / σ for 2D Gaussian noise
@@ -359,8 +358,8 @@ def _norms(X, uv_c, fit: FocalPose) -> np.ndarray:
 
 
 def _robust_fit(X, uv, uv_c, width, height, f_guess: float, floor_px, limits, seed):
-    """P4Pf LO-RANSAC (pycolmap), then a joint Huber fit and re-classification on the
-    inliers until the inlier set is stable. Returns (fit, inliers, iterations) or None."""
+    """P4Pf LO-RANSAC with focal refinement (pycolmap) on the inliers it finds.
+    Returns (fit, inliers, iterations) or None."""
     f_init = float(np.clip(f_guess, limits[0], limits[1]))
     camera = pycolmap.Camera(
         model="SIMPLE_PINHOLE",
@@ -386,29 +385,11 @@ def _robust_fit(X, uv, uv_c, width, height, f_guess: float, floor_px, limits, se
         np.asarray(rig.rotation.matrix()),
         np.asarray(rig.translation, dtype=float),
     )
-    iterations = 0
-    norms = _norms(X, uv_c, fit)
-    for _ in range(4):
-        # Huber at one robust σ: residuals this fit calls heavy-tailed (a real lens' distortion
-        # towards the corners, a sloppy keypoint) weigh less; costs ~10 % efficiency on pure
-        # Gaussian noise, which is why the outlier-free path stays least squares.
-        sigma = max(_median(norms[mask]) / RAYLEIGH_MEDIAN, 1e-6 * floor_px)
-        fit = refine_focal_pose(
-            X[mask],
-            uv_c[mask],
-            fit,
-            objective="huber",
-            loss_scale_px=HUBER_SIGMAS * sigma,
-            f_limits_px=limits,
-            max_iterations=15,
-            rel_tolerance=1e-9,
-        )
-        iterations += fit.iterations
-        norms = _norms(X, uv_c, fit)
-        new_mask = norms <= _outlier_threshold(norms[mask], floor_px)
-        if np.count_nonzero(new_mask) < 4 or np.array_equal(new_mask, mask):
-            break
-        mask = new_mask
+    # pycolmap's own refinement (focal and pose on its inliers) is kept as is: measured
+    # against a joint Huber refit with re-classification, it is as accurate on the 25 %-outlier
+    # study, matches the reference estimator on the real berlin photos by construction, and
+    # takes half the time (bench/RESULTS.md).
+    iterations = int(out.get("num_inliers", 0) > 0)
     return fit, mask, iterations
 
 
