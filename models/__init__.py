@@ -1,16 +1,45 @@
 """SQLAlchemy 2 typed models on one declarative base. Importing this package registers every
 model on `Base.metadata` (Alembic's env.py relies on it)."""
 
+from models.alarm import ALARM_CONDITIONS, ALARM_PRIORITIES, Alarm, AlarmCondition, AlarmEvent
 from models.auth import ROLES, ApiToken, User
 from models.base import Base
 from models.camera import CAMERA_MODES, Camera, Keypoint, Registration
+from models.inspection import (
+    POINT_CLOUD_STATES,
+    CameraResponse,
+    CylinderFit,
+    HdrSet,
+    PointCloud,
+    Rig,
+    RigCamera,
+    RigCapture,
+)
+from models.inference import SWITCH_STATES, InferredState
 from models.job import JOB_STATES, Job
+from models.localization import DeviceAlignment, Trajectory, TrajectoryFrame
 from models.photo import Event, Photo, Thumbnail
+from models.scada import SCADA_QUALITIES, SCADA_STATES, ScadaPoint, ScadaRejection, ScadaSample
 from models.site import SITE_KINDS, Asset, ModelKeypoint, Site
 
 __all__ = [
+    "ALARM_CONDITIONS",
+    "ALARM_PRIORITIES",
+    "Alarm",
+    "AlarmCondition",
+    "AlarmEvent",
+    "SCADA_QUALITIES",
+    "SCADA_STATES",
+    "ScadaPoint",
+    "ScadaRejection",
+    "ScadaSample",
     "CAMERA_MODES",
+    "DeviceAlignment",
+    "Trajectory",
+    "TrajectoryFrame",
     "Event",
+    "InferredState",
+    "SWITCH_STATES",
     "JOB_STATES",
     "Job",
     "Photo",
@@ -26,4 +55,12 @@ __all__ = [
     "Registration",
     "Site",
     "User",
+    "POINT_CLOUD_STATES",
+    "CameraResponse",
+    "CylinderFit",
+    "HdrSet",
+    "PointCloud",
+    "Rig",
+    "RigCamera",
+    "RigCapture",
 ]

@@ -9,8 +9,10 @@ from typing import Any
 
 from sqlalchemy.orm import Session
 
+import services.inspection.point_clouds  # noqa: F401  (registers point_cloud.process)
 from models import Job
 from services import jobs
+from services.localization import trajectories as _trajectories  # noqa: F401  (localize.trajectory)
 
 
 @jobs.handler("selftest")

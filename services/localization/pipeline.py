@@ -1,0 +1,353 @@
+"""Drift correction of one frame (paper 002 §3, §4.6–4.9; DESIGN §8).
+
+photo + model render at the drifted pose + the render's XYZ map + K + the drifted pose →
+domain adapter → features → ratio/mutual matching (within the drift's search radius) →
+lifting of the render keypoints through the XYZ map → robust PnP + LM → guided re-matching at
+the corrected pose (one more PnP + LM on the larger set) → corrected pose and the paper's RMSE
+before/after on the inliers.
+"""
+
+from __future__ import annotations
+
+import io
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from services.errors import InvalidInput
+from services.geometry.camera import camera_center, project_points
+from services.geometry.frames import AxisMapping, posed_camera
+from services.localization import adapters, lifting, matching, pose
+
+# Defaults chosen by measurement on the 300-frame synthetic benchmark (bench/localize.py).
+DEFAULT_DETECTOR = "kaze"
+DEFAULT_ADAPTER = "gradient"
+DEFAULT_ESTIMATOR = "p3p"
+
+
+@dataclass(frozen=True)
+class Params:
+    """Everything `localize` can be told besides the images (paper 002 §4.7 defaults)."""
+
+    detector: str = DEFAULT_DETECTOR
+    adapter: str = DEFAULT_ADAPTER
+    estimator: str = DEFAULT_ESTIMATOR
+    ransac_threshold_px: float = 2.0
+    max_iterations: int = 2000
+    confidence: float = 0.99
+    min_inliers: int = 10
+    ratio: float = 0.8
+    mutual: bool = True
+    search_radius_px: float | None = 200.0
+    # global image shift between photo and render (phase correlation) as the match prior,
+    # then a tighter window around it
+    shift_prior: bool = True
+    shifted_radius_px: float = 48.0
+    max_features: int = 3000
+    guided: bool = True
+    guided_radius_px: float = 3.0
+    onnx_model: str | None = None
+    onnx_range: str = "tanh"
+    seed: int = 0
+
+
+@dataclass
+class Result:
+    status: str  # "ok" | "insufficient_matches"
+    R_cam_from_world: np.ndarray
+    t_cam_from_world: np.ndarray
+    rmse_before_px: float | None
+    rmse_after_px: float | None
+    inliers: int
+    matches: int
+    keypoints_photo: int
+    keypoints_render: int
+    lifted: int
+    elapsed_ms: float
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def decode_image(data: bytes, field_name: str) -> np.ndarray:
+    """RGB uint8 H×W×3 of PNG/JPEG bytes (8-bit; grey is expanded), 422 naming the field."""
+    if not data:
+        raise InvalidInput(f"{field_name} is empty", field=field_name)
+    buf = np.frombuffer(data, np.uint8)
+    img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    if img is None:
+        raise InvalidInput(f"{field_name} is not a readable PNG or JPEG image", field=field_name)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def load_xyz(data: bytes, shape: tuple[int, int], field_name: str = "xyz") -> np.ndarray:
+    """The XYZ map of an .npy file: float32 (H, W, 3) matching `shape`, finite or NaN, not all
+    NaN; 422 naming the field otherwise. Never unpickles."""
+    try:
+        arr = np.load(io.BytesIO(data), allow_pickle=False)
+    except Exception as exc:  # noqa: BLE001  (numpy raises ValueError, EOFError, OSError…)
+        raise InvalidInput(f"{field_name} is not a readable .npy array", field=field_name) from exc
+    if not isinstance(arr, np.ndarray):
+        raise InvalidInput(f"{field_name} must hold one array, not an archive", field=field_name)
+    if arr.dtype != np.float32:
+        raise InvalidInput(f"{field_name} must be float32, not {arr.dtype}", field=field_name)
+    h, w = shape
+    if arr.shape != (h, w, 3):
+        raise InvalidInput(
+            f"{field_name} must have shape ({h}, {w}, 3) like the image, not {arr.shape}",
+            field=field_name,
+        )
+    if np.isinf(arr).any():
+        raise InvalidInput(f"{field_name} holds infinite values (use NaN where empty)", field_name)
+    if np.isnan(arr).all(axis=-1).all():
+        raise InvalidInput(f"{field_name} is NaN everywhere: the render shows nothing", field_name)
+    return arr
+
+
+def check_intrinsics(K: Any, width: int, height: int, field_name: str = "params.K") -> np.ndarray:
+    try:
+        K = np.asarray(K, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInput("K must be a 3×3 matrix of numbers", field=field_name) from exc
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+        raise InvalidInput("K must be a finite 3×3 matrix", field=field_name)
+    if not np.allclose(K[2], [0.0, 0.0, 1.0]) or K[1, 0] != 0.0:
+        raise InvalidInput("K's last row must be [0, 0, 1] and K[1][0] zero", field=field_name)
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise InvalidInput("K must have positive focal lengths fx, fy", field=field_name)
+    if not (0 < K[0, 2] < width and 0 < K[1, 2] < height):
+        raise InvalidInput("K's principal point must lie inside the image", field=field_name)
+    return K
+
+
+def check_pose(
+    R: Any, t: Any, prefix: str = "params.cam_from_world"
+) -> tuple[np.ndarray, np.ndarray]:
+    try:
+        R = np.asarray(R, dtype=np.float64)
+        t = np.asarray(t, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInput("cam_from_world must hold numbers", field=prefix) from exc
+    if R.shape != (3, 3) or not np.all(np.isfinite(R)):
+        raise InvalidInput("R must be a finite 3×3 matrix", field=f"{prefix}.R")
+    if np.max(np.abs(R.T @ R - np.eye(3))) > 1e-4 or np.linalg.det(R) <= 0:
+        raise InvalidInput("R must be a rotation (orthonormal, det +1)", field=f"{prefix}.R")
+    if t.shape != (3,) or not np.all(np.isfinite(t)):
+        raise InvalidInput("t must be 3 finite numbers", field=f"{prefix}.t")
+    return R, t
+
+
+def check_pair(photo: np.ndarray, render: np.ndarray) -> None:
+    if photo.shape[:2] != render.shape[:2]:
+        raise InvalidInput(
+            f"render is {render.shape[1]}×{render.shape[0]} but image is "
+            f"{photo.shape[1]}×{photo.shape[0]}: they must be the same size",
+            field="render",
+        )
+    if min(photo.shape[:2]) < 16:
+        raise InvalidInput("image must be at least 16×16 pixels", field="image")
+
+
+# ----------------------------------------------------------------------------- the pipeline
+
+
+def localize(
+    photo: np.ndarray,
+    render: np.ndarray,
+    xyz: np.ndarray,
+    K: np.ndarray,
+    R_cam_from_world: np.ndarray,
+    t_cam_from_world: np.ndarray,
+    params: Params | None = None,
+) -> Result:
+    """Correct the drifted pose `cam_from_world` (R, t) of `photo` (RGB uint8 H×W×3) against
+    `render` (RGB uint8, same size, rendered at that pose) whose pixels carry world points
+    `xyz` (float32 H×W×3, NaN where empty). Inputs are assumed validated (`check_*`)."""
+    p = params or Params()
+    if p.detector not in matching.DETECTORS:
+        raise InvalidInput(f"unknown detector {p.detector!r}", field="params.detector")
+    t0 = time.perf_counter()
+    timings: dict[str, float] = {}
+
+    def lap(name: str, since: float) -> float:
+        now = time.perf_counter()
+        timings[name] = round((now - since) * 1000.0, 2)
+        return now
+
+    g_photo, g_render = adapters.adapt(
+        p.adapter, photo, render, onnx_model=p.onnx_model, onnx_range=p.onnx_range
+    )
+    t1 = lap("adapter", t0)
+    f_photo = matching.detect(g_photo, p.detector, p.max_features)
+    f_render = matching.detect(g_render, p.detector, p.max_features)
+    t1 = lap("features", t1)
+    C_drift = camera_center(R_cam_from_world, t_cam_from_world)
+    lifted = lifting.lift(f_render.xy, xyz, C_drift)
+    render_3d = np.full((len(f_render.xy), 3), np.nan)
+    render_3d[lifted.keep] = lifted.points_world
+    # only liftable render features can serve: match against those alone, so the ratio test
+    # is not spoilt by features that could never become correspondences
+    liftable = matching.Features(
+        f_render.xy[lifted.keep], f_render.descriptors[lifted.keep], f_render.binary
+    )
+    radius, prior = p.search_radius_px, liftable
+    if p.shift_prior and radius is not None:
+        shift = _global_shift(g_photo, g_render, radius)
+        if shift is not None:
+            prior = matching.Features(liftable.xy + shift, liftable.descriptors, liftable.binary)
+            radius = p.shifted_radius_px
+            timings["shift_px"] = round(float(np.hypot(*shift)), 1)
+    m = matching.match(f_photo, prior, ratio=p.ratio, mutual=p.mutual, search_radius_px=radius)
+    t1 = lap("matching", t1)
+    uv = f_photo.xy[m.photo]
+    X = lifted.points_world[m.render]
+    est = None
+    if len(X) >= max(4, p.min_inliers):
+        est = pose.estimate(
+            X, uv, K, estimator=p.estimator, threshold_px=p.ransac_threshold_px,
+            max_iterations=p.max_iterations, confidence=p.confidence, seed=p.seed,
+        )  # fmt: skip
+    t1 = lap("pnp", t1)
+    if est is not None and p.guided and len(est.inliers) >= p.min_inliers:
+        # Guided re-matching: at the corrected pose each liftable render feature projects
+        # within a few pixels of its photo feature, so accept nearest descriptors inside that
+        # small window (ratio test among the few candidates there) and solve again.
+        proj = project_points(lifted.points_world, K, est.R_cam_from_world, est.t_cam_from_world)
+        moved = matching.Features(proj, liftable.descriptors, liftable.binary)
+        g = matching.match(
+            f_photo, moved, ratio=0.9, mutual=True, search_radius_px=p.guided_radius_px
+        )
+        if len(g.photo) > len(est.inliers):
+            est2 = pose.estimate(
+                lifted.points_world[g.render], f_photo.xy[g.photo], K, estimator=p.estimator,
+                threshold_px=p.ransac_threshold_px, max_iterations=p.max_iterations,
+                confidence=p.confidence, seed=p.seed,
+            )  # fmt: skip
+            if est2 is not None and len(est2.inliers) >= len(est.inliers):
+                est, uv, X = est2, f_photo.xy[g.photo], lifted.points_world[g.render]
+                m = g
+        t1 = lap("guided", t1)
+    counts = {
+        "matches": int(len(m.photo)),
+        "keypoints_photo": int(len(f_photo.xy)),
+        "keypoints_render": int(len(f_render.xy)),
+        "lifted": int(len(lifted.keep)),
+    }
+    if est is None or len(est.inliers) < p.min_inliers:
+        rmse_b = rmse_px(uv, X, K, R_cam_from_world, t_cam_from_world) if len(X) else None
+        return Result(
+            "insufficient_matches", np.asarray(R_cam_from_world, float),
+            np.asarray(t_cam_from_world, float), rmse_b, None,
+            0 if est is None else int(len(est.inliers)),
+            elapsed_ms=(time.perf_counter() - t0) * 1000.0, timings_ms=timings, **counts,
+        )  # fmt: skip
+    inl = est.inliers
+    return Result(
+        "ok", est.R_cam_from_world, est.t_cam_from_world,
+        pose.rmse_px(uv[inl], X[inl], K, R_cam_from_world, t_cam_from_world),
+        pose.rmse_px(uv[inl], X[inl], K, est.R_cam_from_world, est.t_cam_from_world),
+        int(len(inl)), elapsed_ms=(time.perf_counter() - t0) * 1000.0, timings_ms=timings,
+        **counts,
+    )  # fmt: skip
+
+
+rmse_px = pose.rmse_px
+
+
+def _global_shift(photo: np.ndarray, render: np.ndarray, max_shift: float) -> np.ndarray | None:
+    """The render → photo image shift (2,) in pixels from phase correlation of gradient
+    magnitudes at half resolution (most of a drift is a rotation, which moves the whole view),
+    or None when the peak is weak or beyond `max_shift`."""
+
+    def grad(img: np.ndarray) -> np.ndarray:
+        small = cv2.resize(img, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
+        g = cv2.GaussianBlur(small.astype(np.float32), (0, 0), 2.0)
+        mag = cv2.magnitude(cv2.Sobel(g, cv2.CV_32F, 1, 0), cv2.Sobel(g, cv2.CV_32F, 0, 1))
+        return np.log1p(mag)
+
+    a, b = grad(render), grad(photo)
+    window = cv2.createHanningWindow(a.shape[::-1], cv2.CV_32F)
+    (dx, dy), response = cv2.phaseCorrelate(a, b, window)
+    shift = np.array([dx, dy]) * 2.0
+    if response < 0.05 or np.hypot(*shift) > max_shift:
+        return None
+    return shift
+
+
+def result_dict(result: Result, K: np.ndarray, width: int, height: int) -> dict[str, Any]:
+    """The API's answer: the corrected pose in OpenCV convention and in Unity (DESIGN §4
+    default mapping), the paper's RMSE before/after, counts and timings."""
+    R, t = result.R_cam_from_world, result.t_cam_from_world
+    unity = posed_camera(
+        "unity", R.T, camera_center(R, t), K, width, height, AxisMapping.DEFAULT
+    )
+    return {
+        "status": result.status,
+        "cam_from_world": {"R": [[float(v) + 0.0 for v in row] for row in R],
+                           "t": [float(v) + 0.0 for v in t]},  # fmt: skip
+        "unity": {
+            "position": unity["position"],
+            "rotation": unity["rotation"],
+            "vertical_fov_deg": unity["vertical_fov_deg"],
+            "axis_mapping": unity["axis_mapping"],
+        },
+        "rmse_before_px": _num(result.rmse_before_px),
+        "rmse_after_px": _num(result.rmse_after_px),
+        "inliers": result.inliers,
+        "matches": result.matches,
+        "keypoints_photo": result.keypoints_photo,
+        "keypoints_render": result.keypoints_render,
+        "lifted": result.lifted,
+        "elapsed_ms": round(result.elapsed_ms, 2),
+        "timings_ms": result.timings_ms,
+    }
+
+
+def _num(v: float | None) -> float | None:
+    return None if v is None or not np.isfinite(v) else float(v)
+
+
+def image_size(data: bytes, field_name: str) -> tuple[int, int]:
+    """(width, height) from the header alone (no decoding), 422 naming the field."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            return im.size
+    except (UnidentifiedImageError, OSError, ValueError) as exc:
+        raise InvalidInput(f"{field_name} is not a readable PNG or JPEG image", field_name) from exc
+
+
+def localize_upload(
+    image: bytes,
+    render: bytes,
+    xyz: bytes,
+    spec: dict[str, Any],
+    *,
+    max_pixels: int,
+    onnx_model: str | None = None,
+    onnx_range: str = "tanh",
+) -> dict[str, Any]:
+    """POST /localize: validate the three files and the parameters, localise, answer."""
+    from services.errors import PayloadTooLarge
+
+    for data, name in ((image, "image"), (render, "render")):
+        w, h = image_size(data, name)
+        if w * h > max_pixels:
+            raise PayloadTooLarge(f"{name} has {w}×{h} pixels, more than {max_pixels}", name)
+    photo = decode_image(image, "image")
+    model = decode_image(render, "render")
+    check_pair(photo, model)
+    h, w = photo.shape[:2]
+    xyz_map = load_xyz(xyz, (h, w))
+    K = check_intrinsics(spec["K"], w, h)
+    R, t = check_pose(spec["cam_from_world"]["R"], spec["cam_from_world"]["t"])
+    known = set(Params.__dataclass_fields__) - {"onnx_model", "onnx_range"}
+    kw = {k: v for k, v in spec.items() if k in known and v is not None}
+    params = Params(**kw, onnx_model=onnx_model, onnx_range=onnx_range)
+    result = localize(photo, model, xyz_map, K, R, t, params)
+    return result_dict(result, K, w, h)
