@@ -1,0 +1,453 @@
+"""Point clouds in and out: PLY (binary or ASCII), LAS and LAZ, read in chunks.
+
+Survey coordinates (UTM eastings of 500 000 m, northings of 7 000 000 m) do not fit float32
+with millimetres to spare (float32 steps by 0.5 m at 7e6), so every reader subtracts a
+coordinate offset in float64 before anything becomes float32: points are kept as float32
+*local* coordinates plus one float64 offset (metres). Float32 keeps ≤ 0.03 mm at 300 m from
+the offset.
+
+Per-point confidence (paper 000 §Primitive Fitting: "the number of image pairs that
+contributed") is read from a PLY property or LAS extra dimension named `confidence` (also
+`scalar_confidence`, `conf`, `c`).
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from services.errors import InvalidInput
+
+FORMATS = ("ply", "las", "laz")
+CONFIDENCE_NAMES = ("confidence", "scalar_confidence", "conf", "c")
+CHUNK_POINTS = 1_000_000
+
+_PLY_TYPES = {
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
+}
+
+
+@dataclass(frozen=True)
+class CloudInfo:
+    format: str  # ply | las | laz
+    n_points: int
+    has_color: bool
+    has_confidence: bool
+
+
+@dataclass
+class Cloud:
+    xyz: np.ndarray  # (n, 3) float32, local metres: world = xyz + offset
+    offset: np.ndarray  # (3,) float64 metres
+    colors: np.ndarray | None  # (n, 3) uint8
+    confidence: np.ndarray | None  # (n,) float32
+    format: str
+
+    @property
+    def n_points(self) -> int:
+        return len(self.xyz)
+
+
+def _bad(detail: str) -> InvalidInput:
+    return InvalidInput(detail, field="file")
+
+
+def sniff_format(path: Path) -> str:
+    """'ply', 'las' or 'laz' from the file's first bytes (never from its name)."""
+    with open(path, "rb") as f:
+        head = f.read(4)
+    if head == b"ply\n" or head[:3] == b"ply" and head[3:4] in (b"\r", b"\n"):
+        return "ply"
+    if head == b"LASF":
+        with open(path, "rb") as f:
+            f.seek(104)
+            fmt = f.read(1)
+        if len(fmt) != 1:
+            raise _bad("the LAS header is truncated")
+        return "laz" if fmt[0] & 0x80 else "las"
+    raise _bad("the file is neither PLY ('ply' magic) nor LAS/LAZ ('LASF' signature)")
+
+
+# ------------------------------------------------------------------------------ PLY
+
+
+@dataclass(frozen=True)
+class _PlyHeader:
+    encoding: str  # ascii | binary_little_endian | binary_big_endian
+    header_bytes: int
+    elements: list[tuple[str, int, list[tuple[str, str | None, str]]]]  # name, count, props
+
+
+def _ply_header(path: Path) -> _PlyHeader:
+    lines: list[str] = []
+    size = 0
+    with open(path, "rb") as f:
+        while True:
+            raw = f.readline(4096)
+            if not raw:
+                raise _bad("the PLY header never ends ('end_header' missing)")
+            size += len(raw)
+            line = raw.decode("ascii", "replace").strip()
+            lines.append(line)
+            if line == "end_header":
+                break
+            if size > 1 << 20:
+                raise _bad("the PLY header is longer than 1 MiB")
+    encoding = ""
+    elements: list[tuple[str, int, list[tuple[str, str | None, str]]]] = []
+    for line in lines[1:]:
+        parts = line.split()
+        if not parts or parts[0] in ("comment", "obj_info", "end_header"):
+            continue
+        if parts[0] == "format" and len(parts) >= 2:
+            encoding = parts[1]
+        elif parts[0] == "element" and len(parts) == 3:
+            try:
+                elements.append((parts[1], int(parts[2]), []))
+            except ValueError as exc:
+                raise _bad(f"bad PLY element line {line!r}") from exc
+        elif parts[0] == "property" and elements:
+            if parts[1] == "list" and len(parts) == 5:
+                elements[-1][2].append((parts[4], parts[2], parts[3]))
+            elif len(parts) == 3 and parts[1] in _PLY_TYPES:
+                elements[-1][2].append((parts[2], None, parts[1]))
+            else:
+                raise _bad(f"bad PLY property line {line!r}")
+    if encoding not in ("ascii", "binary_little_endian", "binary_big_endian"):
+        raise _bad(f"unknown PLY format {encoding!r}")
+    if not elements or elements[0][0] != "vertex":
+        raise _bad("the PLY file has no leading 'vertex' element")
+    names = {p[0] for p in elements[0][2]}
+    if not {"x", "y", "z"} <= names:
+        raise _bad("the PLY vertices have no x, y, z properties")
+    return _PlyHeader(encoding, size, elements)
+
+
+def _ply_vertex_dtype(header: _PlyHeader) -> np.dtype:
+    order = "<" if header.encoding == "binary_little_endian" else ">"
+    props = header.elements[0][2]
+    if any(p[1] is not None for p in props):
+        raise _bad("list properties on PLY vertices are not supported")
+    return np.dtype([(name, order + _PLY_TYPES[t]) for name, _, t in props])
+
+
+def _inspect_ply(path: Path) -> CloudInfo:
+    header = _ply_header(path)
+    name, count, props = header.elements[0]
+    names = {p[0] for p in props}
+    if header.encoding != "ascii":
+        dtype = _ply_vertex_dtype(header)
+        need = header.header_bytes + count * dtype.itemsize
+        have = os.path.getsize(path)
+        if have < need:
+            raise _bad(
+                f"the PLY file is truncated: {count:,} vertices need {need:,} bytes, "
+                f"the file has {have:,}"
+            )
+    return CloudInfo(
+        "ply",
+        count,
+        has_color=_color_names(names) is not None,
+        has_confidence=_confidence_name(names) is not None,
+    )
+
+
+def _color_names(names: set[str]) -> tuple[str, str, str] | None:
+    for triple in (
+        ("red", "green", "blue"),
+        ("r", "g", "b"),
+        ("diffuse_red", "diffuse_green", "diffuse_blue"),
+    ):
+        if set(triple) <= names:
+            return triple
+    return None
+
+
+def _confidence_name(names: set[str] | list[str]) -> str | None:
+    lower = {n.lower(): n for n in names}
+    for candidate in CONFIDENCE_NAMES:
+        if candidate in lower:
+            return lower[candidate]
+    return None
+
+
+def _to_uint8(channel: np.ndarray) -> np.ndarray:
+    if channel.dtype == np.uint8:
+        return channel
+    c = np.asarray(channel)
+    if np.issubdtype(c.dtype, np.floating):
+        top = 1.0 if c.size and float(np.nanmax(c)) <= 1.0 else 255.0
+        return np.clip(np.rint(c / top * 255.0), 0, 255).astype(np.uint8)
+    return (c >> 8).astype(np.uint8) if c.size and int(c.max()) > 255 else c.astype(np.uint8)
+
+
+class _Collector:
+    """Accumulates chunks: the offset is fixed from the first chunk (whole metres), then each
+    chunk is shifted in float64 and only then stored as float32."""
+
+    def __init__(self, n: int, offset: np.ndarray | None, color: bool, confidence: bool):
+        self.xyz = np.empty((n, 3), np.float32)
+        self.colors = np.empty((n, 3), np.uint8) if color else None
+        self.confidence = np.empty(n, np.float32) if confidence else None
+        self.offset = offset
+        self.i = 0
+
+    def add(self, xyz64: np.ndarray, colors, confidence) -> None:
+        m = len(xyz64)
+        if m == 0:
+            return
+        if not np.all(np.isfinite(xyz64)):
+            raise _bad("the file holds non-finite coordinates")
+        if self.offset is None:
+            self.offset = np.floor(xyz64.min(axis=0))
+        if self.i + m > len(self.xyz):
+            raise _bad("the file holds more points than its header says")
+        self.xyz[self.i : self.i + m] = xyz64 - self.offset
+        if self.colors is not None:
+            self.colors[self.i : self.i + m] = colors
+        if self.confidence is not None:
+            self.confidence[self.i : self.i + m] = confidence
+        self.i += m
+
+    def cloud(self, fmt: str) -> Cloud:
+        if self.i != len(self.xyz):
+            raise _bad(f"the file is truncated: {self.i:,} of {len(self.xyz):,} points read")
+        offset = self.offset if self.offset is not None else np.zeros(3)
+        return Cloud(self.xyz, offset, self.colors, self.confidence, fmt)
+
+
+def _read_ply(path: Path, chunk_points: int) -> Cloud:
+    info = _inspect_ply(path)
+    header = _ply_header(path)
+    props = header.elements[0][2]
+    names = [p[0] for p in props]
+    color = _color_names(set(names))
+    conf = _confidence_name(names)
+    out = _Collector(info.n_points, None, color is not None, conf is not None)
+
+    def take(block: np.ndarray) -> None:
+        xyz = np.stack([block["x"], block["y"], block["z"]], axis=1).astype(np.float64)
+        colors = (
+            np.stack([_to_uint8(block[c]) for c in color], axis=1) if color is not None else None
+        )
+        confidence = block[conf].astype(np.float32) if conf is not None else None
+        out.add(xyz, colors, confidence)
+
+    if header.encoding == "ascii":
+        dtype = np.dtype([(n, "f8") for n in names])
+        with open(path, "rb") as f:
+            f.seek(header.header_bytes)
+            remaining = info.n_points
+            while remaining > 0:
+                k = min(chunk_points, remaining)
+                lines = [f.readline() for _ in range(k)]
+                try:
+                    rows = np.array(
+                        [tuple(float(v) for v in ln.split()[: len(names)]) for ln in lines if ln],
+                        dtype=dtype,
+                    )
+                except ValueError as exc:
+                    raise _bad(f"bad ASCII PLY vertex line: {exc}") from exc
+                if len(rows) < k:
+                    raise _bad(
+                        f"the PLY file is truncated: {info.n_points - remaining + len(rows):,}"
+                        f" of {info.n_points:,} vertices"
+                    )
+                take(rows)
+                remaining -= k
+        return out.cloud("ply")
+    dtype = _ply_vertex_dtype(header)
+    data = np.memmap(path, dtype=dtype, mode="r", offset=header.header_bytes, shape=info.n_points)
+    for i in range(0, info.n_points, chunk_points):
+        take(np.asarray(data[i : i + chunk_points]))
+    del data
+    return out.cloud("ply")
+
+
+# ------------------------------------------------------------------------------ LAS / LAZ
+
+
+def _inspect_las(path: Path, fmt: str) -> CloudInfo:
+    import laspy
+
+    try:
+        with laspy.open(path) as reader:
+            header = reader.header
+            names = set(header.point_format.dimension_names)
+            extra = [d.name for d in header.point_format.extra_dimensions]
+            count = int(header.point_count)
+            start = int(header.offset_to_point_data)
+            record = int(header.point_format.size)
+    except Exception as exc:  # noqa: BLE001  (laspy raises many kinds on broken headers)
+        raise _bad(f"the {fmt.upper()} header cannot be read: {exc}") from exc
+    have = os.path.getsize(path)
+    if fmt == "las" and have < start + count * record:
+        raise _bad(
+            f"the LAS file is truncated: {count:,} points need {start + count * record:,} "
+            f"bytes, the file has {have:,}"
+        )
+    if fmt == "laz" and count:
+        with open(path, "rb") as f:
+            f.seek(start)
+            raw = f.read(8)
+        table = struct.unpack("<q", raw)[0] if len(raw) == 8 else -2
+        if table == -2 or table > have - 8 or (table != -1 and table < start):
+            raise _bad("the LAZ file is truncated (its chunk table lies beyond the end)")
+    return CloudInfo(
+        fmt,
+        count,
+        has_color={"red", "green", "blue"} <= names,
+        has_confidence=_confidence_name(extra) is not None,
+    )
+
+
+def _read_las(path: Path, fmt: str, chunk_points: int) -> Cloud:
+    import laspy
+
+    info = _inspect_las(path, fmt)
+    with laspy.open(path) as reader:
+        header = reader.header
+        extra = [d.name for d in header.point_format.extra_dimensions]
+        conf = _confidence_name(extra)
+        scales = np.asarray(header.scales, dtype=np.float64)
+        offsets = np.asarray(header.offsets, dtype=np.float64)
+        mins = np.asarray(header.mins, dtype=np.float64)
+        offset = np.floor(mins) if np.all(np.isfinite(mins)) else None
+        out = _Collector(info.n_points, offset, info.has_color, conf is not None)
+        try:
+            for chunk in reader.chunk_iterator(chunk_points):
+                # integers × scale + header offset, in float64, before the local shift
+                xyz = np.stack([chunk.X, chunk.Y, chunk.Z], axis=1).astype(np.float64)
+                xyz = xyz * scales + offsets
+                colors = (
+                    np.stack([_to_uint8(np.asarray(chunk[c])) for c in ("red", "green", "blue")], 1)
+                    if info.has_color
+                    else None
+                )
+                confidence = np.asarray(chunk[conf], dtype=np.float32) if conf else None
+                out.add(xyz, colors, confidence)
+        except InvalidInput:
+            raise
+        except Exception as exc:  # noqa: BLE001  (truncated or corrupt point data)
+            raise _bad(f"the {fmt.upper()} point data cannot be read: {exc}") from exc
+    return out.cloud(fmt)
+
+
+# ------------------------------------------------------------------------------ public
+
+
+def inspect_cloud(path: Path) -> CloudInfo:
+    """Format, point count and fields from the header; refuses wrong formats and files
+    shorter than their header promises (InvalidInput on `file`)."""
+    path = Path(path)
+    if os.path.getsize(path) == 0:
+        raise _bad("the file is empty")
+    fmt = sniff_format(path)
+    info = _inspect_ply(path) if fmt == "ply" else _inspect_las(path, fmt)
+    if info.n_points == 0:
+        raise _bad("the file holds no points")
+    return info
+
+
+def read_cloud(path: Path, *, chunk_points: int = CHUNK_POINTS) -> Cloud:
+    """The whole cloud as float32 local coordinates plus a float64 offset (module doc)."""
+    path = Path(path)
+    fmt = sniff_format(path)
+    if fmt == "ply":
+        return _read_ply(path, chunk_points)
+    return _read_las(path, fmt, chunk_points)
+
+
+def write_ply(
+    path: Path,
+    xyz_world: np.ndarray,
+    *,
+    colors: np.ndarray | None = None,
+    confidence: np.ndarray | None = None,
+    binary: bool = True,
+) -> None:
+    """PLY with double coordinates (float PLY cannot hold survey coordinates to the mm)."""
+    n = len(xyz_world)
+    fields = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
+    if colors is not None:
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    if confidence is not None:
+        fields += [("confidence", "<f4")]
+    rows = np.empty(n, dtype=np.dtype(fields))
+    rows["x"], rows["y"], rows["z"] = (np.asarray(xyz_world, np.float64)[:, i] for i in range(3))
+    if colors is not None:
+        rows["red"], rows["green"], rows["blue"] = (colors[:, i] for i in range(3))
+    if confidence is not None:
+        rows["confidence"] = confidence
+    ply_types = {"<f8": "double", "u1": "uchar", "<f4": "float"}
+    header = ["ply", f"format {'binary_little_endian' if binary else 'ascii'} 1.0"]
+    header += [f"element vertex {n}"] + [f"property {ply_types[t]} {name}" for name, t in fields]
+    header += ["end_header"]
+    with open(path, "wb") as f:
+        f.write(("\n".join(header) + "\n").encode("ascii"))
+        if binary:
+            for i in range(0, n, CHUNK_POINTS):
+                f.write(rows[i : i + CHUNK_POINTS].tobytes())
+        else:
+            fmt = " ".join("%.4f" if t.startswith("<f") else "%d" for _, t in fields)
+            np.savetxt(f, rows.tolist(), fmt=fmt)
+
+
+def write_las(
+    path: Path,
+    xyz_local: np.ndarray,
+    offset: np.ndarray,
+    *,
+    colors: np.ndarray | None = None,
+    confidence: np.ndarray | None = None,
+    extra: dict[str, np.ndarray] | None = None,
+    compress: bool = False,
+    scale: float = 0.0001,
+) -> None:
+    """LAS 1.4 (LAZ when `compress`), integer coordinates of `scale` metres around `offset`;
+    `extra` arrays become extra-bytes dimensions (float32 or float64 as given), written in
+    chunks."""
+    import laspy
+
+    header = laspy.LasHeader(point_format=7 if colors is not None else 6, version="1.4")
+    header.offsets = np.asarray(offset, dtype=np.float64)
+    header.scales = np.array([scale] * 3)
+    extras = dict(extra or {})
+    if confidence is not None:
+        extras["confidence"] = confidence
+    header.add_extra_dims(
+        [laspy.ExtraBytesParams(name=name, type=np.asarray(a).dtype) for name, a in extras.items()]
+    )
+    n = len(xyz_local)
+    with laspy.open(path, mode="w", header=header, do_compress=compress) as writer:
+        for i in range(0, max(n, 1), CHUNK_POINTS):
+            sl = slice(i, min(i + CHUNK_POINTS, n))
+            rec = laspy.ScaleAwarePointRecord.zeros(sl.stop - sl.start, header=header)
+            # integer coordinates straight from the local float32 values: X = (x − o)/scale
+            local = np.asarray(xyz_local[sl], dtype=np.float64)
+            rec.X, rec.Y, rec.Z = (np.rint(local[:, j] / scale).astype(np.int32) for j in range(3))
+            if colors is not None:
+                for j, c in enumerate(("red", "green", "blue")):
+                    rec[c] = colors[sl, j].astype(np.uint16) * 257
+            for name, a in extras.items():
+                rec[name] = a[sl]
+            writer.write_points(rec)
