@@ -22,6 +22,10 @@ def alembic_config(url: str) -> AlembicConfig:
 
 
 def register_commands(app: Flask) -> None:
+    from app.cli_scada import register_scada_commands
+
+    register_scada_commands(app)
+
     @app.cli.group("db")
     def db_group() -> None:
         """Database migrations (Alembic) for the database DATABASE_URL names."""

@@ -63,6 +63,36 @@ def defaults(instance_path: Path) -> dict[str, Any]:
         # Last-Event-ID, losing nothing; None = unbounded) and the long-poll's wait.
         "EVENTS_STREAM_MAX_S": None,
         "EVENTS_WAIT_MAX_S": 30.0,
+        # SCADA feeds (services/scada): a pushed source time may lie this far ahead of our
+        # clock, or this far behind it, before the reading is refused.
+        "SCADA_FUTURE_SKEW_S": 5.0,
+        "SCADA_MAX_AGE_S": 3600.0,
+        "SCADA_BATCH_MAX": 1000,
+        # OPC UA gateway (`flask scada-gateway`): endpoint, {node id: tag}, publishing interval,
+        # reconnect back-off (doubling from MIN to MAX seconds).
+        "SCADA_OPCUA_ENDPOINT": None,
+        "SCADA_OPCUA_NODES": {},
+        "SCADA_OPCUA_PUBLISHING_MS": 50,
+        "SCADA_OPCUA_TIMEOUT_S": 4.0,
+        "SCADA_BACKOFF_MIN_S": 0.5,
+        "SCADA_BACKOFF_MAX_S": 30.0,
+        # Middleware poller (`flask scada poll`, or inside the gateway when the URL is set):
+        # fields of each item mapped to ours, e.g. {"tag": "name", "dbpos": "dp"}.
+        "SCADA_POLL_URL": None,
+        "SCADA_POLL_INTERVAL_S": 2.0,
+        "SCADA_POLL_ITEMS_PATH": "",
+        "SCADA_POLL_MAPPING": {},
+        # Alarms (services/alarms): on-delay (switch travel time) before a mismatch alarms,
+        # stuck-in-intermediate delay, photo age that makes an image stale, shelving maximum,
+        # operators sharing the alarm load (ISA-18.2 rates), periodic evaluation interval.
+        "ALARM_ON_DELAY_S": 10.0,
+        "ALARM_STUCK_INTERMEDIATE_S": 30.0,
+        "ALARM_IMAGE_STALE_S": 900.0,
+        "ALARM_QUALITY_DELAY_S": 0.0,
+        "ALARM_SHELVE_MAX_MIN": 480.0,
+        "ALARM_OPERATORS": 1,
+        "ALARM_PRIORITIES": {},
+        "ALARM_TICK_S": 0.5,
         # APIFlask: OpenAPI 3.1 served at /api/v1/openapi.json
         "OPENAPI_VERSION": "3.1.0",
         "VALIDATION_ERROR_STATUS_CODE": 422,

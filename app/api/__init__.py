@@ -44,11 +44,13 @@ def _json_bodies_only() -> Response | None:
 
 
 from app.api import (  # noqa: E402,F401  (routes register on bp)
+    alarms,
     cameras,
     events,
     health,
     jobs,
     photos,
+    scada,
     sites,
     tokens,
 )
