@@ -74,7 +74,9 @@ def _to8(img: np.ndarray) -> np.ndarray:
 
 def align(images: list[np.ndarray]) -> tuple[list[np.ndarray], list[list[int]]]:
     """MTB alignment of every bracket onto the middle one; the shifts in pixels [dx, dy]."""
-    mtb = cv2.createAlignMTB()
+    # each pyramid level adds ±1 px; small images cannot afford the default 6 levels
+    levels = int(max(1, min(6, math.floor(math.log2(min(images[0].shape[:2]))) - 4)))
+    mtb = cv2.createAlignMTB(max_bits=levels)
     ref = len(images) // 2
     grey = [cv2.cvtColor(_to8(im), cv2.COLOR_BGR2GRAY) for im in images]
     out, shifts = [], []
@@ -137,7 +139,8 @@ def tonemap_bilateral(hdr: np.ndarray, *, contrast: float = 80.0, gamma: float =
     detail = log_l - base
     lo, hi = np.percentile(base, [0.5, 99.5])
     factor = math.log10(contrast) / max(float(hi - lo), 1e-6)
-    out_log = (base - hi) * factor + detail
+    # the base's top maps to 0.7, leaving headroom for the detail layer and saturated hues
+    out_log = (base - hi) * factor + detail + math.log10(0.7)
     out_l = np.power(10.0, out_log)
     rgb = hdr / lum[..., None] * out_l[..., None]
     rgb = np.clip(rgb, 0.0, 1.0) ** (1.0 / gamma)

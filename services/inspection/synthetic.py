@@ -204,3 +204,99 @@ def load_tunnel_demo(
         )
     point_clouds.process_point_cloud(session, storage, pc.id)
     return pc
+
+
+@dataclass
+class RigScene:
+    """A TunnelCAM-like rig (cameras on a ring looking outward) in a 7 m tunnel."""
+
+    K: list[np.ndarray]
+    sizes: list[tuple[int, int]]
+    R_cam_from_rig: list[np.ndarray]
+    t_cam_from_rig: list[np.ndarray]
+    R_rig_from_world: np.ndarray
+    t_rig_from_world: np.ndarray
+    uv: np.ndarray  # (m, 2) px, noisy
+    X: np.ndarray  # (m, 3) world metres
+    cam: np.ndarray  # (m,) camera index
+
+
+def _rot(axis: str, deg: float) -> np.ndarray:
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    if axis == "x":
+        return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+    if axis == "y":
+        return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+
+
+def make_rig_capture(
+    *,
+    n_cameras: int = 7,
+    points_per_camera: tuple[int, ...] | int = 12,
+    noise_px: float = 1.0,
+    outlier_ratio: float = 0.0,
+    seed: int = 0,
+) -> RigScene:
+    """Cameras on a 0.25 m ring around the rig's z axis, looking outward at the lining of a
+    3.5 m-radius tunnel along world +x; keypoints on the lining seen by each camera."""
+    rng = np.random.default_rng(seed)
+    counts = (
+        [points_per_camera] * n_cameras
+        if isinstance(points_per_camera, int)
+        else list(points_per_camera)
+    )
+    w, h, f = 1280, 1024, 900.0
+    K = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]])
+    Rc, tc = [], []
+    for i in range(n_cameras):
+        # camera i looks along rig direction (cos a, sin a, 0); its y axis is rig −z
+        a = 2 * math.pi * i / n_cameras
+        z_cam = np.array([math.cos(a), math.sin(a), 0.0])
+        y_cam = np.array([0.0, 0.0, -1.0])
+        x_cam = np.cross(y_cam, z_cam)
+        R = np.stack([x_cam, y_cam, z_cam])  # rows: camera axes in rig coordinates
+        centre = 0.25 * z_cam
+        Rc.append(R)
+        tc.append(-R @ centre)
+    # the rig's frame: its z along the tunnel (world +x), at the tunnel centre, perturbed
+    R_world_from_rig = _rot("z", 3.0) @ _rot("y", 90.0) @ _rot("z", 10.0)
+    C = np.array([120.0, 0.3, -0.2])
+    R_rw = R_world_from_rig.T
+    t_rw = -R_rw @ C
+    uv, X, cam = [], [], []
+    for i in range(n_cameras):
+        got = 0
+        while got < counts[i]:
+            px = np.array([rng.uniform(40, w - 40), rng.uniform(40, h - 40)])
+            ray_cam = np.linalg.solve(K, np.array([px[0], px[1], 1.0]))
+            ray_world = R_world_from_rig @ (Rc[i].T @ ray_cam)
+            origin = R_world_from_rig @ (Rc[i].T @ (-tc[i])) + C
+            # intersect with the cylinder y² + z² = 3.5² (axis along world x)
+            a2 = ray_world[1] ** 2 + ray_world[2] ** 2
+            b2 = 2 * (origin[1] * ray_world[1] + origin[2] * ray_world[2])
+            c2 = origin[1] ** 2 + origin[2] ** 2 - 3.5**2
+            disc = b2 * b2 - 4 * a2 * c2
+            if a2 < 1e-9 or disc < 0:
+                continue
+            s = (-b2 + math.sqrt(disc)) / (2 * a2)
+            if s <= 0.5:
+                continue
+            X.append(origin + s * ray_world)
+            obs = px + rng.normal(0, noise_px, 2)
+            if rng.random() < outlier_ratio:
+                obs = obs + rng.normal(0, 60, 2)
+            uv.append(obs)
+            cam.append(i)
+            got += 1
+    return RigScene(
+        K=[K] * n_cameras,
+        sizes=[(w, h)] * n_cameras,
+        R_cam_from_rig=Rc,
+        t_cam_from_rig=tc,
+        R_rig_from_world=R_rw,
+        t_rig_from_world=t_rw,
+        uv=np.array(uv),
+        X=np.array(X),
+        cam=np.array(cam, dtype=np.int64),
+    )

@@ -40,8 +40,12 @@ def test_straight_tunnel_with_outliers_recovers_axis_and_radius(straight):
     truth_d = np.array(straight.truth["axis_direction"])
     assert _angle_deg(fit.axis_direction, truth_d) < 0.001
     assert fit.axis_direction @ truth_d > 0  # the canonical sign: largest component positive
-    assert _axis_offset_mm(fit.axis_point + offset, fit.axis_direction,
-                           straight.truth["axis_point"], truth_d) < 1.0
+    assert (
+        _axis_offset_mm(
+            fit.axis_point + offset, fit.axis_direction, straight.truth["axis_point"], truth_d
+        )
+        < 1.0
+    )
     assert abs(fit.radius - 3.5) * 1000 < 0.2
     summary = tunnel.fit_summary(fit, offset, tunnel.coordinates(X, fit))
     assert 0.78 < summary["inlier_ratio"] < 0.82  # 20 % outliers
@@ -167,7 +171,11 @@ def test_unrolled_png_has_colour_bar_and_rgb_layer():
     fit = tunnel.fit_tunnel(X, np.random.default_rng(0))
     c = tunnel.coordinates(X, fit)
     grid, _, _ = unroll.build_grid(
-        c.chainage, c.angle_deg, c.deviation_mm, radius_m=fit.radius, length_m=fit.length,
+        c.chainage,
+        c.angle_deg,
+        c.deviation_mm,
+        radius_m=fit.radius,
+        length_m=fit.length,
         colors=t.colors,
     )
     import io

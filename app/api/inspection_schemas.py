@@ -1,0 +1,320 @@
+"""Request and response schemas of inspection geometry (issue 7, DESIGN §9). Names binding:
+`fit` {axis_point, axis_direction, radius, rms_mm, inlier_ratio, segments}, defects
+{chainage_m, angle_deg, length_m, width_deg, area_m2, peak_mm}."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Annotated, Any, Literal
+
+from apiflask.fields import UploadFile
+from pydantic import Field, field_validator, model_validator
+
+from app.api.schemas import Finite, In, JobOut, KeypointName, Name, Out, PhotoOut, QuatIn
+
+Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+
+# ---- point clouds ------------------------------------------------------------------------
+
+
+class PointCloudUploadIn(In):
+    file: UploadFile = Field(description="PLY (binary or ASCII), LAS or LAZ")
+    name: str | None = Field(None, max_length=200)
+    tolerance_mm: Annotated[float, Field(gt=0, le=1000, allow_inf_nan=False)] = Field(
+        15.0, description="defects are regions deviating more than this, mm"
+    )
+    min_confidence: Finite | None = Field(
+        None, description="points with a lower confidence are left out (paper 000)"
+    )
+    axis: Literal["auto", "straight", "piecewise"] = Field(
+        "auto", description="straight cylinder, chained segments (curved tunnels), or auto"
+    )
+    segment_length_m: Annotated[float, Field(gt=0, le=10000, allow_inf_nan=False)] = 10.0
+    cell_m: Annotated[float, Field(ge=0.001, le=10, allow_inf_nan=False)] | None = Field(
+        None, description="unrolled image cell along the axis, m (default: ~6 points a cell)"
+    )
+    max_deviation_mm: Annotated[float, Field(gt=0, le=10000, allow_inf_nan=False)] = Field(
+        150.0, description="points further from the lining are not lining (outliers)"
+    )
+
+
+class SegmentOut(Out):
+    index: int
+    chainage_start_m: float
+    chainage_end_m: float
+    axis_point: list[float] = Field(description="WCS, the segment's axis at its start")
+    axis_direction: list[float]
+    radius: float
+    rms_mm: float | None
+    inlier_ratio: float
+    noise_mm: float
+    n_points: int
+    n_inliers: int
+    gap_mm: float = Field(description="distance to the previous segment's axis end")
+
+
+class FitOut(Out):
+    mode: Literal["straight", "piecewise"]
+    axis_point: list[float] = Field(description="WCS, the axis point at chainage 0")
+    axis_direction: list[float] = Field(description="unit, from chainage 0 to the other end")
+    radius: float = Field(description="metres")
+    rms_mm: float | None = Field(description="rms distance of the inliers to the cylinder")
+    inlier_ratio: float
+    noise_mm: float
+    length_m: float
+    n_points: int
+    n_inliers: int
+    segment_length_m: float | None
+    straightness_mm: float
+    elapsed_ms: float
+    segments: list[SegmentOut]
+
+
+class DefectOut(Out):
+    chainage_m: float
+    angle_deg: float = Field(description="from the crown, clockwise looking along the axis")
+    length_m: float
+    width_deg: float
+    area_m2: float
+    peak_mm: float = Field(description="signed: + outward (spall), − inward (bulge, deposit)")
+    kind: Literal["spall", "bulge"]
+    n_points: int
+
+
+class UnrolledOut(Out):
+    cell_m: float
+    cell_deg: float
+    width_px: int
+    height_px: int
+    length_m: float
+    tolerance_mm: float
+    urls: dict[str, str]
+
+
+class PointCloudOut(Out):
+    id: int
+    site_id: int
+    name: str
+    status: Literal["queued", "processing", "done", "failed"]
+    error: str | None
+    format: Literal["ply", "las", "laz"]
+    bytes: int
+    sha256: str
+    n_points: int
+    n_used: int | None
+    has_color: bool
+    has_confidence: bool
+    offset: list[float] | None = Field(description="subtracted before float32, metres")
+    params: dict[str, Any]
+    job_id: int | None
+    fit: FitOut | None
+    defects: list[DefectOut] | None
+    unrolled: UnrolledOut | None
+    export_url: str | None
+    timings: dict[str, float] | None
+    created_by: str | None
+    created_at: dt.datetime
+    processed_at: dt.datetime | None
+    url: str
+
+
+class PointCloudAccepted(Out):
+    point_cloud: PointCloudOut
+    job: JobOut
+
+
+class UnrolledQuery(In):
+    layer: Literal["deviation", "rgb"] = "deviation"
+
+
+# ---- control points ------------------------------------------------------------------------
+
+
+class XYZIn(In):
+    x: Finite
+    y: Finite
+    z: Finite
+
+
+class ControlPointIn(In):
+    label: KeypointName
+    model: XYZIn = Field(description="the point in the reconstruction, metres")
+    reference: XYZIn = Field(description="the surveyed point (e.g. LiDAR/GNSS), metres")
+    image_error_px: Annotated[float, Field(ge=0, allow_inf_nan=False)] | None = Field(
+        None, description="mean reprojection error in the images that saw it"
+    )
+    n_images: int | None = Field(None, ge=0, le=10**7)
+
+
+class ControlPointReportIn(In):
+    points: list[ControlPointIn] = Field(min_length=1, max_length=10000)
+
+    @field_validator("points")
+    @classmethod
+    def _unique(cls, v: list[ControlPointIn]) -> list[ControlPointIn]:
+        seen: set[str] = set()
+        for p in v:
+            if p.label in seen:
+                raise ValueError(f"label {p.label!r} appears twice")
+            seen.add(p.label)
+        return v
+
+
+class ReportQuery(In):
+    format: Literal["json", "csv"] | None = None
+
+
+class ControlPointRowOut(Out):
+    label: str
+    x_error_m: float
+    y_error_m: float
+    z_error_m: float
+    total_m: float
+    image_error_px: float | None
+    n_images: int | None
+
+
+class ControlPointTotalOut(Out):
+    x_error_m: float
+    y_error_m: float
+    z_error_m: float
+    total_m: float
+    image_error_px: float | None
+    n_images: int | None
+
+
+class ControlPointReportOut(Out):
+    site_id: int
+    convention: str
+    points: list[ControlPointRowOut]
+    rms: ControlPointTotalOut
+    mean: dict[str, float]
+    max_total_m: float
+
+
+# ---- HDR ----------------------------------------------------------------------------------
+
+
+class HdrUploadIn(In):
+    file: list[UploadFile] = Field(description="the brackets, one `file` part each (≥ 2)")
+    exposure_s: str = Field(
+        description="exposure times in seconds, one per file, in file order: comma-separated "
+        "or repeated fields"
+    )
+    method: Literal["debevec", "mertens"] = Field(
+        "debevec", description="Debevec radiance + bilateral tone mapping, or Mertens fusion"
+    )
+    align: bool = Field(True, description="align the brackets (median threshold bitmaps)")
+    recalibrate: bool = Field(False, description="calibrate the camera's response again")
+    captured_at: dt.datetime | None = None
+
+
+class HdrBracketOut(Out):
+    photo_id: int
+    exposure_s: float
+    shift_px: list[int]
+
+
+class HdrSetOut(Out):
+    id: int
+    camera_id: int
+    method: str
+    exposures_s: list[float]
+    brackets: list[HdrBracketOut]
+    photo: PhotoOut = Field(description="the merged photo, 8 bits per channel")
+    photo_16bit: PhotoOut
+    response_calibrated: bool = Field(description="the response curve was calibrated now")
+    stats: dict[str, Any]
+    created_at: dt.datetime
+
+
+# ---- rigs ---------------------------------------------------------------------------------
+
+
+class RigPoseIn(In):
+    rotation: QuatIn | None = Field(None, description="unit quaternion {x, y, z, w}")
+    rotation_matrix: list[list[Finite]] | None = Field(None, description="3×3 rows")
+    translation: list[Finite] = Field(description="metres, 3 numbers")
+
+    @model_validator(mode="after")
+    def _one_rotation(self) -> RigPoseIn:
+        if (self.rotation is None) == (self.rotation_matrix is None):
+            raise ValueError("give exactly one of rotation (quaternion) or rotation_matrix")
+        if len(self.translation) != 3:
+            raise ValueError("translation must have 3 numbers")
+        if self.rotation_matrix is not None and (
+            len(self.rotation_matrix) != 3 or any(len(r) != 3 for r in self.rotation_matrix)
+        ):
+            raise ValueError("rotation_matrix must be 3×3")
+        return self
+
+
+class RigIntrinsicsIn(In):
+    fx: Positive
+    fy: Positive
+    cx: Finite
+    cy: Finite
+    width: int = Field(ge=1, le=65535)
+    height: int = Field(ge=1, le=65535)
+
+
+class RigCameraIn(In):
+    name: KeypointName
+    intrinsics: RigIntrinsicsIn
+    cam_from_rig: RigPoseIn = Field(description="x_cam = R·x_rig + t (OpenCV camera axes)")
+    camera_id: int | None = Field(None, ge=1, le=2**31 - 1)
+
+
+class RigIn(In):
+    name: Name
+    cameras: list[RigCameraIn] = Field(min_length=1, max_length=64)
+
+
+class RigCameraOut(Out):
+    index: int
+    name: str
+    camera_id: int | None
+    intrinsics: dict[str, float]
+    cam_from_rig: dict[str, Any]
+
+
+class RigOut(Out):
+    id: int
+    site_id: int
+    name: str
+    cameras: list[RigCameraOut]
+    created_at: dt.datetime
+
+
+class ObservationIn(In):
+    camera: KeypointName = Field(description="the rig camera's name")
+    x: Finite = Field(description="pixels")
+    y: Finite
+    X: Finite = Field(description="world metres")
+    Y: Finite
+    Z: Finite
+
+
+class RigCaptureIn(In):
+    observations: list[ObservationIn] = Field(min_length=1, max_length=100000)
+    initial_world_from_rig: RigPoseIn | None = Field(
+        None, description="a VIO pose to start from (paper 000: RealSense T265)"
+    )
+    max_error_px: Annotated[float, Field(gt=0, le=1000, allow_inf_nan=False)] = 4.0
+    captured_at: dt.datetime | None = None
+
+
+class RigCaptureOut(Out):
+    id: int
+    rig_id: int
+    method: str
+    initialised_from: str
+    rig: dict[str, Any]
+    cameras: list[dict[str, Any]]
+    n_observations: int
+    n_inliers: int
+    rms_px: float
+    single_camera: list[dict[str, Any]]
+    frame: str
+    captured_at: dt.datetime | None
+    created_at: dt.datetime
