@@ -90,8 +90,7 @@ def pca_axis(points: np.ndarray, rng: np.random.Generator, max_points: int = 200
     n = len(points)
     if n < 10:
         raise InvalidInput(f"a cylinder needs at least 10 points, got {n}", field="file")
-    idx = rng.choice(n, size=min(n, max_points), replace=False) if n > max_points else None
-    X = np.asarray(points if idx is None else points[np.sort(idx)], dtype=np.float64)
+    X = np.asarray(_subsample(points, max_points, rng), dtype=np.float64)
     centroid = X.mean(axis=0)
     D = X - centroid
     evals, evecs = np.linalg.eigh(D.T @ D / len(D))
@@ -321,9 +320,11 @@ def levenberg_marquardt(X: np.ndarray, cyl: Cylinder, *, max_iterations: int = 1
 
 
 def _subsample(X: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
+    """About k random rows, in order (drawn with replacement, duplicates dropped: a full
+    permutation of a 10M-point cloud would cost more than the fit stage it feeds)."""
     if len(X) <= k:
         return X
-    return X[np.sort(rng.choice(len(X), k, replace=False))]
+    return X[np.unique(rng.integers(0, len(X), k))]
 
 
 def initial_cylinder(
@@ -332,9 +333,9 @@ def initial_cylinder(
     *,
     init_direction: np.ndarray | None = None,
     mlesac_points: int = 200_000,
-    irls_points: int = 100_000,
-    n_hypotheses: int = 300,
-    score_points: int = 6000,
+    irls_points: int = 60_000,
+    n_hypotheses: int = 200,
+    score_points: int = 4000,
 ) -> tuple[Cylinder, float]:
     """PCA → MLESAC → robust least squares on subsamples: (cylinder, σ in metres).
 
@@ -365,7 +366,7 @@ def refine_cylinder(
     sigma: float,
     rng: np.random.Generator,
     *,
-    lm_points: int = 4_000_000,
+    lm_points: int = 600_000,
     inlier_sigmas: float = 3.0,
 ) -> CylinderFit:
     """Levenberg–Marquardt on the true point-to-cylinder distance over the inliers
@@ -403,9 +404,9 @@ def fit_cylinder(
     rng: np.random.Generator,
     *,
     init_direction: np.ndarray | None = None,
-    n_hypotheses: int = 300,
-    score_points: int = 6000,
-    lm_points: int = 4_000_000,
+    n_hypotheses: int = 200,
+    score_points: int = 4000,
+    lm_points: int = 600_000,
 ) -> CylinderFit:
     """PCA → MLESAC → robust least squares → Levenberg–Marquardt, for X (n, 3) local metres.
 

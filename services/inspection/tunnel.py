@@ -116,8 +116,8 @@ def section_offsets(
 ) -> np.ndarray:
     """Centre offset (metres, (k,)) of each cross-section `section_length` long from the
     straight axis: a robust circle fit (Kåsa, trimmed) in the plane ⟂ the axis, on a
-    subsample of at most 300k points."""
-    sample = X if len(X) <= 300_000 else X[rng.choice(len(X), 300_000, replace=False)]
+    subsample of about 150k points."""
+    sample = X if len(X) <= 150_000 else X[np.unique(rng.integers(0, len(X), 150_000))]
     Y = np.asarray(sample, dtype=np.float64) - cyl.point
     u, v = basis(cyl.direction)
     a, b, s = Y @ u, Y @ v, Y @ cyl.direction

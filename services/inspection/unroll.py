@@ -189,6 +189,13 @@ def find_defects(
         order = np.argsort(lab, kind="stable")
         lab, ch, ang = lab[order], ch[order], ang[order]
         bounds = np.searchsorted(lab, np.arange(n + 2))
+        # peak: the 90th percentile of the region's cell medians (cells with ≥ 3 points), so
+        # one outlier-dominated cell does not set it
+        solid = (grid.count >= 3) & (labels > 0)
+        cell_lab, cell_val = labels[solid], (sign * med)[solid]
+        co = np.argsort(cell_lab, kind="stable")
+        cell_lab, cell_val = cell_lab[co], cell_val[co]
+        cb = np.searchsorted(cell_lab, np.arange(n + 2))
         extreme = ndimage.maximum(sign * med, labels, index=np.arange(1, n + 1))
         for r in range(1, n + 1):
             i0, i1 = bounds[r], bounds[r + 1]
@@ -205,7 +212,14 @@ def find_defects(
                     "length_m": float(c.max() - c.min()),
                     "width_deg": float(rel.max() - rel.min()),
                     "area_m2": float(fraction * sizes[r] * grid.cell_area_m2),
-                    "peak_mm": float(sign * extreme[r - 1]),
+                    "peak_mm": float(
+                        sign
+                        * (
+                            np.percentile(cell_val[cb[r] : cb[r + 1]], 90)
+                            if cb[r + 1] > cb[r]
+                            else extreme[r - 1]
+                        )
+                    ),
                     "kind": "spall" if sign > 0 else "bulge",
                     "n_points": int(i1 - i0),
                 }
@@ -232,7 +246,7 @@ def _diverging(values: np.ndarray, scale: float) -> np.ndarray:
     return out
 
 
-def _upscale(img: np.ndarray, min_height: int = 360) -> tuple[np.ndarray, int]:
+def _upscale(img: np.ndarray, min_height: int = 180) -> tuple[np.ndarray, int]:
     k = max(1, math.ceil(min_height / img.shape[0]))
     return (np.repeat(np.repeat(img, k, axis=0), k, axis=1) if k > 1 else img), k
 
@@ -287,5 +301,5 @@ def render_png(grid: Grid, layer: str, *, tolerance_mm: float) -> bytes:
             draw.text((bar_x + bar_w + 6, max(0, y - 6)), f"{v:+g}", fill=(0, 0, 0), font=font)
         draw.text((bar_x, h + 11), "mm", fill=(0, 0, 0), font=font)
     buf = io.BytesIO()
-    canvas.save(buf, format="PNG", optimize=False)
+    canvas.save(buf, format="PNG", compress_level=3)
     return buf.getvalue()
