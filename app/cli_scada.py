@@ -42,7 +42,7 @@ def register_scada_commands(app: Flask) -> None:
             future_skew_s=float(c["SCADA_FUTURE_SKEW_S"]),
             # A subscription's value is the server's current value, however old its source
             # timestamp (a switch may not move for months): only pushes are refused as stale.
-            max_age_s=float("inf") if feed else float(c["SCADA_MAX_AGE_S"]),
+            max_age_s=3.2e8 if feed else float(c["SCADA_MAX_AGE_S"]),
             batch_max=int(c["SCADA_BATCH_MAX"]) if not feed else 10**9,
         )
 
@@ -195,6 +195,9 @@ def register_scada_commands(app: Flask) -> None:
         sim = Simulator(
             random.Random(seed), travel_s=travel, hold_s=hold, discrepancy_every=discrepancy_every
         )
+        with app.app_context():
+            if not sim.tags(db.session, site_id):
+                raise click.UsageError("no asset has a scada_tag to simulate")
         step = 0
         next_action = time.monotonic()
         while not steps or step < steps or sim.pending():
@@ -203,9 +206,9 @@ def register_scada_commands(app: Flask) -> None:
                 now = _now()
                 if now_m >= next_action and (not steps or step < steps):
                     message = sim.act(session, now, site_id=site_id)
-                    step += 1
-                    next_action = now_m + period
-                    if message:
+                    if message:  # "" while every asset is still travelling
+                        step += 1
+                        next_action = now_m + period
                         click.echo(message)
                 sim.flush_due(session, now)
                 alarms.tick(session, now)

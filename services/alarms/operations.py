@@ -11,6 +11,7 @@ from sqlalchemy.orm import Session
 from models import Alarm, Camera, Photo, Registration
 from services.alarms.engine import transition
 from services.alarms.settings import settings_for
+from services.catalog import get_row
 from services.errors import Conflict, InvalidInput, NotFound
 from services.pagination import Page, paginate
 from services.registration import present_registration
@@ -32,7 +33,7 @@ STATE_FILTERS = (
 
 
 def get_alarm(session: Session, alarm_id: int) -> Alarm:
-    alarm = session.get(Alarm, alarm_id)
+    alarm = get_row(session, Alarm, alarm_id)
     if alarm is None:
         raise NotFound(f"alarm {alarm_id} does not exist")
     return alarm

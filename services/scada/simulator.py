@@ -42,6 +42,12 @@ class Simulator:
             atomic=True,
         )
 
+    def tags(self, session: Session, site_id: int | None) -> list[str]:
+        stmt = select(Asset.scada_tag).where(Asset.scada_tag.is_not(None))
+        if site_id is not None:
+            stmt = stmt.where(Asset.site_id == site_id)
+        return [str(t) for t in session.scalars(stmt)]
+
     def act(self, session: Session, now: dt.datetime, *, site_id: int | None = None) -> str:
         stmt = select(Asset).where(Asset.scada_tag.is_not(None)).order_by(Asset.id)
         if site_id is not None:

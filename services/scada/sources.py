@@ -157,9 +157,11 @@ class HttpPollSource:
 
 def reading_from_datavalue(tag: str, value: Any, status_code: int, source_time: Any) -> dict:
     """An OPC UA DataValue → our item: Int32 values are double points (0..3), strings are
-    state words, booleans are closed (True) / open (False)."""
+    state words, booleans are closed (True) / open (False), no value is `bad`."""
     item: dict[str, Any] = {"tag": tag, "quality": int(status_code), "quality_kind": "opcua"}
-    if isinstance(value, bool):
+    if value is None:  # a bad status code may come without a value: the position is unknown
+        item["state"] = "bad"
+    elif isinstance(value, bool):
         item["state"] = "closed" if value else "open"
     elif isinstance(value, int):
         item["dbpos"] = value

@@ -1,0 +1,361 @@
+"""SCADA and alarms: end-to-end latency on loopback, every part a real process.
+
+1. OPC UA value change → `alarm.raised` on the SSE stream: an asyncua server process
+   (tests/support/opcua_server.py) flips a disconnector's double point between closed (10)
+   and open (01) against a photo that shows it closed; `flask scada-gateway` (50 ms publishing
+   interval) writes through the ingest service into SQLite; gunicorn (2 gthread workers)
+   streams `/events/stream`. The mismatch on-delay is set to 0 for this measurement (the
+   demo's is 10 s: with it, every latency below is 10 s longer by design). t0 is the server's
+   CLOCK_MONOTONIC right after `write_value`; t1 the subscriber's when the event line arrives
+   (one clock: same machine).
+2. Photo upload contradicting SCADA → `alarm.raised`: a generated photo of the demo
+   (services/inference/generator.py) showing the switch open while SCADA reports closed,
+   uploaded to gunicorn; the inference job (another engineer's, JOBS_URL=immediate: in the
+   worker right after the upload commits) stores the InferredState; the alarm comes from the
+   gateway's periodic evaluation (ALARM_TICK_S) unless the inference job calls
+   `services.alarms.on_inferred_state` itself.
+
+Writes the "SCADA and alarms" section of bench/RESULTS.md. BENCH_N sets the samples.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import hashlib
+import http.client
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from bench._results import machine_description, write_section  # noqa: E402
+from tests.support.servers import free_port, gunicorn, kill_group, server_env  # noqa: E402
+
+N = int(os.environ.get("BENCH_N", "100"))
+N_PHOTO = int(os.environ.get("BENCH_N_PHOTO", "20"))
+PUBLISHING_MS = 50
+TICK_S = 0.05
+
+
+class Subscriber(threading.Thread):
+    """An SSE client noting when each alarm event arrives (CLOCK_MONOTONIC ns)."""
+
+    def __init__(self, port: int, token: str) -> None:
+        super().__init__(daemon=True)
+        self.port, self.token = port, token
+        self.events: list[tuple[int, str, dict]] = []
+        self.ready = threading.Event()
+        self.lock = threading.Lock()
+
+    def run(self) -> None:
+        import requests
+
+        try:
+            self._run(requests)
+        except requests.RequestException:  # the server went away at the end of the run
+            return
+
+    def _run(self, requests: Any) -> None:
+        url = f"http://127.0.0.1:{self.port}/api/v1/events/stream?types=alarm.raised,alarm.cleared"
+        with requests.get(
+            url, headers={"Authorization": f"Bearer {self.token}"}, stream=True, timeout=600
+        ) as r:
+            self.ready.set()
+            kind = ""
+            for line in r.iter_lines(chunk_size=1):
+                now = time.monotonic_ns()
+                text = line.decode("utf-8", "replace") if line else ""
+                if text.startswith("event:"):
+                    kind = text.split(":", 1)[1].strip()
+                elif text.startswith("data:"):
+                    with self.lock:
+                        self.events.append((now, kind, json.loads(text.split(":", 1)[1])))
+
+    def wait_for(self, kind: str, after_ns: int, asset_id: int, timeout_s: float = 10.0) -> int:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self.lock:
+                for t, k, data in self.events:
+                    if k == kind and t >= after_ns and data.get("asset_id") == asset_id:
+                        return t
+            time.sleep(0.001)
+        raise TimeoutError(f"no {kind} for asset {asset_id}")
+
+
+class OpcUa:
+    def __init__(self, port: int, values: dict[str, int]) -> None:
+        self.proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "tests.support.opcua_server",
+                str(port),
+                *(f"{k}={v}" for k, v in values.items()),
+            ],
+            cwd=ROOT,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+            text=True,
+            start_new_session=True,
+        )
+        assert self.proc.stdout and self.proc.stdout.readline().strip() == "ready"
+
+    def set(self, name: str, value: int) -> int:
+        assert self.proc.stdin and self.proc.stdout
+        self.proc.stdin.write(f"set {name} {value}\n")
+        self.proc.stdin.flush()
+        return int(self.proc.stdout.readline().split()[1])
+
+    def stop(self) -> None:
+        kill_group(self.proc)  # type: ignore[arg-type]
+
+
+def seed(instance: Path) -> dict:
+    """The demo substation (calibrated), a viewer and an uploader token, and for asset A a
+    fresh photo inferred closed (so that SCADA open contradicts it)."""
+    from sqlalchemy import select
+
+    from app import create_app
+    from app.extensions import db
+    from models import Base, Camera, InferredState, Photo
+    from services.auth import create_token
+    from services.demo.load import load_demo
+    from services.demo.substation import build_substation
+
+    url = f"sqlite:///{instance / 'server.sqlite3'}"
+    app = create_app(
+        {
+            "ENV": "testing",
+            "DATABASE_URL": url,
+            "INSTANCE_PATH": str(instance),
+            "SECRET_KEY": "bench",
+            "JSON_LOGS": False,
+            "LOG_LEVEL": "WARNING",
+        }
+    )
+    Base.metadata.create_all(db.engine(app))  # the alarm tables have no migration yet
+    scene = build_substation(seed=0)
+    with app.app_context(), db.unit_of_work() as session:
+        load_demo(session, seed=0)
+        _, viewer = create_token(session, name="bench-viewer", role="viewer")
+        _, uploader = create_token(session, name="bench-uploader", role="uploader")
+        by_asset: dict[int, list[Camera]] = {}
+        for c in session.scalars(select(Camera).order_by(Camera.id)):
+            by_asset.setdefault(c.asset_id, []).append(c)
+        assets = sorted(by_asset)
+        a_cam = by_asset[assets[0]][0]
+        now = dt.datetime.now(dt.UTC)
+        key = hashlib.sha256(b"bench").hexdigest()
+        photo = Photo(
+            camera_id=a_cam.id,
+            storage_key=key,
+            sha256=key,
+            content_type="image/png",
+            width=a_cam.width,
+            height=a_cam.height,
+            bit_depth=8,
+            channels=3,
+            bytes=1,
+            captured_at=now,
+            captured_at_source="form",
+            received_at=now,
+        )
+        session.add(photo)
+        session.flush()
+        session.add(
+            InferredState(
+                photo_id=photo.id,
+                camera_id=a_cam.id,
+                asset_id=a_cam.asset_id,
+                captured_at=now,
+                state="closed",
+                angle_deg=0.0,
+                confidence=1.0,
+                usable=True,
+                reason=None,
+                method="bench",
+                details={},
+            )
+        )
+        tags = {a.id: a.scada_tag for a in (session.get(type(a_cam.asset), i) for i in assets)}
+        b_asset = assets[1] if len(assets) > 1 else assets[0]
+        b_cam = next(c for c in by_asset[b_asset] if c.mode == "color")
+        out = {
+            "url": url,
+            "viewer": viewer,
+            "uploader": uploader,
+            "tags": tags,
+            "a_asset": assets[0],
+            "b_asset": b_asset,
+            "b_cam_id": b_cam.id,
+            "b_cam": b_cam.name,
+        }
+    db.dispose(app)
+    out["scene"] = scene
+    return out
+
+
+def multipart(data: bytes) -> tuple[bytes, str]:
+    b = uuid.uuid4().hex
+    head = (
+        f'--{b}\r\nContent-Disposition: form-data; name="file"; filename="p.png"\r\n'
+        "Content-Type: image/png\r\n\r\n"
+    ).encode()
+    return head + data + f"\r\n--{b}--\r\n".encode(), f"multipart/form-data; boundary={b}"
+
+
+def upload(port: int, token: str, camera: int, data: bytes) -> int:
+    body, ctype = multipart(data)
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=60)
+    try:
+        conn.request(
+            "POST",
+            f"/api/v1/cameras/{camera}/photos",
+            body=body,
+            headers={"Authorization": f"Bearer {token}", "Content-Type": ctype},
+        )
+        r = conn.getresponse()
+        payload = r.read()
+        if r.status not in (200, 201):
+            raise RuntimeError(f"upload failed: {r.status} {payload[:300]!r}")
+        return r.status
+    finally:
+        conn.close()
+
+
+def pct(values: list[float], q: float) -> float:
+    s = sorted(values)
+    return s[min(len(s) - 1, max(0, round(q / 100 * (len(s) - 1))))]
+
+
+def stats(ms: list[float]) -> str:
+    return (
+        f"{len(ms)} | {statistics.median(ms):.1f} | {pct(ms, 95):.1f} | {pct(ms, 99):.1f} | "
+        f"{max(ms):.1f}"
+    )
+
+
+def main() -> None:
+    with tempfile.TemporaryDirectory() as tmp:
+        instance = Path(tmp) / "instance"
+        instance.mkdir()
+        s = seed(instance)
+        tags = s["tags"]
+        a_tag, b_tag = tags[s["a_asset"]], tags[s["b_asset"]]
+        nodes = {t: 2 for t in tags.values()}  # every switch closed
+        port = free_port()
+        opc = OpcUa(port, nodes)
+        env = server_env(
+            instance,
+            AVREG_ALARM_ON_DELAY_S="0",
+            AVREG_ALARM_TICK_S=str(TICK_S),
+            AVREG_SCADA_OPCUA_PUBLISHING_MS=str(PUBLISHING_MS),
+            JOBS_URL="immediate",
+            AVREG_EVENTS_POLL_INTERVAL_S="0.02",
+        )
+        gateway = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "flask",
+                "--app",
+                "wsgi",
+                "scada-gateway",
+                "--endpoint",
+                f"opc.tcp://127.0.0.1:{port}/avreg/",
+                *[a for t in tags.values() for a in ("--node", f"ns=2;s={t}={t}")],
+            ],
+            cwd=ROOT,
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            start_new_session=True,
+        )
+        rows_opc: list[float] = []
+        rows_clear: list[float] = []
+        photo_rows: list[float] = []
+        photo_note = ""
+        try:
+            with gunicorn(env, workers=2) as http_port:
+                sub = Subscriber(http_port, s["viewer"])
+                sub.start()
+                sub.ready.wait(10)
+                time.sleep(2.0)  # the gateway's first subscription values settle
+                for i in range(N):
+                    t0 = opc.set(a_tag, 1)  # open: contradicts the photo
+                    rows_opc.append((sub.wait_for("alarm.raised", t0, s["a_asset"]) - t0) / 1e6)
+                    time.sleep(0.05 + 0.1 * (i % 3))
+                    t0 = opc.set(a_tag, 2)  # closed again: clears
+                    rows_clear.append((sub.wait_for("alarm.cleared", t0, s["a_asset"]) - t0) / 1e6)
+                    time.sleep(0.05)
+                try:
+                    photo_rows = photo_path(s, opc, sub, http_port, b_tag)
+                except Exception as exc:  # noqa: BLE001  (another engineer's part may be missing)
+                    photo_note = f"could not be measured: {type(exc).__name__}: {exc}"
+        finally:
+            kill_group(gateway)  # type: ignore[arg-type]
+            opc.stop()
+    body = [
+        f"OPC UA publishing interval {PUBLISHING_MS} ms, gateway alarm tick {TICK_S * 1000:.0f} ms, "
+        "SQLite (WAL), event log table follower polling every 20 ms, gunicorn 2 gthread workers, "
+        "one SSE subscriber. **Mismatch on-delay set to 0 for this measurement** (the demo's is "
+        "10 s; with it the raise latency is 10 s + the figures below, by design).",
+        "",
+        "| path | n | p50 ms | p95 ms | p99 ms | max ms | target |",
+        "|---|---|---|---|---|---|---|",
+        f"| OPC UA value change → `alarm.raised` on SSE | {stats(rows_opc)} | p99 ≤ 200 ms "
+        f"({'met' if pct(rows_opc, 99) <= 200 else 'NOT met'}) |",
+        f"| OPC UA value change → `alarm.cleared` on SSE | {stats(rows_clear)} | — |",
+    ]
+    if photo_rows:
+        body.append(
+            f"| photo upload (contradicting SCADA) → `alarm.raised` on SSE, incl. inference | "
+            f"{stats(photo_rows)} | ≤ 1000 ms "
+            f"({'met' if max(photo_rows) <= 1000 else 'NOT met'}) |"
+        )
+    else:
+        body.append(f"| photo upload → `alarm.raised` | — | — | — | — | — | {photo_note} |")
+    body += [
+        "",
+        "The photo path: upload of a generated 8-bit colour photo of the demo disconnector "
+        "(open, SCADA closed) to gunicorn, inference job in the worker right after the commit "
+        "(JOBS_URL=immediate), then the alarm from the gateway's periodic evaluation "
+        f"(every {TICK_S * 1000:.0f} ms) — the inference job does not call "
+        "`services.alarms.on_inferred_state` yet; once wired, the tick's share goes.",
+    ]
+    text = "\n".join(body)
+    print(text)
+    write_section("SCADA and alarms", text, machine_description())
+
+
+def photo_path(s: dict, opc: OpcUa, sub: Subscriber, http_port: int, b_tag: str) -> list[float]:
+    from services.inference.generator import render_for_scene_camera
+
+    opc.set(b_tag, 2)  # SCADA: closed
+    time.sleep(0.5)
+    out = []
+    for i in range(N_PHOTO):
+        open_photo = render_for_scene_camera(s["scene"], s["b_cam"], 90.0, seed=100 + i).encode()
+        closed = render_for_scene_camera(s["scene"], s["b_cam"], 0.0, seed=500 + i).encode()
+        t0 = time.monotonic_ns()
+        upload(http_port, s["uploader"], s["b_cam_id"], open_photo)
+        out.append((sub.wait_for("alarm.raised", t0, s["b_asset"], timeout_s=20) - t0) / 1e6)
+        t1 = time.monotonic_ns()
+        upload(http_port, s["uploader"], s["b_cam_id"], closed)
+        sub.wait_for("alarm.cleared", t1, s["b_asset"], timeout_s=20)
+    return out
+
+
+if __name__ == "__main__":
+    main()
