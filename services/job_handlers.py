@@ -12,6 +12,7 @@ from sqlalchemy.orm import Session
 import services.inspection.point_clouds  # noqa: F401  (registers point_cloud.process)
 from models import Job
 from services import jobs
+from services.inference import service as _inference  # noqa: F401  (registers infer_state)
 from services.localization import trajectories as _trajectories  # noqa: F401  (localize.trajectory)
 
 

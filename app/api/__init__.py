@@ -50,6 +50,7 @@ from app.api import (  # noqa: E402,F401  (routes register on bp)
     events,
     hdr,
     health,
+    inference,
     jobs,
     photos,
     point_clouds,

@@ -9,7 +9,7 @@ from flask import Response, current_app, request
 from app.api import accepts_multipart, bp
 from app.api.schemas import ImageQuery, PhotoListQuery, PhotoOut, PhotoPage, PhotoUploadIn
 from app.auth import current_principal, token_auth
-from app.extensions import db, photo_cache, storage
+from app.extensions import db, jobs, photo_cache, storage
 from services.photos import ingest, serving
 from services.photos.serving import Blob
 
@@ -80,6 +80,7 @@ def upload_photo(camera_id: int, body: PhotoUploadIn) -> tuple[dict[str, Any], i
         uploaded_by=current_principal().name,
         max_bytes=limit,
         max_pixels=current_app.config["PHOTO_MAX_PIXELS"],
+        queue=jobs(),
     )
     meta = serving.photo_meta(result.photo)
     return meta, 201 if result.created else 200, {"Location": meta["url"]}

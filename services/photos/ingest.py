@@ -14,6 +14,7 @@ import io
 import logging
 import zoneinfo
 from dataclasses import dataclass
+from typing import Any
 
 from PIL import Image, UnidentifiedImageError
 from sqlalchemy import and_, or_, select, update
@@ -165,6 +166,7 @@ def ingest_photo(
     max_pixels: int,
     exposure_s: float | None = None,
     now: dt.datetime | None = None,
+    queue: Any = None,
 ) -> IngestResult:
     """Store one photo of a camera. The same bytes again give the existing photo."""
     camera = get_camera(session, camera_id)
@@ -220,6 +222,10 @@ def ingest_photo(
     from services.events import publish
 
     publish(session, "photo.created", photo_event(photo, camera))
+    if queue is not None:
+        from services.inference.service import on_photo_created
+
+        on_photo_created(session, queue, photo)
     return IngestResult(photo, created=True)
 
 
