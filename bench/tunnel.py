@@ -252,7 +252,7 @@ def main() -> None:
         "A 100M-point streamed run was not made: the synthetic generator holds the whole cloud in "
         "float64 (~10 GB of temporaries at 100M) and generating, writing and re-reading it would "
         "take most of the ~10-minute budget on 2 shared cores; the fit itself subsamples (MLESAC "
-        "200k, IRLS 100k, LM ≤ 4M inliers) and the per-point passes run in 2M-point chunks.",
+        "200k, IRLS 60k, LM ≤ 600k inliers) and the per-point passes run in 2M-point chunks.",
         "",
         "Rigs: 7 cameras on a 0.25 m ring looking outward at a 3.5 m lining, 1 px noise, 40 "
         "seeded captures; rig pose error (medians) of the joint generalized absolute pose "
