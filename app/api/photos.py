@@ -69,7 +69,10 @@ def send_blob(blob: Blob, cache_control: str) -> Response:
 def upload_photo(camera_id: int, body: PhotoUploadIn) -> tuple[dict[str, Any], int, dict[str, str]]:
     """Upload a photo (multipart `file`, optional `captured_at`); idempotent by content."""
     limit = current_app.config["PHOTO_MAX_BYTES"]
-    data = body.file.read(limit + 1)
+    try:
+        data = body.file.read(limit + 1)
+    finally:
+        body.file.close()  # werkzeug spools parts over 500 kB to a temporary file
     result = ingest.ingest_photo(
         db.session,
         storage(),

@@ -283,3 +283,18 @@ def test_fast_path_answers_exactly_like_the_full_route(api, app, camera):
     # What the fast path leaves to Flask still works: bad token, viewer-less role, no photo.
     assert api.get(path, role=None, headers={"Authorization": "Bearer nope"}).status_code == 401
     assert api.get(path, role="uploader").status_code == 403
+
+
+def test_a_large_upload_leaves_no_open_temporary_file(api, app):
+    """Werkzeug spools parts over 500 kB to a temporary file; the route must close it
+    (pytest turns the ResourceWarning of a leaked file into an error)."""
+    import gc
+
+    site = api.post("/sites", json={"name": "Big", "kind": "substation"}).get_json()
+    asset = api.post(f"/sites/{site['id']}/assets", json={"name": "Q", "kind": "d"}).get_json()
+    cam = api.post(f"/assets/{asset['id']}/cameras", json={"name": "C", "mode": "thermal", "width": 720, "height": 624}).get_json()
+    data = images.png16(720, 624, seed=80)
+    assert len(data) > 600_000
+    r = upload(api, cam["id"], data)
+    assert r.status_code == 201, r.get_json()
+    gc.collect()
