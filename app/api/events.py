@@ -32,9 +32,15 @@ def _check_types(value: str | None) -> str | None:
     return value
 
 
+MAX_EVENT_ID = 2**63 - 1  # a 64-bit id column: beyond it no event can exist
+
+
 class StreamQuery(In):
     after: int | None = Field(
-        None, ge=0, description="start after this id (the Last-Event-ID header wins); default: now"
+        None,
+        ge=0,
+        le=MAX_EVENT_ID,
+        description="start after this id (the Last-Event-ID header wins); default: now",
     )
     types: str | None = Field(
         None, max_length=1000, description="only these types, comma-separated; `alarm.*` works"
@@ -45,7 +51,9 @@ class StreamQuery(In):
 
 
 class EventsQuery(In):
-    after: int | None = Field(None, ge=0, description="events after this id; default: now")
+    after: int | None = Field(
+        None, ge=0, le=MAX_EVENT_ID, description="events after this id; default: now"
+    )
     wait: float = Field(0, ge=0, le=30, description="seconds to wait when there is none yet")
     limit: int = Field(100, ge=1, le=1000)
     types: str | None = Field(
@@ -84,7 +92,7 @@ SSE_DOC = {
 def stream_events(query: StreamQuery) -> Response:
     """Follow the event log live (Server-Sent Events), replaying from Last-Event-ID."""
     header = request.headers.get("Last-Event-ID", "").strip()
-    if header and not header.isdigit():
+    if header and (not header.isdigit() or len(header) > 19 or int(header) > MAX_EVENT_ID):
         message = "Last-Event-ID must be an event id (a non-negative integer)"
         return problem(422, message, errors=[{"field": "Last-Event-ID", "message": message}])
     engine = db.engine()

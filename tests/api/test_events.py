@@ -232,3 +232,11 @@ def test_openapi_documents_the_stream_as_text_event_stream(client):
     poll = spec["paths"]["/api/v1/events"]["get"]
     names = {p["name"] for p in poll["parameters"]}
     assert {"after", "wait", "limit", "types"} <= names
+
+
+def test_ids_beyond_64_bits_are_refused_not_overflowed(api):
+    big = str(2**64)
+    r = api.get(f"/events?after={big}", role="viewer")
+    assert r.status_code == 422 and r.get_json()["errors"][0]["field"] == "query.after"
+    r = api.get("/events/stream?max_s=0.1", role="viewer", headers={"Last-Event-ID": big})
+    assert r.status_code == 422 and r.get_json()["errors"][0]["field"] == "Last-Event-ID"
