@@ -52,6 +52,7 @@ from app.api import (  # noqa: E402,F401  (routes register on bp)
     health,
     inference,
     jobs,
+    localize,
     photos,
     point_clouds,
     rigs,

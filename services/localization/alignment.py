@@ -133,9 +133,7 @@ def icp(
         prev = err
     dist, nn = tree.query(fit.apply(Dv))
     keep = dist <= np.quantile(dist, trim)
-    return IcpResult(
-        fit, float(np.sqrt(np.mean(dist[keep] ** 2))), iterations, float(keep.mean())
-    )
+    return IcpResult(fit, float(np.sqrt(np.mean(dist[keep] ** 2))), iterations, float(keep.mean()))
 
 
 def load_cloud(data: bytes, field: str) -> np.ndarray:
@@ -153,7 +151,9 @@ def load_cloud(data: bytes, field: str) -> np.ndarray:
         try:
             P = np.load(io.BytesIO(data), allow_pickle=False)
         except Exception as exc:  # noqa: BLE001
-            raise InvalidInput(f"{field} is neither a .npy array nor a PLY file", field) from exc
+            raise InvalidInput(
+                f"{field} is neither a .npy array nor a PLY file", field=field
+            ) from exc
         if not isinstance(P, np.ndarray) or P.ndim != 2 or P.shape[1] < 3:
             raise InvalidInput(f"{field} must be an (n, 3) array", field=field)
         if P.dtype.kind != "f":

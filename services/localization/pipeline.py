@@ -102,9 +102,13 @@ def load_xyz(data: bytes, shape: tuple[int, int], field_name: str = "xyz") -> np
             field=field_name,
         )
     if np.isinf(arr).any():
-        raise InvalidInput(f"{field_name} holds infinite values (use NaN where empty)", field_name)
+        raise InvalidInput(
+            f"{field_name} holds infinite values (use NaN where empty)", field=field_name
+        )
     if np.isnan(arr).all(axis=-1).all():
-        raise InvalidInput(f"{field_name} is NaN everywhere: the render shows nothing", field_name)
+        raise InvalidInput(
+            f"{field_name} is NaN everywhere: the render shows nothing", field=field_name
+        )
     return arr
 
 
@@ -282,13 +286,13 @@ def result_dict(result: Result, K: np.ndarray, width: int, height: int) -> dict[
     """The API's answer: the corrected pose in OpenCV convention and in Unity (DESIGN §4
     default mapping), the paper's RMSE before/after, counts and timings."""
     R, t = result.R_cam_from_world, result.t_cam_from_world
-    unity = posed_camera(
-        "unity", R.T, camera_center(R, t), K, width, height, AxisMapping.DEFAULT
-    )
+    unity = posed_camera("unity", R.T, camera_center(R, t), K, width, height, AxisMapping.DEFAULT)
     return {
         "status": result.status,
-        "cam_from_world": {"R": [[float(v) + 0.0 for v in row] for row in R],
-                           "t": [float(v) + 0.0 for v in t]},  # fmt: skip
+        "cam_from_world": {
+            "R": [[float(v) + 0.0 for v in row] for row in R],
+            "t": [float(v) + 0.0 for v in t],
+        },  # fmt: skip
         "unity": {
             "position": unity["position"],
             "rotation": unity["rotation"],
@@ -319,7 +323,9 @@ def image_size(data: bytes, field_name: str) -> tuple[int, int]:
         with Image.open(io.BytesIO(data)) as im:
             return im.size
     except (UnidentifiedImageError, OSError, ValueError) as exc:
-        raise InvalidInput(f"{field_name} is not a readable PNG or JPEG image", field_name) from exc
+        raise InvalidInput(
+            f"{field_name} is not a readable PNG or JPEG image", field=field_name
+        ) from exc
 
 
 def localize_upload(
@@ -338,7 +344,7 @@ def localize_upload(
     for data, name in ((image, "image"), (render, "render")):
         w, h = image_size(data, name)
         if w * h > max_pixels:
-            raise PayloadTooLarge(f"{name} has {w}×{h} pixels, more than {max_pixels}", name)
+            raise PayloadTooLarge(f"{name} has {w}×{h} pixels, more than {max_pixels}", field=name)
     photo = decode_image(image, "image")
     model = decode_image(render, "render")
     check_pair(photo, model)

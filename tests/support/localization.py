@@ -77,3 +77,18 @@ def npy(arr: np.ndarray) -> bytes:
 
 def pose_json(R: np.ndarray, t: np.ndarray) -> dict:
     return {"R": np.asarray(R).tolist(), "t": np.asarray(t).tolist()}
+
+
+def multipart(form: dict) -> dict:
+    """`api.post` keywords for a multipart body encoded in memory (werkzeug's test client
+    spools bodies over 500 kB to a temporary file it never closes: a ResourceWarning)."""
+    from werkzeug.datastructures import FileStorage
+    from werkzeug.test import encode_multipart
+
+    values = {
+        k: FileStorage(v[0], filename=v[1], content_type="application/octet-stream")
+        if isinstance(v, tuple) else v
+        for k, v in form.items()
+    }  # fmt: skip
+    boundary, data = encode_multipart(values)
+    return {"data": data, "content_type": f"multipart/form-data; boundary={boundary}"}

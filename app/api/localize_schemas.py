@@ -1,0 +1,136 @@
+"""Schemas of drift correction (paper 002; DESIGN §8): /localize, trajectories, device
+alignments. Multipart parts carry JSON in `params` / `pairs` text fields."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Annotated, Any, Literal
+
+from apiflask.fields import UploadFile
+from pydantic import Field, Json
+
+from app.api.schemas import Finite, In, JobOut, Out
+from services.localization.adapters import ADAPTERS
+from services.localization.matching import DETECTORS
+from services.localization.pose import ESTIMATORS
+
+Detector = Literal[DETECTORS]  # type: ignore[valid-type]
+AdapterName = Literal[ADAPTERS]  # type: ignore[valid-type]
+Estimator = Literal[ESTIMATORS]  # type: ignore[valid-type]
+Row3 = Annotated[list[Finite], Field(min_length=3, max_length=3)]
+Matrix3 = Annotated[list[Row3], Field(min_length=3, max_length=3)]
+Vector3 = Annotated[list[Finite], Field(min_length=3, max_length=3)]
+
+
+class PoseIn(In):
+    R: Matrix3 = Field(description="rotation, 3×3 rows (OpenCV: x_cam = R·X + t)")
+    t: Vector3 = Field(description="translation, metres")
+
+
+class MatchingOptions(In):
+    detector: Detector | None = Field(None, description="kaze (paper 002), sift, orb, akaze")
+    adapter: AdapterName | None = Field(
+        None, description="none, grey, clahe, flatten, gradient, edges, onnx (LOCALIZE_ONNX_MODEL)"
+    )
+    estimator: Estimator | None = Field(None, description="p3p (RANSAC), usac, magsac, pycolmap")
+    ransac_threshold_px: Annotated[float, Field(gt=0, le=50, allow_inf_nan=False)] = 2.0
+    max_iterations: int = Field(2000, ge=1, le=100_000)
+    confidence: Annotated[float, Field(gt=0, lt=1, allow_inf_nan=False)] = 0.99
+    min_inliers: int = Field(10, ge=4, le=100_000)
+    search_radius_px: Annotated[float, Field(gt=0, le=10_000, allow_inf_nan=False)] | None = Field(
+        None, description="how far (px) a match may move: the drift's bound (default 200)"
+    )
+
+
+class LocalizeParams(MatchingOptions):
+    K: Matrix3 = Field(description="intrinsics, 3×3 rows, pixels (origin: top-left corner)")
+    cam_from_world: PoseIn = Field(description="the drifted (tracked) pose")
+
+
+class LocalizeIn(In):
+    image: UploadFile = Field(description="the real photo, PNG or JPEG")
+    render: UploadFile = Field(description="the model rendered at the drifted pose, same size")
+    xyz: UploadFile = Field(description=".npy float32 H×W×3 world metres, NaN where empty")
+    params: Json[LocalizeParams] = Field(description="JSON: K, cam_from_world and options")
+
+
+class PoseOut(Out):
+    R: list[list[float]]
+    t: list[float]
+
+
+class UnityPoseOut(Out):
+    position: dict[str, float]
+    rotation: dict[str, float]
+    vertical_fov_deg: float
+    axis_mapping: str
+
+
+class LocalizeOut(Out):
+    status: Literal["ok", "insufficient_matches"]
+    cam_from_world: PoseOut
+    unity: UnityPoseOut
+    rmse_before_px: float | None
+    rmse_after_px: float | None
+    inliers: int
+    matches: int
+    keypoints_photo: int
+    keypoints_render: int
+    lifted: int
+    elapsed_ms: float
+    timings_ms: dict[str, float]
+
+
+class TrajectoryIn(In):
+    file: UploadFile = Field(description="zip: manifest.json + images, renders, .npy maps")
+    name: str | None = Field(None, max_length=120)
+    alignment_id: int | None = Field(None, ge=1, le=2**31 - 1)
+    params: Json[MatchingOptions] | None = Field(None, description="JSON options for all frames")
+
+
+class TrajectoryOut(Out):
+    id: int
+    name: str | None
+    status: Literal["queued", "running", "done", "failed"]
+    n_frames: int
+    alignment_id: int | None
+    params: dict[str, Any]
+    summary: dict[str, Any] | None
+    job: JobOut | None
+    created_at: dt.datetime
+    created_by: str | None
+    links: dict[str, str]
+
+
+class TrajectoryFramesOut(Out):
+    items: list[dict[str, Any]]
+
+
+class PointPair(In):
+    device: Vector3
+    model: Vector3
+
+
+class AlignmentIn(In):
+    pairs: Json[Annotated[list[PointPair], Field(min_length=3, max_length=10_000)]] = Field(
+        description='JSON: [{"device": [x, y, z], "model": [x, y, z]}, …], ≥ 3 picked pairs'
+    )
+    device_cloud: UploadFile | None = Field(None, description=".npy (n, 3) or PLY, device frame")
+    model_cloud: UploadFile | None = Field(None, description=".npy (n, 3) or PLY, model frame")
+    with_scale: bool = Field(True, description="similarity (true) or rigid (false) fit")
+    name: str | None = Field(None, max_length=120)
+
+
+class AlignmentOut(Out):
+    id: int
+    site_id: int
+    name: str | None
+    model_from_device: list[list[float]]
+    scale: float
+    coarse_rmse_m: float
+    rmse_m: float
+    n_pairs: int
+    n_cloud_points: int
+    icp_iterations: int
+    details: dict[str, Any]
+    created_at: dt.datetime
