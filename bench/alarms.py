@@ -12,8 +12,8 @@
    (services/inference/generator.py) showing the switch open while SCADA reports closed,
    uploaded to gunicorn; the inference job (another engineer's, JOBS_URL=immediate: in the
    worker right after the upload commits) stores the InferredState; the alarm comes from the
-   gateway's periodic evaluation (ALARM_TICK_S) unless the inference job calls
-   `services.alarms.on_inferred_state` itself.
+   periodic evaluation (`flask alarms tick --every 0.05`, its own process) until the
+   inference job calls `services.alarms.on_inferred_state` itself.
 
 Writes the "SCADA and alarms" section of bench/RESULTS.md. BENCH_N sets the samples.
 """
@@ -44,7 +44,8 @@ from tests.support.servers import free_port, gunicorn, kill_group, server_env  #
 N = int(os.environ.get("BENCH_N", "100"))
 N_PHOTO = int(os.environ.get("BENCH_N_PHOTO", "20"))
 PUBLISHING_MS = 50
-TICK_S = 0.05
+GATEWAY_TICK_S = 0.5  # the default ALARM_TICK_S
+TICK_S = 0.05  # the stand-in for the inference hook (photo path)
 
 
 class Subscriber(threading.Thread):
@@ -259,7 +260,7 @@ def main() -> None:
         env = server_env(
             instance,
             AVREG_ALARM_ON_DELAY_S="0",
-            AVREG_ALARM_TICK_S=str(TICK_S),
+            AVREG_ALARM_TICK_S=str(GATEWAY_TICK_S),
             AVREG_SCADA_OPCUA_PUBLISHING_MS=str(PUBLISHING_MS),
             JOBS_URL="immediate",
             AVREG_EVENTS_POLL_INTERVAL_S="0.02",
@@ -299,15 +300,36 @@ def main() -> None:
                     t0 = opc.set(a_tag, 2)  # closed again: clears
                     rows_clear.append((sub.wait_for("alarm.cleared", t0, s["a_asset"]) - t0) / 1e6)
                     time.sleep(0.05)
+                ticker = subprocess.Popen(
+                    [
+                        sys.executable,
+                        "-m",
+                        "flask",
+                        "--app",
+                        "wsgi",
+                        "alarms",
+                        "tick",
+                        "--every",
+                        str(TICK_S),
+                    ],
+                    cwd=ROOT,
+                    env=env,
+                    stdout=subprocess.DEVNULL,
+                    stderr=subprocess.DEVNULL,
+                    start_new_session=True,
+                )
                 try:
                     photo_rows = photo_path(s, opc, sub, http_port, b_tag)
                 except Exception as exc:  # noqa: BLE001  (another engineer's part may be missing)
                     photo_note = f"could not be measured: {type(exc).__name__}: {exc}"
+                finally:
+                    kill_group(ticker)  # type: ignore[arg-type]
         finally:
             kill_group(gateway)  # type: ignore[arg-type]
             opc.stop()
     body = [
-        f"OPC UA publishing interval {PUBLISHING_MS} ms, gateway alarm tick {TICK_S * 1000:.0f} ms, "
+        f"OPC UA publishing interval {PUBLISHING_MS} ms, gateway alarm tick "
+        f"{GATEWAY_TICK_S * 1000:.0f} ms (the default), "
         "SQLite (WAL), event log table follower polling every 20 ms, gunicorn 2 gthread workers, "
         "one SSE subscriber. **Mismatch on-delay set to 0 for this measurement** (the demo's is "
         "10 s; with it the raise latency is 10 s + the figures below, by design).",
@@ -330,9 +352,11 @@ def main() -> None:
         "",
         "The photo path: upload of a generated 8-bit colour photo of the demo disconnector "
         "(open, SCADA closed) to gunicorn, inference job in the worker right after the commit "
-        "(JOBS_URL=immediate), then the alarm from the gateway's periodic evaluation "
-        f"(every {TICK_S * 1000:.0f} ms) — the inference job does not call "
-        "`services.alarms.on_inferred_state` yet; once wired, the tick's share goes.",
+        "(JOBS_URL=immediate), then the alarm from a periodic evaluation "
+        f"(`flask alarms tick --every {TICK_S}` in its own process) standing in for the hook: "
+        "the inference job does not call `services.alarms.on_inferred_state` yet; once it "
+        f"does, the alarm is raised in the job's own transaction and the tick's share "
+        f"(≤ {TICK_S * 1000:.0f} ms) goes.",
     ]
     text = "\n".join(body)
     print(text)

@@ -44,9 +44,7 @@ class AlarmCondition(Base):
     # Since when the condition has stood without a break (None: it does not stand).
     true_since: Mapped[dt.datetime | None] = mapped_column(UTCDateTime)
     evaluated_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime)
-    alarm_id: Mapped[int | None] = mapped_column(
-        ForeignKey("alarms.id", ondelete="SET NULL", use_alter=True)
-    )
+    alarm_id: Mapped[int | None] = mapped_column(ForeignKey("alarms.id", ondelete="SET NULL"))
 
 
 class Alarm(Base):
