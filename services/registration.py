@@ -146,7 +146,10 @@ def calibrate_camera(
             "height": float(overlay.height),
             "distance": float(overlay.distance),
         },
-        search_trace=[[float(f), float(d)] for f, d in result.search_trace],
+        # JSON (PostgreSQL's JSONB above all) holds no NaN: keep finite evaluations only.
+        search_trace=[
+            [float(f), float(d)] for f, d in result.search_trace if np.isfinite([f, d]).all()
+        ],
         elapsed_ms=float(result.elapsed_ms),
         created_by=created_by,
     )

@@ -390,6 +390,14 @@ def _robust_fit(X, uv, uv_c, width, height, f_guess: float, floor_px, limits, se
     # study, matches the reference estimator on the real berlin photos by construction, and
     # takes half the time (bench/RESULTS.md).
     iterations = int(out.get("num_inliers", 0) > 0)
+    norms = _norms(X[mask], uv_c[mask], fit)
+    fit = FocalPose(
+        fit.f_px,
+        fit.R_cam_from_world,
+        fit.t_cam_from_world,
+        mean_error_px=float(np.mean(norms)),
+        residual_norms=norms,
+    )
     return fit, mask, iterations
 
 
