@@ -141,12 +141,24 @@ def register_commands(app: Flask) -> None:
 
     @app.cli.command("demo")
     @click.option("--seed", default=0, show_default=True)
-    def demo(seed: int) -> None:
-        """Load the demo substation (paper 001's experiments T1–T3, C1–C5), calibrated."""
+    @click.option("--photos/--no-photos", default=True, help="generated photos per camera")
+    @click.option("--tunnel/--no-tunnel", default=True, help="the synthetic tunnel cloud")
+    def demo(seed: int, photos: bool, tunnel: bool) -> None:
+        """Load the demo substation (paper 001's experiments T1–T3, C1–C5), calibrated, with
+        generated photos (inferred by the worker) and the synthetic tunnel of paper 000."""
+        from app.extensions import jobs, storage
         from services.demo.load import load_demo
 
+        cfg = current_app.config
         with db.unit_of_work() as session:
-            report = load_demo(session, seed=seed)
+            report = load_demo(
+                session,
+                seed=seed,
+                storage=storage() if photos else None,
+                queue=jobs(),
+                photo_limits=(cfg["PHOTO_MAX_BYTES"], cfg["PHOTO_MAX_PIXELS"]),
+                tunnel=tunnel,
+            )
         for line in report:
             click.echo(line)
 

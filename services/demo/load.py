@@ -3,6 +3,9 @@ newcomer sees registrations at once (issue: Registration core, scope 5)."""
 
 from __future__ import annotations
 
+import datetime as dt
+from typing import Any
+
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
@@ -13,8 +16,20 @@ from services.demo.substation import build_substation
 DEMO_SITE_NAME = "Demo substation"
 
 
-def load_demo(session: Session, *, seed: int = 0) -> list[str]:
-    """Create the demo site if it is absent; returns a report, one line per camera."""
+def load_demo(
+    session: Session,
+    *,
+    seed: int = 0,
+    storage: Any = None,
+    queue: Any = None,
+    photo_limits: tuple[int, int] = (50 * 1024 * 1024, 64_000_000),
+    tunnel: bool = True,
+) -> list[str]:
+    """Create the demo site if it is absent; returns a report, one line per camera.
+
+    With `storage`, each camera also gets generated photos of its disconnector (closed, open,
+    half way, closed; colour cameras a night shot too dark to judge), queued for state
+    inference on `queue`, and the site gets the synthetic tunnel of paper 000 (issue 7)."""
     scene = build_substation(seed=seed)
     name = scene.site.get("name", DEMO_SITE_NAME)
     existing = session.scalar(select(Site).where(Site.name == name))
@@ -37,6 +52,7 @@ def load_demo(session: Session, *, seed: int = 0) -> list[str]:
             [(n, float(p[0]), float(p[1]), float(p[2])) for n, p in spec.model_keypoints.items()],
         )
         assets[spec.name] = asset
+    cameras: dict[str, int] = {}
     report = [f"site {site.id} {name!r}: {len(scene.assets)} assets, {len(scene.cameras)} cameras"]
     for cam in scene.cameras:
         camera = catalog.create_camera(
@@ -62,4 +78,44 @@ def load_demo(session: Session, *, seed: int = 0) -> list[str]:
             f"{reg.n_keypoints} keypoints): f = {reg.focal_length_scale:.4f} "
             f"(true {cam.focal_scale_true:.4f}), d_pnp = {reg.d_pnp:.3f} px"
         )
+        cameras[cam.name] = camera.id
+    if storage is not None:
+        report += _load_photos(session, scene, seed, storage, queue, cameras, photo_limits)
+        if tunnel:
+            from services.inspection.synthetic import load_tunnel_demo
+
+            cloud = load_tunnel_demo(session, storage, site.id)
+            report.append(f"  point cloud {cloud.id}: synthetic 300 m tunnel ({cloud.status})")
     return report
+
+
+def _load_photos(
+    session: Session,
+    scene: Any,
+    seed: int,
+    storage: Any,
+    queue: Any,
+    cameras: dict[str, int],
+    limits: tuple[int, int],
+) -> list[str]:
+    from services.inference.generator import demo_photos
+    from services.photos.ingest import ingest_photo
+
+    # Times end now, so the photos are current when the demo starts.
+    start = dt.datetime.now(dt.UTC).replace(microsecond=0) - dt.timedelta(minutes=40)
+    n = 0
+    for name, rows in demo_photos(scene, seed, start=start).items():
+        for data, _angle, when in rows:
+            ingest_photo(
+                session,
+                storage,
+                cameras[name],
+                data,
+                captured_at=when,
+                uploaded_by="demo",
+                max_bytes=limits[0],
+                max_pixels=limits[1],
+                queue=queue,
+            )
+            n += 1
+    return [f"  {n} generated photos, queued for state inference"]

@@ -157,6 +157,11 @@ def infer_photo(session: Session, storage: Any, photo_id: int) -> InferredState:
     session.add(row)
     session.flush()
     publish(session, "state.inferred", event_data(row))
+    # The image side of the SCADA comparison changed: evaluate the asset's alarm conditions
+    # in the same unit of work (an unusable photo never drives an alarm on its own).
+    from services.alarms import on_inferred_state
+
+    on_inferred_state(session, row)
     return row
 
 
