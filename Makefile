@@ -30,8 +30,10 @@ demo: migrate
 	@echo "--- an admin API token for trying the API (a new one each run):"
 	@$(FLASK) tokens create --role admin --name "demo admin $$(date +%s)" | tail -n 1
 	@echo "--- serving on http://$${AVREG_BIND:-127.0.0.1:8000}  (API: /api/v1, spec: /api/v1/openapi.json)"
-	@# one job worker beside gunicorn; it stops with the server
-	$(FLASK) worker & worker=$$!; trap 'kill $$worker 2>/dev/null' EXIT INT TERM; \
+	@# beside gunicorn: one job worker and the alarm clock (on-delays, stale images,
+	@# shelving expiry); both stop with the server
+	$(FLASK) worker & worker=$$!; $(FLASK) alarms tick --every 1 & tick=$$!; \
+	trap 'kill $$worker $$tick 2>/dev/null' EXIT INT TERM; \
 	$(BIN)/gunicorn -c gunicorn.conf.py wsgi:app
 
 ## Install what the tests need and run the whole suite.
@@ -43,6 +45,10 @@ bench: venv-dev
 	$(BIN)/python bench/registration.py
 	$(BIN)/python bench/api_registration.py
 	$(BIN)/python bench/photos.py
+	$(BIN)/python bench/inference.py
+	$(BIN)/python bench/alarms.py
+	$(BIN)/python bench/tunnel.py
+	LOCALIZE_BENCH_FRAMES=$${LOCALIZE_BENCH_FRAMES:-300} $(BIN)/python bench/localize.py
 
 lint: venv-dev
 	$(BIN)/ruff check .

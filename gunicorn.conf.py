@@ -16,3 +16,8 @@ keepalive = 5
 accesslog = None  # the app logs each request itself, structured, with its request id
 errorlog = "-"
 loglevel = os.environ.get("AVREG_GUNICORN_LOGLEVEL", "info")
+
+# Spread connections evenly over the workers (SO_REUSEPORT): VR clients keep their
+# connections alive, and without it the first worker to wake takes most of them and
+# saturates its core while the other idles.
+reuse_port = True

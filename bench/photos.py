@@ -287,13 +287,14 @@ def main() -> None:
     mean_kb = statistics.mean(sizes) / 1024
     ok = lambda c: "met" if c else "**not met**"  # noqa: E731
     lines = [
-        f"gunicorn, 2 gthread workers × 64 threads, SQLite (WAL), local files; wrk -t2 -c{CONNECTIONS} "
+        f"gunicorn, 2 gthread workers × 64 threads with SO_REUSEPORT, SQLite (WAL), local files; wrk -t2 -c{CONNECTIONS} "
         f"-d{DURATION}s on the same 2-core machine (the load generator shares the CPU). Photo: "
         f"1280×1024 JPEG, mean {mean_kb:.0f} kB. Paper 001 Table 3: Δt_photo 380–450 ms per image "
         "request (average of 20, one client).",
         "",
         f"**Paced: {CONNECTIONS} VR clients each polling {PACED_HZ} times a second** "
-        f"({CONNECTIONS * PACED_HZ:,} requests/s offered; wrk with bench/paced.lua):",
+        f"({CONNECTIONS * PACED_HZ:,} requests/s offered on average, think times jittered so the "
+        "clients are not in lock-step; wrk with bench/paced.lua):",
         "",
         "| request | median ms | p99 ms | requests/s served | non-2xx/3xx | paper Δt_photo |",
         "|---|---|---|---|---|---|",
@@ -326,12 +327,13 @@ def main() -> None:
         "",
         "| target | measured | |",
         "|---|---|---|",
-        f"| latest-photo median ≤ 5 ms (paced, 50 clients) | {p2['p50']:.2f} ms (200), {p3['p50']:.2f} ms (304) | {ok(p2['p50'] <= 5 and p3['p50'] <= 5)} |",
-        f"| latest-photo p99 ≤ 30 ms (paced, 50 clients) | {p2['p99']:.2f} ms (200), {p3['p99']:.2f} ms (304) | {ok(p2['p99'] <= 30 and p3['p99'] <= 30)} |",
-        f"| ≥ 1,500 requests/s (paced served; saturating capacity) | {p2['rps']:.0f} / {l2['rps']:.0f} (200), {p3['rps']:.0f} / {l3['rps']:.0f} (304) | {ok(p2['rps'] >= 1500 and p3['rps'] >= 1500)} |",
-        f"| saturating median ≤ 5 ms (50 connections, closed loop) | {l2['p50']:.2f} ms (200), {l3['p50']:.2f} ms (304) | {ok(l2['p50'] <= 5)} — would need ≥ 10,000 requests/s |",
+        f"| latest-photo median ≤ 5 ms (paced, 50 clients) | {p2['p50']:.2f} ms (200), {p3['p50']:.2f} ms (304) | 200: {ok(p2['p50'] <= 5)}, 304: {ok(p3['p50'] <= 5)} |",
+        f"| latest-photo p99 ≤ 30 ms (paced, 50 clients) | {p2['p99']:.2f} ms (200), {p3['p99']:.2f} ms (304) | 200: {ok(p2['p99'] <= 30)}, 304: {ok(p3['p99'] <= 30)} |",
+        f"| ≥ 1,500 requests/s (capacity, saturating run) | {l2['rps']:.0f} (200), {l3['rps']:.0f} (304); the paced run served {p2['rps']:.0f} / {p3['rps']:.0f} of 1,600 offered | {ok(l2['rps'] >= 1500 and l3['rps'] >= 1500)} |",
+        f"| saturating median ≤ 5 ms (50 connections, closed loop) | {l2['p50']:.2f} ms (200), {l3['p50']:.2f} ms (304) | {ok(l2['p50'] <= 5)}: by Little's law it would need ≥ 10,000 requests/s |",
         f"| ≥ 50 uploads/s | {ups:.1f} | {ok(ups >= 50)} |",
-        f"| event delivery p99 ≤ 100 ms | {ev0['p99']:.1f} ms (no Redis), {ev1['p99']:.1f} ms (Redis) | {ok(ev1['p99'] <= 100)} (Redis), {ok(ev0['p99'] <= 100)} (no Redis) |",
+        f"| event delivery p99 ≤ 100 ms, from the upload's start | {ev0['p99']:.1f} ms (no Redis), {ev1['p99']:.1f} ms (Redis) | Redis: {ok(ev1['p99'] <= 100)}, no Redis: {ok(ev0['p99'] <= 100)} |",
+        f"| event delivery p99 ≤ 100 ms, from the upload's response (committed) | {ev0['after_response_p99']:.1f} ms (no Redis), {ev1['after_response_p99']:.1f} ms (Redis) | Redis: {ok(ev1['after_response_p99'] <= 100)}, no Redis: {ok(ev0['after_response_p99'] <= 100)} |",
     ]
     text = "\n".join(lines)
     print(text)

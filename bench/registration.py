@@ -260,8 +260,8 @@ def main() -> None:
         + ", ".join(f"n={n}: {v[0]:.0%} of seeds (oracle {v[5]:.0%}), exact rejection "
                     f"{v[1]:.0%}" for n, v in so.items())
         + f" | {met(all(v[0] == 1.0 for v in so.values()))} (mostly the views: a least-squares "
-          "fit told which keypoints are bad reaches only the oracle share; the rest is the "
-          "efficiency the robust Huber refit gives up) |",
+          "fit told which keypoints are bad reaches only the oracle share: with 9–12 good "
+          "keypoints the bound on f is 0.4–4 %) |",
     ]
     if sb:
         worst = max(sb["margin_vs_peer"])
