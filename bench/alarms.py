@@ -31,7 +31,6 @@ import sys
 import tempfile
 import threading
 import time
-import uuid
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +38,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from bench._results import machine_description, write_section  # noqa: E402
+from tests.support.multipart import multipart  # noqa: E402
 from tests.support.servers import free_port, gunicorn, kill_group, server_env  # noqa: E402
 
 N = int(os.environ.get("BENCH_N", "100"))
@@ -207,17 +207,8 @@ def seed(instance: Path) -> dict:
     return out
 
 
-def multipart(data: bytes) -> tuple[bytes, str]:
-    b = uuid.uuid4().hex
-    head = (
-        f'--{b}\r\nContent-Disposition: form-data; name="file"; filename="p.png"\r\n'
-        "Content-Type: image/png\r\n\r\n"
-    ).encode()
-    return head + data + f"\r\n--{b}--\r\n".encode(), f"multipart/form-data; boundary={b}"
-
-
 def upload(port: int, token: str, camera: int, data: bytes) -> int:
-    body, ctype = multipart(data)
+    body, ctype = multipart([("file", (data, "p.png"))])
     conn = http.client.HTTPConnection("127.0.0.1", port, timeout=60)
     try:
         conn.request(

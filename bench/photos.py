@@ -27,7 +27,6 @@ import sys
 import tempfile
 import threading
 import time
-import uuid
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +36,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from bench._results import machine_description, write_section  # noqa: E402
+from tests.support.multipart import multipart  # noqa: E402
 from tests.support.servers import flask_cli, gunicorn, server_env  # noqa: E402
 
 DURATION = int(os.environ.get("BENCH_DURATION", "20"))
@@ -56,17 +56,8 @@ def photo_jpeg(seed: int, width: int = 1280, height: int = 1024) -> bytes:
     return out.getvalue()
 
 
-def multipart(data: bytes) -> tuple[bytes, str]:
-    b = uuid.uuid4().hex
-    head = (
-        f'--{b}\r\nContent-Disposition: form-data; name="file"; filename="p.jpg"\r\n'
-        "Content-Type: image/jpeg\r\n\r\n"
-    ).encode()
-    return head + data + f"\r\n--{b}--\r\n".encode(), f"multipart/form-data; boundary={b}"
-
-
 def upload(port: int, token: str, camera: int, data: bytes) -> dict:
-    body, ctype = multipart(data)
+    body, ctype = multipart([("file", (data, "p.jpg"))])
     conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
     try:
         conn.request(

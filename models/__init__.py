@@ -5,6 +5,7 @@ from models.alarm import ALARM_CONDITIONS, ALARM_PRIORITIES, Alarm, AlarmConditi
 from models.auth import ROLES, ApiToken, User
 from models.base import Base
 from models.camera import CAMERA_MODES, Camera, Keypoint, Registration
+from models.inference import SWITCH_STATES, InferredState
 from models.inspection import (
     POINT_CLOUD_STATES,
     CameraResponse,
@@ -15,7 +16,6 @@ from models.inspection import (
     RigCamera,
     RigCapture,
 )
-from models.inference import SWITCH_STATES, InferredState
 from models.job import JOB_STATES, Job
 from models.localization import DeviceAlignment, Trajectory, TrajectoryFrame
 from models.photo import Event, Photo, Thumbnail

@@ -10,26 +10,13 @@ import subprocess
 import sys
 import threading
 import time
-import uuid
 from pathlib import Path
 
 import sqlalchemy as sa
 
 from tests.support import images
+from tests.support.multipart import multipart
 from tests.support.servers import ROOT, flask_cli, free_port, server_env, wait_for_port
-
-
-def _multipart(data: bytes) -> tuple[bytes, str]:
-    boundary = uuid.uuid4().hex
-    body = (
-        (
-            f'--{boundary}\r\nContent-Disposition: form-data; name="file"; filename="p.jpg"\r\n'
-            "Content-Type: image/jpeg\r\n\r\n"
-        ).encode()
-        + data
-        + f"\r\n--{boundary}--\r\n".encode()
-    )
-    return body, f"multipart/form-data; boundary={boundary}"
 
 
 def test_kill_mid_upload_then_sweep(tmp_path: Path):
@@ -77,7 +64,7 @@ def test_kill_mid_upload_then_sweep(tmp_path: Path):
     def uploader(offset: int) -> None:
         i = offset
         while not stop.is_set():
-            body, ctype = _multipart(images.jpeg(320, 240, seed=i))
+            body, ctype = multipart([("file", (images.jpeg(320, 240, seed=i), "p.jpg"))])
             i += 2
             conn = http.client.HTTPConnection("127.0.0.1", port, timeout=5)
             try:

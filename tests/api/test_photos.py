@@ -256,8 +256,11 @@ def test_fast_path_answers_exactly_like_the_full_route(api, app, camera):
     path = f"/cameras/{camera['id']}/photos/latest"
     etag = f'"{photo["sha256"]}"'
     cases = [
-        ("GET", {}), ("HEAD", {}), ("GET", {"If-None-Match": etag}),
-        ("GET", {"If-None-Match": f'"x", {etag}'}), ("GET", {"If-None-Match": '"x"'}),
+        ("GET", {}),
+        ("HEAD", {}),
+        ("GET", {"If-None-Match": etag}),
+        ("GET", {"If-None-Match": f'"x", {etag}'}),
+        ("GET", {"If-None-Match": '"x"'}),
     ]
 
     def answers():
@@ -290,19 +293,18 @@ def test_a_large_upload_leaves_no_open_temporary_file(api, app):
     turns the ResourceWarning of a leaked file into an error). The body is encoded here,
     because werkzeug's test client leaks its own spooled file when it encodes one."""
     import gc
-    import uuid
+
+    from tests.support.multipart import multipart
 
     site = api.post("/sites", json={"name": "Big", "kind": "substation"}).get_json()
     asset = api.post(f"/sites/{site['id']}/assets", json={"name": "Q", "kind": "d"}).get_json()
-    cam = api.post(f"/assets/{asset['id']}/cameras", json={"name": "C", "mode": "thermal", "width": 720, "height": 624}).get_json()
+    cam = api.post(
+        f"/assets/{asset['id']}/cameras",
+        json={"name": "C", "mode": "thermal", "width": 720, "height": 624},
+    ).get_json()
     data = images.png16(720, 624, seed=80)
     assert len(data) > 600_000
-    b = uuid.uuid4().hex
-    body = (
-        f'--{b}\r\nContent-Disposition: form-data; name="file"; filename="t.png"\r\n'
-        "Content-Type: image/png\r\n\r\n"
-    ).encode() + data + f"\r\n--{b}--\r\n".encode()
-    r = api.post(f"/cameras/{cam['id']}/photos", data=body,
-                 content_type=f"multipart/form-data; boundary={b}", role="uploader")
+    body, ctype = multipart([("file", (data, "t.png"))])
+    r = api.post(f"/cameras/{cam['id']}/photos", data=body, content_type=ctype, role="uploader")
     assert r.status_code == 201, r.get_json()
     gc.collect()
