@@ -21,7 +21,6 @@ Writes the "SCADA and alarms" section of bench/RESULTS.md. BENCH_N sets the samp
 from __future__ import annotations
 
 import datetime as dt
-import hashlib
 import http.client
 import json
 import os
@@ -38,6 +37,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from bench._results import machine_description, write_section  # noqa: E402
+from tests.support import opcua_server  # noqa: E402
+from tests.support.inference_rows import store_inference  # noqa: E402
 from tests.support.multipart import multipart  # noqa: E402
 from tests.support.servers import free_port, gunicorn, kill_group, server_env  # noqa: E402
 
@@ -95,31 +96,13 @@ class Subscriber(threading.Thread):
 
 class OpcUa:
     def __init__(self, port: int, values: dict[str, int]) -> None:
-        self.proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "tests.support.opcua_server",
-                str(port),
-                *(f"{k}={v}" for k, v in values.items()),
-            ],
-            cwd=ROOT,
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.DEVNULL,
-            text=True,
-            start_new_session=True,
-        )
-        assert self.proc.stdout and self.proc.stdout.readline().strip() == "ready"
+        self.proc = opcua_server.start(port, values)
 
     def set(self, name: str, value: int) -> int:
-        assert self.proc.stdin and self.proc.stdout
-        self.proc.stdin.write(f"set {name} {value}\n")
-        self.proc.stdin.flush()
-        return int(self.proc.stdout.readline().split()[1])
+        return int(opcua_server.command(self.proc, f"set {name} {value}").split()[1])
 
     def stop(self) -> None:
-        kill_group(self.proc)  # type: ignore[arg-type]
+        opcua_server.stop(self.proc)
 
 
 def seed(instance: Path) -> dict:
@@ -129,7 +112,7 @@ def seed(instance: Path) -> dict:
 
     from app import create_app
     from app.extensions import db
-    from models import Base, Camera, InferredState, Photo
+    from models import Base, Camera
     from services.auth import create_token
     from services.demo.load import load_demo
     from services.demo.substation import build_substation
@@ -157,38 +140,7 @@ def seed(instance: Path) -> dict:
         assets = sorted(by_asset)
         a_cam = by_asset[assets[0]][0]
         now = dt.datetime.now(dt.UTC)
-        key = hashlib.sha256(b"bench").hexdigest()
-        photo = Photo(
-            camera_id=a_cam.id,
-            storage_key=key,
-            sha256=key,
-            content_type="image/png",
-            width=a_cam.width,
-            height=a_cam.height,
-            bit_depth=8,
-            channels=3,
-            bytes=1,
-            captured_at=now,
-            captured_at_source="form",
-            received_at=now,
-        )
-        session.add(photo)
-        session.flush()
-        session.add(
-            InferredState(
-                photo_id=photo.id,
-                camera_id=a_cam.id,
-                asset_id=a_cam.asset_id,
-                captured_at=now,
-                state="closed",
-                angle_deg=0.0,
-                confidence=1.0,
-                usable=True,
-                reason=None,
-                method="bench",
-                details={},
-            )
-        )
+        store_inference(session, a_cam, "closed", now, confidence=1.0, method="bench")
         tags = {a.id: a.scada_tag for a in (session.get(type(a_cam.asset), i) for i in assets)}
         b_asset = assets[1] if len(assets) > 1 else assets[0]
         b_cam = next(c for c in by_asset[b_asset] if c.mode == "color")

@@ -11,46 +11,21 @@ from pathlib import Path
 import pytest
 import sqlalchemy as sa
 
+from tests.support import opcua_server
 from tests.support.servers import ROOT, free_port, kill_group, server_env
 
 pytest.importorskip("asyncua")
 
 
 def start_opcua(port: int, **values: int) -> subprocess.Popen[str]:
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "tests.support.opcua_server",
-            str(port),
-            *(f"{k}={v}" for k, v in values.items()),
-        ],
-        cwd=ROOT,
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL,
-        text=True,
-        start_new_session=True,
-    )
-    line = proc.stdout.readline() if proc.stdout else ""
-    if line.strip() != "ready":
-        stop_opcua(proc)
-        raise RuntimeError(f"OPC UA server did not start: {line!r}")
-    return proc
+    return opcua_server.start(port, values)
 
 
-def stop_opcua(proc: subprocess.Popen[str]) -> None:
-    kill_group(proc)  # type: ignore[arg-type]
-    for pipe in (proc.stdin, proc.stdout):
-        if pipe is not None:
-            pipe.close()
+stop_opcua = opcua_server.stop
 
 
 def command(proc: subprocess.Popen[str], line: str) -> None:
-    assert proc.stdin and proc.stdout
-    proc.stdin.write(line + "\n")
-    proc.stdin.flush()
-    assert proc.stdout.readline().startswith("ok")
+    assert opcua_server.command(proc, line).startswith("ok")
 
 
 def seed_database(instance: Path) -> str:

@@ -5,15 +5,15 @@ the Unity projection check → clear → back to normal), filters, roles, errors
 from __future__ import annotations
 
 import datetime as dt
-import hashlib
 
 import numpy as np
 import pytest
 
 from app.extensions import db
-from models import Camera, InferredState, Photo
+from models import Camera
 from services import alarms
 from tests.support import unity
+from tests.support.inference_rows import store_inference
 from tests.support.scenes import disconnector_scene
 
 PROBLEM = "application/problem+json"
@@ -50,45 +50,14 @@ def build(api, scene, tag="Q1"):
 
 
 def infer(app, camera_id, state, *, seconds_ago=1.0):
-    """What the inference job stores for a new photo (another engineer's job), plus its hook."""
+    """What the inference job stores for a new photo, plus its alarm hook."""
     captured = dt.datetime.now(dt.UTC) - dt.timedelta(seconds=seconds_ago)
     with app.app_context(), db.unit_of_work() as session:
-        cam = session.get(Camera, camera_id)
-        key = hashlib.sha256(f"{camera_id}{state}{captured}".encode()).hexdigest()
-        photo = Photo(
-            camera_id=cam.id,
-            storage_key=key,
-            sha256=key,
-            content_type="image/png",
-            width=cam.width,
-            height=cam.height,
-            bit_depth=8,
-            channels=3,
-            bytes=1,
-            captured_at=captured,
-            captured_at_source="form",
-            received_at=captured,
+        inferred = store_inference(
+            session, session.get(Camera, camera_id), state, captured, confidence=0.9
         )
-        session.add(photo)
-        session.flush()
-        cam.latest_photo_id = photo.id
-        inferred = InferredState(
-            photo_id=photo.id,
-            camera_id=cam.id,
-            asset_id=cam.asset_id,
-            captured_at=captured,
-            state=state,
-            angle_deg=0.0 if state == "closed" else 90.0,
-            confidence=0.9,
-            usable=True,
-            reason=None,
-            method="test",
-            details={},
-        )
-        session.add(inferred)
-        session.flush()
         alarms.on_inferred_state(session, inferred)
-        return photo.id
+        return inferred.photo_id
 
 
 def events(api, after=0):

@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import datetime
 import logging
+import subprocess
 import sys
 import time
 
@@ -62,6 +63,50 @@ async def main(port: int, initial: dict[str, int]) -> None:
                 )
                 await nodes[parts[1]].write_value(dv)
                 print(f"ok {time.monotonic_ns()}", flush=True)
+
+
+def start(port: int, values: dict[str, int]) -> subprocess.Popen[str]:
+    """Run this server in its own process on 127.0.0.1:`port`; returns once it listens."""
+    from tests.support.servers import ROOT
+
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "tests.support.opcua_server",
+            str(port),
+            *(f"{k}={v}" for k, v in values.items()),
+        ],
+        cwd=ROOT,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        start_new_session=True,
+    )
+    line = proc.stdout.readline() if proc.stdout else ""
+    if line.strip() != "ready":
+        stop(proc)
+        raise RuntimeError(f"OPC UA server did not start: {line!r}")
+    return proc
+
+
+def command(proc: subprocess.Popen[str], line: str) -> str:
+    """Send one command line; returns the server's answer (`ok <monotonic ns>`)."""
+    if proc.stdin is None or proc.stdout is None:
+        raise RuntimeError("the OPC UA server was not started with pipes")
+    proc.stdin.write(line + "\n")
+    proc.stdin.flush()
+    return proc.stdout.readline().strip()
+
+
+def stop(proc: subprocess.Popen[str]) -> None:
+    from tests.support.servers import kill_group
+
+    kill_group(proc)  # type: ignore[arg-type]
+    for pipe in (proc.stdin, proc.stdout):
+        if pipe is not None:
+            pipe.close()
 
 
 if __name__ == "__main__":

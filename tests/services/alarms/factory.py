@@ -4,12 +4,12 @@ inferred states written straight into the session."""
 from __future__ import annotations
 
 import datetime as dt
-import hashlib
 import itertools
 
 from sqlalchemy.orm import Session
 
-from models import Asset, Camera, InferredState, Photo, Site
+from models import Asset, Camera, InferredState, Site
+from tests.support.inference_rows import store_inference
 
 T0 = dt.datetime(2026, 6, 1, 12, 0, 0, tzinfo=dt.UTC)
 _n = itertools.count(1)
@@ -41,38 +41,6 @@ def photo_with_state(
     usable: bool = True,
     angle_deg: float | None = None,
 ) -> InferredState:
-    cam = asset.cameras[0]
-    n = next(_n)
-    photo = Photo(
-        camera_id=cam.id,
-        storage_key=f"k{n}",
-        sha256=hashlib.sha256(str(n).encode()).hexdigest(),
-        content_type="image/png",
-        width=cam.width,
-        height=cam.height,
-        bit_depth=8,
-        channels=3,
-        bytes=100,
-        captured_at=captured_at,
-        captured_at_source="form",
-        received_at=captured_at,
+    return store_inference(
+        session, asset.cameras[0], state, captured_at, usable=usable, angle_deg=angle_deg
     )
-    session.add(photo)
-    session.flush()
-    cam.latest_photo_id = photo.id
-    inferred = InferredState(
-        photo_id=photo.id,
-        camera_id=cam.id,
-        asset_id=asset.id,
-        captured_at=captured_at,
-        state=state if usable else None,
-        angle_deg=angle_deg if angle_deg is not None else (90.0 if state == "open" else 0.0),
-        confidence=0.95 if usable else 0.0,
-        usable=usable,
-        reason=None if usable else "too dark",
-        method="test",
-        details={},
-    )
-    session.add(inferred)
-    session.flush()
-    return inferred
