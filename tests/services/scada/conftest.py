@@ -1,25 +1,3 @@
-from __future__ import annotations
+"""The alarm fixtures (tests/support/alarm_fixtures.py), shared with the alarm tests."""
 
-from collections.abc import Iterator
-from typing import Any
-
-import pytest
-
-from app.extensions import db
-from services.alarms import AlarmSettings
-
-
-@pytest.fixture
-def settings() -> AlarmSettings:
-    return AlarmSettings(
-        on_delay_s=8.0, stuck_intermediate_s=30.0, image_stale_s=600.0, shelve_max_min=60.0
-    )
-
-
-@pytest.fixture
-def session(app: Any, settings: AlarmSettings) -> Iterator[Any]:
-    with app.app_context():
-        s = db.session
-        s.info["alarm_settings"] = settings
-        yield s
-        s.rollback()
+from tests.support.alarm_fixtures import session, settings  # noqa: F401
