@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 FLASK := $(BIN)/flask --app wsgi
 export AVREG_INSTANCE_PATH ?= $(CURDIR)/instance
 
-.PHONY: demo test venv venv-dev serve migrate bench lint clean
+.PHONY: demo test venv venv-dev chromium serve migrate bench lint clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -37,8 +37,14 @@ demo: migrate
 	$(BIN)/gunicorn -c gunicorn.conf.py wsgi:app
 
 ## Install what the tests need and run the whole suite.
-test: venv-dev
+test: venv-dev chromium
 	$(BIN)/python -m pytest -q
+
+# The browser tests drive Debian's Chromium (tests/ui); Playwright downloads no browser.
+chromium:
+	@command -v chromium >/dev/null || { \
+	  SUDO=$$(command -v sudo >/dev/null && [ "$$(id -u)" != 0 ] && echo sudo); \
+	  $$SUDO apt-get install -y -q chromium || { $$SUDO apt-get update -q && $$SUDO apt-get install -y -q chromium; }; }
 
 bench: venv-dev
 	command -v wrk >/dev/null || (apt-get install -y -q wrk || sudo apt-get install -y -q wrk)

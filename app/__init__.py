@@ -112,6 +112,17 @@ def _configure_blueprints(app: APIFlask) -> None:
 
     app.register_blueprint(api_bp)
 
+    from app import admin
+
+    admin.init_app(app)
+
+    @app.get("/")
+    @app.doc(hide=True)
+    def root() -> Any:
+        from flask import redirect, url_for
+
+        return redirect(url_for("admin.dashboard"))
+
     @app.get("/health")
     @app.doc(hide=True)
     def root_health() -> tuple[dict[str, str], int]:

@@ -2,22 +2,65 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from apiflask import HTTPTokenAuth
-from flask import current_app, g
+from flask import current_app, g, request
+from werkzeug.exceptions import Forbidden
 
 from app.extensions import db
 from services.auth import Principal, PrincipalCache, authenticate_token
 
-token_auth = HTTPTokenAuth(
+
+class TokenOrSessionAuth(HTTPTokenAuth):
+    """Bearer tokens for machines; without an Authorization header, the admin UI's signed-in
+    session (its pages call this API from the browser)."""
+
+    def authenticate(self, auth: Any, stored_password: Any) -> Any:
+        if getattr(auth, "token", None):
+            return super().authenticate(auth, stored_password)
+        if "Authorization" in request.headers:
+            return None  # a malformed or foreign Authorization header is not a session
+        principal = _session_principal()
+        if principal is not None:
+            g.principal = principal
+        return principal
+
+
+token_auth = TokenOrSessionAuth(
     scheme="Bearer",
     description="`Authorization: Bearer <token>`; create one with "
-    "`flask --app wsgi tokens create --role ROLE --name NAME`.",
+    "`flask --app wsgi tokens create --role ROLE --name NAME`. The admin UI's pages call "
+    "the API with their session cookie instead, sending `X-CSRFToken` on unsafe methods.",
 )
 
 
 def principal_cache() -> PrincipalCache:
     cache: PrincipalCache = current_app.extensions["principal_cache"]
     return cache
+
+
+SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
+
+
+def _session_principal() -> Principal | None:
+    """A person signed in to the admin UI calling the API from its pages: the session
+    cookie stands for a token, and every unsafe request must carry the page's CSRF token
+    in `X-CSRFToken` (SameSite=Lax alone does not stop a same-site attacker)."""
+    from flask_login import current_user
+    from flask_wtf.csrf import ValidationError, validate_csrf
+
+    if not current_user.is_authenticated:
+        return None
+    if request.method not in SAFE_METHODS:
+        try:
+            validate_csrf(request.headers.get("X-CSRFToken"))
+        except ValidationError as exc:
+            raise Forbidden(
+                f"a signed-in browser must send the page's CSRF token in X-CSRFToken: {exc}"
+            ) from exc
+    principal: Principal = current_user.principal()
+    return principal
 
 
 @token_auth.verify_token

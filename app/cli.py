@@ -112,17 +112,45 @@ def register_commands(app: Flask) -> None:
         required=True,
         type=click.Choice(["viewer", "operator", "admin", "uploader", "scada"]),
     )
-    def users_create(username: str, password: str, role: str) -> None:
-        """Create a user with an argon2-hashed password."""
-        from services.auth import create_user
+    @click.option(
+        "--update-existing",
+        is_flag=True,
+        help="if the user exists, set this password and role instead of failing",
+    )
+    def users_create(username: str, password: str, role: str, update_existing: bool) -> None:
+        """Create a user with an argon2-hashed password (they sign in at /admin/login)."""
+        from services.auth import create_user, update_user
+        from services.errors import Conflict, DomainError
+
+        try:
+            with db.unit_of_work() as session:
+                try:
+                    user = create_user(session, username=username, password=password, role=role)
+                    verb = "created"
+                except Conflict:
+                    if not update_existing:
+                        raise
+                    session.rollback()
+                    user = update_user(session, username, password=password, role=role)
+                    verb = "updated"
+        except DomainError as exc:
+            raise click.ClickException(exc.detail) from exc
+        click.echo(f"user {user.id} {user.username} ({user.role}) {verb}")
+
+    @users_group.command("set-password")
+    @click.option("--username", required=True)
+    @click.option("--password", required=True)
+    def users_set_password(username: str, password: str) -> None:
+        """A new password; the user's open sessions end."""
+        from services.auth import update_user
         from services.errors import DomainError
 
         try:
             with db.unit_of_work() as session:
-                user = create_user(session, username=username, password=password, role=role)
+                user = update_user(session, username, password=password)
         except DomainError as exc:
             raise click.ClickException(exc.detail) from exc
-        click.echo(f"user {user.id} {user.username} ({user.role})")
+        click.echo(f"user {user.id} {user.username}: password changed")
 
     _register_photo_commands(app)
 

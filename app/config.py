@@ -93,6 +93,24 @@ def defaults(instance_path: Path) -> dict[str, Any]:
         "ALARM_OPERATORS": 1,
         "ALARM_PRIORITIES": {},
         "ALARM_TICK_S": 0.5,
+        # Admin UI sign-in (app/admin): session cookies are Secure, HttpOnly, SameSite=Lax
+        # (browsers accept Secure cookies from http://127.0.0.1 and localhost, so the demo works
+        # on loopback; anything else must be served over HTTPS). Sessions last 12 hours.
+        "SESSION_COOKIE_NAME": "avreg_session",
+        "SESSION_COOKIE_SECURE": True,
+        "SESSION_COOKIE_HTTPONLY": True,
+        "SESSION_COOKIE_SAMESITE": "Lax",
+        "REMEMBER_COOKIE_SECURE": True,
+        "REMEMBER_COOKIE_HTTPONLY": True,
+        "REMEMBER_COOKIE_SAMESITE": "Lax",
+        "PERMANENT_SESSION_LIFETIME": 12 * 3600,
+        # CSRF tokens live as long as the session (control-room pages stay open all shift).
+        "WTF_CSRF_TIME_LIMIT": None,
+        # Failed and successful sign-ins per client address (Flask-Limiter syntax); the
+        # counters live in Redis when REDIS_URL is set, else in each process's memory.
+        "LOGIN_RATE_LIMIT": "10 per minute;100 per day",
+        "RATELIMIT_STORAGE_URI": None,
+        "RATELIMIT_HEADERS_ENABLED": True,
         # APIFlask: OpenAPI 3.1 served at /api/v1/openapi.json
         "OPENAPI_VERSION": "3.1.0",
         "VALIDATION_ERROR_STATUS_CODE": 422,
@@ -151,3 +169,6 @@ def finalise(config: dict[str, Any]) -> None:
                 "SECRET_KEY must be set (environment variable SECRET_KEY, or "
                 "instance/config.py) outside development and tests"
             )
+    if not config.get("RATELIMIT_STORAGE_URI"):
+        # Shared counters when there is a Redis; each process counts alone otherwise.
+        config["RATELIMIT_STORAGE_URI"] = config.get("REDIS_URL") or "memory://"

@@ -7,7 +7,7 @@ from typing import Any
 
 from apiflask import APIFlask
 from apiflask.exceptions import HTTPError
-from flask import Response, json, request
+from flask import Response, has_request_context, json, request
 from sqlalchemy.exc import IntegrityError
 from werkzeug.exceptions import HTTPException
 
@@ -91,6 +91,24 @@ def _flatten_validation(detail: Any) -> list[dict[str, str]]:
     return out
 
 
+def _is_admin_page() -> bool:
+    """A request for the operators' HTML pages (not the JSON API they call)."""
+    return request.path.startswith("/admin") if has_request_context() else False
+
+
+def _admin_error(status: int, detail: str, headers: dict[str, str] | None = None) -> Response:
+    from flask import render_template
+
+    title = _TITLES.get(status, "Error")
+    if status == 400 and "CSRF" in detail:
+        detail += " Reload the page and try again."
+    html = render_template("admin/error.html", status=status, title=title, detail=detail)
+    response = Response(html, status=status, mimetype="text/html")
+    for key, value in (headers or {}).items():
+        response.headers[key] = value
+    return response
+
+
 def register_error_handlers(app: APIFlask) -> None:
     @app.error_processor
     def _apiflask_error(error: HTTPError) -> Response:
@@ -115,6 +133,8 @@ def register_error_handlers(app: APIFlask) -> None:
     @app.errorhandler(DomainError)
     def _domain_error(error: DomainError) -> Response:
         db.rollback()
+        if _is_admin_page():
+            return _admin_error(error.status, error.detail)
         errors = [{"field": error.field, "message": error.detail}] if error.field else None
         return problem(error.status, error.detail, errors=errors, title=error.title)
 
@@ -137,6 +157,8 @@ def register_error_handlers(app: APIFlask) -> None:
         detail = error.description or _TITLES.get(status, "Error")
         # Keep what the exception says about itself (Allow, Content-Range, Retry-After…).
         headers = {k: v for k, v in error.get_headers() if k.lower() != "content-type"}
+        if _is_admin_page():
+            return _admin_error(status, detail, headers)
         return problem(status, detail, headers=headers)
 
     @app.errorhandler(Exception)

@@ -7,6 +7,10 @@ from contextlib import contextmanager
 from typing import Any
 
 from flask import Flask, g
+from flask_limiter import Limiter
+from flask_limiter.util import get_remote_address
+from flask_login import LoginManager
+from flask_wtf.csrf import CSRFProtect
 from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -102,6 +106,12 @@ def _configure_sqlite(engine: Engine, busy_timeout_ms: int) -> None:
 
 
 db = Database()
+
+# The admin UI's people: sessions, CSRF on every form and cookie-authenticated API call,
+# and the sign-in rate limit (app/admin/auth.py configures them).
+login_manager = LoginManager()
+csrf = CSRFProtect()
+limiter = Limiter(key_func=get_remote_address, default_limits=[])
 
 
 def storage() -> Any:

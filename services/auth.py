@@ -3,6 +3,7 @@ which is enough for high-entropy secrets (passwords, being low-entropy, get argo
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import hashlib
 import secrets
@@ -161,3 +162,54 @@ def verify_password(user: User, password: str) -> bool:
         return _hasher.verify(user.password_hash, password)
     except VerificationError:
         return False
+
+
+# Verified against when the username is unknown, so a miss costs as much as a wrong password
+# and the answer time does not tell which usernames exist.
+_DUMMY_HASH = _hasher.hash(secrets.token_hex(16))
+
+
+def authenticate_user(session: Session, username: str, password: str) -> User | None:
+    """The active user with this username and password, or None (unknown, inactive, or a
+    wrong password: the caller cannot tell which). Rehashes when argon2's parameters moved."""
+    user = session.scalar(select(User).where(User.username == username.strip()))
+    if user is None or not user.password_hash:
+        with contextlib.suppress(VerificationError):
+            _hasher.verify(_DUMMY_HASH, password)
+        return None
+    if not verify_password(user, password):
+        return None
+    if _hasher.check_needs_rehash(user.password_hash):
+        user.password_hash = _hasher.hash(password)
+        session.flush()
+    return user
+
+
+def set_password(session: Session, user: User, password: str) -> None:
+    """A new password; every session signed in with the old one stops working
+    (`session_fingerprint` changes)."""
+    if len(password) < 8:
+        raise InvalidInput("password must have at least 8 characters", field="password")
+    user.password_hash = _hasher.hash(password)
+    session.flush()
+
+
+def update_user(
+    session: Session, username: str, *, password: str | None = None, role: str | None = None
+) -> User:
+    user = session.scalar(select(User).where(User.username == username.strip()))
+    if user is None:
+        raise NotFound(f"no user {username!r}", field="username")
+    if role is not None:
+        _check_role(role)
+        user.role = role
+    if password is not None:
+        set_password(session, user, password)
+    session.flush()
+    return user
+
+
+def session_fingerprint(user: User) -> str:
+    """Part of a signed-in session's id: changes with the password hash and the role, so a
+    new password or a demotion ends the sessions made before it."""
+    return hashlib.sha256(f"{user.password_hash}|{user.role}".encode()).hexdigest()[:16]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import datetime as dt
 from typing import Any
 
-from sqlalchemy import or_, select
+from sqlalchemy import func, or_, select
 from sqlalchemy.orm import Session
 
 from models import Alarm, Camera, Photo, Registration
@@ -91,6 +91,16 @@ def list_alarms(
     if since is not None:
         stmt = stmt.where(or_(Alarm.raised_at >= since, Alarm.cleared_at >= since))
     return paginate(session, stmt, Alarm.id, limit=limit, cursor=cursor, descending=True)
+
+
+def unacknowledged_count(session: Session, *, now: dt.datetime) -> int:
+    """Alarms waiting for an operator: unacknowledged, neither shelved nor suppressed (what
+    the control room's banner counts and its horn sounds for)."""
+    shelved = _state_clause("shelved", now)
+    stmt = select(func.count(Alarm.id)).where(
+        ~Alarm.acknowledged, ~Alarm.suppressed, ~shelved
+    )
+    return int(session.scalar(stmt) or 0)
 
 
 def acknowledge(
