@@ -21,12 +21,20 @@ $(AVREG_INSTANCE_PATH)/secret_key:
 	mkdir -p $(AVREG_INSTANCE_PATH)
 	umask 077 && $(BIN)/python -c "import secrets; print(secrets.token_hex(32))" > $@
 
+$(AVREG_INSTANCE_PATH)/admin_password:
+	mkdir -p $(AVREG_INSTANCE_PATH)
+	umask 077 && $(BIN)/python -c "import secrets; print(secrets.token_urlsafe(12))" > $@
+
 migrate: venv $(AVREG_INSTANCE_PATH)/secret_key
 	$(FLASK) db upgrade
 
 ## Install, migrate, load the demo substation, print an admin token, serve on :8000.
-demo: migrate
+demo: migrate $(AVREG_INSTANCE_PATH)/admin_password
 	$(FLASK) demo
+	@$(FLASK) users create --username admin --role admin --update-existing \
+	  --password "$$(cat $(AVREG_INSTANCE_PATH)/admin_password)" >/dev/null
+	@echo "--- sign in at http://$${AVREG_BIND:-127.0.0.1:8000}/admin/ as admin," \
+	  "password $$(cat $(AVREG_INSTANCE_PATH)/admin_password)  (kept in instance/admin_password)"
 	@echo "--- an admin API token for trying the API (a new one each run):"
 	@$(FLASK) tokens create --role admin --name "demo admin $$(date +%s)" | tail -n 1
 	@echo "--- serving on http://$${AVREG_BIND:-127.0.0.1:8000}  (API: /api/v1, spec: /api/v1/openapi.json)"

@@ -114,3 +114,43 @@ def test_production_refuses_to_start_without_secret_key(tmp_path: Path, monkeypa
                 "DATABASE_URL": f"sqlite:///{tmp_path / 'x.sqlite3'}",
             }
         )
+
+
+def test_users_create_update_existing_and_set_password(tmp_path: Path):
+    from models import User
+    from services.auth import verify_password
+
+    app = _fresh_app(tmp_path)
+    runner = app.test_cli_runner()
+    runner.invoke(args=["db", "upgrade"])
+    base = ["users", "create", "--username", "cy", "--role", "viewer"]
+    assert runner.invoke(args=[*base, "--password", "first password"]).exit_code == 0
+    r = runner.invoke(
+        args=[
+            "users",
+            "create",
+            "--username",
+            "cy",
+            "--role",
+            "admin",
+            "--password",
+            "second password",
+            "--update-existing",
+        ]
+    )
+    assert r.exit_code == 0 and "updated" in r.output, r.output
+    with app.app_context():
+        user = db.session.scalar(sa.select(User).where(User.username == "cy"))
+        assert user.role == "admin" and verify_password(user, "second password")
+    r = runner.invoke(
+        args=["users", "set-password", "--username", "cy", "--password", "third one!"]
+    )
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(args=["users", "set-password", "--username", "nobody", "--password", "x" * 9])
+    assert r.exit_code != 0 and "no user" in r.output
+    r = runner.invoke(args=["users", "set-password", "--username", "cy", "--password", "short"])
+    assert r.exit_code != 0 and "8 characters" in r.output
+    with app.app_context():
+        user = db.session.scalar(sa.select(User).where(User.username == "cy"))
+        assert verify_password(user, "third one!") and not verify_password(user, "second password")
+    db.dispose(app)

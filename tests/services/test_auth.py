@@ -40,3 +40,25 @@ def test_cache_remembers_until_ttl_and_forgets_on_local_revoke(tmp_path: Path):
     assert auth.authenticate_token(s, clear, cache) is None
     assert auth.authenticate_token(s, "avr_wrong", cache) is None
     assert auth.authenticate_token(s, "x" * 500, cache) is None
+
+
+def test_authenticate_user_refuses_unknown_inactive_and_wrong(tmp_path: Path):
+    s = _session(tmp_path)
+    user = auth.create_user(s, username="ana", password="long enough", role="operator")
+    assert auth.authenticate_user(s, "ana", "long enough") is user
+    assert auth.authenticate_user(s, " ana ", "long enough") is user  # stray spaces
+    assert auth.authenticate_user(s, "ana", "wrong password") is None
+    assert auth.authenticate_user(s, "nobody", "long enough") is None
+    user.active = False
+    assert auth.authenticate_user(s, "ana", "long enough") is None
+
+
+def test_session_fingerprint_changes_with_password_and_role(tmp_path: Path):
+    s = _session(tmp_path)
+    user = auth.create_user(s, username="bo", password="long enough", role="viewer")
+    first = auth.session_fingerprint(user)
+    assert auth.session_fingerprint(user) == first
+    auth.update_user(s, "bo", role="operator")
+    second = auth.session_fingerprint(user)
+    auth.update_user(s, "bo", password="another long one")
+    assert len({first, second, auth.session_fingerprint(user)}) == 3
