@@ -3,8 +3,11 @@ and CSV), cameras; errors shown beside the field and nothing half-saved."""
 
 from __future__ import annotations
 
+import os
 import re
+from pathlib import Path
 
+import pytest
 from sqlalchemy import select
 
 from models import Asset, Camera, ModelKeypoint, Site
@@ -135,3 +138,21 @@ def test_bad_input_is_shown_beside_the_field_and_nothing_is_saved(live_server, s
         assert session.scalars(select(Camera)).all() == []
         assert len(session.scalars(select(Site)).all()) == 1
     assert page.console_errors == []
+
+
+@pytest.mark.skipif(
+    os.environ.get("AVREG_SCREENSHOTS") != "1", reason="AVREG_SCREENSHOTS=1 rewrites docs/"
+)
+def test_screenshots_of_the_set_up_pages(live_server, signed_in):
+    from services.demo.load import load_demo
+
+    with live_server.work() as session:
+        load_demo(session, tunnel=False)
+        asset_id = session.scalar(select(Asset.id).order_by(Asset.id))
+    page = signed_in("admin")
+    out = Path(__file__).resolve().parents[2] / "docs" / "screenshots"
+    out.mkdir(parents=True, exist_ok=True)
+    page.goto(live_server.url + f"/admin/assets/{asset_id}")
+    page.screenshot(path=str(out / "asset.png"), full_page=False)
+    page.goto(live_server.url + "/admin/cameras")
+    page.screenshot(path=str(out / "cameras.png"), full_page=False)
