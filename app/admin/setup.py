@@ -275,7 +275,9 @@ def save_model_keypoints(asset_id: int) -> Response | tuple[str, int]:
         return _render_asset(
             asset, errors={"form": ["the table's columns differ in length"]}, status=422
         )
-    rows = [{"name": n, "x": x, "y": y, "z": z} for n, x, y, z in zip(names, xs, ys, zs, strict=True)]
+    rows = [
+        {"name": n, "x": x, "y": y, "z": z} for n, x, y, z in zip(names, xs, ys, zs, strict=True)
+    ]
     points, errors = _parse_points(rows, "row ")
     if not errors:
         try:
