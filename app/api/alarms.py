@@ -53,6 +53,7 @@ def list_alarms(query: AlarmListQuery) -> dict[str, Any]:
         asset_id=query.asset_id,
         condition=query.condition,
         since=query.since,
+        until=query.until,
     )
     return {
         "items": [alarms.alarm_dict(a, now=now) for a in page.items],

@@ -5,7 +5,7 @@ from __future__ import annotations
 import datetime as dt
 from typing import Any, Literal
 
-from pydantic import AwareDatetime, ConfigDict, Field, RootModel, field_validator
+from pydantic import AwareDatetime, ConfigDict, Field, RootModel, ValidationInfo, field_validator
 
 from app.api.schemas import Frame, In, Out, PosedCameraOut, PosedOverlayOut
 
@@ -132,6 +132,7 @@ class AlarmListQuery(In):
     asset_id: int | None = Field(None, ge=1, le=2**31 - 1)
     condition: Condition | None = None
     since: AwareDatetime | None = Field(None, description="raised or cleared at or after")
+    until: AwareDatetime | None = Field(None, description="raised at or before")
     limit: int = Field(50, ge=1, le=500)
     cursor: str | None = Field(None, pattern=r"^[0-9]{1,10}$")
 
@@ -143,6 +144,14 @@ class AlarmListQuery(In):
         bad = [p for p in v.split(",") if p not in ("critical", "high", "medium", "low")]
         if bad:
             raise ValueError(f"priority must be critical, high, medium or low, not {bad[0]!r}")
+        return v
+
+    @field_validator("until")
+    @classmethod
+    def _until_after_since(cls, v: dt.datetime | None, info: ValidationInfo) -> dt.datetime | None:
+        since = info.data.get("since")
+        if v is not None and since is not None and v < since:
+            raise ValueError("until must not be before since")
         return v
 
 

@@ -70,8 +70,11 @@ def list_alarms(
     asset_id: int | None = None,
     condition: str | None = None,
     since: dt.datetime | None = None,
+    until: dt.datetime | None = None,
 ) -> Page[Alarm]:
-    """Newest first. Several `state` values are OR-ed (`state=active,unacknowledged`)."""
+    """Newest first. Several `state` values are OR-ed (`state=active,unacknowledged`).
+    `since`: raised or cleared at or after it; `until`: raised at or before it (together, the
+    alarms with a transition of theirs inside the window or spanning it)."""
     stmt = select(Alarm)
     if state:
         for s in state:
@@ -90,6 +93,8 @@ def list_alarms(
         stmt = stmt.where(Alarm.condition == condition)
     if since is not None:
         stmt = stmt.where(or_(Alarm.raised_at >= since, Alarm.cleared_at >= since))
+    if until is not None:
+        stmt = stmt.where(Alarm.raised_at <= until)
     return paginate(session, stmt, Alarm.id, limit=limit, cursor=cursor, descending=True)
 
 

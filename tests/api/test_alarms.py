@@ -241,3 +241,32 @@ def test_metrics(api, app, no_delay):
     assert m["alarms"] == 0 and m["rating"] == "very likely acceptable"
     assert m["targets"]["flood_threshold_per_10min"] == 10
     assert api.get("/alarms/metrics?hours=0", role="viewer").status_code == 422
+
+
+def test_the_time_window_filter_since_and_until(api, app, no_delay):
+    scene = disconnector_scene(seed=7, focal_scale=1.6)
+    _, _, cam = build(api, scene)
+    infer(app, cam["id"], "open")
+    before = dt.datetime.now(dt.UTC) - dt.timedelta(seconds=1)
+    api.post("/scada/states", json=[{"tag": "Q1", "state": "closed"}], role="scada")
+    after = dt.datetime.now(dt.UTC) + dt.timedelta(seconds=1)
+    (alarm,) = api.get("/alarms", role="viewer").get_json()["items"]
+
+    def ids(**window):
+        q = {k: v.isoformat() for k, v in window.items()}
+        r = api.get("/alarms", query_string=q, role="viewer")
+        assert r.status_code == 200, r.get_json()
+        return [a["id"] for a in r.get_json()["items"]]
+
+    assert ids(since=before, until=after) == [alarm["id"]]
+    assert ids(until=after) == [alarm["id"]]
+    assert ids(until=before) == []  # raised after the window's end
+    assert ids(since=after) == []
+    r = api.get(
+        "/alarms",
+        query_string={"since": after.isoformat(), "until": before.isoformat()},
+        role="viewer",
+    )
+    assert r.status_code == 422 and r.get_json()["errors"][0]["field"] == "query.until"
+    r = api.get("/alarms", query_string={"until": "2024-01-01T00:00:00"}, role="viewer")
+    assert r.status_code == 422  # a time zone is required, as for since
