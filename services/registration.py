@@ -14,10 +14,13 @@ from models import Camera, Registration
 from services.catalog import axis_mapping_of, get_camera
 from services.errors import InvalidInput, NotFound
 from services.events import publish
+from services.geometry.errors import GeometryError
 from services.geometry.focal import CalibrationResult, calibrate
 from services.geometry.frames import posed_camera, posed_overlay, world_camera_from_frame
 from services.geometry.overlay import OverlayRect, overlay_points, overlay_rectangle
 from services.geometry.quality import viewer_quality
+from services.geometry.scan import check_scan_range
+from services.geometry.scan import focal_scan as scan_focal_scales
 from services.pagination import Page, paginate
 
 FRAMES = ("unity", "gltf", "wcs")
@@ -74,14 +77,7 @@ def calibrate_camera(
     camera = get_camera(session, camera_id)
     if request.f_min <= 0 or not request.f_min < request.f_max:
         raise InvalidInput("f_min must be positive and smaller than f_max", field="f_min")
-    match = correspondences(camera)
-    if len(match.names) < 4:
-        hint = f"; unmatched names: {', '.join(match.unmatched[:10])}" if match.unmatched else ""
-        raise InvalidInput(
-            f"at least 4 keypoints must match model keypoints by name, {len(match.names)} do"
-            + hint,
-            field="keypoints",
-        )
+    match = _matched(camera)
     K = _known_K(camera)
     result: CalibrationResult = calibrate(
         match.points_world,
@@ -169,6 +165,58 @@ def calibrate_camera(
         },
     )
     return registration
+
+
+def _matched(camera: Camera) -> Correspondences:
+    """The camera's keypoints matched by name; InvalidInput (field "keypoints") below 4."""
+    match = correspondences(camera)
+    if len(match.names) < 4:
+        hint = f"; unmatched names: {', '.join(match.unmatched[:10])}" if match.unmatched else ""
+        raise InvalidInput(
+            f"at least 4 keypoints must match model keypoints by name, {len(match.names)} do"
+            + hint,
+            field="keypoints",
+        )
+    return match
+
+
+def focal_scan(
+    session: Session, camera_id: int, *, f_min: float, f_max: float, n: int
+) -> dict[str, Any]:
+    """d_pnp at n focal scales over [f_min, f_max] from the camera's saved keypoints (paper
+    001 Fig. 14): the objective Algorithm 1 searches. Known intrinsics are not used: the curve
+    is the paper's ideal camera (principal point at the centre) at each f."""
+    try:
+        check_scan_range(f_min, f_max, n)
+    except GeometryError as exc:  # the fields are query parameters here
+        raise InvalidInput(exc.message, field=f"query.{exc.field}") from exc
+    camera = get_camera(session, camera_id)
+    match = _matched(camera)
+    scan = scan_focal_scales(
+        match.points_world,
+        match.points_image,
+        camera.width,
+        camera.height,
+        f_min=f_min,
+        f_max=f_max,
+        n=n,
+    )
+    finite = np.isfinite(scan.d_pnp)
+    points = [
+        {"focal_length_scale": float(f), "d_pnp": float(d) if ok else None}
+        for f, d, ok in zip(scan.focal_scales, scan.d_pnp, finite, strict=True)
+    ]
+    best = scan.best_index if finite.all() else int(np.nanargmin(scan.d_pnp))
+    return {
+        "camera_id": camera.id,
+        "f_min": scan.f_min,
+        "f_max": scan.f_max,
+        "n": len(points),
+        "n_keypoints": len(match.names),
+        "height": camera.height,
+        "points": points,
+        "best": points[best],
+    }
 
 
 def _overlay_for(

@@ -7,6 +7,7 @@ from typing import Any
 from flask import current_app
 
 from app.api import bp, presenters
+from app.api.focal_scan_schemas import FocalScanOut, FocalScanQuery
 from app.api.schemas import (
     CalibrateIn,
     CameraIn,
@@ -112,6 +113,23 @@ def calibrate(camera_id: int, query: FrameQuery, body: CalibrateIn) -> dict[str,
         created_by=current_principal().name,
     )
     return registration.present_registration(reg, query.frame)
+
+
+@bp.get("/cameras/<int:camera_id>/focal-scan")
+@bp.auth_required(token_auth, **VIEW)
+@bp.input(FocalScanQuery, location="query", arg_name="query")
+@bp.output(FocalScanOut)
+@bp.doc(
+    description="d_pnp (paper 001 eq. 15) with the pose re-solved by PnP ITERATIVE at `n` "
+    "focal scales evenly spaced over [f_min, f_max]: the objective the ternary search "
+    "(Algorithm 1) minimises, as in the paper's Fig. 14. Uses the camera's saved keypoints; "
+    "422 (field `keypoints`) when fewer than 4 match model keypoints."
+)
+def focal_scan(camera_id: int, query: FocalScanQuery) -> dict[str, Any]:
+    """d_pnp against the focal length scale over a range (paper 001 Fig. 14)."""
+    return registration.focal_scan(
+        db.session, camera_id, f_min=query.f_min, f_max=query.f_max, n=query.n
+    )
 
 
 @bp.get("/cameras/<int:camera_id>/registration")
