@@ -2,6 +2,16 @@
 model on `Base.metadata` (Alembic's env.py relies on it)."""
 
 from models.alarm import ALARM_CONDITIONS, ALARM_PRIORITIES, Alarm, AlarmCondition, AlarmEvent
+from models.annotation import (
+    ANNOTATION_SEVERITIES,
+    ANNOTATION_STATUSES,
+    ANNOTATION_SURFACES,
+    Annotation,
+    AnnotationChange,
+    AnnotationComment,
+    AnnotationPhoto,
+    SiteModel,
+)
 from models.auth import ROLES, ApiToken, User
 from models.base import Base
 from models.camera import CAMERA_MODES, Camera, Keypoint, Registration
@@ -23,6 +33,14 @@ from models.scada import SCADA_QUALITIES, SCADA_STATES, ScadaPoint, ScadaRejecti
 from models.site import SITE_KINDS, Asset, ModelKeypoint, Site
 
 __all__ = [
+    "ANNOTATION_SEVERITIES",
+    "ANNOTATION_STATUSES",
+    "ANNOTATION_SURFACES",
+    "Annotation",
+    "AnnotationChange",
+    "AnnotationComment",
+    "AnnotationPhoto",
+    "SiteModel",
     "ALARM_CONDITIONS",
     "ALARM_PRIORITIES",
     "Alarm",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 import json
 from collections.abc import Callable
 from typing import Any
@@ -60,3 +61,7 @@ from app.api import (  # noqa: E402,F401  (routes register on bp)
     sites,
     tokens,
 )
+
+# Not in the list above: `annotations` is also the __future__ feature imported at the top, so
+# `from app.api import annotations` would find that name and never load the module.
+importlib.import_module("app.api.annotations")
