@@ -34,6 +34,8 @@ def test_db_upgrade_then_demo_then_token(tmp_path: Path):
     r = runner.invoke(args=["demo"])
     assert r.exit_code == 0, r.output
     assert "T1" in r.output and "C5" in r.output
+    # The yard's GLB for the 3D view, and one anomaly cast onto it from T1.
+    assert "site model:" in r.output and "'hot contact' on the mesh" in r.output, r.output
     r2 = runner.invoke(args=["demo"])
     assert r2.exit_code == 0 and "already loaded" in r2.output
 

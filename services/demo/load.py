@@ -81,12 +81,49 @@ def load_demo(
         cameras[cam.name] = camera.id
     if storage is not None:
         report += _load_photos(session, scene, seed, storage, queue, cameras, photo_limits)
+        report += _load_model_and_annotation(session, scene, storage, site.id, cameras)
         if tunnel:
             from services.inspection.synthetic import load_tunnel_demo
 
             cloud = load_tunnel_demo(session, storage, site.id)
             report.append(f"  point cloud {cloud.id}: synthetic 300 m tunnel ({cloud.status})")
     return report
+
+
+def _load_model_and_annotation(
+    session: Session, scene: Any, storage: Any, site_id: int, cameras: dict[str, int]
+) -> list[str]:
+    """The yard's GLB (the 3D view and annotations cast onto it) and one anomaly marked on
+    thermal camera T1 at the jaw contact of phase A."""
+    from services.annotations import service as annotations
+    from services.annotations import site_model
+    from services.demo.model import substation_glb
+
+    model = site_model.put_model(
+        session,
+        storage,
+        site_id,
+        substation_glb(scene),
+        filename="demo-substation.glb",
+        uploaded_by="demo",
+    )
+    lines = [f"  site model: {model.n_faces} triangles ({model.bytes:,} bytes GLB)"]
+    cam = scene.camera("T1")
+    if "A6" in cam.keypoints and "T1" in cameras:
+        x, y = (float(v) for v in cam.keypoints["A6"])
+        a = annotations.create_from_pixel(
+            session,
+            storage,
+            cameras["T1"],
+            x,
+            y,
+            annotations.NewAnnotation(
+                label="hot contact", severity="high", note="phase A jaw warmer than B and C"
+            ),
+            created_by="demo",
+        )
+        lines.append(f"  annotation {a.id}: {a.label!r} on the {a.surface}, {a.distance:.1f} m")
+    return lines
 
 
 def _load_photos(

@@ -435,3 +435,81 @@ def test_bcf_import_refuses_garbage_and_skips_pinless_topics(api, scene):
     )
     assert r.status_code == 200
     assert r.get_json()["skipped"][0]["guid"] == guid
+
+
+def test_bcf_members_parse_strictly_against_the_bcf3_model(api, scene):
+    """Element names, attributes and types as BCF 3.0 defines them (bcf-client's xsdata
+    classes, generated from the buildingSMART XSDs), unknown ones failing."""
+    pytest.importorskip("bcf.v3.model")
+    from bcf.v3 import model as m
+    from xsdata.formats.dataclass.parsers import XmlParser
+    from xsdata.formats.dataclass.parsers.config import ParserConfig
+
+    parser = XmlParser(
+        config=ParserConfig(
+            fail_on_unknown_properties=True,
+            fail_on_unknown_attributes=True,
+            fail_on_converter_warnings=True,
+        )
+    )
+    site, cam = make_site(api, scene)
+    q = scene.truth_image[0]
+    a = mark(api, cam["id"], float(q[0]), float(q[1]), assignee="ana").get_json()
+    api.post(f"/annotations/{a['id']}/comments", json={"text": "c"}, role="operator")
+    z = zipfile.ZipFile(io.BytesIO(_export(api, site["id"])))
+    assert parser.from_bytes(z.read("bcf.version"), m.Version).version_id == "3.0"
+    parser.from_bytes(z.read("extensions.xml"), m.Extensions)
+    parser.from_bytes(z.read("project.bcfp"), m.ProjectInfo)
+    markup = parser.from_bytes(z.read(f"{a['guid']}/markup.bcf"), m.Markup)
+    assert markup.topic.assigned_to == "ana" and markup.topic.topic_type == "Anomaly"
+    (vp_ref,) = markup.topic.viewpoints.view_point
+    vis = parser.from_bytes(z.read(f"{a['guid']}/{vp_ref.viewpoint}"), m.VisualizationInfo)
+    end = vis.lines.line[0].end_point
+    assert [end.x, end.y, end.z] == pytest.approx([a["world"][k] for k in "xyz"])
+
+
+def test_foreign_bcf_topic_is_pinned_by_casting_its_view_direction(api, scene):
+    site, _ = make_site(api, scene, calibrate=False)
+    assert upload_model(api, site["id"], scene.glb).status_code == 200
+    X = scene.truth_world[0]
+    eye = scene.eye
+    d = (X - eye) / np.linalg.norm(X - eye)
+    up = np.array([0, 0, 1.0]) - d[2] * d
+    guid, vguid = "0f1e2d3c-4b5a-4978-8695-a4b3c2d1e0f9", "1a2b3c4d-5e6f-4a7b-8c9d-0e1f2a3b4c5d"
+
+    def xyz(tag, v):
+        return f"<{tag}><X>{float(v[0])!r}</X><Y>{float(v[1])!r}</Y><Z>{float(v[2])!r}</Z></{tag}>"
+
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as z:
+        z.writestr("bcf.version", '<Version VersionId="3.0"/>')
+        z.writestr(
+            f"{guid}/markup.bcf",
+            f'<Markup><Topic Guid="{guid}" TopicType="Issue" TopicStatus="In Progress">'
+            "<Title>rust</Title><Priority>Major</Priority>"
+            "<CreationDate>2026-01-02T03:04:05Z</CreationDate><CreationAuthor>bim@x</CreationAuthor>"
+            '<Comments><Comment Guid="2a2b3c4d-5e6f-4a7b-8c9d-0e1f2a3b4c5d">'
+            "<Date>2026-01-03T00:00:00Z</Date><Author>bim@x</Author><Comment>see</Comment>"
+            f'</Comment></Comments><Viewpoints><ViewPoint Guid="{vguid}">'
+            f"<Viewpoint>{vguid}.bcfv</Viewpoint></ViewPoint></Viewpoints></Topic></Markup>",
+        )
+        z.writestr(
+            f"{guid}/{vguid}.bcfv",
+            f'<VisualizationInfo Guid="{vguid}"><PerspectiveCamera>{xyz("CameraViewPoint", eye)}'
+            f"{xyz('CameraDirection', d)}{xyz('CameraUpVector', up)}"
+            "<FieldOfView>40</FieldOfView><AspectRatio>1.6</AspectRatio>"
+            "</PerspectiveCamera></VisualizationInfo>",
+        )
+    body, ctype = multipart([("file", (buf.getvalue(), "a.bcfzip"))])
+    r = api.post(
+        f"/sites/{site['id']}/annotations/import", data=body, content_type=ctype, role="operator"
+    )
+    assert r.status_code == 200, r.get_json()
+    assert len(r.get_json()["created"]) == 1, r.get_json()
+    (aid,) = r.get_json()["created"]
+    a = api.get(f"/annotations/{aid}?frame=wcs", role="viewer").get_json()
+    assert a["surface"] == "mesh" and a["guid"] == guid
+    assert np.allclose([a["world"][k] for k in "xyz"], X, atol=1e-9)
+    assert a["status"] == "in_progress" and a["severity"] == "high"
+    assert a["created_by"] == "bim@x" and a["comments"][0]["text"] == "see"
+    assert a["viewpoint"]["vertical_fov_deg"] == 40 and a["viewpoint"]["aspect_ratio"] == 1.6
