@@ -58,6 +58,7 @@ from app.api import (  # noqa: E402,F401  (routes register on bp)
     point_clouds,
     rigs,
     scada,
+    scene,
     sites,
     tokens,
 )

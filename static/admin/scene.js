@@ -1,0 +1,709 @@
+// The 3D view of a site (issue 5 §4): model keypoints (and the site's glTF model), every
+// registered camera as a frustum with its photo on the overlay rectangle, and "view from this
+// camera", which puts the three.js camera at the registration's pose (frame=gltf) with the
+// registration's intrinsics, so the photo's keypoints sit on the model's. Moving away shows
+// d_av (paper 001 eqs. 19–21) live; above a camera's dav_threshold_px its photo is hidden and a
+// camera icon marks it (paper 001 §5.3).
+//
+// Everything posed comes from the server in the glTF frame (GET /api/v1/sites/{id}/scene?
+// frame=gltf); nothing here converts frames. d_av is computed here every frame from what is
+// on screen and checked against POST /cameras/{id}/registration/quality (throttled).
+import * as THREE from "three";
+import { OrbitControls } from "three/addons/controls/OrbitControls.js";
+import { GLTFLoader } from "three/addons/loaders/GLTFLoader.js";
+
+const avreg = window.avreg;
+const root = document.getElementById("scene-root");
+const stage = document.getElementById("scene-stage");
+const canvas = document.getElementById("scene-canvas");
+const hud = document.getElementById("scene-hud");
+const statusLine = document.getElementById("scene-status");
+const list = document.getElementById("scene-cameras");
+const siteId = Number(root.dataset.siteId);
+const initialCamera = root.dataset.camera ? Number(root.dataset.camera) : null;
+const cameraPage = root.dataset.cameraPage || "";
+
+const COLORS = {
+  keypoint: 0xff00ff, // model keypoints: magenta rings, drawn over everything
+  frustum: 0xffa028,
+  frustumSelected: 0x33c3ff,
+  background: 0x141a22,
+};
+const QUALITY_INTERVAL_MS = 200; // the server's d_av while the view moves, at most this often
+const PHOTO_MAX_SIDE = 1024;
+const BROWSER_IMAGES = new Set(["image/jpeg", "image/png", "image/webp", "image/gif"]);
+
+let resolveReady, rejectReady;
+const ready = new Promise((resolve, reject) => {
+  resolveReady = resolve;
+  rejectReady = reject;
+});
+ready.catch(() => {}); // a failed load is reported on the page (status line, toast)
+
+// ---- renderer, scene, viewer --------------------------------------------------------------
+
+// preserveDrawingBuffer: the canvas keeps its last frame, so tests (and "save image") read it.
+const renderer = new THREE.WebGLRenderer({ canvas, antialias: true, preserveDrawingBuffer: true });
+renderer.setPixelRatio(window.devicePixelRatio || 1);
+const scene = new THREE.Scene();
+scene.background = new THREE.Color(COLORS.background);
+scene.add(new THREE.HemisphereLight(0xffffff, 0x404850, 2.2));
+const sun = new THREE.DirectionalLight(0xffffff, 1.5);
+sun.position.set(30, 60, 20);
+scene.add(sun);
+
+const view = new THREE.PerspectiveCamera(50, 1, 0.05, 2000);
+let controls = null;
+const world = new THREE.Group(); // everything of the site (cleared on reload)
+scene.add(world);
+
+const state = {
+  bundle: null,
+  cameras: new Map(), // id → entry (see buildCamera)
+  selectedId: null,
+  mode: "free", // "free" | "camera" (letterboxed to the camera's photo, its intrinsics)
+  alwaysPhotos: false,
+  opacity: 1,
+  bounds: new THREE.Box3(),
+  serverQuality: null, // the last answer of /registration/quality for the selected camera
+  serverError: null,
+};
+
+function makeControls(up) {
+  // OrbitControls reads object.up once, when constructed: a new pose with another "up" (a
+  // camera with roll) gets new controls, so orbiting turns about that camera's own up axis.
+  if (controls) controls.dispose();
+  view.up.copy(up);
+  controls = new OrbitControls(view, canvas);
+  controls.addEventListener("change", () => {
+    requestRender();
+    qualitySoon();
+  });
+  controls.addEventListener("end", () => requestQuality());
+  return controls;
+}
+
+// ---- sprites (labels, the camera icon, the keypoint ring) ----------------------------------
+
+function canvasTexture(draw, width, height) {
+  const c = document.createElement("canvas");
+  c.width = width;
+  c.height = height;
+  draw(c.getContext("2d"), width, height);
+  const texture = new THREE.CanvasTexture(c);
+  texture.colorSpace = THREE.SRGBColorSpace;
+  return texture;
+}
+
+function textSprite(text, color) {
+  const font = "600 26px system-ui, sans-serif";
+  const probe = document.createElement("canvas").getContext("2d");
+  probe.font = font;
+  const width = Math.ceil(probe.measureText(text).width) + 20;
+  const texture = canvasTexture((ctx, w, h) => {
+    ctx.fillStyle = "rgba(16, 22, 30, 0.78)";
+    ctx.beginPath();
+    ctx.roundRect(0, 0, w, h, 8);
+    ctx.fill();
+    ctx.font = font;
+    ctx.fillStyle = color;
+    ctx.textBaseline = "middle";
+    ctx.fillText(text, 10, h / 2 + 1);
+  }, width, 38);
+  const sprite = new THREE.Sprite(
+    new THREE.SpriteMaterial({ map: texture, sizeAttenuation: false, depthTest: false, transparent: true })
+  );
+  const height = 0.032;
+  sprite.scale.set((height * width) / 38, height, 1);
+  sprite.center.set(0, -0.3);
+  sprite.renderOrder = 30;
+  return sprite;
+}
+
+const iconTexture = canvasTexture((ctx, w) => {
+  ctx.fillStyle = "rgba(16, 22, 30, 0.85)";
+  ctx.beginPath();
+  ctx.arc(w / 2, w / 2, w / 2 - 2, 0, 2 * Math.PI);
+  ctx.fill();
+  ctx.fillStyle = "#ffd33d";
+  ctx.beginPath();
+  ctx.roundRect(w * 0.2, w * 0.36, w * 0.6, w * 0.38, 6);
+  ctx.fill();
+  ctx.fillRect(w * 0.38, w * 0.27, w * 0.22, w * 0.1);
+  ctx.fillStyle = "rgba(16, 22, 30, 1)";
+  ctx.beginPath();
+  ctx.arc(w / 2, w * 0.55, w * 0.12, 0, 2 * Math.PI);
+  ctx.fill();
+}, 64, 64);
+
+const ringTexture = canvasTexture((ctx, w) => {
+  ctx.strokeStyle = "#fff";
+  ctx.lineWidth = w * 0.12;
+  ctx.beginPath();
+  ctx.arc(w / 2, w / 2, w * 0.4, 0, 2 * Math.PI);
+  ctx.stroke();
+}, 64, 64);
+
+// ---- building the site ----------------------------------------------------------------------
+
+const vec = (p) => new THREE.Vector3(p.x, p.y, p.z);
+const quat = (q) => new THREE.Quaternion(q.x, q.y, q.z, q.w).normalize();
+
+function buildKeypoints(bundle) {
+  const positions = [];
+  for (const asset of bundle.assets) {
+    const points = asset.model_keypoints.map(vec);
+    points.forEach((p) => {
+      positions.push(p.x, p.y, p.z);
+      state.bounds.expandByPoint(p);
+    });
+    if (points.length) {
+      const centre = new THREE.Box3().setFromPoints(points).getCenter(new THREE.Vector3());
+      const label = textSprite(asset.name, "#e6edf3");
+      label.position.copy(centre);
+      label.name = `asset-label-${asset.id}`;
+      world.add(label);
+    }
+  }
+  const geometry = new THREE.BufferGeometry();
+  geometry.setAttribute("position", new THREE.Float32BufferAttribute(positions, 3));
+  const markers = new THREE.Points(
+    geometry,
+    new THREE.PointsMaterial({
+      color: COLORS.keypoint,
+      map: ringTexture,
+      size: 22,
+      sizeAttenuation: false,
+      transparent: true,
+      alphaTest: 0.5,
+      depthTest: false,
+      depthWrite: false,
+    })
+  );
+  markers.name = "model-keypoints";
+  markers.renderOrder = 20;
+  world.add(markers);
+}
+
+function modelKeypointsByName(bundle, assetId) {
+  const asset = bundle.assets.find((a) => a.id === assetId);
+  return new Map((asset ? asset.model_keypoints : []).map((p) => [p.name, vec(p)]));
+}
+
+function buildCamera(bundle, cam) {
+  const entry = { data: cam, reg: cam.registration, group: new THREE.Group(), overlay: null,
+                  icon: null, pairs: [], dav: null, texture: null };
+  entry.group.name = `camera-${cam.id}`;
+  world.add(entry.group);
+  const reg = cam.registration;
+  if (!reg) return entry;
+  const apex = vec(reg.camera.position);
+  const corners = reg.overlay.corners.map(vec); // top-left, top-right, bottom-right, bottom-left
+  state.bounds.expandByPoint(apex);
+  // The frustum: a short pyramid from the centre towards the overlay's corners.
+  const depth = Math.min(reg.overlay.distance, Math.max(0.6, 0.08 * reg.overlay.distance));
+  const near = corners.map((c) => apex.clone().lerp(c, depth / reg.overlay.distance));
+  const points = [];
+  for (let i = 0; i < 4; i++) points.push(apex, near[i], near[i], near[(i + 1) % 4]);
+  // A tick on the top edge tells up from down.
+  const top = near[0].clone().lerp(near[1], 0.5);
+  points.push(top, top.clone().add(near[0].clone().sub(near[3]).multiplyScalar(0.25)));
+  const lines = new THREE.LineSegments(
+    new THREE.BufferGeometry().setFromPoints(points),
+    new THREE.LineBasicMaterial({ color: COLORS.frustum })
+  );
+  lines.name = "frustum";
+  entry.frustum = lines;
+  entry.group.add(lines);
+  const label = textSprite(cam.name, "#ffd8a8");
+  label.position.copy(apex);
+  entry.group.add(label);
+
+  // The overlay rectangle (paper 001 eqs. 5–14): a unit plane scaled (width, height) at the
+  // overlay's pose; its local (−½, +½) is the photo's top-left corner (DESIGN §4).
+  const material = new THREE.MeshBasicMaterial({ color: 0x59636e, side: THREE.DoubleSide,
+                                                 toneMapped: false, transparent: true });
+  const overlay = new THREE.Mesh(new THREE.PlaneGeometry(1, 1), material);
+  overlay.position.copy(vec(reg.overlay.position));
+  overlay.quaternion.copy(quat(reg.overlay.rotation));
+  overlay.scale.set(reg.overlay.width, reg.overlay.height, 1);
+  overlay.name = "overlay";
+  overlay.visible = false;
+  entry.overlay = overlay;
+  entry.group.add(overlay);
+  const icon = new THREE.Sprite(new THREE.SpriteMaterial({ map: iconTexture, sizeAttenuation: false,
+                                                         depthTest: false, transparent: true }));
+  icon.scale.set(0.06, 0.06, 1);
+  icon.position.copy(overlay.position);
+  icon.renderOrder = 25;
+  icon.name = "camera-icon";
+  icon.visible = false;
+  entry.icon = icon;
+  entry.group.add(icon);
+
+  // The pairs d_av compares (as the server does): inlier keypoints with a model keypoint of
+  // that name; the photo keypoint is mapped onto the rectangle (affine in pixels).
+  const model = modelKeypointsByName(bundle, cam.asset_id);
+  const rejected = new Set(reg.rejected_keypoints);
+  const [tl, tr, , bl] = corners;
+  const right = tr.clone().sub(tl);
+  const down = bl.clone().sub(tl);
+  const { width: W, height: H } = reg.intrinsics;
+  for (const r of reg.residuals) {
+    if (rejected.has(r.name) || !model.has(r.name)) continue;
+    const onOverlay = tl.clone().addScaledVector(right, r.x / W).addScaledVector(down, r.y / H);
+    entry.pairs.push({ name: r.name, model: model.get(r.name), overlay: onOverlay });
+  }
+  return entry;
+}
+
+async function loadPhoto(entry, photo) {
+  if (!photo || !entry.overlay) return;
+  let side = PHOTO_MAX_SIDE;
+  // A format a browser cannot decode (16-bit TIFF…) comes as a JPEG thumbnail: ask below
+  // its own size so the server makes one.
+  if (!BROWSER_IMAGES.has(photo.content_type)) side = Math.min(side, Math.max(photo.width, photo.height) - 1);
+  try {
+    const texture = await new THREE.TextureLoader().loadAsync(`${photo.url}?max_side=${side}`);
+    texture.colorSpace = THREE.SRGBColorSpace;
+    texture.anisotropy = renderer.capabilities.getMaxAnisotropy();
+    if (entry.texture) entry.texture.dispose();
+    entry.texture = texture;
+    entry.overlay.material.map = texture;
+    entry.overlay.material.color.set(0xffffff);
+    entry.overlay.material.needsUpdate = true;
+    entry.photoId = photo.id;
+  } catch (err) {
+    avreg.toast(`The photo of ${entry.data.name} could not be loaded`);
+  }
+  requestRender();
+}
+
+async function loadModel() {
+  const response = await fetch(`/api/v1/sites/${siteId}/model`, { credentials: "same-origin" });
+  if (response.status === 404) return null; // no model uploaded: keypoints only
+  if (!response.ok) throw new Error(`the site model answered ${response.status}`);
+  const data = await response.arrayBuffer();
+  const gltf = await new GLTFLoader().parseAsync(data, "");
+  gltf.scene.name = "site-model";
+  world.add(gltf.scene); // already in the glTF frame (y up), metres
+  state.bounds.union(new THREE.Box3().setFromObject(gltf.scene));
+  return gltf.scene;
+}
+
+function disposeWorld() {
+  world.traverse((o) => {
+    if (o.geometry) o.geometry.dispose();
+    if (o.material) {
+      if (o.material.map && o.material.map !== iconTexture && o.material.map !== ringTexture) o.material.map.dispose();
+      o.material.dispose();
+    }
+  });
+  world.clear();
+  state.cameras.clear();
+  state.bounds.makeEmpty();
+}
+
+async function load() {
+  const bundle = await avreg.api("GET", `sites/${siteId}/scene?frame=gltf`);
+  disposeWorld();
+  state.bundle = bundle;
+  buildKeypoints(bundle);
+  const photos = [];
+  for (const cam of bundle.cameras) {
+    const entry = buildCamera(bundle, cam);
+    state.cameras.set(cam.id, entry);
+    photos.push(loadPhoto(entry, cam.latest_photo));
+  }
+  const model = loadModel().catch((err) => avreg.toast(`The site model could not be loaded: ${err.message}`));
+  await Promise.all([...photos, model]);
+  if (state.bounds.isEmpty()) state.bounds.set(new THREE.Vector3(-5, 0, -5), new THREE.Vector3(5, 3, 5));
+  const size = state.bounds.getSize(new THREE.Vector3()).length();
+  view.near = Math.max(0.01, size / 2000);
+  view.far = Math.max(100, size * 20);
+  const grid = new THREE.GridHelper(Math.ceil(size * 1.5), Math.ceil(size * 1.5), 0x3a4654, 0x27313d);
+  grid.position.y = Math.min(0, state.bounds.min.y);
+  grid.name = "grid";
+  world.add(grid);
+  renderList();
+  const registered = bundle.cameras.filter((c) => c.registration).length;
+  statusLine.textContent = `${bundle.assets.reduce((n, a) => n + a.model_keypoints.length, 0)} model keypoints · ` +
+    `${registered} of ${bundle.cameras.length} cameras registered · frame ${bundle.axis_mapping}`;
+}
+
+// ---- the camera list ------------------------------------------------------------------------
+
+function renderList() {
+  list.replaceChildren();
+  if (!state.bundle.cameras.length) {
+    const li = document.createElement("li");
+    li.className = "muted";
+    li.textContent = "No cameras on this site yet.";
+    list.append(li);
+  }
+  const assets = new Map(state.bundle.assets.map((a) => [a.id, a.name]));
+  for (const cam of state.bundle.cameras) {
+    const li = document.createElement("li");
+    li.dataset.cameraId = cam.id;
+    li.classList.toggle("on", cam.id === state.selectedId);
+    const name = document.createElement(cameraPage ? "a" : "b");
+    if (cameraPage) name.href = cameraPage.replace("999999999", cam.id);
+    name.textContent = cam.name;
+    const meta = document.createElement("span");
+    meta.className = "muted";
+    const reg = cam.registration;
+    meta.textContent = ` ${assets.get(cam.asset_id)} · ${cam.mode}` +
+      (reg ? ` · d_pnp ${reg.d_pnp.toFixed(2)} px` : " · not registered");
+    const button = document.createElement("button");
+    button.type = "button";
+    button.className = "view-from";
+    button.textContent = "View from this camera";
+    button.disabled = !reg;
+    button.addEventListener("click", () => viewFrom(cam.id));
+    li.append(name, meta, document.createElement("br"), button);
+    list.append(li);
+  }
+}
+
+// ---- views ------------------------------------------------------------------------------------
+
+function layout() {
+  const box = stage.getBoundingClientRect();
+  let w = Math.max(1, Math.floor(box.width));
+  let h = Math.max(1, Math.floor(box.height));
+  const entry = state.cameras.get(state.selectedId);
+  if (state.mode === "camera" && entry) {
+    // Letterbox to the photo's aspect: the canvas is the photo, scaled.
+    const aspect = entry.reg.intrinsics.width / entry.reg.intrinsics.height;
+    if (w / h > aspect) w = Math.max(1, Math.floor(h * aspect));
+    else h = Math.max(1, Math.floor(w / aspect));
+  }
+  renderer.setSize(w, h);
+  applyProjection();
+  requestRender();
+}
+
+function applyProjection() {
+  const entry = state.cameras.get(state.selectedId);
+  const size = renderer.getSize(new THREE.Vector2());
+  if (state.mode === "camera" && entry) {
+    // The registration's intrinsics: vertical FoV from fy, the horizontal one from fx, and the
+    // principal point as a view offset (zero for a centred one).
+    // Offsets are in units of the normalised image plane (pixels / f), where a centred frustum
+    // spans W/fx × H/fy; setViewOffset also sets aspect = fullWidth / fullHeight.
+    const { fx, fy, cx, cy, width: W, height: H } = entry.reg.intrinsics;
+    view.fov = entry.reg.camera.vertical_fov_deg;
+    view.aspect = (W / fx) / (H / fy);
+    if (Math.abs(cx - W / 2) > 1e-9 || Math.abs(cy - H / 2) > 1e-9) {
+      const w = W / fx;
+      const h = H / fy;
+      view.setViewOffset(w, h, (W / 2 - cx) / fx, (H / 2 - cy) / fy, w, h);
+    } else view.clearViewOffset();
+  } else {
+    view.aspect = size.x / size.y;
+    view.clearViewOffset();
+  }
+  view.updateProjectionMatrix();
+}
+
+function viewFrom(id) {
+  const entry = state.cameras.get(id);
+  if (!entry || !entry.reg) {
+    avreg.toast("This camera has no registration yet: calibrate it first.");
+    return false;
+  }
+  state.selectedId = id;
+  state.mode = "camera";
+  state.serverQuality = null;
+  const reg = entry.reg;
+  const q = quat(reg.camera.rotation);
+  // Orbit about the point the camera looks at on the overlay, turning about its own up axis.
+  makeControls(new THREE.Vector3(0, 1, 0).applyQuaternion(q));
+  // The pose is set after the controls (their constructor aims the camera with lookAt) and
+  // as is: lookAt would only reproduce it up to rounding.
+  view.position.copy(vec(reg.camera.position));
+  view.quaternion.copy(q);
+  const forward = new THREE.Vector3(0, 0, -1).applyQuaternion(q);
+  controls.target.copy(view.position).addScaledVector(forward, reg.overlay.distance);
+  const url = new URL(window.location.href);
+  url.searchParams.set("camera", id);
+  history.replaceState(null, "", url);
+  for (const li of list.children) li.classList.toggle("on", Number(li.dataset.cameraId) === id);
+  for (const [other, e] of state.cameras) {
+    if (e.frustum) e.frustum.material.color.set(other === id ? COLORS.frustumSelected : COLORS.frustum);
+  }
+  hud.hidden = false;
+  hud.querySelector(".scene-hud-name").textContent = `${entry.data.name} (camera ${id})`;
+  hud.querySelector(".scene-hud-threshold").textContent = entry.data.dav_threshold_px.toFixed(0);
+  layout();
+  requestQuality();
+  return true;
+}
+
+function overview() {
+  state.mode = "free";
+  const centre = state.bounds.getCenter(new THREE.Vector3());
+  const size = Math.max(2, state.bounds.getSize(new THREE.Vector3()).length());
+  view.fov = 50;
+  makeControls(new THREE.Vector3(0, 1, 0));
+  view.position.copy(centre).add(new THREE.Vector3(0.55, 0.45, 0.7).multiplyScalar(size));
+  controls.target.copy(centre);
+  layout();
+  controls.update();
+  const url = new URL(window.location.href);
+  url.searchParams.delete("camera");
+  history.replaceState(null, "", url);
+  requestQuality();
+}
+
+// ---- d_av, live and from the server -----------------------------------------------------------
+
+function viewportSize() {
+  return renderer.getSize(new THREE.Vector2());
+}
+
+// Canvas pixels (origin top-left, y down) of world points seen by the viewer; null behind it.
+function project(points) {
+  view.updateMatrixWorld();
+  const size = viewportSize();
+  return points.map((p) => {
+    const local = p.clone().applyMatrix4(view.matrixWorldInverse);
+    if (local.z >= 0) return null; // a three.js camera looks along −z
+    const ndc = local.applyMatrix4(view.projectionMatrix);
+    return { x: ((ndc.x + 1) / 2) * size.x, y: ((1 - ndc.y) / 2) * size.y };
+  });
+}
+
+// eq. 19 over the visible pairs: mean distance between overlay and model keypoints, px.
+function liveDav(entry) {
+  if (!entry.pairs.length) return null;
+  const model = project(entry.pairs.map((p) => p.model));
+  const over = project(entry.pairs.map((p) => p.overlay));
+  let sum = 0;
+  let n = 0;
+  for (let i = 0; i < model.length; i++) {
+    if (!model[i] || !over[i]) continue;
+    sum += Math.hypot(over[i].x - model[i].x, over[i].y - model[i].y);
+    n++;
+  }
+  return n ? sum / n : Infinity;
+}
+
+function viewerBody() {
+  const size = viewportSize();
+  const q = view.quaternion.clone().normalize();
+  return {
+    frame: "gltf",
+    viewer: {
+      position: { x: view.position.x, y: view.position.y, z: view.position.z },
+      rotation: { x: q.x, y: q.y, z: q.z, w: q.w },
+      vertical_fov_deg: view.fov,
+      viewport: { width: Math.round(size.x), height: Math.round(size.y) },
+    },
+  };
+}
+
+let qualityInFlight = null;
+let qualityAgain = false;
+let qualityLast = 0;
+let qualityTimer = null;
+
+function requestQuality() {
+  clearTimeout(qualityTimer);
+  qualityTimer = null;
+  if (qualityInFlight) {
+    qualityAgain = true;
+    return qualityInFlight;
+  }
+  const id = state.selectedId;
+  if (id === null) return Promise.resolve(null);
+  qualityLast = performance.now();
+  qualityInFlight = avreg
+    .api("POST", `cameras/${id}/registration/quality`, viewerBody())
+    .then((answer) => {
+      if (id === state.selectedId) {
+        state.serverQuality = answer;
+        state.serverError = null;
+      }
+    })
+    .catch((err) => {
+      state.serverQuality = null;
+      state.serverError = err.status === 422 ? "no keypoint in view" : err.message;
+    })
+    .finally(() => {
+      qualityInFlight = null;
+      updateHud();
+      if (qualityAgain) {
+        qualityAgain = false;
+        requestQuality();
+      }
+    });
+  return qualityInFlight;
+}
+
+function qualitySoon() {
+  if (qualityTimer) return;
+  const wait = Math.max(0, QUALITY_INTERVAL_MS - (performance.now() - qualityLast));
+  qualityTimer = setTimeout(requestQuality, wait);
+}
+
+// The server's d_av for the view as it is now (waits for a request under way, then asks).
+async function serverQuality() {
+  while (qualityInFlight) await qualityInFlight;
+  await requestQuality();
+  while (qualityInFlight) await qualityInFlight;
+  return state.serverQuality;
+}
+
+// ---- rendering --------------------------------------------------------------------------------
+
+function updateVisibility() {
+  for (const entry of state.cameras.values()) {
+    if (!entry.overlay) continue;
+    entry.dav = liveDav(entry);
+    const threshold = entry.data.dav_threshold_px;
+    const within = entry.dav !== null && entry.dav <= threshold;
+    const show = Boolean(entry.texture) && (within || state.alwaysPhotos);
+    entry.overlay.visible = show;
+    entry.overlay.material.opacity = state.opacity;
+    entry.overlay.material.depthWrite = state.opacity >= 1;
+    entry.icon.visible = !show;
+  }
+}
+
+function updateHud() {
+  const entry = state.cameras.get(state.selectedId);
+  if (!entry) return;
+  const dav = entry.dav;
+  const text = dav === null ? "–" : Number.isFinite(dav) ? dav.toFixed(2) : "∞";
+  hud.querySelector(".scene-hud-dav").textContent = text;
+  const server = state.serverQuality;
+  hud.querySelector(".scene-hud-server").textContent = server
+    ? `${server.d_av.toFixed(2)} px` : state.serverError || "…";
+  const threshold = entry.data.dav_threshold_px;
+  const shown = entry.overlay && entry.overlay.visible;
+  hud.querySelector(".scene-hud-state").textContent = !entry.texture
+    ? "no photo yet"
+    : shown
+      ? (dav !== null && dav <= threshold ? "photo shown" : "photo shown (any d_av)")
+      : `photo hidden: d_av above ${threshold.toFixed(0)} px`;
+  hud.dataset.dav = dav === null ? "" : String(dav);
+  hud.dataset.overlay = shown ? "shown" : "hidden";
+  hud.classList.toggle("over", dav !== null && dav > threshold);
+}
+
+function renderNow() {
+  updateVisibility();
+  renderer.render(scene, view);
+  updateHud();
+}
+
+let frameRequest = null;
+const frameWaiters = [];
+function requestRender() {
+  if (frameRequest !== null) return;
+  frameRequest = requestAnimationFrame(() => {
+    frameRequest = null;
+    renderNow();
+    frameWaiters.splice(0).forEach((resolve) => resolve());
+  });
+}
+const nextFrame = () => new Promise((resolve) => {
+  frameWaiters.push(resolve);
+  requestRender();
+});
+
+// ---- wiring ---------------------------------------------------------------------------------
+
+document.getElementById("scene-overview").addEventListener("click", overview);
+document.getElementById("scene-always-photos").addEventListener("change", (e) => {
+  state.alwaysPhotos = e.target.checked;
+  requestRender();
+});
+document.getElementById("scene-opacity").addEventListener("input", (e) => {
+  state.opacity = Number(e.target.value);
+  requestRender();
+});
+new ResizeObserver(() => layout()).observe(stage);
+
+function siteEvent(detail) {
+  return detail && state.cameras.has(detail.camera_id);
+}
+document.addEventListener("avreg:photo.created", (e) => {
+  if (!siteEvent(e.detail)) return;
+  const entry = state.cameras.get(e.detail.camera_id);
+  const photo = Object.assign({}, entry.data.latest_photo || {}, {
+    id: e.detail.photo_id, url: e.detail.url, width: entry.data.width, height: entry.data.height,
+  });
+  loadPhoto(entry, photo);
+});
+document.addEventListener("avreg:registration.updated", (e) => {
+  if (!siteEvent(e.detail)) return;
+  const selected = state.selectedId;
+  const mode = state.mode;
+  load().then(() => {
+    if (mode === "camera" && selected === e.detail.camera_id) viewFrom(selected);
+    else requestRender();
+  }).catch((err) => avreg.toast(err.message));
+});
+
+window.avregScene = {
+  ready,
+  THREE,
+  renderer,
+  scene,
+  get camera() { return view; },
+  get controls() { return controls; },
+  cameras: state.cameras,
+  viewFrom,
+  overview,
+  render: () => nextFrame(),
+  project: (id, which) => {
+    const entry = state.cameras.get(id);
+    return project(entry.pairs.map((p) => p[which]));
+  },
+  pairs: (id) => state.cameras.get(id).pairs.map((p) => p.name),
+  serverQuality,
+  // Render, bring the server's d_av up to date, and report what is on screen.
+  async settle() {
+    await nextFrame();
+    if (state.selectedId !== null) await serverQuality();
+    await nextFrame();
+    return this.state();
+  },
+  state() {
+    const entry = state.cameras.get(state.selectedId);
+    const size = viewportSize();
+    return {
+      selected: state.selectedId,
+      mode: state.mode,
+      dav: entry ? entry.dav : null,
+      serverDav: state.serverQuality ? state.serverQuality.d_av : null,
+      serverVisible: state.serverQuality ? state.serverQuality.overlay_visible : null,
+      threshold: entry ? entry.data.dav_threshold_px : null,
+      overlayVisible: entry && entry.overlay ? entry.overlay.visible : null,
+      iconVisible: entry && entry.icon ? entry.icon.visible : null,
+      canvas: { width: size.x, height: size.y },
+    };
+  },
+};
+
+load()
+  .then(() => {
+    root.dataset.ready = "loading";
+    if (initialCamera !== null && state.cameras.has(initialCamera) && viewFrom(initialCamera)) {
+      return window.avregScene.settle();
+    }
+    overview();
+    return window.avregScene.settle();
+  })
+  .then(() => {
+    root.dataset.ready = "true";
+    resolveReady(window.avregScene);
+  })
+  .catch((err) => {
+    statusLine.textContent = `The scene could not be loaded: ${err.message}`;
+    root.dataset.ready = "error";
+    rejectReady(err);
+    avreg.toast(err.message);
+  });
