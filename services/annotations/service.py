@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 from sqlalchemy import select
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, joinedload, selectinload
 
 from models import (
     ANNOTATION_SEVERITIES,
@@ -575,7 +575,16 @@ class ListFilters:
 
 
 def _filtered(site_id: int, filters: ListFilters) -> Any:
-    stmt = select(Annotation).where(Annotation.site_id == site_id)
+    stmt = (
+        select(Annotation)
+        .where(Annotation.site_id == site_id)
+        # One query per relation for the whole page, not one per annotation.
+        .options(
+            selectinload(Annotation.comments),
+            selectinload(Annotation.photos),
+            joinedload(Annotation.site),
+        )
+    )
     if filters.status:
         stmt = stmt.where(Annotation.status == filters.status)
     if filters.severity:
