@@ -32,6 +32,7 @@ FloatArray = NDArray[np.float64]
 MIN_DISTANCE = 1e-9  # metres: a hit must lie strictly in front of the ray's origin
 _PARALLEL_EPS = 1e-12
 _CHUNK = 200_000  # triangles per numpy block without Embree
+_JITTER_RAD = 1e-5
 
 try:  # Embree is optional (x86_64 wheels); the numpy path gives the same answers.
     import embreex  # noqa: F401
@@ -281,7 +282,16 @@ class TriangleMesh:
 
             local = trimesh.Trimesh(self.vertices - self.center, self.faces, process=False)
             self._embree = RayMeshIntersector(local)
-        ids = self._embree.intersects_id((o - self.center)[None, :], d[None, :], multiple_hits=True)
+        # The ray and four neighbours 1e-5 rad off: a single-precision traversal that slips
+        # through a shared edge or vertex still names the triangles around it, which the
+        # exact test then checks on the ray itself.
+        helper = np.array([1.0, 0.0, 0.0]) if abs(d[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        u = np.cross(d, helper)
+        u /= np.linalg.norm(u)
+        v = np.cross(d, u)
+        directions = np.vstack([d, d + _JITTER_RAD * np.array([u, -u, v, -v])])
+        origins = np.repeat((o - self.center)[None, :], len(directions), axis=0)
+        ids = self._embree.intersects_id(origins, directions, multiple_hits=True)
         return np.unique(np.asarray(ids, dtype=np.int64))
 
     def _exact(self, o: FloatArray, d: FloatArray, ids: NDArray[np.int64]) -> tuple[int, float]:

@@ -163,3 +163,24 @@ def test_plane_and_rectangle():
     assert out is None
     assert intersect_plane((0, 0, 0), (0, 0, -1), (0, 0, 10), (0, 0, 1)) is None  # behind
     assert intersect_plane((0, 0, 0), (1, 0, 0), (0, 0, 10), (0, 0, 1)) is None  # parallel
+
+
+@pytest.mark.parametrize("engine", ["embree", "numpy"])
+def test_rays_through_shared_edges_and_vertices_hit_the_near_face(engine, monkeypatch):
+    if engine == "embree" and not rays.HAVE_EMBREE:
+        pytest.skip("embreex is not installed")
+    monkeypatch.setattr(rays, "HAVE_EMBREE", engine == "embree")
+    mesh = box_mesh(extents=(2.0, 2.0, 2.0))
+    rng = np.random.default_rng(0)
+    for i in range(300):
+        s = rng.uniform(-1, 1)
+        # The front face's diagonal (two triangles share it), its corners and its rim.
+        target = [
+            np.array([-1.0, s, s]),
+            np.array([-1.0, s, -s]),
+            np.array([-1.0, 1.0, 1.0]),
+            np.array([-1.0, -1.0, s]),
+        ][i % 4]
+        o = np.array([-10.0, rng.uniform(-3, 3), rng.uniform(-3, 3)])
+        hit = mesh.intersect(o, target - o)
+        assert hit is not None and np.allclose(hit.point, target, atol=1e-9), (o, target)
