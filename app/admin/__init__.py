@@ -31,5 +31,6 @@ def init_app(app: Flask) -> None:
 
 
 from app.admin import auth as _auth  # noqa: E402,F401  (views register on bp)
+from app.admin import camera as _camera  # noqa: E402,F401
 from app.admin import scene as _scene  # noqa: E402,F401
 from app.admin import setup as _setup  # noqa: E402,F401

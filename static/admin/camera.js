@@ -1,0 +1,815 @@
+// The camera page (issue 5 §3): keypoints placed on the photo by clicking, calibration, the
+// residuals drawn on the photo, the d_pnp(f) curve of paper 001 Fig. 14, registration and
+// photo history. Everything goes through the JSON API (window.avreg.api, admin.js).
+//
+// Coordinates: the photo SVG's viewBox is the image in pixels (0 0 width height), origin at
+// the top-left pixel's corner, x right, y down (DESIGN §4), so a pointer position maps to
+// image pixels by the SVG's own screen transform, exactly, at any display scale.
+
+const SVG_NS = "http://www.w3.org/2000/svg";
+const DEFAULT_F_MIN = 0.4;
+const DEFAULT_F_MAX = 4.0;
+const PLOT_POINTS = 120;
+const DRAG_THRESHOLD_PX = 3; // screen px a press must travel to count as a drag
+const NICE_FACTORS = [1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000];
+
+const root = document.getElementById("camera-page");
+const avreg = window.avreg;
+const cam = {
+  id: Number(root.dataset.cameraId),
+  assetId: Number(root.dataset.assetId),
+  width: Number(root.dataset.width),
+  height: Number(root.dataset.height),
+};
+const canEdit = root.dataset.canEdit === "true";
+
+const el = (id) => document.getElementById(id);
+const svg = el("camera-svg");
+const layers = {
+  keypoints: el("layer-keypoints"),
+  residuals: el("layer-residuals"),
+  pending: el("layer-pending"),
+};
+
+const state = {
+  model: [], // [{name, x, y, z}] of the asset
+  points: [], // [{name, x, y}] as edited, image px
+  saved: [], // the same, as last read from or written to the server
+  selected: null, // name of the selected keypoint
+  pending: null, // {x, y}: a click waiting for its name
+  registration: null, // the registration shown (API shape)
+  registrations: [],
+  photos: [], // oldest first (the slider runs left = oldest to right = newest)
+  photoIndex: -1,
+};
+
+// ---------------------------------------------------------------------------- helpers
+
+function svgEl(tag, attrs, parent) {
+  const node = document.createElementNS(SVG_NS, tag);
+  for (const [k, v] of Object.entries(attrs || {})) node.setAttribute(k, v);
+  if (parent) parent.appendChild(node);
+  return node;
+}
+
+const round3 = (v) => Math.round(v * 1000) / 1000;
+const fmt = (v, digits) => (v === null || v === undefined || !Number.isFinite(v) ? "—" : v.toFixed(digits));
+const when = (iso) => {
+  const d = new Date(iso);
+  return Number.isNaN(d.getTime()) ? iso : d.toLocaleString(undefined, { dateStyle: "medium", timeStyle: "medium" });
+};
+const samePoints = (a, b) =>
+  a.length === b.length &&
+  a.every((p, i) => p.name === b[i].name && Math.abs(p.x - b[i].x) < 1e-6 && Math.abs(p.y - b[i].y) < 1e-6);
+const modelNames = () => new Set(state.model.map((m) => m.name));
+const dirty = () => !samePoints(state.points, state.saved);
+
+// Screen px per image px, to draw markers at a constant size on screen.
+function imagePerScreen() {
+  const box = el("photo-bg").getBoundingClientRect();
+  return box.width > 0 ? cam.width / box.width : 1;
+}
+
+// A pointer event → image pixels, clamped to the image.
+function toImage(event) {
+  const m = svg.getScreenCTM().inverse();
+  const p = new DOMPoint(event.clientX, event.clientY).matrixTransform(m);
+  return { x: Math.min(Math.max(p.x, 0), cam.width), y: Math.min(Math.max(p.y, 0), cam.height) };
+}
+
+function clear(node) {
+  while (node.firstChild) node.removeChild(node.firstChild);
+}
+
+// ---------------------------------------------------------------------------- drawing
+
+function drawKeypoints() {
+  const k = imagePerScreen();
+  const known = modelNames();
+  const rejected = new Set(state.registration && !stale() ? state.registration.rejected_keypoints : []);
+  const showNames = el("show-names").checked;
+  clear(layers.keypoints);
+  for (const p of state.points) {
+    const g = svgEl("g", {
+      class: "kp",
+      "data-name": p.name,
+      "data-x": p.x,
+      "data-y": p.y,
+      transform: `translate(${p.x} ${p.y})`,
+    }, layers.keypoints);
+    if (p.name === state.selected) g.classList.add("selected");
+    if (!known.has(p.name)) g.classList.add("unknown");
+    if (rejected.has(p.name)) g.classList.add("rejected");
+    svgEl("circle", { class: "hit", r: 10 * k }, g);
+    svgEl("circle", { class: "ring", r: 6 * k, "stroke-width": 2 * k }, g);
+    const c = 10 * k;
+    svgEl("path", { class: "cross", d: `M${-c} 0 H${-2.5 * k} M${2.5 * k} 0 H${c} M0 ${-c} V${-2.5 * k} M0 ${2.5 * k} V${c}`, "stroke-width": 1.5 * k }, g);
+    if (showNames) {
+      const t = svgEl("text", { x: 9 * k, y: -9 * k, "font-size": 13 * k, "stroke-width": 3 * k }, g);
+      t.textContent = p.name;
+    }
+  }
+  clear(layers.pending);
+  if (state.pending) {
+    svgEl("circle", {
+      class: "pending", cx: state.pending.x, cy: state.pending.y, r: 7 * k, "stroke-width": 2 * k,
+      "stroke-dasharray": `${3 * k} ${2 * k}`,
+    }, layers.pending);
+  }
+}
+
+// A magnification that makes the typical residual a visible arrow: a round number (1, 2, 5…).
+function magnification(residuals) {
+  const norms = residuals.filter((r) => !r.rejected).map((r) => Math.hypot(r.dx, r.dy)).sort((a, b) => a - b);
+  if (!norms.length) return 1;
+  const median = norms[Math.floor(norms.length / 2)] || norms[norms.length - 1];
+  const wanted = (0.04 * Math.max(cam.width, cam.height)) / Math.max(median, 1e-6);
+  let best = 1;
+  for (const f of NICE_FACTORS) if (f <= wanted) best = f;
+  return best;
+}
+
+function drawResiduals() {
+  const reg = state.registration;
+  clear(layers.residuals);
+  const legend = el("residual-legend");
+  if (!reg || !el("show-residuals").checked) {
+    legend.hidden = true;
+    return;
+  }
+  const k = imagePerScreen();
+  const factor = magnification(reg.residuals);
+  for (const r of reg.residuals) {
+    const g = svgEl("g", { class: "residual" + (r.rejected ? " rejected" : ""), "data-name": r.name }, layers.residuals);
+    svgEl("line", {
+      x1: r.x, y1: r.y, x2: r.x + factor * r.dx, y2: r.y + factor * r.dy,
+      "stroke-width": 2 * k, "marker-end": "url(#residual-arrow)",
+    }, g);
+    if (r.rejected) {
+      svgEl("circle", { class: "rejected-mark", cx: r.x, cy: r.y, r: 14 * k, "stroke-width": 2.5 * k }, g);
+    }
+  }
+  const rejected = reg.rejected_keypoints.length;
+  legend.dataset.magnification = String(factor);
+  legend.innerHTML = "";
+  const arrow = document.createElement("span");
+  arrow.className = "swatch residual";
+  legend.append(arrow, ` residual vectors (reprojected − observed) drawn ×${factor}`);
+  if (rejected) {
+    const ring = document.createElement("span");
+    ring.className = "swatch rejected";
+    legend.append(" · ", ring, ` rejected as outliers: ${reg.rejected_keypoints.join(", ")}`);
+  }
+  if (stale()) legend.append(" · drawn at the positions of that calibration (keypoints moved since)");
+  legend.hidden = false;
+}
+
+function drawTable() {
+  const tbody = el("keypoints-table").querySelector("tbody");
+  const known = modelNames();
+  const reg = state.registration && !stale() ? state.registration : null;
+  const residual = new Map(reg ? reg.residuals.map((r) => [r.name, r]) : []);
+  clear(tbody);
+  for (const p of state.points) {
+    const tr = document.createElement("tr");
+    tr.dataset.name = p.name;
+    if (p.name === state.selected) tr.classList.add("selected");
+    const r = residual.get(p.name);
+    const cells = [p.name, p.x.toFixed(2), p.y.toFixed(2), r ? Math.hypot(r.dx, r.dy).toFixed(2) : "—"];
+    for (const text of cells) {
+      const td = document.createElement("td");
+      td.textContent = text;
+      tr.appendChild(td);
+    }
+    if (!known.has(p.name)) {
+      tr.classList.add("unknown");
+      tr.cells[0].title = "no model keypoint has this name: it is not used by the calibration";
+      tr.cells[0].append(" ", Object.assign(document.createElement("span"), { className: "badge warn", textContent: "not in model" }));
+    }
+    if (r && r.rejected) {
+      tr.classList.add("rejected");
+      tr.cells[0].append(" ", Object.assign(document.createElement("span"), { className: "badge bad", textContent: "rejected" }));
+    }
+    if (canEdit) {
+      const td = document.createElement("td");
+      const b = Object.assign(document.createElement("button"), { type: "button", className: "link", textContent: "remove" });
+      b.dataset.remove = p.name;
+      td.appendChild(b);
+      tr.appendChild(td);
+    }
+    tbody.appendChild(tr);
+  }
+  if (!state.points.length) {
+    const tr = document.createElement("tr");
+    tr.className = "empty";
+    tr.innerHTML = `<td colspan="${canEdit ? 5 : 4}" class="muted">No keypoints yet.</td>`;
+    tbody.appendChild(tr);
+  }
+  const placed = state.points.filter((p) => known.has(p.name)).length;
+  el("kp-count").textContent = `${placed} of ${state.model.length} model keypoints placed`;
+  const unplaced = unplacedNames();
+  el("kp-unplaced").textContent = unplaced.length && state.model.length ? `Not placed yet: ${unplaced.join(", ")}` : "";
+  if (canEdit) {
+    const isDirty = dirty();
+    el("kp-save").disabled = !isDirty;
+    el("kp-revert").disabled = !isDirty;
+    el("kp-status").textContent = isDirty ? "unsaved changes" : "";
+    el("kp-status").classList.toggle("warn", isDirty);
+  }
+}
+
+function render() {
+  drawResiduals();
+  drawKeypoints();
+  drawTable();
+  el("result-stale").hidden = !(state.registration && stale());
+}
+
+// The shown registration's keypoints differ from those on the page.
+function stale() {
+  const reg = state.registration;
+  if (!reg) return false;
+  const now = new Map(state.points.map((p) => [p.name, p]));
+  return reg.residuals.some((r) => {
+    const p = now.get(r.name);
+    return !p || Math.abs(p.x - r.x) > 1e-3 || Math.abs(p.y - r.y) > 1e-3;
+  }) || state.points.some((p) => modelNames().has(p.name) && !reg.residuals.some((r) => r.name === p.name));
+}
+
+function unplacedNames() {
+  const placed = new Set(state.points.map((p) => p.name));
+  return state.model.map((m) => m.name).filter((n) => !placed.has(n));
+}
+
+// ---------------------------------------------------------------------------- editing
+
+function select(name) {
+  state.selected = name;
+  render();
+}
+
+function openPicker(at) {
+  state.pending = at;
+  const picker = el("kp-picker");
+  const names = unplacedNames();
+  const choose = el("kp-name");
+  clear(choose);
+  for (const n of names) choose.appendChild(new Option(n, n));
+  el("kp-picker-choose").hidden = names.length === 0;
+  el("kp-picker-none").hidden = names.length !== 0;
+  if (!state.model.length) el("kp-picker-none").textContent = "The asset has no model keypoints: add them on its page first.";
+  el("kp-picker-at").textContent = `x ${at.x.toFixed(1)}, y ${at.y.toFixed(1)} px`;
+  // Place the popover beside the point, inside the stage.
+  const stage = el("photo-stage").getBoundingClientRect();
+  const box = el("photo-bg").getBoundingClientRect();
+  const left = box.left - stage.left + (at.x / cam.width) * box.width;
+  const top = box.top - stage.top + (at.y / cam.height) * box.height;
+  picker.hidden = false;
+  const w = picker.offsetWidth;
+  const h = picker.offsetHeight;
+  picker.style.left = `${Math.max(0, Math.min(left + 14, stage.width - w))}px`;
+  picker.style.top = `${Math.max(0, Math.min(top + 14, stage.height - h))}px`;
+  drawKeypoints();
+  if (names.length) choose.focus();
+}
+
+function closePicker() {
+  state.pending = null;
+  const picker = el("kp-picker");
+  if (picker) {
+    // Give the keyboard back to the photo (Delete removes the selected point).
+    if (picker.contains(document.activeElement)) svg.focus({ preventScroll: true });
+    picker.hidden = true;
+  }
+  drawKeypoints();
+}
+
+function addPending() {
+  const name = el("kp-name").value;
+  if (!state.pending || !name) return;
+  state.points.push({ name, x: round3(state.pending.x), y: round3(state.pending.y) });
+  state.selected = name;
+  closePicker();
+  render();
+}
+
+function removePoint(name) {
+  state.points = state.points.filter((p) => p.name !== name);
+  if (state.selected === name) state.selected = null;
+  render();
+}
+
+function installEditing() {
+  let press = null; // {id, name, start: {clientX, clientY}, offset: {dx, dy}, dragging}
+
+  svg.addEventListener("pointerdown", (e) => {
+    if (e.button !== 0) return;
+    const g = e.target.closest("g.kp");
+    const at = toImage(e);
+    if (g) {
+      const p = state.points.find((q) => q.name === g.dataset.name);
+      press = { id: e.pointerId, name: p.name, start: e, offset: { dx: p.x - at.x, dy: p.y - at.y }, dragging: false };
+      svg.setPointerCapture(e.pointerId);
+      if (state.selected !== p.name) select(p.name);
+    } else {
+      press = { id: e.pointerId, name: null, start: e, dragging: false };
+    }
+    e.preventDefault();
+  });
+
+  svg.addEventListener("pointermove", (e) => {
+    if (!press || e.pointerId !== press.id || !press.name) return;
+    const moved = Math.hypot(e.clientX - press.start.clientX, e.clientY - press.start.clientY);
+    if (!press.dragging && moved < DRAG_THRESHOLD_PX) return;
+    press.dragging = true;
+    const at = toImage(e);
+    const p = state.points.find((q) => q.name === press.name);
+    p.x = round3(Math.min(Math.max(at.x + press.offset.dx, 0), cam.width));
+    p.y = round3(Math.min(Math.max(at.y + press.offset.dy, 0), cam.height));
+    drawKeypoints();
+  });
+
+  svg.addEventListener("pointerup", (e) => {
+    if (!press || e.pointerId !== press.id) return;
+    const done = press;
+    press = null;
+    if (svg.hasPointerCapture(e.pointerId)) svg.releasePointerCapture(e.pointerId);
+    if (done.name) {
+      if (done.dragging) render();
+      return;
+    }
+    const moved = Math.hypot(e.clientX - done.start.clientX, e.clientY - done.start.clientY);
+    if (moved >= DRAG_THRESHOLD_PX) return;
+    state.selected = null;
+    openPicker(toImage(e));
+    render();
+  });
+
+  svg.addEventListener("pointercancel", () => {
+    press = null;
+    render();
+  });
+
+  el("kp-add").addEventListener("click", addPending);
+  el("kp-cancel").addEventListener("click", closePicker);
+  el("kp-name").addEventListener("keydown", (e) => {
+    if (e.key === "Enter") {
+      e.preventDefault();
+      addPending();
+    }
+  });
+  document.addEventListener("keydown", (e) => {
+    if (e.key === "Escape" && state.pending) {
+      closePicker();
+      return;
+    }
+    const typing = e.target.closest && e.target.closest("input, select, textarea");
+    if ((e.key === "Delete" || e.key === "Backspace") && state.selected && !typing) {
+      e.preventDefault();
+      removePoint(state.selected);
+    }
+  });
+
+  el("keypoints-table").addEventListener("click", (e) => {
+    const remove = e.target.closest("[data-remove]");
+    if (remove) {
+      removePoint(remove.dataset.remove);
+      return;
+    }
+    const tr = e.target.closest("tr[data-name]");
+    if (tr) select(tr.dataset.name);
+  });
+
+  el("kp-save").addEventListener("click", () => saveKeypoints().catch(() => {}));
+  el("kp-revert").addEventListener("click", () => {
+    state.points = state.saved.map((p) => ({ ...p }));
+    state.selected = null;
+    closePicker();
+    render();
+  });
+  el("calibrate-form").addEventListener("submit", (e) => {
+    e.preventDefault();
+    calibrate();
+  });
+  window.addEventListener("beforeunload", (e) => {
+    if (dirty()) {
+      e.preventDefault();
+      e.returnValue = "";
+    }
+  });
+}
+
+// ---------------------------------------------------------------------------- keypoints
+
+function setKeypoints(items) {
+  state.saved = items.map((p) => ({ name: p.name, x: p.x, y: p.y }));
+  state.points = state.saved.map((p) => ({ ...p }));
+}
+
+function showProblem(container, error, label) {
+  clear(container);
+  const problems = (error.problem && error.problem.errors) || [];
+  const lines = problems.length ? problems.map((p) => [p.field, `${label(p.field)}${p.message}`]) : [["form", error.message]];
+  for (const [field, text] of lines) {
+    const p = document.createElement("p");
+    p.className = "error";
+    p.dataset.field = field;
+    p.textContent = text;
+    container.appendChild(p);
+  }
+}
+
+async function saveKeypoints() {
+  const body = state.points.map((p) => ({ name: p.name, x: p.x, y: p.y }));
+  clear(el("kp-errors"));
+  el("kp-save").disabled = true;
+  el("kp-status").textContent = "saving…";
+  try {
+    const answer = await avreg.api("PUT", `cameras/${cam.id}/keypoints`, body);
+    setKeypoints(answer.items);
+    render();
+    el("kp-status").textContent = `saved ${answer.items.length} keypoints`;
+    el("kp-status").classList.remove("warn");
+    el("kp-status").dataset.saved = String(answer.items.length);
+    return answer;
+  } catch (error) {
+    // Field "3.x" names the fourth keypoint: say which one.
+    showProblem(el("kp-errors"), error, (field) => {
+      const i = Number(String(field).split(".")[0]);
+      return Number.isInteger(i) && body[i] ? `${body[i].name}: ` : "";
+    });
+    el("kp-status").textContent = "not saved";
+    drawTable();
+    throw error;
+  }
+}
+
+// ---------------------------------------------------------------------------- calibration
+
+function clearFieldErrors() {
+  for (const p of el("calibrate-form").querySelectorAll("p.error[data-field]")) {
+    p.hidden = true;
+    p.textContent = "";
+  }
+  clear(el("calibrate-errors"));
+}
+
+function formRange() {
+  const form = el("calibrate-form");
+  if (!form && state.registration) {
+    // A viewer has no form: the range of the registration shown.
+    const p = state.registration.params;
+    return { f_min: p.f_min ?? DEFAULT_F_MIN, f_max: p.f_max ?? DEFAULT_F_MAX };
+  }
+  const read = (name, fallback) => {
+    const text = form ? form.elements[name].value.trim() : "";
+    return text === "" ? fallback : Number(text);
+  };
+  return { f_min: read("f_min", DEFAULT_F_MIN), f_max: read("f_max", DEFAULT_F_MAX) };
+}
+
+function showCalibrationErrors(error) {
+  const problems = (error.problem && error.problem.errors) || [];
+  const general = el("calibrate-errors");
+  let placed = false;
+  for (const pr of problems) {
+    const field = String(pr.field).replace(/^query\./, "");
+    const slot = el("calibrate-form").querySelector(`p.error[data-field="${field}"]`);
+    if (slot) {
+      slot.textContent = pr.message;
+      slot.hidden = false;
+      placed = true;
+    } else {
+      const p = document.createElement("p");
+      p.className = "error";
+      p.dataset.field = field;
+      p.textContent = pr.message;
+      general.appendChild(p);
+      placed = true;
+    }
+  }
+  if (!placed) {
+    const p = document.createElement("p");
+    p.className = "error";
+    p.dataset.field = "form";
+    p.textContent = error.status ? `${error.status}: ${error.message}` : error.message;
+    general.appendChild(p);
+  }
+}
+
+async function calibrate() {
+  const form = el("calibrate-form");
+  const button = el("calibrate-button");
+  clearFieldErrors();
+  const body = { method: form.elements.method.value };
+  for (const name of ["f_min", "f_max"]) {
+    const text = form.elements[name].value.trim();
+    if (text !== "") body[name] = Number(text);
+  }
+  button.disabled = true;
+  el("calibrate-status").textContent = "";
+  try {
+    if (dirty()) {
+      el("calibrate-status").textContent = "saving keypoints…";
+      try {
+        await saveKeypoints();
+      } catch (_) {
+        el("calibrate-status").textContent = "the keypoints could not be saved";
+        return;
+      }
+    }
+    el("calibrate-status").textContent = "calibrating…";
+    const reg = await avreg.api("POST", `cameras/${cam.id}/calibrate?frame=unity`, body);
+    el("calibrate-status").textContent = `done in ${reg.elapsed_ms.toFixed(1)} ms`;
+    showRegistration(reg);
+    markRegistered();
+    await loadRegistrations();
+  } catch (error) {
+    el("calibrate-status").textContent = "";
+    showCalibrationErrors(error);
+  } finally {
+    button.disabled = false;
+  }
+}
+
+function markRegistered() {
+  const badge = el("camera-status");
+  badge.innerHTML = '<span class="badge ok">registered</span>';
+}
+
+function showRegistration(reg) {
+  state.registration = reg;
+  const box = el("calibration-result");
+  box.hidden = false;
+  box.dataset.registrationId = String(reg.id);
+  const set = (key, text) => {
+    const dd = box.querySelector(`dd[data-key="${key}"]`);
+    dd.textContent = text;
+    return dd;
+  };
+  el("result-title").textContent = `#${reg.id} · ${reg.method} · ${when(reg.created_at)}${reg.created_by ? " · " + reg.created_by : ""}${reg.current ? " · current" : ""}`;
+  set("focal_length_scale", reg.focal_length_scale.toFixed(4)).dataset.value = String(reg.focal_length_scale);
+  set("fx", `${reg.intrinsics.fx.toFixed(1)} px`).dataset.value = String(reg.intrinsics.fx);
+  set("d_pnp", `${reg.d_pnp.toFixed(2)} px`).dataset.value = String(reg.d_pnp);
+  set("ex_pct", `${reg.ex_pct.toFixed(3)} %`).dataset.value = String(reg.ex_pct);
+  set("ey_pct", `${reg.ey_pct.toFixed(3)} %`).dataset.value = String(reg.ey_pct);
+  set("n_keypoints", `${reg.n_keypoints} matched, ${reg.n_inliers} kept`).dataset.value = String(reg.n_keypoints);
+  const rejected = set("rejected_keypoints", reg.rejected_keypoints.length ? reg.rejected_keypoints.join(", ") : "none");
+  rejected.dataset.value = reg.rejected_keypoints.join(",");
+  rejected.classList.toggle("error", reg.rejected_keypoints.length > 0);
+  set("elapsed_ms", `${reg.elapsed_ms.toFixed(1)} ms`).dataset.value = String(reg.elapsed_ms);
+  set("vertical_fov_deg", `${reg.camera.vertical_fov_deg.toFixed(2)}°`);
+  for (const tr of el("registrations").querySelectorAll("tr[data-registration-id]")) {
+    tr.classList.toggle("selected", Number(tr.dataset.registrationId) === reg.id);
+  }
+  render();
+  const range = { f_min: reg.params.f_min ?? DEFAULT_F_MIN, f_max: reg.params.f_max ?? DEFAULT_F_MAX };
+  plot(range, reg).catch(() => {});
+}
+
+async function loadRegistrations() {
+  const page = await avreg.api("GET", `cameras/${cam.id}/registrations?limit=100&frame=unity`);
+  state.registrations = page.items;
+  const tbody = el("registrations").querySelector("tbody");
+  clear(tbody);
+  for (const r of page.items) {
+    const tr = document.createElement("tr");
+    tr.dataset.registrationId = String(r.id);
+    tr.dataset.method = r.method;
+    if (state.registration && state.registration.id === r.id) tr.classList.add("selected");
+    const cells = [
+      `#${r.id}`,
+      when(r.created_at),
+      r.created_by || "—",
+      r.method,
+      r.focal_length_scale.toFixed(4),
+      r.intrinsics.fx.toFixed(1),
+      r.d_pnp.toFixed(2),
+      `${r.ex_pct.toFixed(2)} % / ${r.ey_pct.toFixed(2)} %`,
+      `${r.n_inliers}/${r.n_keypoints}${r.rejected_keypoints.length ? " (" + r.rejected_keypoints.join(", ") + " rejected)" : ""}`,
+    ];
+    for (const text of cells) {
+      const td = document.createElement("td");
+      td.textContent = text;
+      tr.appendChild(td);
+    }
+    const td = document.createElement("td");
+    if (r.current) td.innerHTML = '<span class="badge ok">current</span>';
+    tr.appendChild(td);
+    tbody.appendChild(tr);
+  }
+  if (!page.items.length) {
+    tbody.innerHTML = '<tr class="empty"><td colspan="10" class="muted">No calibration yet.</td></tr>';
+  }
+  return page.items;
+}
+
+// ---------------------------------------------------------------------------- the d_pnp(f) plot
+
+function niceTicks(lo, hi, count) {
+  const span = hi - lo;
+  if (!(span > 0)) return [lo];
+  const raw = span / count;
+  const mag = 10 ** Math.floor(Math.log10(raw));
+  const step = [1, 2, 2.5, 5, 10].map((m) => m * mag).find((s) => s >= raw) || 10 * mag;
+  const out = [];
+  for (let v = Math.ceil(lo / step) * step; v <= hi + step * 1e-9; v += step) out.push(Number(v.toPrecision(12)));
+  return out;
+}
+
+async function plot(range, reg) {
+  const status = el("plot-status");
+  const chart = el("focal-plot");
+  status.textContent = "computing…";
+  let scan;
+  try {
+    const q = new URLSearchParams({ f_min: range.f_min, f_max: range.f_max, n: PLOT_POINTS });
+    scan = await avreg.api("GET", `cameras/${cam.id}/focal-scan?${q}`);
+  } catch (error) {
+    chart.hidden = true;
+    status.textContent = "";
+    const p = Object.assign(document.createElement("span"), { className: "error", textContent: error.message });
+    p.dataset.field = ((error.problem && error.problem.errors) || [{ field: "form" }])[0].field;
+    status.appendChild(p);
+    throw error;
+  }
+  drawPlot(scan, reg);
+  status.textContent = `${scan.n} focal scales over [${scan.f_min}, ${scan.f_max}], ${scan.n_keypoints} keypoints; lowest d_pnp ${fmt(scan.best.d_pnp, 2)} px at f = ${scan.best.focal_length_scale.toFixed(3)}`;
+  return scan;
+}
+
+function drawPlot(scan, reg) {
+  const chart = el("focal-plot");
+  clear(chart);
+  chart.hidden = false;
+  const W = 640, H = 280, L = 58, R = 16, T = 14, B = 40;
+  const pts = scan.points.filter((p) => p.d_pnp !== null && Number.isFinite(p.d_pnp));
+  const ds = pts.map((p) => p.d_pnp);
+  const dMin = Math.min(...ds), dMax = Math.max(...ds);
+  // Fig. 14's values span orders of magnitude: a log axis when they do, so the valley shows.
+  const log = dMax / Math.max(dMin, 1e-9) > 30 && dMin > 0;
+  const yOf = log
+    ? (() => {
+      const a = Math.log10(Math.max(dMin, 1e-3)), b = Math.log10(dMax);
+      return (d) => T + (H - T - B) * (1 - (Math.log10(Math.max(d, 1e-3)) - a) / (b - a || 1));
+    })()
+    : (d) => T + (H - T - B) * (1 - d / (dMax || 1));
+  const xOf = (f) => L + (W - L - R) * ((f - scan.f_min) / (scan.f_max - scan.f_min));
+  chart.dataset.scale = log ? "log" : "linear";
+  chart.dataset.fMin = String(scan.f_min);
+  chart.dataset.fMax = String(scan.f_max);
+
+  const axes = svgEl("g", { class: "axes" }, chart);
+  svgEl("line", { x1: L, y1: H - B, x2: W - R, y2: H - B }, axes);
+  svgEl("line", { x1: L, y1: T, x2: L, y2: H - B }, axes);
+  for (const f of niceTicks(scan.f_min, scan.f_max, 8)) {
+    const x = xOf(f);
+    svgEl("line", { x1: x, y1: H - B, x2: x, y2: H - B + 4 }, axes);
+    svgEl("line", { x1: x, y1: T, x2: x, y2: H - B, class: "grid" }, axes);
+    const t = svgEl("text", { x, y: H - B + 16, "text-anchor": "middle" }, axes);
+    t.textContent = String(f);
+  }
+  const yTicks = log
+    ? (() => {
+      const out = [];
+      for (let e = Math.floor(Math.log10(Math.max(dMin, 1e-3))); e <= Math.ceil(Math.log10(dMax)); e++) {
+        for (const m of [1, 2, 5]) {
+          const v = m * 10 ** e;
+          if (v >= dMin * 0.999 && v <= dMax * 1.001) out.push(v);
+        }
+      }
+      return out;
+    })()
+    : niceTicks(0, dMax, 5);
+  for (const d of yTicks) {
+    const y = yOf(d);
+    svgEl("line", { x1: L - 4, y1: y, x2: L, y2: y }, axes);
+    svgEl("line", { x1: L, y1: y, x2: W - R, y2: y, class: "grid" }, axes);
+    const t = svgEl("text", { x: L - 7, y: y + 4, "text-anchor": "end" }, axes);
+    t.textContent = d >= 100 ? d.toFixed(0) : String(Number(d.toPrecision(3)));
+  }
+  const xl = svgEl("text", { x: (L + W - R) / 2, y: H - 6, "text-anchor": "middle", class: "label" }, axes);
+  xl.textContent = "focal length scale f = fx / image height";
+  const yl = svgEl("text", { x: 14, y: (T + H - B) / 2, "text-anchor": "middle", class: "label", transform: `rotate(-90 14 ${(T + H - B) / 2})` }, axes);
+  yl.textContent = log ? "d_pnp (px, log scale)" : "d_pnp (px)";
+
+  const d = pts.map((p, i) => `${i ? "L" : "M"}${xOf(p.focal_length_scale).toFixed(2)} ${yOf(p.d_pnp).toFixed(2)}`).join(" ");
+  svgEl("path", { id: "focal-curve", d, class: "curve", "data-points": String(pts.length) }, chart);
+
+  // The evaluations the calibration made (Algorithm 1's f2, f3 pairs; auto's iterates).
+  if (reg && reg.search_trace) {
+    const trace = svgEl("g", { class: "trace" }, chart);
+    for (const [f, dp] of reg.search_trace) {
+      if (f < scan.f_min || f > scan.f_max || !Number.isFinite(dp)) continue;
+      svgEl("circle", { cx: xOf(f), cy: yOf(Math.min(Math.max(dp, dMin), dMax)), r: 2.5 }, trace);
+    }
+  }
+  if (reg) {
+    const f = reg.focal_length_scale;
+    const g = svgEl("g", { id: "focal-chosen", class: "chosen", "data-f": String(f) }, chart);
+    const inside = f >= scan.f_min && f <= scan.f_max;
+    const x = xOf(Math.min(Math.max(f, scan.f_min), scan.f_max));
+    g.dataset.x = String(x);
+    svgEl("line", { x1: x, y1: T, x2: x, y2: H - B }, g);
+    const label = svgEl("text", { x: x + (x > W - 140 ? -6 : 6), y: T + 12, "text-anchor": x > W - 140 ? "end" : "start" }, g);
+    label.textContent = `f = ${f.toFixed(3)}, d_pnp = ${reg.d_pnp.toFixed(2)} px${inside ? "" : " (outside the plotted range)"}`;
+  }
+}
+
+// ---------------------------------------------------------------------------- photos
+
+function imageUrl(photo, newest) {
+  const side = Math.max(photo.width, photo.height);
+  // Browsers show no TIFF, and big photos are heavy: ask for a JPEG thumbnail then.
+  const needThumb = photo.content_type === "image/tiff" || side > 2048;
+  const q = needThumb ? `?max_side=${Math.min(2048, side - 1)}` : "";
+  return newest ? `/api/v1/cameras/${cam.id}/photos/latest${q}` : `/api/v1/photos/${photo.id}${q}`;
+}
+
+function showPhoto(index) {
+  const image = el("photo-image");
+  const label = el("photo-time");
+  const slider = el("photo-slider");
+  if (!state.photos.length) {
+    state.photoIndex = -1;
+    image.setAttribute("visibility", "hidden");
+    image.removeAttribute("href");
+    delete image.dataset.photoId;
+    delete label.dataset.capturedAt;
+    label.textContent = `No photo yet: keypoints can still be placed on this ${cam.width}×${cam.height} px canvas.`;
+    slider.hidden = true;
+    el("photo-latest").hidden = true;
+    return;
+  }
+  state.photoIndex = index;
+  const photo = state.photos[index];
+  const newest = index === state.photos.length - 1;
+  image.setAttribute("href", imageUrl(photo, newest));
+  image.setAttribute("visibility", "visible");
+  image.dataset.photoId = String(photo.id);
+  slider.max = String(state.photos.length - 1);
+  slider.value = String(index);
+  slider.hidden = state.photos.length < 2;
+  el("photo-latest").hidden = newest;
+  label.dataset.photoId = String(photo.id);
+  label.dataset.capturedAt = photo.captured_at;
+  label.textContent = `Captured ${when(photo.captured_at)} · ${newest ? "latest" : "older"} · ${index + 1} of ${state.photos.length}`;
+}
+
+async function loadPhotos() {
+  const page = await avreg.api("GET", `cameras/${cam.id}/photos?limit=500`);
+  const wasNewest = state.photoIndex === state.photos.length - 1;
+  const shownId = state.photoIndex >= 0 ? state.photos[state.photoIndex].id : null;
+  state.photos = page.items.slice().reverse();
+  let index = state.photos.length - 1;
+  if (!wasNewest && shownId !== null) {
+    const keep = state.photos.findIndex((p) => p.id === shownId);
+    if (keep >= 0) index = keep;
+  }
+  showPhoto(index);
+}
+
+// ---------------------------------------------------------------------------- start
+
+async function start() {
+  el("show-names").addEventListener("change", drawKeypoints);
+  el("show-residuals").addEventListener("change", drawResiduals);
+  el("photo-slider").addEventListener("input", (e) => showPhoto(Number(e.target.value)));
+  el("photo-latest").addEventListener("click", () => showPhoto(state.photos.length - 1));
+  el("plot-button").addEventListener("click", () => plot(formRange(), state.registration).catch(() => {}));
+  el("registrations").addEventListener("click", (e) => {
+    const tr = e.target.closest("tr[data-registration-id]");
+    if (!tr) return;
+    const reg = state.registrations.find((r) => r.id === Number(tr.dataset.registrationId));
+    if (reg) showRegistration(reg);
+  });
+  if (canEdit) installEditing();
+  new ResizeObserver(() => {
+    drawKeypoints();
+    drawResiduals();
+  }).observe(svg);
+
+  const [model, keypoints] = await Promise.all([
+    avreg.api("GET", `assets/${cam.assetId}/model-keypoints`),
+    avreg.api("GET", `cameras/${cam.id}/keypoints`),
+  ]);
+  state.model = model.items;
+  setKeypoints(keypoints.items);
+  render();
+  const [registrations] = await Promise.all([loadRegistrations(), loadPhotos()]);
+  const current = registrations.find((r) => r.current);
+  if (current) showRegistration(current);
+
+  document.addEventListener("avreg:photo.created", (e) => {
+    if (e.detail && e.detail.camera_id === cam.id) loadPhotos().catch(() => {});
+  });
+  document.addEventListener("avreg:registration.updated", (e) => {
+    if (e.detail && e.detail.camera_id === cam.id) loadRegistrations().catch(() => {});
+  });
+  root.dataset.ready = "true";
+}
+
+start().catch((error) => {
+  avreg.toast(`The camera page could not load: ${error.message}`);
+  throw error;
+});
