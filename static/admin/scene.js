@@ -218,6 +218,8 @@ function buildCamera(bundle, cam) {
   const label = textSprite(cam.name, "#ffd8a8");
   label.position.copy(apex);
   entry.group.add(label);
+  entry.apex = apex;
+  entry.label = label;
 
   // The overlay rectangle (paper 001 eqs. 5–14): a unit plane scaled (width, height) at the
   // overlay's pose; its local (−½, +½) is the photo's top-left corner (DESIGN §4).
@@ -446,7 +448,7 @@ function overview() {
   const size = Math.max(2, state.bounds.getSize(new THREE.Vector3()).length());
   view.fov = 50;
   makeControls(new THREE.Vector3(0, 1, 0));
-  view.position.copy(centre).add(new THREE.Vector3(0.55, 0.45, 0.7).multiplyScalar(size));
+  view.position.copy(centre).add(new THREE.Vector3(0.4, 0.35, 0.5).multiplyScalar(size));
   controls.target.copy(centre);
   layout();
   controls.update();
@@ -560,6 +562,10 @@ async function serverQuality() {
 function updateVisibility() {
   for (const entry of state.cameras.values()) {
     if (!entry.overlay) continue;
+    // Seen from (next to) its own centre a frustum degenerates to stray lines: hide it.
+    const apart = view.position.distanceTo(entry.apex) > 0.05 * entry.reg.overlay.distance;
+    entry.frustum.visible = apart;
+    entry.label.visible = apart;
     entry.dav = liveDav(entry);
     const threshold = entry.data.dav_threshold_px;
     const within = entry.dav !== null && entry.dav <= threshold;

@@ -32,6 +32,11 @@ class Built:
     camera_id: int
     names: list[str]
     pixels: np.ndarray  # (n, 2) the keypoints in the photo, px
+    eye: np.ndarray  # (3,) the camera centre, world metres
+    centre: np.ndarray  # (3,) the centre of the model keypoints, world metres
+    K: np.ndarray
+    R: np.ndarray  # cam_from_world
+    t: np.ndarray
 
 
 def _model_points() -> tuple[list[str], np.ndarray]:
@@ -71,7 +76,8 @@ def build_scene(live_server: Any, intrinsics: dict[str, float] | None = None) ->
 
     names, world = _model_points()
     centre = world.mean(axis=0)
-    R, t = look_at(centre + np.array([9.0, -8.0, 3.5]), centre)
+    eye = centre + np.array([9.0, -8.0, 3.5])
+    R, t = look_at(eye, centre)
     f = FOCAL_SCALE * HEIGHT
     i = intrinsics or {"fx": f, "fy": f, "cx": WIDTH / 2, "cy": HEIGHT / 2}
     cam = world @ R.T + t
@@ -114,7 +120,8 @@ def build_scene(live_server: Any, intrinsics: dict[str, float] | None = None) ->
         )
         # A second, unregistered camera: listed, but it has nothing to view from.
         catalog.create_camera(session, asset.id, name="C2", mode="thermal", width=320, height=240)
-        return Built(site.id, camera.id, names, pixels)
+        Kt = np.array([[i["fx"], 0, i["cx"]], [0, i["fy"], i["cy"]], [0, 0, 1]])
+        return Built(site.id, camera.id, names, pixels, eye, centre, Kt, R, t)
 
 
 def open_scene(page: Any, url: str) -> dict[str, Any]:
@@ -284,6 +291,66 @@ def test_overview_lists_cameras_and_teleports_from_the_list(live_server, signed_
     st = page.evaluate("() => window.avregScene.settle()")
     assert st["selected"] == built.camera_id and st["dav"] < 0.5
     assert page.url.endswith(f"/scene?camera={built.camera_id}")  # a link to this view
+    assert green(canvas_pixels(page)).sum() > 0
+
+    # A new photo arrives (photo.created on the event stream): the overlay shows it.
+    from services.photos.ingest import ingest_photo
+
+    with live_server.work() as session:
+        photo = ingest_photo(
+            session,
+            live_server.app.extensions["storage"],
+            built.camera_id,
+            _photo(np.empty((0, 2))),  # no dots
+            max_bytes=50_000_000,
+            max_pixels=64_000_000,
+        ).photo.id
+    page.wait_for_function(
+        "([c, p]) => avregScene.cameras.get(c).photoId === p", arg=[built.camera_id, photo]
+    )
+    page.evaluate("() => window.avregScene.settle()")
+    assert green(canvas_pixels(page)).sum() == 0
+    assert page.console_errors == []
+
+
+def test_the_site_model_is_drawn_in_the_registration_frame(live_server, signed_in):
+    """A red box in the site's GLB (glTF frame: (x, z, −y) of the world) between the camera and
+    the keypoints shows where the registration projects the box's centre."""
+    import trimesh
+
+    from services.annotations.site_model import put_model
+
+    built = build_scene(live_server)
+    # On the ray of a pixel away from every keypoint marker, half way to the keypoints.
+    pixel = np.array([170.0, 560.0])
+    assert nearest(pixel[None], built.pixels).min() > 60
+    ray = built.R.T @ np.linalg.solve(built.K, [*pixel, 1.0])
+    depth = 0.5 * float((built.R @ built.centre + built.t)[2])
+    box_world = built.eye + depth * ray
+    G = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])
+    box = trimesh.creation.box(extents=(0.25, 0.25, 0.25))
+    box.apply_translation(G @ box_world)
+    box.visual.face_colors = [255, 0, 0, 255]
+    glb = trimesh.Scene(box).export(file_type="glb")
+    with live_server.work() as session:
+        put_model(
+            session,
+            live_server.app.extensions["storage"],
+            built.site_id,
+            glb,
+            filename="box.glb",
+            uploaded_by="test",
+        )
+    page = signed_in("viewer")
+    st = open_scene(
+        page, f"{live_server.url}/admin/sites/{built.site_id}/scene?camera={built.camera_id}"
+    )
+    assert page.evaluate("() => !!avregScene.scene.getObjectByName('site-model')")
+    img = canvas_pixels(page)
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    found = blobs((r > 50) & (g < 25) & (b < 25), min_pixels=30)  # lit or not, red
+    assert len(found) == 1
+    assert np.linalg.norm(found[0] - pixel * st["canvas"]["width"] / WIDTH) < 2.0
     assert page.console_errors == []
 
 
