@@ -351,6 +351,26 @@ def test_the_site_model_is_drawn_in_the_registration_frame(live_server, signed_i
     found = blobs((r > 50) & (g < 25) & (b < 25), min_pixels=30)  # lit or not, red
     assert len(found) == 1
     assert np.linalg.norm(found[0] - pixel * st["canvas"]["width"] / WIDTH) < 2.0
+
+    # A new calibration (registration.updated on the event stream) is picked up in place: the
+    # view stays with the camera, on the new registration and its wider overlay.
+    from services import registration
+
+    with live_server.work() as session:
+        reg = registration.calibrate_camera(
+            session,
+            built.camera_id,
+            registration.CalibrationRequest(overlay_width=20.0),
+            created_by="test",
+        ).id
+    page.wait_for_function(
+        "([c, r]) => avregScene.ready && avregScene.cameras.get(c)?.reg?.id === r",
+        arg=[built.camera_id, reg],
+    )
+    st = page.evaluate("() => window.avregScene.settle()")
+    assert st["selected"] == built.camera_id and st["mode"] == "camera" and st["dav"] < 0.5
+    width = page.evaluate(f"() => avregScene.cameras.get({built.camera_id}).overlay.scale.x")
+    assert width == pytest.approx(20.0)
     assert page.console_errors == []
 
 
