@@ -201,6 +201,10 @@ def _hook(session: Session) -> None:
 
 
 def _after_commit(session: Session) -> None:
+    if session.in_nested_transaction():
+        # A savepoint was released (SQLAlchemy fires after_commit for that too): nothing is
+        # committed yet, and a subscriber woken now would read before the rows are visible.
+        return
     pending = session.info.pop(_PENDING, None)
     if not pending:
         return

@@ -97,6 +97,22 @@ def test_rolled_back_savepoint_is_not_announced(engine, notifiers):
     assert notifier.latest == kept == 1
 
 
+def test_a_released_savepoint_announces_nothing_before_the_commit(engine, notifiers):
+    # SQLAlchemy fires after_commit for a savepoint's release too; announcing then woke
+    # subscribers before the rows were visible, and they skipped past them for good.
+    notifier = _inprocess(engine, notifiers)
+    with Session(engine) as session:
+        first = events.publish(session, "scada.state", {"n": 1}).id
+        with session.begin_nested():
+            events.publish(session, "alarm.raised", {"n": 2})
+        assert notifier.latest == 0  # nothing committed yet
+        with session.begin_nested():
+            pass
+        assert notifier.latest == 0
+        session.commit()
+    assert notifier.latest == first + 1 == 2
+
+
 def test_session_closed_without_commit_announces_nothing_later(engine, notifiers):
     notifier = _inprocess(engine, notifiers)
     session = Session(engine)
