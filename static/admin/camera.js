@@ -508,6 +508,7 @@ async function calibrate() {
   }
   button.disabled = true;
   el("calibrate-status").textContent = "";
+  form.dataset.state = "running";
   try {
     if (dirty()) {
       el("calibrate-status").textContent = "saving keypoints…";
@@ -515,6 +516,7 @@ async function calibrate() {
         await saveKeypoints();
       } catch (_) {
         el("calibrate-status").textContent = "the keypoints could not be saved";
+        form.dataset.state = "failed";
         return;
       }
     }
@@ -524,9 +526,11 @@ async function calibrate() {
     showRegistration(reg);
     markRegistered();
     await loadRegistrations();
+    form.dataset.state = "done";
   } catch (error) {
     el("calibrate-status").textContent = "";
     showCalibrationErrors(error);
+    form.dataset.state = "failed";
   } finally {
     button.disabled = false;
   }
@@ -769,6 +773,25 @@ async function loadPhotos() {
   showPhoto(index);
 }
 
+// A photo from the operator's disk (a fresh install has no camera server yet): the same
+// upload a camera server makes; the page then shows it as the newest.
+async function uploadPhoto(file) {
+  const errors = el("photo-upload-errors");
+  clear(errors);
+  const form = new FormData();
+  form.append("file", file);
+  el("photo-time").textContent = `Uploading ${file.name}…`;
+  try {
+    const photo = await avreg.api("POST", `cameras/${cam.id}/photos`, form);
+    await loadPhotos();
+    const index = state.photos.findIndex((p) => p.id === photo.id);
+    if (index >= 0) showPhoto(index);
+  } catch (error) {
+    showProblem(errors, error, () => `${file.name}: `);
+    showPhoto(state.photoIndex >= 0 ? state.photoIndex : 0);
+  }
+}
+
 // ---------------------------------------------------------------------------- start
 
 async function start() {
@@ -783,7 +806,14 @@ async function start() {
     const reg = state.registrations.find((r) => r.id === Number(tr.dataset.registrationId));
     if (reg) showRegistration(reg);
   });
-  if (canEdit) installEditing();
+  if (canEdit) {
+    installEditing();
+    el("photo-file").addEventListener("change", (e) => {
+      const file = e.target.files[0];
+      e.target.value = "";
+      if (file) uploadPhoto(file);
+    });
+  }
   new ResizeObserver(() => {
     drawKeypoints();
     drawResiduals();
@@ -803,8 +833,16 @@ async function start() {
   document.addEventListener("avreg:photo.created", (e) => {
     if (e.detail && e.detail.camera_id === cam.id) loadPhotos().catch(() => {});
   });
-  document.addEventListener("avreg:registration.updated", (e) => {
-    if (e.detail && e.detail.camera_id === cam.id) loadRegistrations().catch(() => {});
+  document.addEventListener("avreg:registration.updated", async (e) => {
+    if (!e.detail || e.detail.camera_id !== cam.id) return;
+    const shownWasCurrent = !state.registration || state.registration.current;
+    const items = await loadRegistrations().catch(() => []);
+    const current = items.find((r) => r.current);
+    // Someone else calibrated: follow the new current registration unless an older one is open.
+    if (current && shownWasCurrent && (!state.registration || state.registration.id !== current.id)) {
+      showRegistration(current);
+      markRegistered();
+    }
   });
   root.dataset.ready = "true";
 }

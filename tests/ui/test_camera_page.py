@@ -248,9 +248,7 @@ def test_operator_registers_a_camera_from_clicks_on_its_photo(live_server, signe
 
     # Calibrate (auto): f within 1 % of the truth, d_pnp small, the result drawn.
     page.click("#calibrate-button")
-    page.wait_for_selector(
-        "#calibration-result:not([hidden]) dd[data-key=focal_length_scale][data-value]"
-    )
+    page.wait_for_selector("#calibrate-form[data-state=done]")
     f = float(page.get_attribute("dd[data-key=focal_length_scale]", "data-value"))
     d_pnp = float(page.get_attribute("dd[data-key=d_pnp]", "data-value"))
     fx = float(page.get_attribute("dd[data-key=fx]", "data-value"))
@@ -293,6 +291,57 @@ def test_operator_registers_a_camera_from_clicks_on_its_photo(live_server, signe
     assert page.console_errors == []
 
 
+def test_a_new_operator_registers_a_camera_on_a_fresh_install(live_server, signed_in):
+    """The issue's check: sign in to an empty install and register a camera by clicks alone."""
+    page = signed_in("operator")
+    page.goto(live_server.url + "/admin/sites")
+    page.fill("#site-form input[name=name]", "Riverside 400 kV")
+    page.click("#site-form button[type=submit]")
+    page.wait_for_url(re.compile(r".*/admin/sites/\d+$"))
+    page.fill("#asset-form input[name=name]", "Q12 disconnector")
+    page.click("#asset-form button[type=submit]")
+    page.wait_for_url(re.compile(r".*/admin/assets/\d+$"))
+    csv = "name,x,y,z\n" + "".join(f"{n},{x},{y},{z}\n" for n, x, y, z in MODEL)
+    page.set_input_files(
+        "#mkp-import input[type=file]",
+        {"name": "keypoints.csv", "mimeType": "text/csv", "buffer": csv.encode()},
+    )
+    page.click("#mkp-import button[type=submit]")
+    page.wait_for_url(re.compile(r".*saved=8"))
+    page.fill("#camera-form input[name=name]", "PTZ-1 preset 3")
+    page.fill("#camera-form input[name=width]", str(WIDTH))
+    page.fill("#camera-form input[name=height]", str(HEIGHT))
+    page.click("#camera-form button[type=submit]")
+    page.wait_for_url(re.compile(r".*/admin/cameras/\d+$"))  # straight to the camera page
+    page.wait_for_selector("#camera-page[data-ready=true]")
+    assert "No photo yet" in page.inner_text("#photo-time")
+
+    # A photo of the wrong size is refused, next to the upload; the right one is shown.
+    small = io.BytesIO()
+    Image.new("RGB", (64, 48)).save(small, format="PNG")
+    page.set_input_files(
+        "#photo-file", {"name": "small.png", "mimeType": "image/png", "buffer": small.getvalue()}
+    )
+    page.wait_for_selector("#photo-upload-errors p.error[data-field=file]")
+    assert "1024×768" in page.inner_text("#photo-upload-errors")
+    page.set_input_files(
+        "#photo-file", {"name": "ptz.png", "mimeType": "image/png", "buffer": photo_bytes(0)}
+    )
+    page.wait_for_selector("#photo-image[visibility=visible][data-photo-id]")
+    assert page.locator("#photo-upload-errors p.error").count() == 0
+
+    for name in NAMES[:6]:
+        place(page, name, *TRUTH[name], enter=True)
+    page.click("#calibrate-button")  # saves the six points first
+    page.wait_for_selector("#calibrate-form[data-state=done]")
+    f = float(page.get_attribute("dd[data-key=focal_length_scale]", "data-value"))
+    assert abs(f / TRUE_F - 1) < 0.01, f
+    assert float(page.get_attribute("dd[data-key=d_pnp]", "data-value")) < 0.5
+    assert page.get_attribute("#kp-status", "data-saved") == "6"
+    assert page.locator("#registrations tr[data-registration-id]").count() == 1
+    assert page.console_errors == []
+
+
 def test_a_viewer_sees_the_registration_but_cannot_edit_or_calibrate(live_server, signed_in):
     kps = [(n, *TRUTH[n]) for n in NAMES]
     scene = build_scene(live_server, photos=1, keypoints=kps, calibrated=True)
@@ -319,6 +368,16 @@ def test_a_viewer_sees_the_registration_but_cannot_edit_or_calibrate(live_server
     # And the API refuses the viewer whatever the page shows.
     assert api(page, "POST", f"cameras/{scene.camera_id}/calibrate", {})["status"] == 403
     assert api(page, "PUT", f"cameras/{scene.camera_id}/keypoints", [])["status"] == 403
+
+    # An operator calibrates elsewhere: the open page follows (events), history and result.
+    from services.registration import CalibrationRequest, calibrate_camera
+
+    with live_server.work() as session:
+        request = CalibrationRequest(method="ternary")
+        new = calibrate_camera(session, scene.camera_id, request, created_by="operator").id
+    page.wait_for_selector(f"#calibration-result[data-registration-id='{new}']")
+    assert page.locator("#registrations tr[data-registration-id]").count() == 2
+    assert "ternary" in page.inner_text("#result-title")
     assert page.console_errors == []
 
 
