@@ -7,7 +7,8 @@ For each configuration: share of frames localised (≥ min_inliers), median RMSE
 ground truth (the paper could not measure these), median time per frame on one core
 (`cv2.setNumThreads(1)`; two worker processes, one frame each at a time, on 2 cores).
 
-The default configuration runs on every frame; the detector × adapter × estimator grid on an
+The default configuration runs on every frame; a reduced grid (template variants, the descriptor
+detectors with the gradient adapter) on an
 evenly spaced subset. Env: LOCALIZE_BENCH_FRAMES (300), LOCALIZE_BENCH_GRID_FRAMES (24),
 LOCALIZE_BENCH_WORKERS (2). Writes the "Localization" section of bench/RESULTS.md.
 """
@@ -33,6 +34,12 @@ WORKERS = int(os.environ.get("LOCALIZE_BENCH_WORKERS", "2"))
 SEED = 0
 
 _SCENE = None
+# The previous default's full run (bench/RESULTS.md, 2026-12-13 12:23 UTC, same data and
+# scoring; 35 min, so not re-run): the row this change is measured against.
+PREVIOUS_DEFAULT = (
+    "| previous default (kaze + gradient + p3p), all 300 frames, run of 2026-12-13 | "
+    "209/300 (70 %) | not counted | 13.0 | 1.32 | 0.421 (p90 2.12) | 3.9 | 192 | 7024 |"
+)
 
 
 def _frame(index: int):  # noqa: ANN202
@@ -78,12 +85,14 @@ def evaluate(pool, indices: list[int], kw: dict) -> dict:  # noqa: ANN001
         "before": _med(ok, "before"), "after": _med(ok, "after"),
         "rot": _med(ok, "rot"), "trans_cm": 100 * _med(ok, "trans"),
         "p90_rot": float(np.percentile([r["rot"] for r in ok], 90)) if ok else float("nan"),
+        "wrong": sum(r["rot"] > 1.0 for r in ok),
         "ms": _med(rows, "ms"), "inliers": _med(ok, "inliers"),
     }  # fmt: skip
 
 
 def row(name: str, s: dict) -> str:
-    return (f"| {name} | {s['ok']}/{s['n']} ({100 * s['share']:.0f} %) | {s['before']:.1f} | "
+    return (f"| {name} | {s['ok']}/{s['n']} ({100 * s['share']:.0f} %) | {s['wrong']} | "
+            f"{s['before']:.1f} | "
             f"{s['after']:.2f} | {s['rot']:.3f} (p90 {s['p90_rot']:.2f}) | {s['trans_cm']:.1f} | "
             f"{s['inliers']:.0f} | {s['ms']:.0f} |")  # fmt: skip
 
@@ -91,28 +100,25 @@ def row(name: str, s: dict) -> str:
 def main() -> None:
     from services.localization import pipeline as pl
 
-    head = ("| configuration | localised | RMSE before (px, median) | RMSE after (px, median) | "
-            "rotation error (°, median) | centre error (cm, median) | inliers (median) | "
-            "ms / frame (median, 1 core) |\n|---|---|---|---|---|---|---|---|")  # fmt: skip
-    default = f"{pl.DEFAULT_DETECTOR} + {pl.DEFAULT_ADAPTER} + {pl.DEFAULT_ESTIMATOR}"
+    head = ("| configuration | localised | of those > 1° off | RMSE before (px, median) | "
+            "RMSE after (px, median) | rotation error (°, median) | centre error (cm, median) | "
+            "inliers (median) | ms / frame (median, 1 core) |\n"
+            "|---|---|---|---|---|---|---|---|---|")  # fmt: skip
+    default = f"{pl.DEFAULT_DETECTOR} + {pl.DEFAULT_ADAPTER}"
     lines = []
     t0 = time.perf_counter()
     with mp.get_context("fork").Pool(WORKERS) as pool:
         full = evaluate(pool, list(range(FRAMES)), {})
         lines.append(row(f"**default ({default}), all {FRAMES} frames**", full))
         print(lines[-1], flush=True)
+        lines.append(PREVIOUS_DEFAULT)
         sub = list(np.linspace(0, FRAMES - 1, min(GRID_FRAMES, FRAMES)).astype(int))
-        grid = [{"detector": d, "adapter": pl.DEFAULT_ADAPTER} for d in ("kaze", "sift", "akaze", "orb")]
-        grid += [{"detector": pl.DEFAULT_DETECTOR, "adapter": a}
-                 for a in ("none", "grey", "clahe", "flatten", "edges")]  # fmt: skip
-        grid += [{"estimator": e} for e in ("usac", "magsac", "pycolmap")]
-        grid += [{"guided": False}, {"search_radius_px": None, "shift_prior": False}]
-        grid += [{"detector": "sift", "adapter": "edges"}, {"detector": "kaze", "adapter": "none",
-                                                             "guided": False, "search_radius_px": None,
-                                                             "shift_prior": False}]  # fmt: skip
+        grid: list[dict] = [{}, {"shift_prior": False}, {"adapter": "clahe"},
+                            {"max_rotation_std_deg": 1.0}]  # fmt: skip
+        grid += [{"detector": d, "adapter": "gradient"} for d in ("kaze", "akaze", "sift", "orb")]
         for kw in grid:
             s = evaluate(pool, sub, kw)
-            name = ", ".join(f"{k}={v}" for k, v in kw.items())
+            name = ", ".join(f"{k}={v}" for k, v in kw.items()) or "default"
             lines.append(row(f"{name} ({len(sub)} frames)", s))
             print(lines[-1], flush=True)
     wall = time.perf_counter() - t0
@@ -123,8 +129,17 @@ RMSE after ≤ 1 px, median rotation error ≤ 0.2°, ≤ 300 ms per 760×428 fr
 
 Ours: the project's synthetic 300-frame indoor walk (`services/localization/synthetic.py`,
 seed {SEED}, 760×428, drift 1–90 px), `bench/localize.py`, wall time {wall / 60:.1f} min.
-Default = `{default}` with the drift search window, phase-correlation shift prior and guided
-re-matching; the grid rows change one thing from it on an evenly spaced subset.
+Default = `detector=template` (services/localization/dense.py): render edge points lifted
+through the XYZ map, found in the photo by NCC of log-gradient patches in windows around their
+predicted places (phase-correlation shift, half resolution ±20 px, then full resolution ±3 px
+around the re-projection, twice), weighted robust Gauss–Newton pose fit (an edge point counts
+only across its edge), and a frame is refused when the fit's rotation uncertainty for 1 px of
+noise exceeds 0.25° (`max_rotation_std_deg`). The grid rows change one thing from it on an
+evenly spaced subset; `detector=kaze, adapter=gradient` is the previous default (KAZE +
+gradient adapter + P3P/MSAC with search window, shift prior and guided re-matching).
+"Localised" is the pipeline's own verdict (status ok); "> 1° off" counts those whose true
+rotation error exceeds 1°. RMSE after is over the inliers; for template edge points it is the
+distance across the edge.
 
 {head}
 """ + "\n".join(lines)

@@ -28,17 +28,33 @@ class PoseIn(In):
 
 
 class MatchingOptions(In):
-    detector: Detector | None = Field(None, description="kaze (paper 002), sift, orb, akaze")
-    adapter: AdapterName | None = Field(
-        None, description="none, grey, clahe, flatten, gradient, edges, onnx (LOCALIZE_ONNX_MODEL)"
+    detector: Detector | None = Field(
+        None,
+        description="template (default: render edges found in the photo by NCC in windows "
+        "around their predicted places, weighted robust pose fit), or descriptors: kaze "
+        "(paper 002), sift, orb, akaze",
     )
-    estimator: Estimator | None = Field(None, description="p3p (RANSAC), usac, magsac, pycolmap")
+    adapter: AdapterName | None = Field(
+        None,
+        description="none, grey, clahe, flatten, gradient, edges, onnx (LOCALIZE_ONNX_MODEL); "
+        "default none for template, gradient for the descriptor detectors",
+    )
+    estimator: Estimator | None = Field(
+        None,
+        description="p3p (RANSAC), usac, magsac, pycolmap; descriptor detectors only (template "
+        "fits its own weighted pose)",
+    )
     ransac_threshold_px: Annotated[float, Field(gt=0, le=50, allow_inf_nan=False)] = 2.0
     max_iterations: int = Field(2000, ge=1, le=100_000)
     confidence: Annotated[float, Field(gt=0, lt=1, allow_inf_nan=False)] = 0.99
     min_inliers: int = Field(10, ge=4, le=100_000)
     search_radius_px: Annotated[float, Field(gt=0, le=10_000, allow_inf_nan=False)] | None = Field(
         None, description="how far (px) a match may move: the drift's bound (default 200)"
+    )
+    max_rotation_std_deg: Annotated[float, Field(gt=0, le=180, allow_inf_nan=False)] | None = Field(
+        None,
+        description="template: refuse a fit whose rotation uncertainty for 1 px of "
+        "matching noise exceeds this (default 0.25°): the visible edges do not fix the pose",
     )
 
 
@@ -79,6 +95,9 @@ class LocalizeOut(Out):
     lifted: int
     elapsed_ms: float
     timings_ms: dict[str, float]
+    rotation_std_deg: float | None = Field(
+        None, description="template: the fit's rotation uncertainty (°) for 1 px of noise"
+    )
 
 
 class TrajectoryIn(In):

@@ -16,7 +16,9 @@ import numpy as np
 
 from services.errors import InvalidInput
 
-DETECTORS = ("kaze", "akaze", "sift", "orb")
+# descriptor detectors; "template" is guided template matching (services/localization/dense.py)
+DESCRIPTOR_DETECTORS = ("kaze", "akaze", "sift", "orb")
+DETECTORS = ("template", *DESCRIPTOR_DETECTORS)
 BINARY = {"akaze", "orb"}
 
 
@@ -42,7 +44,8 @@ def _create(detector: str, max_features: int):  # noqa: ANN202  (cv2 has no stub
     if detector == "orb":
         return cv2.ORB_create(nfeatures=max_features, scaleFactor=1.2, nlevels=8, fastThreshold=10)
     raise InvalidInput(
-        f"unknown detector {detector!r}; use one of {', '.join(DETECTORS)}", field="detector"
+        f"unknown detector {detector!r}; use one of {', '.join(DESCRIPTOR_DETECTORS)}",
+        field="detector",
     )
 
 

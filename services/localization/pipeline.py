@@ -1,10 +1,16 @@
 """Drift correction of one frame (paper 002 §3, §4.6–4.9; DESIGN §8).
 
 photo + model render at the drifted pose + the render's XYZ map + K + the drifted pose →
-domain adapter → features → ratio/mutual matching (within the drift's search radius) →
-lifting of the render keypoints through the XYZ map → robust PnP + LM → guided re-matching at
-the corrected pose (one more PnP + LM on the larger set) → corrected pose and the paper's RMSE
-before/after on the inliers.
+domain adapter → then one of two matchers:
+
+* `detector="template"` (the default, services/localization/dense.py): render edge points
+  lifted through the XYZ map, found in the photo by normalised cross-correlation in windows
+  around their predicted positions, coarse to fine, with a robust weighted pose fit;
+* a descriptor detector (KAZE as the paper, SIFT, ORB, AKAZE): features → ratio/mutual
+  matching (within the drift's search radius) → lifting of the render keypoints → robust PnP +
+  LM → guided re-matching at the corrected pose (one more PnP + LM on the larger set);
+
+→ corrected pose and the paper's RMSE before/after on the inliers.
 """
 
 from __future__ import annotations
@@ -20,12 +26,13 @@ import numpy as np
 from services.errors import InvalidInput
 from services.geometry.camera import camera_center, project_points
 from services.geometry.frames import AxisMapping, posed_camera
-from services.localization import adapters, lifting, matching, pose
+from services.localization import adapters, dense, lifting, matching, pose
 
 # Defaults chosen by measurement on the 300-frame synthetic benchmark (bench/localize.py).
-DEFAULT_DETECTOR = "kaze"
-DEFAULT_ADAPTER = "gradient"
-DEFAULT_ESTIMATOR = "p3p"
+DEFAULT_DETECTOR = "template"
+DEFAULT_ADAPTER = "none"  # of the template matcher: it builds its own gradient images
+DESCRIPTOR_ADAPTER = "gradient"  # of the descriptor detectors (the best of them for KAZE)
+DEFAULT_ESTIMATOR = "p3p"  # of the descriptor detectors; the template matcher fits its own
 
 
 @dataclass(frozen=True)
@@ -33,7 +40,7 @@ class Params:
     """Everything `localize` can be told besides the images (paper 002 §4.7 defaults)."""
 
     detector: str = DEFAULT_DETECTOR
-    adapter: str = DEFAULT_ADAPTER
+    adapter: str | None = None  # None: DEFAULT_ADAPTER for "template", else DESCRIPTOR_ADAPTER
     estimator: str = DEFAULT_ESTIMATOR
     ransac_threshold_px: float = 2.0
     max_iterations: int = 2000
@@ -52,6 +59,14 @@ class Params:
     onnx_model: str | None = None
     onnx_range: str = "tanh"
     seed: int = 0
+    # template matcher: a fit whose rotation is this uncertain (° for 1 px of matching noise)
+    # is not a localisation — the visible edges do not fix the pose
+    max_rotation_std_deg: float = 0.25
+
+    def adapter_name(self) -> str:
+        if self.adapter is not None:
+            return self.adapter
+        return DEFAULT_ADAPTER if self.detector == "template" else DESCRIPTOR_ADAPTER
 
 
 @dataclass
@@ -68,6 +83,7 @@ class Result:
     lifted: int
     elapsed_ms: float
     timings_ms: dict[str, float] = field(default_factory=dict)
+    rotation_std_deg: float | None = None  # template matcher: the fit's rotation uncertainty
 
 
 # ----------------------------------------------------------------------------- validation
@@ -183,9 +199,13 @@ def localize(
         return now
 
     g_photo, g_render = adapters.adapt(
-        p.adapter, photo, render, onnx_model=p.onnx_model, onnx_range=p.onnx_range
+        p.adapter_name(), photo, render, onnx_model=p.onnx_model, onnx_range=p.onnx_range
     )
     t1 = lap("adapter", t0)
+    if p.detector == "template":
+        return _localize_template(
+            g_photo, g_render, xyz, K, R_cam_from_world, t_cam_from_world, p, t0, t1, lap, timings
+        )
     f_photo = matching.detect(g_photo, p.detector, p.max_features)
     f_render = matching.detect(g_render, p.detector, p.max_features)
     t1 = lap("features", t1)
@@ -262,6 +282,93 @@ def localize(
 rmse_px = pose.rmse_px
 
 
+def _localize_template(
+    g_photo: np.ndarray, g_render: np.ndarray, xyz: np.ndarray, K: np.ndarray,
+    R_drift: np.ndarray, t_drift: np.ndarray, p: Params, t0: float, t1: float, lap: Any,
+    timings: dict[str, float],
+) -> Result:  # fmt: skip
+    """`detector="template"` (services/localization/dense.py): edge points of the render
+    found in the photo coarse to fine, robust weighted pose fit, re-projection and re-matching
+    in a ±3 px window twice. Residuals are weighted (`dense.EdgeSamples`): on an edge only the
+    part across it counts, in RMSE and inlier test alike."""
+    R0, tv0 = np.asarray(R_drift, float), np.asarray(t_drift, float)
+    samples = dense.edge_samples(g_render, xyz, camera_center(R0, tv0))
+    n = len(samples.xy)
+    t1 = lap("features", t1)
+    counts = {"keypoints_render": n, "lifted": n}
+
+    def give_up(matches: int, located: int, inliers: int = 0, rmse_b: float | None = None,
+                std: float | None = None) -> Result:  # fmt: skip
+        return Result(
+            "insufficient_matches", R0, tv0, rmse_b, None, inliers, matches, located,
+            elapsed_ms=(time.perf_counter() - t0) * 1000.0, timings_ms=timings,
+            rotation_std_deg=std, **counts,
+        )  # fmt: skip
+
+    if n < max(6, p.min_inliers):
+        return give_up(0, 0)
+    cap = p.search_radius_px if p.search_radius_px is not None else np.inf
+    # the phase-correlation shift where its peak is clear; else a window twice as wide
+    shift = _global_shift(g_photo, g_render, cap) if p.shift_prior else None
+    search = dense.COARSE_SEARCH if shift is not None else min(2 * dense.COARSE_SEARCH, cap)
+    shift = np.zeros(2) if shift is None else shift
+    timings["shift_px"] = round(float(np.hypot(*shift)), 1)
+
+    def half(img: np.ndarray) -> np.ndarray:
+        small = cv2.resize(img, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
+        return dense.log_gradient(small, 1.0)
+
+    # coarse: the corner-like half of the points at half resolution, around the shift
+    coarse = np.argsort(-samples.weights.sum(1), kind="stable")[:400]
+    m, score = dense.match_templates(
+        half(g_photo), half(g_render), samples.xy[coarse] / 2, (samples.xy[coarse] + shift) / 2,
+        half=dense.COARSE_HALF, search=int(np.ceil(search / 2)),
+    )  # fmt: skip
+    ok = np.isfinite(m[:, 0]) & (score > dense.MIN_SCORE) & (samples.weights[coarse].sum(1) > 0)
+    if ok.sum() < 6:
+        return give_up(int(ok.sum()), int(ok.sum()))
+    sel = coarse[ok]
+    fit = dense.fit_pose(
+        samples.points_world[sel], 2 * m[ok], samples.weights[sel], samples.axes[sel], K,
+        R0, tv0, scales=(16.0, 8.0, 4.0, 4.0),
+    )  # fmt: skip
+    t1 = lap("coarse", t1)
+    # fine: every point, at full resolution, where the coarse pose puts it; twice
+    rep_photo, rep_render = dense.log_gradient(g_photo), dense.log_gradient(g_render)
+    usable = samples.weights.sum(1) > 0
+    for _ in range(2):
+        predicted = project_points(samples.points_world, K, fit.R_cam_from_world,
+                                   fit.t_cam_from_world)  # fmt: skip
+        m, score = dense.match_templates(
+            rep_photo, rep_render, samples.xy, predicted, half=dense.FINE_HALF,
+            search=dense.FINE_SEARCH,
+        )  # fmt: skip
+        ok = np.isfinite(m[:, 0]) & (score > dense.MIN_SCORE) & usable
+        if ok.sum() < 6:
+            return give_up(int(ok.sum()), int(ok.sum()))
+        fit = dense.fit_pose(
+            samples.points_world[ok], m[ok], samples.weights[ok], samples.axes[ok], K,
+            fit.R_cam_from_world, fit.t_cam_from_world, scales=(3.0, 2.0, 1.5, 1.5),
+            kernel="tukey",
+        )  # fmt: skip
+    t1 = lap("fine", t1)
+    X, uv, w, V = samples.points_world[ok], m[ok], samples.weights[ok], samples.axes[ok]
+    inl = np.flatnonzero(fit.residuals <= p.ransac_threshold_px)
+    before = np.linalg.norm(dense.weighted_residuals(X, uv, w, V, K, R0, tv0), axis=1)
+    rmse_b = float(np.sqrt(np.mean(before[inl] ** 2))) if len(inl) else None
+    std = dense.rotation_std_deg(fit.hessian)
+    finite = np.all(np.isfinite(fit.R_cam_from_world)) and np.all(np.isfinite(fit.t_cam_from_world))
+    if not finite or len(inl) < p.min_inliers or not std <= p.max_rotation_std_deg:
+        return give_up(int(ok.sum()), int(ok.sum()), int(len(inl)), rmse_b,
+                       std if np.isfinite(std) else None)  # fmt: skip
+    return Result(
+        "ok", fit.R_cam_from_world, fit.t_cam_from_world, rmse_b,
+        float(np.sqrt(np.mean(fit.residuals[inl] ** 2))), int(len(inl)), int(ok.sum()),
+        int(ok.sum()), elapsed_ms=(time.perf_counter() - t0) * 1000.0, timings_ms=timings,
+        rotation_std_deg=std, **counts,
+    )  # fmt: skip
+
+
 def _global_shift(photo: np.ndarray, render: np.ndarray, max_shift: float) -> np.ndarray | None:
     """The render → photo image shift (2,) in pixels from phase correlation of gradient
     magnitudes at half resolution (most of a drift is a rotation, which moves the whole view),
@@ -308,6 +415,7 @@ def result_dict(result: Result, K: np.ndarray, width: int, height: int) -> dict[
         "lifted": result.lifted,
         "elapsed_ms": round(result.elapsed_ms, 2),
         "timings_ms": result.timings_ms,
+        "rotation_std_deg": _num(result.rotation_std_deg),
     }
 
 

@@ -67,6 +67,18 @@ def test_the_default_configuration_also_corrects(api):
     body = post(api, form).get_json()
     assert body["status"] == "ok"
     assert rotation_angle_deg(np.array(body["cam_from_world"]["R"]), fr.R_true) < 0.3
+    # the default is the template matcher: it reports how well the edges fix the rotation
+    assert body["rotation_std_deg"] is not None and 0 < body["rotation_std_deg"] <= 0.25
+
+
+def test_template_options_are_validated_and_honoured(api):
+    fr = L.corridor_frame()
+    bad = post(api, _form(fr, params={"detector": "template", "max_rotation_std_deg": -1}))
+    assert bad.status_code == 422
+    strict = {"detector": "template", "adapter": "none", "max_rotation_std_deg": 1e-6}
+    body = post(api, _form(fr, params=strict)).get_json()
+    assert body["status"] == "insufficient_matches" and body["rotation_std_deg"] > 1e-6
+    assert np.allclose(body["cam_from_world"]["R"], fr.R_drift)
 
 
 def test_an_unlocalisable_frame_is_200_insufficient_matches(api):

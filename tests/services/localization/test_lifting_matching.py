@@ -48,7 +48,7 @@ def test_matching_ratio_mutual_and_search_radius():
     assert len(matching.match(a, b2, search_radius_px=50).photo) == 50
 
 
-@pytest.mark.parametrize("detector", matching.DETECTORS)
+@pytest.mark.parametrize("detector", matching.DESCRIPTOR_DETECTORS)
 def test_every_detector_finds_features_on_a_render(detector):
     fr = L.corridor_frame()
     grey = fr.render.mean(axis=2).astype(np.uint8)
