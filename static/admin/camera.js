@@ -748,7 +748,11 @@ function showPhoto(index) {
   state.photoIndex = index;
   const photo = state.photos[index];
   const newest = index === state.photos.length - 1;
-  image.setAttribute("href", imageUrl(photo, newest));
+  // The latest-photo URL names no photo: when a newer one arrives under the same URL the
+  // browser would keep the old picture, so that one is asked for by its id.
+  let url = imageUrl(photo, newest);
+  if (image.getAttribute("href") === url && image.dataset.photoId !== String(photo.id)) url = imageUrl(photo, false);
+  image.setAttribute("href", url);
   image.setAttribute("visibility", "visible");
   image.dataset.photoId = String(photo.id);
   slider.max = String(state.photos.length - 1);

@@ -448,6 +448,8 @@ def test_photo_history_slider_and_a_photo_arriving_live(live_server, signed_in):
             max_pixels=64_000_000,
         ).photo.id
     page.wait_for_selector(f"#photo-image[data-photo-id='{new}']")
+    # Not the latest-photo URL again, which the browser would not fetch anew.
+    assert image.get_attribute("href").endswith(f"/api/v1/photos/{new}")
     assert slider.get_attribute("max") == "3" and "4 of 4" in page.inner_text("#photo-time")
     assert page.console_errors == []
 
