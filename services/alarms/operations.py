@@ -102,9 +102,7 @@ def unacknowledged_count(session: Session, *, now: dt.datetime) -> int:
     """Alarms waiting for an operator: unacknowledged, neither shelved nor suppressed (what
     the control room's banner counts and its horn sounds for)."""
     shelved = _state_clause("shelved", now)
-    stmt = select(func.count(Alarm.id)).where(
-        ~Alarm.acknowledged, ~Alarm.suppressed, ~shelved
-    )
+    stmt = select(func.count(Alarm.id)).where(~Alarm.acknowledged, ~Alarm.suppressed, ~shelved)
     return int(session.scalar(stmt) or 0)
 
 
