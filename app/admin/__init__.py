@@ -4,7 +4,9 @@ what the pages do in the browser."""
 
 from __future__ import annotations
 
-from flask import Blueprint, Flask
+from typing import Any
+
+from flask import Blueprint, Flask, Response, request
 
 bp = Blueprint(
     "admin",
@@ -14,12 +16,30 @@ bp = Blueprint(
 )
 
 
+def _skip_session_for_cookieless_requests(app: Flask, manager: Any) -> None:
+    """Flask-Login reads the session after every request, which marks every answer
+    `Vary: Cookie` — photos and API answers to bearer-token clients included, which would
+    defeat shared caches. Only requests that bring a session cookie get that step."""
+    funcs = app.after_request_funcs.setdefault(None, [])
+    original = manager._update_remember_cookie
+    funcs[:] = [f for f in funcs if f != original]
+
+    def update_remember_cookie(response: Response) -> Response:
+        cookie = app.config["SESSION_COOKIE_NAME"]
+        if cookie in request.cookies or request.path.startswith("/admin"):
+            return original(response)  # type: ignore[no-any-return]
+        return response
+
+    funcs.append(update_remember_cookie)
+
+
 def init_app(app: Flask) -> None:
     from app.admin import auth
     from app.api import bp as api_bp
     from app.extensions import csrf, limiter, login_manager
 
     login_manager.init_app(app)
+    _skip_session_for_cookieless_requests(app, login_manager)
     auth.configure_login(login_manager)
     csrf.init_app(app)
     # The API authenticates by bearer token; a browser session calling it is checked for

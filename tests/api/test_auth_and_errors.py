@@ -94,3 +94,10 @@ def test_a_failed_request_writes_nothing(api):
     assert r.status_code == 409
     names = [a["name"] for a in api.get(f"/sites/{site['id']}/assets").get_json()["items"]]
     assert names == ["Q1"]
+
+
+def test_bearer_answers_do_not_vary_on_cookie(api):
+    """Sign-in support must not mark machine answers `Vary: Cookie` (shared caches)."""
+    r = api.get("/sites", role="viewer")
+    assert r.status_code == 200
+    assert "Cookie" not in r.headers.get("Vary", "")
