@@ -17,6 +17,8 @@ from app.api.annotations_schemas import (
     AnnotationQuery,
     AttachPhotoIn,
     BcfExportQuery,
+    CameraAnnotationPage,
+    CameraAnnotationQuery,
     ChangeList,
     CommentIn,
     CommentList,
@@ -368,3 +370,27 @@ def import_bcf(site_id: int, body: FileIn) -> dict[str, Any]:
     if len(data) > limit:
         raise PayloadTooLarge(f"the BCF file exceeds {limit:,} bytes", field="file")
     return bcf.import_bcf(db.session, storage(), site_id, data, by=_by())
+
+
+# ---- pins on a camera's photos ------------------------------------------------------------
+
+
+@bp.get("/cameras/<int:camera_id>/annotations")
+@bp.auth_required(token_auth, **VIEW)
+@bp.input(CameraAnnotationQuery, location="query", arg_name="query")
+@bp.output(CameraAnnotationPage)
+@bp.doc(responses={409: "the camera is not registered"})
+def camera_annotations(camera_id: int, query: CameraAnnotationQuery) -> dict[str, Any]:
+    """The pins of the camera's site with `pixel` reprojected through THIS camera's current
+    registration (null behind it; `in_image` when on the photo), to draw them on its photos."""
+    filters = ListFilters(status=query.status, severity=query.severity, assignee=query.assignee)
+    seen = service.reproject_on_camera(db.session, camera_id, filters)
+    reg = seen.registration
+    return {
+        "camera_id": seen.camera.id,
+        "site_id": seen.camera.asset.site_id,
+        "registration_id": reg.id,
+        "width": float(reg.intrinsics["width"]),
+        "height": float(reg.intrinsics["height"]),
+        "items": [service.present_on_camera(a, p, query.frame) for a, p in seen.items],
+    }

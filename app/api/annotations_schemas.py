@@ -233,3 +233,32 @@ class SiteModelOut(Out):
     uploaded_by: str | None
     uploaded_at: dt.datetime
     url: str
+
+
+class CameraAnnotationQuery(In):
+    frame: Frame = "unity"
+    status: Status | None = None
+    severity: Severity | None = None
+    assignee: Person | None = None
+
+
+class CameraAnnotationOut(AnnotationOut):
+    pixel: PixelOut | None = Field(
+        description="where the pin shows in THIS camera's image (its current registration), "
+        "image px; null when it is behind the camera"
+    )
+    marked_pixel: PixelOut | None = Field(
+        description="the pixel it was marked at, on its own camera (null if placed in 3D)"
+    )
+    in_front: bool = Field(description="the pin lies in front of this camera")
+    in_image: bool = Field(description="in front and inside the image")
+    depth: float = Field(description="metres along this camera's optical axis (< 0: behind)")
+
+
+class CameraAnnotationPage(Out):
+    camera_id: int
+    site_id: int
+    registration_id: int
+    width: float = Field(description="the registration's image width (px)")
+    height: float = Field(description="the registration's image height (px)")
+    items: list[CameraAnnotationOut]

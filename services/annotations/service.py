@@ -60,6 +60,7 @@ from services.geometry.rays import (
     intersect_plane,
     pixel_ray,
 )
+from services.geometry.reprojection import Reprojection, project_points
 from services.geometry.viewpoints import (
     Viewpoint,
     direction_in_frame,
@@ -701,4 +702,49 @@ def present(row: Annotation, frame: str, *, comments: bool = True) -> dict[str, 
     }
     if comments:
         out["comments"] = [comment_dict(c) for c in row.comments]
+    return out
+
+
+# --------------------------------------------------------------------------- reprojection
+
+
+@dataclass(frozen=True)
+class OnCamera:
+    """A camera's current registration and the site's pins projected through it."""
+
+    camera: Camera
+    registration: Registration
+    items: list[tuple[Annotation, Reprojection]]
+
+
+def reproject_on_camera(session: Session, camera_id: int, filters: ListFilters) -> OnCamera:
+    """The pins of the camera's site (filtered) projected through the camera's current
+    registration (K, R, t): where each shows on its photos. 409 (field `camera_id`) when the
+    camera is not registered."""
+    camera = get_camera(session, camera_id)
+    reg = camera.current_registration
+    if reg is None:
+        raise Conflict(
+            f"camera {camera_id} is not registered: POST /cameras/{camera_id}/calibrate first",
+            field="camera_id",
+        )
+    rows = all_annotations(session, camera.asset.site_id, filters)
+    if not rows:
+        return OnCamera(camera, reg, [])
+    K, R, t = _arrays(reg)
+    points = np.array([[a.x, a.y, a.z] for a in rows], dtype=np.float64)
+    w, h = float(reg.intrinsics["width"]), float(reg.intrinsics["height"])
+    where = project_points(K, R, t, points, w, h)
+    return OnCamera(camera, reg, list(zip(rows, where, strict=True)))
+
+
+def present_on_camera(row: Annotation, where: Reprojection, frame: str) -> dict[str, Any]:
+    """An annotation as seen by one camera: `pixel` is its reprojection there (None behind
+    the camera); the pixel it was marked at (on its own camera) is `marked_pixel`."""
+    out = present(row, frame, comments=False)
+    out["marked_pixel"] = out["pixel"]
+    out["pixel"] = {"x": where.x, "y": where.y} if where.in_front else None
+    out["in_front"] = where.in_front
+    out["in_image"] = where.in_image
+    out["depth"] = where.depth
     return out
