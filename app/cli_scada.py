@@ -225,7 +225,9 @@ def register_scada_commands(app: Flask) -> None:
         shelving expiry."""
         while True:
             result = tick()
-            click.echo(json.dumps(result))
+            # Repeating, only ticks that changed something are printed (not one line a second).
+            if every <= 0 or result.get("raised") or result.get("unshelved"):
+                click.echo(json.dumps(result))
             if every <= 0:
                 return
             time.sleep(every)
