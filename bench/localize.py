@@ -34,11 +34,13 @@ WORKERS = int(os.environ.get("LOCALIZE_BENCH_WORKERS", "2"))
 SEED = 0
 
 _SCENE = None
-# The previous default's full run (bench/RESULTS.md, 2026-12-13 12:23 UTC, same data and
-# scoring; 35 min, so not re-run): the row this change is measured against.
-PREVIOUS_DEFAULT = (
-    "| previous default (kaze + gradient + p3p), all 300 frames, run of 2026-12-13 | "
-    "209/300 (70 %) | not counted | 13.0 | 1.32 | 0.421 (p90 2.12) | 3.9 | 192 | 7024 |"
+# Earlier defaults' full runs (bench/RESULTS.md, same data and scoring; not re-run): the rows
+# this one is measured against.
+PREVIOUS_RUNS = (
+    "| template before multi-prior search and inlier-share test, all 300 frames, run of "
+    "2026-12-13 13:52 UTC | 250/300 (83 %) | 11 | 9.4 | 0.46 | 0.078 (p90 0.32) | 0.6 | 297 | 155 |",
+    "| kaze + gradient + p3p (default before template), all 300 frames, run of 2026-12-13 "
+    "12:23 UTC | 209/300 (70 %) | not counted | 13.0 | 1.32 | 0.421 (p90 2.12) | 3.9 | 192 | 7024 |",
 )
 
 
@@ -52,19 +54,48 @@ def _frame(index: int):  # noqa: ANN202
     return sy.make_frame(_SCENE, traj[index], sy.intrinsics(), seed=SEED)
 
 
-def _run(job: tuple[int, dict]) -> dict:
+def true_pose_std_deg(fp) -> float:  # noqa: ANN001
+    """The template matcher's rotation uncertainty (° for 1 px of matching noise) at the TRUE
+    pose: the render's edge points matched in the photo ±3 px around their true projections,
+    fitted from the truth (dense.fit_pose). Above `max_rotation_std_deg` the scene's edges do
+    not fix the pose even with the answer known: refusing that frame is right."""
+    from services.geometry.camera import camera_center, project_points
+    from services.localization import adapters, dense
+
+    f = fp.frame
+    g_photo, g_render = adapters.adapt("none", fp.photo, fp.render)
+    s = dense.edge_samples(g_render, fp.xyz, camera_center(f.R_drifted, f.t_drifted))
+    if len(s.xy) < 6:
+        return float("inf")
+    predicted = project_points(s.points_world, fp.K, f.R_true, f.t_true)
+    m, score = dense.match_templates(
+        dense.log_gradient(g_photo), dense.log_gradient(g_render), s.xy, predicted,
+        half=dense.FINE_HALF, search=dense.FINE_SEARCH,
+    )  # fmt: skip
+    ok = np.isfinite(m[:, 0]) & (score > dense.MIN_SCORE) & (s.weights.sum(1) > 0)
+    if ok.sum() < 6:
+        return float("inf")
+    fit = dense.fit_pose(s.points_world[ok], m[ok], s.weights[ok], s.axes[ok], fp.K, f.R_true,
+                         f.t_true, scales=(3.0, 2.0, 1.5, 1.5), kernel="tukey")  # fmt: skip
+    return dense.rotation_std_deg(fit.hessian)
+
+
+def _run(job: tuple[int, dict, bool]) -> dict:
     import cv2
 
     from services.geometry.camera import camera_center, rotation_angle_deg
     from services.localization import pipeline as pl
 
     cv2.setNumThreads(1)
-    index, kw = job
+    index, kw, truth = job
     fp = _frame(index)
     f = fp.frame
     r = pl.localize(fp.photo, fp.render, fp.xyz, fp.K, f.R_drifted, f.t_drifted, pl.Params(**kw))
-    out = {"ok": r.status == "ok", "ms": r.elapsed_ms, "before": r.rmse_before_px,
-           "after": r.rmse_after_px, "inliers": r.inliers}  # fmt: skip
+    out = {"index": index, "ok": r.status == "ok", "ms": r.elapsed_ms,
+           "before": r.rmse_before_px, "after": r.rmse_after_px, "inliers": r.inliers,
+           "drift_deg": rotation_angle_deg(f.R_drifted, f.R_true), "drift_px": f.drift_px}  # fmt: skip
+    if truth:
+        out["true_std"] = true_pose_std_deg(fp)
     if r.status == "ok":
         out["rot"] = rotation_angle_deg(r.R_cam_from_world, f.R_true)
         out["trans"] = float(np.linalg.norm(camera_center(r.R_cam_from_world, r.t_cam_from_world)
@@ -77,16 +108,17 @@ def _med(rows: list[dict], key: str) -> float:
     return float(np.median(vals)) if vals else float("nan")
 
 
-def evaluate(pool, indices: list[int], kw: dict) -> dict:  # noqa: ANN001
-    rows = pool.map(_run, [(i, kw) for i in indices], chunksize=1)
+def evaluate(pool, indices: list[int], kw: dict, truth: bool = False) -> dict:  # noqa: ANN001
+    rows = pool.map(_run, [(i, kw, truth) for i in indices], chunksize=1)
     ok = [r for r in rows if r["ok"]]
-    return {
+    return {"rows": rows,
         "n": len(rows), "ok": len(ok), "share": len(ok) / len(rows),
         "before": _med(ok, "before"), "after": _med(ok, "after"),
         "rot": _med(ok, "rot"), "trans_cm": 100 * _med(ok, "trans"),
         "p90_rot": float(np.percentile([r["rot"] for r in ok], 90)) if ok else float("nan"),
         "wrong": sum(r["rot"] > 1.0 for r in ok),
         "ms": _med(rows, "ms"), "inliers": _med(ok, "inliers"),
+        "p90_ms": float(np.percentile([r["ms"] for r in rows], 90)),
     }  # fmt: skip
 
 
@@ -95,6 +127,91 @@ def row(name: str, s: dict) -> str:
             f"{s['before']:.1f} | "
             f"{s['after']:.2f} | {s['rot']:.3f} (p90 {s['p90_rot']:.2f}) | {s['trans_cm']:.1f} | "
             f"{s['inliers']:.0f} | {s['ms']:.0f} |")  # fmt: skip
+
+
+def ranges(indices: list[int]) -> str:
+    """[3, 4, 5, 9] → "3–5, 9"."""
+    out, run = [], []
+    for i in sorted(indices):
+        if run and i == run[-1] + 1:
+            run.append(i)
+            continue
+        if run:
+            out.append(f"{run[0]}–{run[-1]}" if len(run) > 1 else f"{run[0]}")
+        run = [i]
+    if run:
+        out.append(f"{run[0]}–{run[-1]}" if len(run) > 1 else f"{run[0]}")
+    return ", ".join(out) or "none"
+
+
+def analysis(full: dict, gate_deg: float) -> str:
+    """Targets, what the refused and the wrongly accepted frames are, and what share is
+    achievable at all: numbers from this run's rows."""
+    rows = full["rows"]
+    n = len(rows)
+    und = [r for r in rows if not r["true_std"] <= gate_deg]
+    det = [r for r in rows if r["true_std"] <= gate_deg]
+    correct = [r for r in rows if r["ok"] and r["rot"] <= 1.0]
+    wrong = [r for r in rows if r["ok"] and r["rot"] > 1.0]
+    refused_det = [r for r in det if not r["ok"]]
+    und_ok = [r for r in und if r["ok"] and r["rot"] <= 1.0]
+    no_edge = [r for r in und if not np.isfinite(r["true_std"])]
+
+    def met(ok: bool) -> str:
+        return "met" if ok else "not met"
+
+    def idx(rs: list[dict]) -> str:
+        return ranges([r["index"] for r in rs])
+
+    def big(rs: list[dict]) -> str:
+        d = [r["drift_px"] for r in rs]
+        return f"{min(d):.0f}–{max(d):.0f} px" if d else "–"
+
+    share = full["share"]
+    reach = (
+        "; the 95 % target is out of reach on this trajectory without accepting poses the "
+        "scene does not determine"
+        if len(det) < 0.95 * n
+        else ""
+    )
+    return f"""Targets (default, all {n} frames): ≥ 95 % localised — {met(share >= 0.95)} \
+({full["ok"]}/{n}, {100 * share:.1f} %; {len(correct)} within 1° of the truth); median RMSE after \
+≤ 1 px — {met(full["after"] <= 1.0)} ({full["after"]:.2f} px); median rotation error ≤ 0.2° — \
+{met(full["rot"] <= 0.2)} ({full["rot"]:.3f}°, p90 {full["p90_rot"]:.2f}°); ≤ 300 ms per frame on \
+one core — {met(full["ms"] <= 300)} ({full["ms"]:.0f} ms median, p90 {full["p90_ms"]:.0f} ms).
+
+What is achievable: at the TRUE pose (the render's edge points matched ±3 px around their true
+projections, fitted from the truth; `true_pose_std_deg` in this script), {len(und)} of {n} frames \
+have a rotation uncertainty above `max_rotation_std_deg` = {gate_deg}° ({
+        sum(r["true_std"] > 1.0 for r in und)
+    } of them above 1°, {len(no_edge)} with fewer than 6 usable edge points): frames \
+{idx(und)}. Their edges do not fix the pose even when the answer is known — views of a doorway, \
+a pilaster or a wall corner on plain walls, whose edges are all nearly parallel — so refusing \
+them is right, and at most {len(det)}/{n} ({100 * len(det) / n:.1f} %) frames can be localised \
+at this gate{reach}. Of the {len(det)} determined frames, {
+        sum(r["ok"] and r["rot"] <= 1.0 for r in det)
+    } are localised within 1°; {len(refused_det)} are refused (frames \
+{idx(refused_det)}; drift {big(refused_det)}); {sum(r["ok"] and r["rot"] > 1.0 for r in det)} are \
+accepted more than 1° off. Of the undetermined ones, {len(und_ok)} are still localised within 1° \
+(their fit at the found pose happened to be certain enough) and \
+{sum(r["ok"] and r["rot"] > 1.0 for r in und)} accepted more than 1° off.
+
+Wrongly accepted (> 1° off): {len(wrong)} frame(s): {idx(wrong)} (true rotation errors \
+{", ".join(f"{r['rot']:.1f}°" for r in wrong) or "–"}; drift {big(wrong)}): the coarse search \
+settled on a pose whose edges line up with other edges (repeated bays, parallel walls) \
+consistently enough that neither the rotation uncertainty nor the inlier share refuses it.
+"""
+
+
+def load_note(loads: list[float]) -> str:
+    cores = os.cpu_count() or 1
+    hi = max(loads)
+    note = (f"Load: 1-minute load average {min(loads):.1f}–{hi:.1f} during the run on {cores} "
+            f"cores, {WORKERS} of them taken by this benchmark's workers.")  # fmt: skip
+    if hi > cores + 0.5:
+        note += (" Other work shared the cores, so every ms column is an upper bound (a frame "
+                 "waited for a core part of the time).")  # fmt: skip
+    return note
 
 
 def main() -> None:
@@ -106,43 +223,59 @@ def main() -> None:
             "|---|---|---|---|---|---|---|---|---|")  # fmt: skip
     default = f"{pl.DEFAULT_DETECTOR} + {pl.DEFAULT_ADAPTER}"
     lines = []
+    loads = [os.getloadavg()[0]]
     t0 = time.perf_counter()
     with mp.get_context("fork").Pool(WORKERS) as pool:
-        full = evaluate(pool, list(range(FRAMES)), {})
+        full = evaluate(pool, list(range(FRAMES)), {}, truth=True)
+        loads.append(os.getloadavg()[0])
         lines.append(row(f"**default ({default}), all {FRAMES} frames**", full))
         print(lines[-1], flush=True)
-        lines.append(PREVIOUS_DEFAULT)
+        lines.extend(PREVIOUS_RUNS if FRAMES == 300 else ())
         sub = list(np.linspace(0, FRAMES - 1, min(GRID_FRAMES, FRAMES)).astype(int))
         grid: list[dict] = [{}, {"shift_prior": False}, {"adapter": "clahe"},
-                            {"max_rotation_std_deg": 1.0}]  # fmt: skip
+                            {"max_rotation_std_deg": 1.0}, {"min_inlier_share": 0.0}]  # fmt: skip
         grid += [{"detector": d, "adapter": "gradient"} for d in ("kaze", "akaze", "sift", "orb")]
         for kw in grid:
             s = evaluate(pool, sub, kw)
+            loads.append(os.getloadavg()[0])
             name = ", ".join(f"{k}={v}" for k, v in kw.items()) or "default"
             lines.append(row(f"{name} ({len(sub)} frames)", s))
             print(lines[-1], flush=True)
     wall = time.perf_counter() - t0
-    body = f"""Paper 002 on its HoloLens data (MATLAB, offline, KAZE + CycleGAN, P3P + MSAC 2 px / 2000 / 99 %):
+    gate = pl.Params().max_rotation_std_deg
+    body = (
+        f"""Paper 002 on its HoloLens data (MATLAB, offline, KAZE + CycleGAN, P3P + MSAC 2 px / 2000 / 99 %):
 1,010 of 1,408 frames localised (72 %; 398 had < 10 inliers), RMSE before 1–90 px, after 1–2 px,
 no ground truth for rotation/translation, no timing. Targets of issue 6: ≥ 95 % localised, median
 RMSE after ≤ 1 px, median rotation error ≤ 0.2°, ≤ 300 ms per 760×428 frame on one core.
 
-Ours: the project's synthetic 300-frame indoor walk (`services/localization/synthetic.py`,
+Ours: the project's synthetic {FRAMES}-frame indoor walk (`services/localization/synthetic.py`,
 seed {SEED}, 760×428, drift 1–90 px), `bench/localize.py`, wall time {wall / 60:.1f} min.
 Default = `detector=template` (services/localization/dense.py): render edge points lifted
 through the XYZ map, found in the photo by NCC of log-gradient patches in windows around their
-predicted places (phase-correlation shift, half resolution ±20 px, then full resolution ±3 px
-around the re-projection, twice), weighted robust Gauss–Newton pose fit (an edge point counts
-only across its edge), and a frame is refused when the fit's rotation uncertainty for 1 px of
-noise exceeds 0.25° (`max_rotation_std_deg`). The grid rows change one thing from it on an
-evenly spaced subset; `detector=kaze, adapter=gradient` is the previous default (KAZE +
-gradient adapter + P3P/MSAC with search window, shift prior and guided re-matching).
-"Localised" is the pipeline's own verdict (status ok); "> 1° off" counts those whose true
-rotation error exceeds 1°. RMSE after is over the inliers; for template edge points it is the
-distance across the edge.
+predicted places, coarse to fine. Coarse, at half resolution: one pose per prior — the
+phase-correlation shift (±20 px), the two best peaks of a global log-gradient NCC at quarter
+resolution (±20 px) and no shift (±40 px) — each scored by `dense.alignment_score` (mean NCC of
+the render's edge patches with the photo's where the pose puts them); the best two matched again
+±8 px around their re-projection and the better kept. Fine: full resolution ±3 px around the
+re-projection, twice. Each fit is a weighted robust Gauss–Newton fit (an edge point counts only
+across its edge). A frame is refused when the fit's rotation uncertainty for 1 px of noise
+exceeds {gate}° (`max_rotation_std_deg`) or fewer than {pl.Params().min_inlier_share:.0%} of the
+fine matches are inliers (`min_inlier_share`). The grid rows change one thing from it on an
+evenly spaced subset; `detector=kaze, adapter=gradient` is the default before the template
+matcher (KAZE + gradient adapter + P3P/MSAC with search window, shift prior and guided
+re-matching). "Localised" is the pipeline's own verdict (status ok); "> 1° off" counts those
+whose true rotation error exceeds 1°. RMSE after is over the inliers; for template edge points
+it is the distance across the edge.
 
 {head}
-""" + "\n".join(lines)
+"""
+        + "\n".join(lines)
+        + "\n\n"
+        + analysis(full, gate)
+        + "\n"
+        + load_note(loads)
+    )
     print(body)
     write_section("Localization", body, machine_description())
 

@@ -56,6 +56,11 @@ class MatchingOptions(In):
         description="template: refuse a fit whose rotation uncertainty for 1 px of "
         "matching noise exceeds this (default 0.25°): the visible edges do not fix the pose",
     )
+    min_inlier_share: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] | None = Field(
+        None,
+        description="template: refuse a fit with which fewer than this share of the fine "
+        "matches agree (default 0.75)",
+    )
 
 
 class LocalizeParams(MatchingOptions):
@@ -97,6 +102,11 @@ class LocalizeOut(Out):
     timings_ms: dict[str, float]
     rotation_std_deg: float | None = Field(
         None, description="template: the fit's rotation uncertainty (°) for 1 px of noise"
+    )
+    alignment_score: float | None = Field(
+        None,
+        description="template: mean NCC (0–1) of the render's edge patches with the photo's "
+        "where the answered pose puts them",
     )
 
 

@@ -6,8 +6,12 @@ point is looked for in a window around where the current pose predicts it, by no
 cross-correlation of log-gradient-magnitude patches (polarity and lighting do not change where
 an edge is; flat-shaded faces have nothing but edges). Coarse to fine:
 
-1. global render → photo shift by phase correlation (the drift is mostly a rotation);
-2. half resolution, a ±`search` px window around the shifted positions → pose;
+1. image-shift priors: the phase-correlation shift where its peak is clear, the best peaks of a
+   global log-gradient NCC at quarter resolution (`shift_candidates`: plain walls, where phase
+   correlation locks on to nothing), and no shift;
+2. half resolution, a ±`COARSE_SEARCH` px window around each prior (twice that around no
+   shift) → pose → `alignment_score`; the best two again ±`COARSE_REFINE` px around their
+   re-projection (the parallax of close walls an image shift cannot hold), the better kept;
 3. full resolution, ±3 px around the points re-projected with that pose → pose, twice.
 
 A point on a straight edge only fixes its position across the edge (the aperture problem), a
@@ -16,11 +20,14 @@ tensor, and the pose is the robust weighted Gauss–Newton (IRLS) fit of all of 
 the drifted pose. P3P cannot use an edge point; this fit can, so a view of plain walls with a
 few lines still localises when its lines fix all six degrees of freedom — and says so:
 `rotation_std_deg` is the fit's rotation uncertainty for 1 px of matching noise, large when
-the visible edges leave the pose undetermined (a single pilaster on a plain wall).
+the visible edges leave the pose undetermined (a single pilaster on a plain wall). The
+pipeline also refuses a fit with which too few of the fine matches agree
+(`Params.min_inlier_share`: a pose locked on to the neighbouring one of repeated bays).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -32,8 +39,9 @@ from services.localization import lifting
 FINE_HALF, COARSE_HALF = 10, 8
 FINE_SEARCH = 3
 COARSE_SEARCH = 20  # full-resolution px around the shift prior (doubled without one)
+COARSE_FIRST = 400  # points matched for each prior (the corner-like ones first)
+COARSE_REFINE = 8  # full-resolution px around the first coarse pose's re-projection
 MIN_SCORE = 0.3  # normalised cross-correlation below this is no match
-RIDGE = 0.1  # eigenvalue ratio of the global score's peak below which it is a ridge
 GLOBAL_SEARCH = 100  # px: the global shift is searched this far (the drift: 1–90 px)
 
 
@@ -119,11 +127,13 @@ def match_templates(
     out = np.full((len(xy_render), 2), np.nan)
     scores = np.zeros(len(xy_render))
     size = 2 * half + 1
-    for k in range(len(xy_render)):
-        x, y = xy_render[k] - 0.5  # pixel-centre coordinates
-        px, py = predicted[k] - 0.5
-        if not (np.isfinite(px) and np.isfinite(py)):
+    # plain floats: the loop is per point, numpy scalars would dominate it
+    for k, ((x, y), (px, py)) in enumerate(
+        zip(np.asarray(xy_render).tolist(), np.asarray(predicted).tolist(), strict=True)
+    ):
+        if not (math.isfinite(px) and math.isfinite(py)):
             continue
+        x, y, px, py = x - 0.5, y - 0.5, px - 0.5, py - 0.5  # pixel-centre coordinates
         xi, yi = int(round(x)), int(round(y))
         if xi < half or yi < half or xi + half >= w or yi + half >= h:
             continue
@@ -136,16 +146,7 @@ def match_templates(
         tpl = render_rep[yi - half : yi + half + 1, xi - half : xi + half + 1]
         res = cv2.matchTemplate(photo_rep[y0:y1, x0:x1], tpl, cv2.TM_CCOEFF_NORMED)
         _, peak, _, (lx, ly) = cv2.minMaxLoc(res)
-        dx = (
-            _parabola(res[ly, lx - 1], res[ly, lx], res[ly, lx + 1])
-            if 0 < lx < res.shape[1] - 1
-            else 0.0
-        )
-        dy = (
-            _parabola(res[ly - 1, lx], res[ly, lx], res[ly + 1, lx])
-            if 0 < ly < res.shape[0] - 1
-            else 0.0
-        )
+        dx, dy = _subpixel(res, lx, ly)
         out[k] = (x0 + lx + dx + half + x - xi + 0.5, y0 + ly + dy + half + y - yi + 0.5)
         scores[k] = peak
     return out, scores
@@ -153,14 +154,18 @@ def match_templates(
 
 def _subpixel(res: np.ndarray, x: int, y: int) -> tuple[float, float]:
     """Offsets (−0.5..0.5) of a score map's peak at (x, y): a parabola in x and one in y."""
-    dx = _parabola(res[y, x - 1], res[y, x], res[y, x + 1]) if 0 < x < res.shape[1] - 1 else 0.0
-    dy = _parabola(res[y - 1, x], res[y, x], res[y + 1, x]) if 0 < y < res.shape[0] - 1 else 0.0
+    h, w = res.shape
+    b = res.item(y, x)
+    dx = _parabola(res.item(y, x - 1), b, res.item(y, x + 1)) if 0 < x < w - 1 else 0.0
+    dy = _parabola(res.item(y - 1, x), b, res.item(y + 1, x)) if 0 < y < h - 1 else 0.0
     return dx, dy
 
 
 def _parabola(a: float, b: float, c: float) -> float:
     den = a - 2.0 * b + c
-    return float(np.clip(0.5 * (a - c) / den, -0.5, 0.5)) if den < 0 else 0.0
+    if den >= 0:
+        return 0.0
+    return min(max(0.5 * (a - c) / den, -0.5), 0.5)
 
 
 @dataclass(frozen=True)
@@ -250,12 +255,14 @@ def rotation_std_deg(hessian: np.ndarray) -> float:
     return float(np.degrees(np.sqrt(ev.max())))
 
 
-def global_shift(
-    grey_photo: np.ndarray, grey_render: np.ndarray, max_shift_px: float
-) -> tuple[np.ndarray, float]:
-    """The render → photo image shift (2,) px that best aligns the whole log-gradient images
-    at quarter resolution (zero-mean NCC of the render's centre, cropped by the bound, over
-    the photo), and its score. Most of a drift is a rotation, which moves the whole view."""
+def shift_candidates(
+    grey_photo: np.ndarray, grey_render: np.ndarray, max_shift_px: float, count: int = 2
+) -> list[np.ndarray]:
+    """Up to `count` render → photo image shifts (2,) px, best first: the peaks of the
+    zero-mean NCC of the render's log-gradient image (its centre, cropped by the bound) over
+    the photo's, at quarter resolution, at least 16 px apart. The match priors of the coarse
+    stage where phase correlation finds nothing (plain walls, whose few edges it cannot lock
+    on to): each is tried and the best by `alignment_score` kept."""
     h, w = grey_render.shape[:2]
     scale = 4
     margin = int(min(max_shift_px, GLOBAL_SEARCH, 0.3 * min(h, w)) // scale)
@@ -263,20 +270,48 @@ def global_shift(
     a = log_gradient(cv2.resize(grey_render, small, interpolation=cv2.INTER_AREA), 1.0)
     b = log_gradient(cv2.resize(grey_photo, small, interpolation=cv2.INTER_AREA), 1.0)
     if margin < 1 or a.shape[0] <= 2 * margin + 4 or a.shape[1] <= 2 * margin + 4:
-        return np.zeros(2), 0.0
+        return []
     res = cv2.matchTemplate(b, a[margin:-margin, margin:-margin], cv2.TM_CCOEFF_NORMED)
-    _, peak, _, (lx, ly) = cv2.minMaxLoc(res)
-    dx, dy = _subpixel(res, lx, ly)
-    shift = np.array([(lx + dx - margin) * w / small[0], (ly + dy - margin) * h / small[1]])
-    # Along a ridge of the score (views of vertical edges only: walls, pilasters, door
-    # frames) the peak's position is arbitrary: keep the drifted pose's prediction there.
-    if 1 < lx < res.shape[1] - 2 and 1 < ly < res.shape[0] - 2:
-        p = res[ly - 2 : ly + 3, lx - 2 : lx + 3].astype(np.float64)
-        hxx = (p[2, 4] - 2 * p[2, 2] + p[2, 0]) / 4.0
-        hyy = (p[4, 2] - 2 * p[2, 2] + p[0, 2]) / 4.0
-        hxy = (p[4, 4] - p[4, 0] - p[0, 4] + p[0, 0]) / 16.0
-        lam, vec = np.linalg.eigh(-np.array([[hxx, hxy], [hxy, hyy]]))
-        if lam[1] > 0 and lam[0] < RIDGE * lam[1]:
-            strong = vec[:, 1]
-            shift = strong * float(strong @ shift)
-    return shift, float(peak)
+    out: list[np.ndarray] = []
+    for _ in range(count):
+        _, peak, _, (lx, ly) = cv2.minMaxLoc(res)
+        if peak <= 0:
+            break
+        dx, dy = _subpixel(res, lx, ly)
+        out.append(np.array([(lx + dx - margin) * w / small[0], (ly + dy - margin) * h / small[1]]))
+        r = 16 // scale
+        res[max(ly - r, 0) : ly + r + 1, max(lx - r, 0) : lx + r + 1] = -1.0
+    return out
+
+
+def alignment_score(
+    photo_rep: np.ndarray, render_rep: np.ndarray, xy_render: np.ndarray, predicted: np.ndarray,
+    *, half: int,
+) -> float:  # fmt: skip
+    """How well a pose lines the render up with the photo: the mean over the render points
+    `xy_render` (n, 2) of the zero-mean NCC of their (2·half+1)² patches with the photo's at
+    the pixel where the pose puts them (`predicted`, rounded), negative scores and points
+    whose patch leaves either image counting 0."""
+    h, w = render_rep.shape[:2]
+    if len(xy_render) == 0:
+        return 0.0
+    src = np.round(np.asarray(xy_render, float) - 0.5)
+    dst = np.round(np.nan_to_num(np.asarray(predicted, float), nan=-1e6) - 0.5)
+    src, dst = (np.clip(c, -1e6, 1e6).astype(int) for c in (src, dst))
+
+    def inside(c: np.ndarray) -> np.ndarray:
+        return (c[:, 0] >= half) & (c[:, 1] >= half) & (c[:, 0] < w - half) & (c[:, 1] < h - half)
+
+    ok = inside(src) & inside(dst)
+    if not ok.any():
+        return 0.0
+    off = np.arange(-half, half + 1)
+    dy, dx = np.meshgrid(off, off, indexing="ij")
+
+    def patches(img: np.ndarray, c: np.ndarray) -> np.ndarray:
+        p = img[c[:, 1, None, None] + dy, c[:, 0, None, None] + dx].reshape(len(c), -1)
+        p = p - p.mean(1, keepdims=True)
+        return p / np.maximum(np.linalg.norm(p, axis=1, keepdims=True), 1e-6)
+
+    ncc = np.sum(patches(render_rep, src[ok]) * patches(photo_rep, dst[ok]), axis=1)
+    return float(np.sum(np.maximum(ncc, 0.0)) / len(xy_render))

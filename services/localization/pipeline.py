@@ -62,6 +62,9 @@ class Params:
     # template matcher: a fit whose rotation is this uncertain (° for 1 px of matching noise)
     # is not a localisation — the visible edges do not fix the pose
     max_rotation_std_deg: float = 0.25
+    # …nor is one where fewer than this share of the fine matches agree with the fitted pose
+    # (a pose locked on to the wrong one of repeated bays leaves a quarter or more astray)
+    min_inlier_share: float = 0.75
 
     def adapter_name(self) -> str:
         if self.adapter is not None:
@@ -84,6 +87,7 @@ class Result:
     elapsed_ms: float
     timings_ms: dict[str, float] = field(default_factory=dict)
     rotation_std_deg: float | None = None  # template matcher: the fit's rotation uncertainty
+    alignment_score: float | None = None  # template matcher: dense.alignment_score at the pose
 
 
 # ----------------------------------------------------------------------------- validation
@@ -288,8 +292,9 @@ def _localize_template(
     timings: dict[str, float],
 ) -> Result:  # fmt: skip
     """`detector="template"` (services/localization/dense.py): edge points of the render
-    found in the photo coarse to fine, robust weighted pose fit, re-projection and re-matching
-    in a ±3 px window twice. Residuals are weighted (`dense.EdgeSamples`): on an edge only the
+    found in the photo coarse to fine — one coarse pose per image-shift prior, the best by
+    `dense.alignment_score` — robust weighted pose fit, re-projection and re-matching in a
+    ±3 px window twice. Residuals are weighted (`dense.EdgeSamples`): on an edge only the
     part across it counts, in RMSE and inlier test alike."""
     R0, tv0 = np.asarray(R_drift, float), np.asarray(t_drift, float)
     samples = dense.edge_samples(g_render, xyz, camera_center(R0, tv0))
@@ -298,44 +303,80 @@ def _localize_template(
     counts = {"keypoints_render": n, "lifted": n}
 
     def give_up(matches: int, located: int, inliers: int = 0, rmse_b: float | None = None,
-                std: float | None = None) -> Result:  # fmt: skip
+                std: float | None = None, aligned: float | None = None) -> Result:  # fmt: skip
         return Result(
             "insufficient_matches", R0, tv0, rmse_b, None, inliers, matches, located,
             elapsed_ms=(time.perf_counter() - t0) * 1000.0, timings_ms=timings,
-            rotation_std_deg=std, **counts,
+            rotation_std_deg=std, alignment_score=aligned, **counts,
         )  # fmt: skip
 
     if n < max(6, p.min_inliers):
         return give_up(0, 0)
     cap = p.search_radius_px if p.search_radius_px is not None else np.inf
-    # the phase-correlation shift where its peak is clear; else a window twice as wide
-    shift = _global_shift(g_photo, g_render, cap) if p.shift_prior else None
-    search = dense.COARSE_SEARCH if shift is not None else min(2 * dense.COARSE_SEARCH, cap)
-    shift = np.zeros(2) if shift is None else shift
-    timings["shift_px"] = round(float(np.hypot(*shift)), 1)
 
     def half(img: np.ndarray) -> np.ndarray:
         small = cv2.resize(img, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
         return dense.log_gradient(small, 1.0)
 
-    # coarse: the corner-like half of the points at half resolution, around the shift
+    photo_half, render_half = half(g_photo), half(g_render)
+    usable = samples.weights.sum(1) > 0
+    # coarse: the corner-like half of the points at half resolution, around each prior
     coarse = np.argsort(-samples.weights.sum(1), kind="stable")[:400]
-    m, score = dense.match_templates(
-        half(g_photo), half(g_render), samples.xy[coarse] / 2, (samples.xy[coarse] + shift) / 2,
-        half=dense.COARSE_HALF, search=int(np.ceil(search / 2)),
-    )  # fmt: skip
-    ok = np.isfinite(m[:, 0]) & (score > dense.MIN_SCORE) & (samples.weights[coarse].sum(1) > 0)
-    if ok.sum() < 6:
-        return give_up(int(ok.sum()), int(ok.sum()))
-    sel = coarse[ok]
-    fit = dense.fit_pose(
-        samples.points_world[sel], 2 * m[ok], samples.weights[sel], samples.axes[sel], K,
-        R0, tv0, scales=(16.0, 8.0, 4.0, 4.0),
-    )  # fmt: skip
+    coarse = coarse[usable[coarse]]
+    priors = _shift_priors(g_photo, g_render, cap) if p.shift_prior else []
+    priors.append((np.zeros(2), min(2 * dense.COARSE_SEARCH, cap)))
+
+    def coarse_fit(pts: np.ndarray, predicted: np.ndarray, search: float, R: np.ndarray,
+                   t: np.ndarray, scales: tuple[float, ...]) -> dense.Fit | None:  # fmt: skip
+        m, score = dense.match_templates(
+            photo_half, render_half, samples.xy[pts] / 2, predicted / 2,
+            half=dense.COARSE_HALF, search=int(np.ceil(search / 2)),
+        )  # fmt: skip
+        ok = np.isfinite(m[:, 0]) & (score > dense.MIN_SCORE)
+        if ok.sum() < 6:
+            return None
+        sel = pts[ok]
+        fit = dense.fit_pose(samples.points_world[sel], 2 * m[ok], samples.weights[sel],
+                             samples.axes[sel], K, R, t, scales=scales)  # fmt: skip
+        good = np.all(np.isfinite(fit.R_cam_from_world)) & np.all(np.isfinite(fit.t_cam_from_world))
+        return fit if good else None
+
+    def verdict(fit: dense.Fit) -> float:
+        predicted = project_points(samples.points_world[coarse], K, fit.R_cam_from_world,
+                                   fit.t_cam_from_world)  # fmt: skip
+        return dense.alignment_score(photo_half, render_half, samples.xy[coarse] / 2,
+                                     predicted / 2, half=dense.COARSE_HALF)  # fmt: skip
+
+    # each prior: the strongest points in its window → pose → its alignment score; then the
+    # best two again with all coarse points around their re-projection (the parallax an image
+    # shift cannot hold) and the better of those kept
+    first = coarse[: dense.COARSE_FIRST]
+    candidates: list[tuple[float, dense.Fit, np.ndarray]] = []
+    tried: list[np.ndarray] = []
+    for shift, search in priors:
+        if any(np.hypot(*(shift - s)) < 8.0 for s in tried):
+            continue
+        tried.append(shift)
+        fit = coarse_fit(first, samples.xy[first] + shift, search, R0, tv0, (16.0, 8.0, 4.0, 4.0))
+        if fit is not None:
+            candidates.append((verdict(fit), fit, shift))
+    candidates.sort(key=lambda c: -c[0])
+    best: tuple[float, dense.Fit, np.ndarray] | None = None
+    for _, fit, shift in candidates[:2]:
+        predicted = project_points(samples.points_world[coarse], K, fit.R_cam_from_world,
+                                   fit.t_cam_from_world)  # fmt: skip
+        fit = coarse_fit(coarse, predicted, dense.COARSE_REFINE, fit.R_cam_from_world,
+                         fit.t_cam_from_world, (4.0, 2.0, 2.0)) or fit  # fmt: skip
+        v = verdict(fit)
+        if best is None or v > best[0]:
+            best = (v, fit, shift)
+    if best is None:
+        return give_up(0, 0)
+    fit = best[1]
+    timings["shift_px"] = round(float(np.hypot(*best[2])), 1)
     t1 = lap("coarse", t1)
     # fine: every point, at full resolution, where the coarse pose puts it; twice
     rep_photo, rep_render = dense.log_gradient(g_photo), dense.log_gradient(g_render)
-    usable = samples.weights.sum(1) > 0
     for _ in range(2):
         predicted = project_points(samples.points_world, K, fit.R_cam_from_world,
                                    fit.t_cam_from_world)  # fmt: skip
@@ -357,16 +398,40 @@ def _localize_template(
     before = np.linalg.norm(dense.weighted_residuals(X, uv, w, V, K, R0, tv0), axis=1)
     rmse_b = float(np.sqrt(np.mean(before[inl] ** 2))) if len(inl) else None
     std = dense.rotation_std_deg(fit.hessian)
+    predicted = project_points(samples.points_world[usable], K, fit.R_cam_from_world,
+                               fit.t_cam_from_world)  # fmt: skip
+    aligned = dense.alignment_score(rep_photo, rep_render, samples.xy[usable], predicted,
+                                    half=dense.FINE_HALF)  # fmt: skip
     finite = np.all(np.isfinite(fit.R_cam_from_world)) and np.all(np.isfinite(fit.t_cam_from_world))
-    if not finite or len(inl) < p.min_inliers or not std <= p.max_rotation_std_deg:
+    refused = (
+        not finite
+        or len(inl) < p.min_inliers
+        or not std <= p.max_rotation_std_deg
+        or len(inl) < p.min_inlier_share * ok.sum()
+    )
+    if refused:
         return give_up(int(ok.sum()), int(ok.sum()), int(len(inl)), rmse_b,
-                       std if np.isfinite(std) else None)  # fmt: skip
+                       std if np.isfinite(std) else None, aligned)  # fmt: skip
     return Result(
         "ok", fit.R_cam_from_world, fit.t_cam_from_world, rmse_b,
         float(np.sqrt(np.mean(fit.residuals[inl] ** 2))), int(len(inl)), int(ok.sum()),
         int(ok.sum()), elapsed_ms=(time.perf_counter() - t0) * 1000.0, timings_ms=timings,
-        rotation_std_deg=std, **counts,
+        rotation_std_deg=std, alignment_score=aligned, **counts,
     )  # fmt: skip
+
+
+def _shift_priors(
+    photo: np.ndarray, render: np.ndarray, cap: float
+) -> list[tuple[np.ndarray, float]]:
+    """(shift, search half-width) priors of the template matcher's coarse stage: the phase
+    correlation's shift where its peak is clear, then the peaks of the global NCC."""
+    priors = []
+    shift = _global_shift(photo, render, cap)
+    if shift is not None:
+        priors.append((shift, float(dense.COARSE_SEARCH)))
+    for s in dense.shift_candidates(photo, render, cap):
+        priors.append((s, float(dense.COARSE_SEARCH)))
+    return priors
 
 
 def _global_shift(photo: np.ndarray, render: np.ndarray, max_shift: float) -> np.ndarray | None:
@@ -416,6 +481,7 @@ def result_dict(result: Result, K: np.ndarray, width: int, height: int) -> dict[
         "elapsed_ms": round(result.elapsed_ms, 2),
         "timings_ms": result.timings_ms,
         "rotation_std_deg": _num(result.rotation_std_deg),
+        "alignment_score": _num(result.alignment_score),
     }
 
 

@@ -69,6 +69,7 @@ def test_the_default_configuration_also_corrects(api):
     assert rotation_angle_deg(np.array(body["cam_from_world"]["R"]), fr.R_true) < 0.3
     # the default is the template matcher: it reports how well the edges fix the rotation
     assert body["rotation_std_deg"] is not None and 0 < body["rotation_std_deg"] <= 0.25
+    assert body["alignment_score"] is not None and 0 < body["alignment_score"] <= 1
 
 
 def test_template_options_are_validated_and_honoured(api):
@@ -79,6 +80,10 @@ def test_template_options_are_validated_and_honoured(api):
     body = post(api, _form(fr, params=strict)).get_json()
     assert body["status"] == "insufficient_matches" and body["rotation_std_deg"] > 1e-6
     assert np.allclose(body["cam_from_world"]["R"], fr.R_drift)
+    bad = post(api, _form(fr, params={"detector": "template", "min_inlier_share": 1.5}))
+    assert bad.status_code == 422
+    unanimous = {"detector": "template", "min_inlier_share": 1.0, "min_inliers": 10}
+    assert post(api, _form(fr, params=unanimous)).status_code == 200
 
 
 def test_an_unlocalisable_frame_is_200_insufficient_matches(api):

@@ -133,3 +133,57 @@ def test_a_view_that_does_not_fix_the_pose_is_refused_not_answered_wrongly():
     assert r.status == "insufficient_matches"
     assert r.rotation_std_deg is None or r.rotation_std_deg > 0.25
     np.testing.assert_array_equal(r.R_cam_from_world, f.R_drifted)
+
+
+def test_alignment_score_is_highest_at_the_true_pose():
+    fp = _benchmark_frame(60)
+    f = fp.frame
+    grey_photo = cv2.cvtColor(fp.photo, cv2.COLOR_RGB2GRAY)
+    grey_render = cv2.cvtColor(fp.render, cv2.COLOR_RGB2GRAY)
+    s = dense.edge_samples(grey_render, fp.xyz, camera_center(f.R_drifted, f.t_drifted))
+    a, b = dense.log_gradient(grey_photo), dense.log_gradient(grey_render)
+
+    def score(R, t):
+        uv = project_points(s.points_world, fp.K, R, t)
+        return dense.alignment_score(a, b, s.xy, uv, half=dense.FINE_HALF)
+
+    at_truth, at_drift = score(f.R_true, f.t_true), score(f.R_drifted, f.t_drifted)
+    assert 0.0 <= at_drift < at_truth <= 1.0
+    assert at_truth > 0.5
+    # a point whose patch leaves the image counts 0, it does not raise
+    off = np.full((len(s.xy), 2), np.nan)
+    assert dense.alignment_score(a, b, s.xy, off, half=dense.FINE_HALF) == 0.0
+
+
+def test_shift_candidates_include_the_shift_of_a_shifted_image():
+    fr = L.corridor_frame()
+    grey = cv2.cvtColor(fr.render, cv2.COLOR_RGB2GRAY)
+    A = np.float32([[1, 0, -30.0], [0, 1, 12.0]])
+    moved = cv2.warpAffine(grey, A, (L.W, L.H), borderMode=cv2.BORDER_REPLICATE)
+    found = dense.shift_candidates(moved, grey, 60.0)
+    assert 1 <= len(found) <= 2
+    assert np.linalg.norm(found[0] - [-30.0, 12.0]) < 3.0
+
+
+@pytest.mark.parametrize("index", [8, 142])
+def test_frames_the_shift_prior_misled_are_now_localised(index):
+    # 8: phase correlation reports a 196 px shift for a 7 px drift; 142: plain room walls at
+    # 86 px of drift, where phase correlation finds nothing and the true displacement lies
+    # outside the ±40 px window around no shift (before: accepted 16.6° and 8.1° off)
+    fp = _benchmark_frame(index)
+    f = fp.frame
+    r = pipeline.localize(fp.photo, fp.render, fp.xyz, fp.K, f.R_drifted, f.t_drifted)
+    assert r.status == "ok"
+    assert rotation_angle_deg(r.R_cam_from_world, f.R_true) < 0.2
+    assert r.alignment_score is not None and r.alignment_score > 0.4
+
+
+def test_a_fit_most_matches_disagree_with_is_refused():
+    # frame 122: repeated corridor bays; the best prior's pose is 1.6° off with a confident
+    # rotation, but a third of its fine matches are not inliers
+    fp = _benchmark_frame(122)
+    f = fp.frame
+    r = pipeline.localize(fp.photo, fp.render, fp.xyz, fp.K, f.R_drifted, f.t_drifted)
+    assert r.status == "insufficient_matches"
+    assert r.inliers < 0.75 * r.matches
+    np.testing.assert_array_equal(r.R_cam_from_world, f.R_drifted)
