@@ -50,6 +50,7 @@ def init_app(app: Flask) -> None:
     app.jinja_env.globals["asset_version"] = app.config.get("ASSET_VERSION", "1")
 
 
+import app.admin.annotations as _annotations  # noqa: E402,F401  (`from` would find __future__'s)
 from app.admin import alarms as _alarms  # noqa: E402,F401
 from app.admin import auth as _auth  # noqa: E402,F401  (views register on bp)
 from app.admin import camera as _camera  # noqa: E402,F401

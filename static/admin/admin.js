@@ -68,7 +68,7 @@
   avreg.EVENT_TYPES = [
     "alarm.raised", "alarm.cleared", "alarm.changed", "photo.created", "state.inferred",
     "scada.state", "registration.created", "annotation.created", "annotation.updated",
-    "annotation.commented", "registration.updated",
+    "annotation.commented", "registration.updated", "annotation.deleted",
   ];
   avreg.events = function () {
     if (avreg._source) return avreg._source;

@@ -22,6 +22,8 @@ const cam = {
   height: Number(root.dataset.height),
 };
 const canEdit = root.dataset.canEdit === "true";
+const siteId = Number(root.dataset.siteId);
+const annotationUrl = (id) => (root.dataset.annotationUrl ? root.dataset.annotationUrl.replace("999999999", id) : null);
 
 const el = (id) => document.getElementById(id);
 const svg = el("camera-svg");
@@ -29,6 +31,7 @@ const layers = {
   keypoints: el("layer-keypoints"),
   residuals: el("layer-residuals"),
   pending: el("layer-pending"),
+  marks: el("layer-marks"),
 };
 
 const state = {
@@ -41,6 +44,10 @@ const state = {
   registrations: [],
   photos: [], // oldest first (the slider runs left = oldest to right = newest)
   photoIndex: -1,
+  marks: null, // GET /cameras/{id}/annotations: the site's pins reprojected through this camera
+  marksError: null,
+  markMode: false,
+  markPending: null, // {x, y}: a click waiting for its label
 };
 
 // ---------------------------------------------------------------------------- helpers
@@ -304,6 +311,12 @@ function installEditing() {
 
   svg.addEventListener("pointerdown", (e) => {
     if (e.button !== 0) return;
+    if (state.markMode) {
+      press = { id: e.pointerId, name: null, start: e, dragging: false, mark: true };
+      e.preventDefault();
+      return;
+    }
+    if (e.target.closest("g.mark")) return; // a link to the annotation's page
     const g = e.target.closest("g.kp");
     const at = toImage(e);
     if (g) {
@@ -340,6 +353,10 @@ function installEditing() {
     }
     const moved = Math.hypot(e.clientX - done.start.clientX, e.clientY - done.start.clientY);
     if (moved >= DRAG_THRESHOLD_PX) return;
+    if (done.mark) {
+      openMarkForm(toImage(e));
+      return;
+    }
     state.selected = null;
     openPicker(toImage(e));
     render();
@@ -359,6 +376,10 @@ function installEditing() {
     }
   });
   document.addEventListener("keydown", (e) => {
+    if (e.key === "Escape" && state.markPending) {
+      closeMarkForm();
+      return;
+    }
     if (e.key === "Escape" && state.pending) {
       closePicker();
       return;
@@ -391,6 +412,7 @@ function installEditing() {
     e.preventDefault();
     calibrate();
   });
+  installMarking();
   window.addEventListener("beforeunload", (e) => {
     if (dirty()) {
       e.preventDefault();
@@ -526,6 +548,7 @@ async function calibrate() {
     showRegistration(reg);
     markRegistered();
     await loadRegistrations();
+    loadMarks();
     form.dataset.state = "done";
   } catch (error) {
     el("calibrate-status").textContent = "";
@@ -720,6 +743,160 @@ function drawPlot(scan, reg) {
   }
 }
 
+// ---------------------------------------------------------------------------- anomaly marks
+//
+// Marks are annotations (issue 8): a click in "Mark anomaly" mode is the image pixel of the
+// keypoint placement (toImage, rounded the same way), POSTed to /cameras/{id}/annotations,
+// which casts its ray on the site model / cylinder / overlay. Every pin of the site is drawn
+// where THIS camera's current registration projects it (GET /cameras/{id}/annotations).
+
+async function loadMarks() {
+  try {
+    state.marks = await avreg.api("GET", `cameras/${cam.id}/annotations?frame=wcs`);
+    state.marksError = null;
+  } catch (error) {
+    state.marks = null;
+    state.marksError = error.status === 409 ? "not registered: marks show once the camera is calibrated" : error.message;
+  }
+  drawMarks();
+  return state.marks;
+}
+
+function drawMarks() {
+  const layer = layers.marks;
+  clear(layer);
+  const k = imagePerScreen();
+  const status = el("marks-status");
+  const show = el("show-marks").checked;
+  layer.style.pointerEvents = state.markMode ? "none" : "";
+  const seen = state.marks;
+  let shown = 0, outside = 0, behind = 0;
+  if (seen && show) {
+    const sx = cam.width / seen.width, sy = cam.height / seen.height;
+    for (const a of seen.items) {
+      if (!a.pixel) {
+        behind++;
+        continue;
+      }
+      if (!a.in_image) {
+        outside++;
+        continue;
+      }
+      const x = a.pixel.x * sx, y = a.pixel.y * sy;
+      const url = annotationUrl(a.id);
+      const parent = url ? svgEl("a", { href: url, class: "mark-link" }, layer) : layer;
+      const g = svgEl("g", {
+        class: `mark ${a.severity} ${a.status}`, transform: `translate(${x} ${y})`,
+        "data-annotation-id": a.id, "data-x": x, "data-y": y,
+      }, parent);
+      svgEl("title", {}, g).textContent = `#${a.id} ${a.label} · ${a.severity} · ${a.status.replace("_", " ")}`;
+      svgEl("circle", { class: "ring", r: 8 * k, "stroke-width": 3 * k }, g);
+      svgEl("circle", { class: "dot", r: 1.8 * k }, g);
+      const t = svgEl("text", { x: 10 * k, y: 16 * k, "font-size": 13 * k, "stroke-width": 3 * k }, g);
+      t.textContent = a.label;
+      shown++;
+    }
+  }
+  if (state.markPending) {
+    svgEl("circle", {
+      class: "pending", cx: state.markPending.x, cy: state.markPending.y, r: 8 * k, "stroke-width": 2 * k,
+      "stroke-dasharray": `${3 * k} ${2 * k}`,
+    }, layer);
+  }
+  if (state.marksError) status.textContent = `Marks: ${state.marksError}`;
+  else if (seen) {
+    const extra = [outside ? `${outside} outside the photo` : "", behind ? `${behind} behind the camera` : ""].filter(Boolean);
+    status.textContent = `${shown} mark${shown === 1 ? "" : "s"} on this photo` + (extra.length ? ` (${extra.join(", ")})` : "") +
+      (seen.items.length ? " · drawn through this camera's registration" : "");
+  } else status.textContent = "";
+  status.dataset.shown = String(shown);
+}
+
+function setMarkMode(on) {
+  state.markMode = on;
+  el("mark-mode").checked = on;
+  el("photo-stage").classList.toggle("marking", on);
+  el("mark-mode-label").classList.toggle("marking", on);
+  if (on) closePicker();
+  else closeMarkForm();
+  drawMarks();
+}
+
+function openMarkForm(at) {
+  state.markPending = { x: round3(at.x), y: round3(at.y) };
+  const form = el("mark-form");
+  clear(el("mark-form-errors"));
+  el("mark-form-at").textContent = `x ${state.markPending.x.toFixed(1)}, y ${state.markPending.y.toFixed(1)} px`;
+  const stage = el("photo-stage").getBoundingClientRect();
+  const box = el("photo-bg").getBoundingClientRect();
+  const left = box.left - stage.left + (at.x / cam.width) * box.width;
+  const top = box.top - stage.top + (at.y / cam.height) * box.height;
+  form.hidden = false;
+  const w = form.offsetWidth;
+  const h = form.offsetHeight;
+  form.style.left = `${Math.max(0, Math.min(left + 14, stage.width - w))}px`;
+  form.style.top = `${Math.max(0, Math.min(top + 14, stage.height - h))}px`;
+  drawMarks();
+  el("mark-label").focus();
+}
+
+function closeMarkForm() {
+  state.markPending = null;
+  const form = el("mark-form");
+  if (form) {
+    if (form.contains(document.activeElement)) svg.focus({ preventScroll: true });
+    form.hidden = true;
+    delete form.dataset.state;
+  }
+  drawMarks();
+}
+
+async function submitMark() {
+  const form = el("mark-form");
+  const at = state.markPending;
+  if (!at) return;
+  const errors = el("mark-form-errors");
+  clear(errors);
+  const body = { x: at.x, y: at.y, label: el("mark-label").value.trim(), severity: el("mark-severity").value };
+  const note = el("mark-note").value.trim();
+  if (note) body.note = note;
+  const photo = state.photoIndex >= 0 ? state.photos[state.photoIndex] : null;
+  if (photo) body.photo_id = photo.id;
+  if (!body.label) {
+    showProblem(errors, { problem: { errors: [{ field: "label", message: "give the anomaly a label" }] } }, () => "");
+    return;
+  }
+  el("mark-save").disabled = true;
+  form.dataset.state = "running";
+  try {
+    const a = await avreg.api("POST", `cameras/${cam.id}/annotations?frame=wcs`, body);
+    form.dataset.state = "done";
+    el("mark-label").value = "";
+    el("mark-note").value = "";
+    root.dataset.lastAnnotation = String(a.id);
+    closeMarkForm();
+    avreg.toast(`Marked #${a.id} “${a.label}” on the ${a.surface} at ${a.distance.toFixed(2)} m`, "info");
+    await loadMarks();
+  } catch (error) {
+    form.dataset.state = "failed";
+    const label = (field) => (field === "surface" ? "" : `${field}: `);
+    showProblem(errors, error, label);
+    // Shown below the photo too, so the reason stays after the form is closed.
+    showProblem(el("mark-errors"), error, label);
+  } finally {
+    el("mark-save").disabled = false;
+  }
+}
+
+function installMarking() {
+  el("mark-mode").addEventListener("change", (e) => setMarkMode(e.target.checked));
+  el("mark-form").addEventListener("submit", (e) => {
+    e.preventDefault();
+    submitMark();
+  });
+  el("mark-cancel").addEventListener("click", closeMarkForm);
+}
+
 // ---------------------------------------------------------------------------- photos
 
 function imageUrl(photo, newest) {
@@ -801,6 +978,7 @@ async function uploadPhoto(file) {
 async function start() {
   el("show-names").addEventListener("change", drawKeypoints);
   el("show-residuals").addEventListener("change", drawResiduals);
+  el("show-marks").addEventListener("change", drawMarks);
   el("photo-slider").addEventListener("input", (e) => showPhoto(Number(e.target.value)));
   el("photo-latest").addEventListener("click", () => showPhoto(state.photos.length - 1));
   el("plot-button").addEventListener("click", () => plot(formRange(), state.registration).catch(() => {}));
@@ -821,6 +999,7 @@ async function start() {
   new ResizeObserver(() => {
     drawKeypoints();
     drawResiduals();
+    drawMarks();
   }).observe(svg);
 
   const [model, keypoints] = await Promise.all([
@@ -833,6 +1012,12 @@ async function start() {
   const [registrations] = await Promise.all([loadRegistrations(), loadPhotos()]);
   const current = registrations.find((r) => r.current);
   if (current) showRegistration(current);
+  await loadMarks();
+  for (const type of ["annotation.created", "annotation.updated", "annotation.deleted"]) {
+    document.addEventListener("avreg:" + type, (e) => {
+      if (e.detail && e.detail.site_id === siteId) loadMarks();
+    });
+  }
 
   document.addEventListener("avreg:photo.created", (e) => {
     if (e.detail && e.detail.camera_id === cam.id) loadPhotos().catch(() => {});
@@ -847,6 +1032,7 @@ async function start() {
       showRegistration(current);
       markRegistered();
     }
+    loadMarks();
   });
   root.dataset.ready = "true";
 }

@@ -22,6 +22,8 @@ const list = document.getElementById("scene-cameras");
 const siteId = Number(root.dataset.siteId);
 const initialCamera = root.dataset.camera ? Number(root.dataset.camera) : null;
 const cameraPage = root.dataset.cameraPage || "";
+const canEdit = root.dataset.canEdit === "true";
+const annotationPage = root.dataset.annotationPage || "";
 
 const COLORS = {
   keypoint: 0xff00ff, // model keypoints: magenta rings, drawn over everything
@@ -32,6 +34,9 @@ const COLORS = {
 const QUALITY_INTERVAL_MS = 200; // the server's d_av while the view moves, at most this often
 const PHOTO_MAX_SIDE = 1024;
 const BROWSER_IMAGES = new Set(["image/jpeg", "image/png", "image/webp", "image/gif"]);
+// Annotation pins by severity (distinct from the keypoints' magenta and the frustums' orange).
+const SEVERITY_COLORS = { low: "#3b9bff", medium: "#ffd33d", high: "#ff2a2a", critical: "#b44dff" };
+const CLICK_SLOP_PX = 4; // a press that moves less than this is a click, not an orbit
 
 let resolveReady, rejectReady;
 const ready = new Promise((resolve, reject) => {
@@ -56,6 +61,9 @@ const view = new THREE.PerspectiveCamera(50, 1, 0.05, 2000);
 let controls = null;
 const world = new THREE.Group(); // everything of the site (cleared on reload)
 scene.add(world);
+const pinsGroup = new THREE.Group(); // the site's annotations (reloaded on their events)
+pinsGroup.name = "annotations";
+scene.add(pinsGroup);
 
 const state = {
   bundle: null,
@@ -653,6 +661,217 @@ document.addEventListener("avreg:registration.updated", (e) => {
   }).catch((err) => avreg.toast(err.message));
 });
 
+// ---- annotations: pins, and marking by a ray from the view camera ----------------------------
+
+const pins = new Map(); // id → {data, sprite, label}
+const pinTextures = new Map();
+const marking = { on: false, pending: null, press: null, last: null };
+
+function pinTexture(severity) {
+  if (!pinTextures.has(severity)) {
+    pinTextures.set(severity, canvasTexture((ctx, w) => {
+      ctx.fillStyle = "rgba(10, 12, 16, 0.95)";
+      ctx.beginPath();
+      ctx.arc(w / 2, w / 2, w / 2 - 1, 0, 2 * Math.PI);
+      ctx.fill();
+      ctx.fillStyle = SEVERITY_COLORS[severity] || SEVERITY_COLORS.medium;
+      ctx.beginPath();
+      ctx.arc(w / 2, w / 2, w * 0.36, 0, 2 * Math.PI);
+      ctx.fill();
+    }, 64, 64));
+  }
+  return pinTextures.get(severity);
+}
+
+function clearPins() {
+  for (const p of pins.values()) {
+    p.sprite.material.dispose();
+    p.label.material.map.dispose();
+    p.label.material.dispose();
+  }
+  pinsGroup.clear();
+  pins.clear();
+}
+
+async function loadPins() {
+  const items = [];
+  let cursor = null;
+  do {
+    const page = await avreg.api("GET", `sites/${siteId}/annotations?frame=gltf&limit=500${cursor ? "&cursor=" + cursor : ""}`);
+    items.push(...page.items);
+    cursor = page.next_cursor;
+  } while (cursor);
+  clearPins();
+  for (const a of items) {
+    const sprite = new THREE.Sprite(new THREE.SpriteMaterial({
+      map: pinTexture(a.severity), sizeAttenuation: false, depthTest: false, transparent: true,
+    }));
+    sprite.scale.set(0.036, 0.036, 1);
+    sprite.position.copy(vec(a.position)); // the server's glTF frame: as is
+    sprite.renderOrder = 40;
+    sprite.name = `annotation-${a.id}`;
+    const label = textSprite(`${a.label} · ${a.severity} · ${a.status.replace("_", " ")}`, "#e6edf3");
+    label.position.copy(sprite.position);
+    label.center.set(-0.08, -0.45);
+    label.renderOrder = 41;
+    pinsGroup.add(sprite, label);
+    pins.set(a.id, { data: a, sprite, label });
+  }
+  const status = document.getElementById("scene-pins-status");
+  status.textContent = items.length
+    ? `${items.length} annotation${items.length === 1 ? "" : "s"} pinned` : "No annotations yet.";
+  status.dataset.count = String(items.length);
+  requestRender();
+  return items;
+}
+
+document.getElementById("scene-show-pins").addEventListener("change", (e) => {
+  pinsGroup.visible = e.target.checked;
+  requestRender();
+});
+for (const type of ["annotation.created", "annotation.updated", "annotation.deleted"]) {
+  document.addEventListener("avreg:" + type, (e) => {
+    if (e.detail && e.detail.site_id === siteId) loadPins().catch((err) => avreg.toast(err.message));
+  });
+}
+
+// A pointer position on the canvas → the world ray (glTF frame) of that pixel from the view
+// camera: THREE.Raycaster unprojects through the projection matrix (view offset included).
+function rayAt(clientX, clientY) {
+  const rect = canvas.getBoundingClientRect();
+  const px = { x: clientX - rect.left, y: clientY - rect.top };
+  const ndc = new THREE.Vector2((px.x / rect.width) * 2 - 1, 1 - (px.y / rect.height) * 2);
+  view.updateMatrixWorld();
+  const caster = new THREE.Raycaster();
+  caster.setFromCamera(ndc, view);
+  return { px, origin: caster.ray.origin.clone(), direction: caster.ray.direction.clone().normalize() };
+}
+
+function setMarkMode(on) {
+  marking.on = on;
+  const toggle = document.getElementById("scene-mark-toggle");
+  if (toggle) {
+    toggle.setAttribute("aria-pressed", on ? "true" : "false");
+    toggle.textContent = on ? "Marking: click the model (Esc to stop)" : "Mark anomaly";
+  }
+  stage.classList.toggle("marking", on);
+  if (!on) closeMarkForm();
+}
+
+function openMarkForm(ray) {
+  const form = document.getElementById("scene-mark-form");
+  const q = view.quaternion.clone().normalize();
+  // The view as it is at the click: the annotation's viewpoint (glTF frame, three.js camera).
+  marking.pending = {
+    ray,
+    viewpoint: {
+      position: { x: view.position.x, y: view.position.y, z: view.position.z },
+      rotation: { x: q.x, y: q.y, z: q.z, w: q.w },
+      vertical_fov_deg: view.fov,
+      aspect_ratio: view.aspect,
+    },
+    cameraId: state.mode === "camera" ? state.selectedId : null,
+  };
+  document.getElementById("scene-mark-errors").replaceChildren();
+  document.getElementById("scene-mark-at").textContent = `at canvas x ${ray.px.x.toFixed(1)}, y ${ray.px.y.toFixed(1)} px`;
+  form.hidden = false;
+  const box = stage.getBoundingClientRect();
+  const c = canvas.getBoundingClientRect();
+  const left = c.left - box.left + ray.px.x + 14;
+  const top = c.top - box.top + ray.px.y + 14;
+  form.style.left = `${Math.max(0, Math.min(left, box.width - form.offsetWidth))}px`;
+  form.style.top = `${Math.max(0, Math.min(top, box.height - form.offsetHeight))}px`;
+  document.getElementById("scene-mark-label").focus();
+}
+
+function closeMarkForm() {
+  marking.pending = null;
+  const form = document.getElementById("scene-mark-form");
+  if (form) form.hidden = true;
+}
+
+async function submitMark() {
+  const pending = marking.pending;
+  if (!pending) return null;
+  const form = document.getElementById("scene-mark-form");
+  const errors = document.getElementById("scene-mark-errors");
+  errors.replaceChildren();
+  const label = document.getElementById("scene-mark-label").value.trim();
+  const say = (field, text) => {
+    const p = document.createElement("p");
+    p.className = "error";
+    p.dataset.field = field;
+    p.textContent = text;
+    errors.append(p);
+  };
+  if (!label) {
+    say("label", "give the anomaly a label");
+    return null;
+  }
+  const { origin, direction } = pending.ray;
+  const body = {
+    frame: "gltf",
+    label,
+    severity: document.getElementById("scene-mark-severity").value,
+    ray: {
+      origin: { x: origin.x, y: origin.y, z: origin.z },
+      direction: { x: direction.x, y: direction.y, z: direction.z },
+    },
+    viewpoint: pending.viewpoint,
+  };
+  const note = document.getElementById("scene-mark-note").value.trim();
+  if (note) body.note = note;
+  if (pending.cameraId !== null) body.camera_id = pending.cameraId;
+  form.dataset.state = "running";
+  document.getElementById("scene-mark-save").disabled = true;
+  try {
+    const a = await avreg.api("POST", `sites/${siteId}/annotations?frame=gltf`, body);
+    form.dataset.state = "done";
+    marking.last = { id: a.id, px: pending.ray.px };
+    root.dataset.lastAnnotation = String(a.id);
+    document.getElementById("scene-mark-label").value = "";
+    document.getElementById("scene-mark-note").value = "";
+    closeMarkForm();
+    avreg.toast(`Marked #${a.id} “${a.label}” on the ${a.surface} at ${a.distance.toFixed(2)} m`, "info");
+    await loadPins();
+    return a;
+  } catch (err) {
+    form.dataset.state = "failed";
+    const problems = (err.problem && err.problem.errors) || [];
+    if (err.status === 422 && problems.some((p) => p.field === "surface")) {
+      say("surface", `Nothing was hit there: ${err.message}`);
+    } else say(problems[0] ? problems[0].field : "form", err.status ? `${err.status}: ${err.message}` : err.message);
+    return null;
+  } finally {
+    document.getElementById("scene-mark-save").disabled = false;
+  }
+}
+
+if (canEdit && document.getElementById("scene-mark-toggle")) {
+  document.getElementById("scene-mark-toggle").addEventListener("click", () => setMarkMode(!marking.on));
+  document.getElementById("scene-mark-form").addEventListener("submit", (e) => {
+    e.preventDefault();
+    submitMark();
+  });
+  document.getElementById("scene-mark-cancel").addEventListener("click", closeMarkForm);
+  document.addEventListener("keydown", (e) => {
+    if (e.key !== "Escape" || !marking.on) return;
+    if (marking.pending) closeMarkForm();
+    else setMarkMode(false);
+  });
+  canvas.addEventListener("pointerdown", (e) => {
+    if (!marking.on || e.button !== 0) return;
+    marking.press = { x: e.clientX, y: e.clientY, id: e.pointerId };
+  });
+  canvas.addEventListener("pointerup", (e) => {
+    const press = marking.press;
+    marking.press = null;
+    if (!marking.on || !press || press.id !== e.pointerId) return;
+    if (Math.hypot(e.clientX - press.x, e.clientY - press.y) >= CLICK_SLOP_PX) return; // an orbit
+    openMarkForm(rayAt(e.clientX, e.clientY));
+  });
+}
+
 window.avregScene = {
   ready,
   THREE,
@@ -669,6 +888,19 @@ window.avregScene = {
     return project(entry.pairs.map((p) => p[which]));
   },
   pairs: (id) => state.cameras.get(id).pairs.map((p) => p.name),
+  // Annotations: canvas pixels of glTF-frame points, the pins as drawn, marking.
+  projectPoints: (points) => project(points.map(vec)),
+  pins: () => [...pins.values()].map((p) => ({ id: p.data.id, label: p.data.label, severity: p.data.severity,
+                                               position: { x: p.sprite.position.x, y: p.sprite.position.y, z: p.sprite.position.z },
+                                               visible: pinsGroup.visible && p.sprite.visible })),
+  projectPin: (id) => (pins.has(id) ? project([pins.get(id).sprite.position])[0] : null),
+  loadPins,
+  setMarkMode,
+  rayAt: (x, y) => {
+    const r = rayAt(x, y);
+    return { px: r.px, origin: { x: r.origin.x, y: r.origin.y, z: r.origin.z }, direction: { x: r.direction.x, y: r.direction.y, z: r.direction.z } };
+  },
+  get lastMark() { return marking.last; },
   serverQuality,
   // Render, bring the server's d_av up to date, and report what is on screen.
   async settle() {
@@ -694,7 +926,7 @@ window.avregScene = {
   },
 };
 
-load()
+Promise.all([load(), loadPins().catch((err) => avreg.toast(`The annotations could not be loaded: ${err.message}`))])
   .then(() => {
     root.dataset.ready = "loading";
     if (initialCamera !== null && state.cameras.has(initialCamera) && viewFrom(initialCamera)) {
