@@ -227,6 +227,9 @@ def test_mark_on_a_photo_shows_on_every_camera_and_follows_its_life_cycle(live_s
     assert abs(float(mark_b.get_attribute("data-x")) - expected[0]) < 1.0
     assert abs(float(mark_b.get_attribute("data-y")) - expected[1]) < 1.0
     assert abs(expected[0] - q[0]) > 50  # a different place than on A: really reprojected
+    mark_b.locator("circle.ring").click()  # a mark links to its annotation's page
+    page.wait_for_url(f"**/admin/annotations/{aid}")
+    page.wait_for_selector("#annotation-page[data-ready=true]")
 
     # An unregistered camera: no marks, and marking is refused with the reason shown.
     open_camera(page, live_server.url, built.cam_c)
