@@ -67,7 +67,7 @@
   // One EventSource per page; listeners get CustomEvent("avreg:<type>", {detail: data}).
   avreg.EVENT_TYPES = [
     "alarm.raised", "alarm.cleared", "alarm.changed", "photo.created", "state.inferred",
-    "scada.state", "registration.created", "annotation.created", "annotation.updated",
+    "scada.state", "annotation.created", "annotation.updated",
     "annotation.commented", "registration.updated", "annotation.deleted",
   ];
   avreg.events = function () {
