@@ -12,6 +12,8 @@ import secrets
 from pathlib import Path
 from typing import Any
 
+from services import ratelimit  # importing it registers avreg+sql:// with `limits`
+
 log = logging.getLogger(__name__)
 
 # Environment variables read verbatim (DESIGN §12 names them without a prefix).
@@ -107,7 +109,8 @@ def defaults(instance_path: Path) -> dict[str, Any]:
         # CSRF tokens live as long as the session (control-room pages stay open all shift).
         "WTF_CSRF_TIME_LIMIT": None,
         # Failed and successful sign-ins per client address (Flask-Limiter syntax); the
-        # counters live in Redis when REDIS_URL is set, else in each process's memory.
+        # counters live in Redis when REDIS_URL is set, else in the database, shared by every
+        # process (RATELIMIT_STORAGE_URI="memory://" counts in each process alone).
         "LOGIN_RATE_LIMIT": "10 per minute;100 per day",
         "RATELIMIT_STORAGE_URI": None,
         "RATELIMIT_HEADERS_ENABLED": True,
@@ -170,5 +173,8 @@ def finalise(config: dict[str, Any]) -> None:
                 "instance/config.py) outside development and tests"
             )
     if not config.get("RATELIMIT_STORAGE_URI"):
-        # Shared counters when there is a Redis; each process counts alone otherwise.
-        config["RATELIMIT_STORAGE_URI"] = config.get("REDIS_URL") or "memory://"
+        # Counters every process shares: in Redis when there is one, else in the database
+        # (services/ratelimit.py). "memory://" (each process alone) only when asked for.
+        config["RATELIMIT_STORAGE_URI"] = config.get("REDIS_URL") or ratelimit.storage_uri(
+            config["DATABASE_URL"]
+        )

@@ -29,6 +29,7 @@ from models.inspection import (
 from models.job import JOB_STATES, Job
 from models.localization import DeviceAlignment, Trajectory, TrajectoryFrame
 from models.photo import Event, Photo, Thumbnail
+from models.ratelimit import RateLimitCounter
 from models.scada import SCADA_QUALITIES, SCADA_STATES, ScadaPoint, ScadaRejection, ScadaSample
 from models.site import SITE_KINDS, Asset, ModelKeypoint, Site
 
@@ -62,6 +63,7 @@ __all__ = [
     "Job",
     "Photo",
     "Thumbnail",
+    "RateLimitCounter",
     "ROLES",
     "SITE_KINDS",
     "ApiToken",
