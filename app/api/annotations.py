@@ -382,9 +382,10 @@ def import_bcf(site_id: int, body: FileIn) -> dict[str, Any]:
 @bp.doc(responses={409: "the camera is not registered"})
 def camera_annotations(camera_id: int, query: CameraAnnotationQuery) -> dict[str, Any]:
     """The pins of the camera's site with `pixel` reprojected through THIS camera's current
-    registration (null behind it; `in_image` when on the photo), to draw them on its photos."""
+    registration (null behind it; `in_image` when on the photo; `occluded` when the site
+    model hides it from this camera), to draw them on its photos."""
     filters = ListFilters(status=query.status, severity=query.severity, assignee=query.assignee)
-    seen = service.reproject_on_camera(db.session, camera_id, filters)
+    seen = service.reproject_on_camera(db.session, storage(), camera_id, filters)
     reg = seen.registration
     return {
         "camera_id": seen.camera.id,
@@ -392,5 +393,5 @@ def camera_annotations(camera_id: int, query: CameraAnnotationQuery) -> dict[str
         "registration_id": reg.id,
         "width": float(reg.intrinsics["width"]),
         "height": float(reg.intrinsics["height"]),
-        "items": [service.present_on_camera(a, p, query.frame) for a, p in seen.items],
+        "items": [service.present_on_camera(pin, query.frame) for pin in seen.items],
     }

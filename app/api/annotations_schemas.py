@@ -253,6 +253,16 @@ class CameraAnnotationOut(AnnotationOut):
     in_front: bool = Field(description="the pin lies in front of this camera")
     in_image: bool = Field(description="in front and inside the image")
     depth: float = Field(description="metres along this camera's optical axis (< 0: behind)")
+    occluded: bool | None = Field(
+        description="the site model hides the pin from this camera: the ray from the camera "
+        "centre towards the pin first meets the model mesh nearer than the pin by more than "
+        "max(1 cm, 0.1 % of the distance), so the pin's own surface never hides it; null when "
+        "the site has no model mesh (a fitted tunnel cylinder is not used), so it cannot be known"
+    )
+    visible: bool = Field(
+        description="the pin shows on this camera's photo: in front, in the image and not "
+        "occluded (with `occluded` null: in front and in the image)"
+    )
 
 
 class CameraAnnotationPage(Out):

@@ -58,6 +58,7 @@ from services.geometry.rays import (
     RayHit,
     intersect_cylinder,
     intersect_plane,
+    occluded_from,
     pixel_ray,
 )
 from services.geometry.reprojection import Reprojection, project_points
@@ -709,18 +710,48 @@ def present(row: Annotation, frame: str, *, comments: bool = True) -> dict[str, 
 
 
 @dataclass(frozen=True)
+class PinOnCamera:
+    """One pin as a camera sees it: where it projects, and whether the site model hides it
+    from the camera's centre (``None``: the site has no model mesh, so it cannot be known)."""
+
+    annotation: Annotation
+    where: Reprojection
+    occluded: bool | None
+
+    @property
+    def visible(self) -> bool:
+        return self.where.in_image and self.occluded is not True
+
+
+@dataclass(frozen=True)
 class OnCamera:
     """A camera's current registration and the site's pins projected through it."""
 
     camera: Camera
     registration: Registration
-    items: list[tuple[Annotation, Reprojection]]
+    items: list[PinOnCamera]
 
 
-def reproject_on_camera(session: Session, camera_id: int, filters: ListFilters) -> OnCamera:
+def _occlusion(
+    session: Session, storage: Any, site_id: int, eye: np.ndarray, points: np.ndarray
+) -> list[bool | None]:
+    """Per point: hidden from `eye` by the site's model mesh, or None without a mesh. Only the
+    mesh counts: a fitted tunnel cylinder is open-ended (infinite for a straight fit), so it
+    would hide pins a camera sees through a portal, and from inside a straight tube it hides
+    nothing anyway."""
+    row = site_model.site_model(session, site_id)
+    if row is None:
+        return [None] * len(points)
+    mesh = site_model.mesh_of(storage, row)
+    return [bool(v) for v in occluded_from(eye, points, mesh)]
+
+
+def reproject_on_camera(
+    session: Session, storage: Any, camera_id: int, filters: ListFilters
+) -> OnCamera:
     """The pins of the camera's site (filtered) projected through the camera's current
-    registration (K, R, t): where each shows on its photos. 409 (field `camera_id`) when the
-    camera is not registered."""
+    registration (K, R, t): where each shows on its photos, and whether the site model hides
+    it from the camera centre. 409 (field `camera_id`) when the camera is not registered."""
     camera = get_camera(session, camera_id)
     reg = camera.current_registration
     if reg is None:
@@ -735,16 +766,22 @@ def reproject_on_camera(session: Session, camera_id: int, filters: ListFilters) 
     points = np.array([[a.x, a.y, a.z] for a in rows], dtype=np.float64)
     w, h = float(reg.intrinsics["width"]), float(reg.intrinsics["height"])
     where = project_points(K, R, t, points, w, h)
-    return OnCamera(camera, reg, list(zip(rows, where, strict=True)))
+    hidden = _occlusion(session, storage, camera.asset.site_id, -R.T @ t, points)
+    items = [PinOnCamera(*z) for z in zip(rows, where, hidden, strict=True)]
+    return OnCamera(camera, reg, items)
 
 
-def present_on_camera(row: Annotation, where: Reprojection, frame: str) -> dict[str, Any]:
+def present_on_camera(pin: PinOnCamera, frame: str) -> dict[str, Any]:
     """An annotation as seen by one camera: `pixel` is its reprojection there (None behind
-    the camera); the pixel it was marked at (on its own camera) is `marked_pixel`."""
-    out = present(row, frame, comments=False)
+    the camera); the pixel it was marked at (on its own camera) is `marked_pixel`; `visible`
+    when it is on the photo and the site model does not hide it (`occluded`)."""
+    where = pin.where
+    out = present(pin.annotation, frame, comments=False)
     out["marked_pixel"] = out["pixel"]
     out["pixel"] = {"x": where.x, "y": where.y} if where.in_front else None
     out["in_front"] = where.in_front
     out["in_image"] = where.in_image
     out["depth"] = where.depth
+    out["occluded"] = pin.occluded
+    out["visible"] = pin.visible
     return out

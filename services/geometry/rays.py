@@ -13,6 +13,9 @@ when it is importable and recomputes the hit exactly in float64 on them (Möller
 the answer does not carry Embree's single precision; without Embree every triangle is a
 candidate (vectorised numpy, in chunks). Vertices are kept relative to the mesh's bounding-box
 centre for Embree, so survey coordinates far from the origin (UTM) keep millimetres.
+:meth:`TriangleMesh.first_hit_distances` does the same for many rays in one traversal, and
+:func:`occluded_from` uses it to tell which points a camera centre cannot see (a pin drawn on
+another camera's photo).
 """
 
 from __future__ import annotations
@@ -33,6 +36,11 @@ MIN_DISTANCE = 1e-9  # metres: a hit must lie strictly in front of the ray's ori
 _PARALLEL_EPS = 1e-12
 _CHUNK = 200_000  # triangles per numpy block without Embree
 _JITTER_RAD = 1e-5
+# A point lies on its own surface: the ray towards it meets that surface at about its
+# distance. Only a hit nearer by more than this hides it (metres, and a share of the distance
+# for far points, whose position carries the registration's error).
+OCCLUSION_ABS_TOL = 0.01
+OCCLUSION_REL_TOL = 1e-3
 
 try:  # Embree is optional (x86_64 wheels); the numpy path gives the same answers.
     import embreex  # noqa: F401
@@ -275,24 +283,31 @@ class TriangleMesh:
     def n_faces(self) -> int:
         return len(self.faces)
 
-    def _embree_candidates(self, o: FloatArray, d: FloatArray) -> NDArray[np.int64]:
+    def _embree_candidates(self, starts: FloatArray, units: FloatArray) -> list[NDArray[np.int64]]:
+        """Candidate triangles of rays from ``starts`` (n, 3) along unit ``units`` (n, 3),
+        one array per ray."""
         if self._embree is None:
             import trimesh
             from trimesh.ray.ray_pyembree import RayMeshIntersector
 
             local = trimesh.Trimesh(self.vertices - self.center, self.faces, process=False)
             self._embree = RayMeshIntersector(local)
-        # The ray and four neighbours 1e-5 rad off: a single-precision traversal that slips
+        # Each ray and four neighbours 1e-5 rad off: a single-precision traversal that slips
         # through a shared edge or vertex still names the triangles around it, which the
         # exact test then checks on the ray itself.
-        helper = np.array([1.0, 0.0, 0.0]) if abs(d[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-        u = np.cross(d, helper)
-        u /= np.linalg.norm(u)
-        v = np.cross(d, u)
-        directions = np.vstack([d, d + _JITTER_RAD * np.array([u, -u, v, -v])])
-        origins = np.repeat((o - self.center)[None, :], len(directions), axis=0)
-        ids = self._embree.intersects_id(origins, directions, multiple_hits=True)
-        return np.unique(np.asarray(ids, dtype=np.int64))
+        helper = np.where(np.abs(units[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+        U = np.cross(units, helper)
+        U /= np.linalg.norm(U, axis=1, keepdims=True)
+        V = np.cross(units, U)
+        offsets = np.stack([np.zeros_like(units), U, -U, V, -V], axis=1)  # (n, 5, 3)
+        directions = (units[:, None, :] + _JITTER_RAD * offsets).reshape(-1, 3)
+        origins = np.repeat(starts - self.center, 5, axis=0)
+        tri, ray = self._embree.intersects_id(origins, directions, multiple_hits=True)
+        owner = np.asarray(ray, dtype=np.int64) // 5
+        tri = np.asarray(tri, dtype=np.int64)
+        order = np.argsort(owner, kind="stable")
+        splits = np.searchsorted(owner[order], np.arange(1, len(starts)))
+        return [np.unique(ids) for ids in np.split(tri[order], splits)]
 
     def _exact(self, o: FloatArray, d: FloatArray, ids: NDArray[np.int64]) -> tuple[int, float]:
         best_i, best_lam = -1, math.inf
@@ -307,15 +322,23 @@ class TriangleMesh:
                 best_i, best_lam = int(chunk[k]), float(lam[k])
         return best_i, best_lam
 
-    def intersect(self, origin: ArrayLike, direction: ArrayLike) -> RayHit | None:
-        o, d = _ray(origin, direction)
+    def _nearest(
+        self, o: FloatArray, d: FloatArray, ids: NDArray[np.int64] | None
+    ) -> tuple[int, float]:
+        """Nearest exact hit among candidates ``ids`` (None: Embree did not run)."""
         best_i, best_lam = -1, math.inf
-        if HAVE_EMBREE:
-            best_i, best_lam = self._exact(o, d, self._embree_candidates(o, d))
+        if ids is not None:
+            best_i, best_lam = self._exact(o, d, ids)
         if best_i < 0:
             # No Embree, or its single-precision traversal missed a grazing hit: every
             # triangle in float64 (also the answer's guarantee of "no hit").
             best_i, best_lam = self._exact(o, d, np.arange(self.n_faces))
+        return best_i, best_lam
+
+    def intersect(self, origin: ArrayLike, direction: ArrayLike) -> RayHit | None:
+        o, d = _ray(origin, direction)
+        ids = self._embree_candidates(o[None, :], d[None, :])[0] if HAVE_EMBREE else None
+        best_i, best_lam = self._nearest(o, d, ids)
         if best_i < 0:
             return None
         v0, v1, v2 = self._tri[best_i]
@@ -323,13 +346,70 @@ class TriangleMesh:
         n = n / np.linalg.norm(n)
         return RayHit(o + best_lam * d, best_lam, _facing(n, d), "mesh", {"triangle": best_i})
 
+    def first_hit_distances(self, origins: ArrayLike, directions: ArrayLike) -> FloatArray:
+        """Distances (n,) metres along each ray to its nearest hit in front of its origin,
+        ``inf`` where it meets nothing; ``origins`` and ``directions`` (n, 3), directions
+        normalised here. The same answer as :meth:`intersect` ray by ray (float64 hits on
+        Embree's candidates), with one Embree traversal for all rays."""
+        starts = np.asarray(origins, dtype=np.float64)
+        units = np.asarray(directions, dtype=np.float64)
+        if starts.ndim != 2 or starts.shape[1] != 3 or starts.shape != units.shape:
+            raise GeometryError("origins and directions must both be (n, 3)", field="origin")
+        if not (np.all(np.isfinite(starts)) and np.all(np.isfinite(units))):
+            raise GeometryError("rays must be finite", field="origin")
+        norms = np.linalg.norm(units, axis=1)
+        if np.any(norms < _PARALLEL_EPS):
+            raise GeometryError("ray direction must not be zero", field="direction")
+        units = units / norms[:, None]
+        out = np.full(len(starts), math.inf)
+        if len(starts) == 0:
+            return out
+        candidates: list[Any] = (
+            self._embree_candidates(starts, units) if HAVE_EMBREE else [None] * len(starts)
+        )
+        for i, ids in enumerate(candidates):
+            best_i, best_lam = self._nearest(starts[i], units[i], ids)
+            if best_i >= 0:
+                out[i] = best_lam
+        return out
+
+
+def occluded_from(
+    eye_world: ArrayLike,
+    points_world: ArrayLike,
+    mesh: TriangleMesh,
+    *,
+    abs_tol: float = OCCLUSION_ABS_TOL,
+    rel_tol: float = OCCLUSION_REL_TOL,
+) -> NDArray[np.bool_]:
+    """Which points (n, 3) WCS metres a viewer at ``eye_world`` (3,) cannot see: the ray from
+    the eye towards a point meets ``mesh`` nearer than the point by more than
+    ``max(abs_tol, rel_tol × distance)`` (n,) bool. A point on a surface is not hidden by that
+    surface; a point at the eye itself is not hidden."""
+    eye = _vector(eye_world, "eye", "eye")
+    P = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
+    if not np.all(np.isfinite(P)):
+        raise GeometryError("points must be finite, shape (n, 3)", field="points")
+    D = P - eye
+    dist = np.linalg.norm(D, axis=1)
+    away = dist > MIN_DISTANCE
+    hidden = np.zeros(len(P), dtype=bool)
+    if np.any(away):
+        first = mesh.first_hit_distances(np.repeat(eye[None, :], away.sum(), 0), D[away])
+        d = dist[away]
+        hidden[away] = first < d - np.maximum(abs_tol, rel_tol * d)
+    return hidden
+
 
 __all__ = [
     "HAVE_EMBREE",
     "MIN_DISTANCE",
+    "OCCLUSION_ABS_TOL",
+    "OCCLUSION_REL_TOL",
     "RayHit",
     "TriangleMesh",
     "intersect_cylinder",
     "intersect_plane",
+    "occluded_from",
     "pixel_ray",
 ]

@@ -768,9 +768,12 @@ function drawMarks() {
   const k = imagePerScreen();
   const status = el("marks-status");
   const show = el("show-marks").checked;
+  // Pins the site model hides from this camera (`occluded`) are left out unless asked for;
+  // then they are drawn faded with a dashed ring.
+  const showHidden = el("show-hidden-marks").checked;
   layer.style.pointerEvents = state.markMode ? "none" : "";
   const seen = state.marks;
-  let shown = 0, outside = 0, behind = 0;
+  let shown = 0, outside = 0, behind = 0, hidden = 0;
   if (seen && show) {
     const sx = cam.width / seen.width, sy = cam.height / seen.height;
     for (const a of seen.items) {
@@ -782,19 +785,25 @@ function drawMarks() {
         outside++;
         continue;
       }
+      if (a.occluded) {
+        hidden++;
+        if (!showHidden) continue;
+      }
       const x = a.pixel.x * sx, y = a.pixel.y * sy;
       const url = annotationUrl(a.id);
       const parent = url ? svgEl("a", { href: url, class: "mark-link" }, layer) : layer;
       const g = svgEl("g", {
-        class: `mark ${a.severity} ${a.status}`, transform: `translate(${x} ${y})`,
+        class: `mark ${a.severity} ${a.status}${a.occluded ? " occluded" : ""}`, transform: `translate(${x} ${y})`,
         "data-annotation-id": a.id, "data-x": x, "data-y": y,
       }, parent);
-      svgEl("title", {}, g).textContent = `#${a.id} ${a.label} · ${a.severity} · ${a.status.replace("_", " ")}`;
-      svgEl("circle", { class: "ring", r: 8 * k, "stroke-width": 3 * k }, g);
+      svgEl("title", {}, g).textContent = `#${a.id} ${a.label} · ${a.severity} · ${a.status.replace("_", " ")}` +
+        (a.occluded ? " · hidden from this camera" : "");
+      const ring = svgEl("circle", { class: "ring", r: 8 * k, "stroke-width": 3 * k }, g);
+      if (a.occluded) ring.setAttribute("stroke-dasharray", `${4 * k} ${3 * k}`);
       svgEl("circle", { class: "dot", r: 1.8 * k }, g);
       const t = svgEl("text", { x: 10 * k, y: 16 * k, "font-size": 13 * k, "stroke-width": 3 * k }, g);
       t.textContent = a.label;
-      shown++;
+      if (!a.occluded) shown++;
     }
   }
   if (state.markPending) {
@@ -805,11 +814,16 @@ function drawMarks() {
   }
   if (state.marksError) status.textContent = `Marks: ${state.marksError}`;
   else if (seen) {
-    const extra = [outside ? `${outside} outside the photo` : "", behind ? `${behind} behind the camera` : ""].filter(Boolean);
+    const extra = [
+      hidden ? `${hidden} hidden by the site model${showHidden ? ", drawn faded" : ""}` : "",
+      outside ? `${outside} outside the photo` : "",
+      behind ? `${behind} behind the camera` : "",
+    ].filter(Boolean);
     status.textContent = `${shown} mark${shown === 1 ? "" : "s"} on this photo` + (extra.length ? ` (${extra.join(", ")})` : "") +
       (seen.items.length ? " · drawn through this camera's registration" : "");
   } else status.textContent = "";
   status.dataset.shown = String(shown);
+  status.dataset.hidden = String(hidden);
 }
 
 function setMarkMode(on) {
@@ -979,6 +993,7 @@ async function start() {
   el("show-names").addEventListener("change", drawKeypoints);
   el("show-residuals").addEventListener("change", drawResiduals);
   el("show-marks").addEventListener("change", drawMarks);
+  el("show-hidden-marks").addEventListener("change", drawMarks);
   el("photo-slider").addEventListener("input", (e) => showPhoto(Number(e.target.value)));
   el("photo-latest").addEventListener("click", () => showPhoto(state.photos.length - 1));
   el("plot-button").addEventListener("click", () => plot(formRange(), state.registration).catch(() => {}));

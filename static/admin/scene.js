@@ -65,6 +65,112 @@ const pinsGroup = new THREE.Group(); // the site's annotations (reloaded on thei
 pinsGroup.name = "annotations";
 scene.add(pinsGroup);
 
+// Pins hidden by the site model. The model's meshes are also on OCCLUDER_LAYER; each frame
+// they alone are rendered (both faces, as the server casts rays) into a depth texture the
+// canvas's size, and every pin sprite and its label looks it up in its vertex shader around
+// the pin's own pixel (3×3 texels; the farthest counts, so the surface a pin lies on never
+// hides it). Model depth nearer than the pin by more than max(1 cm, 0.1 % of its depth) — the
+// server's rule for `occluded` — drops the whole sprite; "Show pins through the model" draws
+// such pins faded instead. Nothing but the model hides a pin (not the photos, frustums, grid).
+const OCCLUDER_LAYER = 1;
+const OCCLUSION = { none: 0, hide: 1, fade: 2 };
+const occluder = {
+  target: null,
+  hasModel: false,
+  through: false,
+  material: new THREE.MeshBasicMaterial({ side: THREE.DoubleSide, colorWrite: false }),
+  uniforms: {
+    pinOccluderDepth: { value: null },
+    pinOccluderTexel: { value: new THREE.Vector2(1, 1) },
+    pinOccluderNear: { value: 0.1 },
+    pinOccluderFar: { value: 1000 },
+    pinOcclusion: { value: OCCLUSION.none },
+  },
+};
+const PIN_VERTEX_HEAD = `
+uniform highp sampler2D pinOccluderDepth;
+uniform vec2 pinOccluderTexel;
+uniform float pinOccluderNear;
+uniform float pinOccluderFar;
+uniform int pinOcclusion;
+varying float vPinHidden;
+float pinHidden() {
+  if ( pinOcclusion == 0 ) return 0.0;
+  vec4 anchor = modelViewMatrix * vec4( 0.0, 0.0, 0.0, 1.0 );
+  vec4 clip = projectionMatrix * anchor;
+  if ( clip.w <= 0.0 ) return 0.0;
+  vec2 uv = clip.xy / clip.w * 0.5 + 0.5;
+  if ( any( lessThan( uv, vec2( 0.0 ) ) ) || any( greaterThan( uv, vec2( 1.0 ) ) ) ) return 0.0;
+  float farthest = 0.0;
+  for ( int i = -1; i <= 1; i ++ ) {
+    for ( int j = -1; j <= 1; j ++ ) {
+      vec2 at = uv + vec2( float( i ), float( j ) ) * pinOccluderTexel;
+      farthest = max( farthest, texture( pinOccluderDepth, at ).x );
+    }
+  }
+  if ( farthest >= 1.0 ) return 0.0; // no model around the pin's pixel
+  float n = pinOccluderNear;
+  float f = pinOccluderFar;
+  float surface = - ( n * f ) / ( ( f - n ) * farthest - f ); // perspective depth → view distance
+  float depth = - anchor.z;
+  return surface < depth - max( 0.01, 1e-3 * depth ) ? 1.0 : 0.0;
+}
+`;
+
+function patchPinShader(shader) {
+  Object.assign(shader.uniforms, occluder.uniforms);
+  const draw = "gl_Position = projectionMatrix * mvPosition;";
+  const colour = "vec4 diffuseColor = vec4( diffuse, opacity );";
+  if (!shader.vertexShader.includes(draw) || !shader.fragmentShader.includes(colour)) {
+    console.warn("three.js sprite shader changed: pins are not tested against the model");
+    return;
+  }
+  shader.vertexShader = PIN_VERTEX_HEAD + shader.vertexShader.replace(draw, `${draw}
+	vPinHidden = pinHidden();
+	if ( vPinHidden > 0.5 && pinOcclusion == 1 ) gl_Position = vec4( 0.0, 0.0, 2.0, 1.0 ); // clipped`);
+  shader.fragmentShader = "varying float vPinHidden;\n" + shader.fragmentShader.replace(
+    colour, "vec4 diffuseColor = vec4( diffuse, opacity * ( vPinHidden > 0.5 ? 0.35 : 1.0 ) );");
+}
+
+function occludable(material) {
+  material.onBeforeCompile = patchPinShader; // one function: one program per sprite kind
+  return material;
+}
+
+function occlusionMode() {
+  if (!occluder.hasModel || !pinsGroup.visible || !pins.size) return OCCLUSION.none;
+  return occluder.through ? OCCLUSION.fade : OCCLUSION.hide;
+}
+
+// The model's depth, seen from the view, for the pins' shaders (see above).
+function renderOccluders() {
+  const u = occluder.uniforms;
+  u.pinOcclusion.value = occlusionMode();
+  if (u.pinOcclusion.value === OCCLUSION.none) return;
+  const size = renderer.getDrawingBufferSize(new THREE.Vector2());
+  if (!occluder.target || occluder.target.width !== size.x || occluder.target.height !== size.y) {
+    if (occluder.target) {
+      occluder.target.depthTexture.dispose();
+      occluder.target.dispose();
+    }
+    occluder.target = new THREE.WebGLRenderTarget(size.x, size.y, {
+      depthBuffer: true, depthTexture: new THREE.DepthTexture(size.x, size.y),
+    });
+  }
+  u.pinOccluderDepth.value = occluder.target.depthTexture;
+  u.pinOccluderTexel.value.set(1 / size.x, 1 / size.y);
+  u.pinOccluderNear.value = view.near;
+  u.pinOccluderFar.value = view.far;
+  const mask = view.layers.mask;
+  view.layers.set(OCCLUDER_LAYER);
+  scene.overrideMaterial = occluder.material;
+  renderer.setRenderTarget(occluder.target);
+  renderer.render(scene, view);
+  renderer.setRenderTarget(null);
+  scene.overrideMaterial = null;
+  view.layers.mask = mask;
+}
+
 const state = {
   bundle: null,
   cameras: new Map(), // id → entry (see buildCamera)
@@ -296,7 +402,11 @@ async function loadModel() {
   const data = await response.arrayBuffer();
   const gltf = await new GLTFLoader().parseAsync(data, "");
   gltf.scene.name = "site-model";
+  gltf.scene.traverse((o) => {
+    if (o.isMesh) o.layers.enable(OCCLUDER_LAYER);
+  });
   world.add(gltf.scene); // already in the glTF frame (y up), metres
+  occluder.hasModel = true;
   state.bounds.union(new THREE.Box3().setFromObject(gltf.scene));
   return gltf.scene;
 }
@@ -310,6 +420,7 @@ function disposeWorld() {
     }
   });
   world.clear();
+  occluder.hasModel = false;
   state.cameras.clear();
   state.bounds.makeEmpty();
 }
@@ -608,6 +719,7 @@ function updateHud() {
 
 function renderNow() {
   updateVisibility();
+  renderOccluders();
   renderer.render(scene, view);
   updateHud();
 }
@@ -703,14 +815,15 @@ async function loadPins() {
   } while (cursor);
   clearPins();
   for (const a of items) {
-    const sprite = new THREE.Sprite(new THREE.SpriteMaterial({
+    const sprite = new THREE.Sprite(occludable(new THREE.SpriteMaterial({
       map: pinTexture(a.severity), sizeAttenuation: false, depthTest: false, transparent: true,
-    }));
+    })));
     sprite.scale.set(0.036, 0.036, 1);
     sprite.position.copy(vec(a.position)); // the server's glTF frame: as is
     sprite.renderOrder = 40;
     sprite.name = `annotation-${a.id}`;
     const label = textSprite(`${a.label} · ${a.severity} · ${a.status.replace("_", " ")}`, "#e6edf3");
+    occludable(label.material); // hidden (or faded) with its pin
     label.position.copy(sprite.position);
     label.center.set(-0.08, -0.45);
     label.renderOrder = 41;
@@ -727,6 +840,10 @@ async function loadPins() {
 
 document.getElementById("scene-show-pins").addEventListener("change", (e) => {
   pinsGroup.visible = e.target.checked;
+  requestRender();
+});
+document.getElementById("scene-pins-through").addEventListener("change", (e) => {
+  occluder.through = e.target.checked;
   requestRender();
 });
 for (const type of ["annotation.created", "annotation.updated", "annotation.deleted"]) {
@@ -894,6 +1011,8 @@ window.avregScene = {
                                                position: { x: p.sprite.position.x, y: p.sprite.position.y, z: p.sprite.position.z },
                                                visible: pinsGroup.visible && p.sprite.visible })),
   projectPin: (id) => (pins.has(id) ? project([pins.get(id).sprite.position])[0] : null),
+  // How pins meet the model this frame: "none" (no model, or no pins shown), "hide", "fade".
+  pinOcclusion: () => Object.keys(OCCLUSION).find((k) => OCCLUSION[k] === occlusionMode()),
   loadPins,
   setMarkMode,
   rayAt: (x, y) => {

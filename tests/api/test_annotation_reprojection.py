@@ -10,7 +10,13 @@ import pytest
 
 from services.geometry.reprojection import project_points
 from tests.api.test_annotations import make_site, mark, upload_model
-from tests.support.annotation_scene import BOX_CENTER, MarkScene, _project, build_scene
+from tests.support.annotation_scene import (
+    BOX_CENTER,
+    BOX_EXTENTS,
+    MarkScene,
+    _project,
+    build_scene,
+)
 from tests.support.scenes import look_at
 
 
@@ -29,13 +35,23 @@ def _camera_b(scene: MarkScene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return K, R, t
 
 
-def _add_camera_b(api, scene: MarkScene, cam_a: dict) -> tuple[dict, tuple]:
-    K, R, t = _camera_b(scene)
+def _camera_c(scene: MarkScene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A third true camera on the box's −y side, 45° round from A, lower: it sees the −y face."""
+    az = np.radians(-100.0)
+    eye = BOX_CENTER + 10.0 * np.array([np.cos(az) * np.cos(0.2), np.sin(az) * np.cos(0.2), 0.2])
+    R, t = look_at(eye, np.array([0.0, 0.0, 1.0]))
+    f = 1.1 * scene.height
+    K = np.array([[f, 0, scene.width / 2], [0, f, scene.height / 2], [0, 0, 1.0]])
+    return K, R, t
+
+
+def _add_camera(api, scene: MarkScene, cam_a: dict, name: str, true_camera) -> tuple[dict, tuple]:
+    K, R, t = true_camera
     pixels = _project(K, R, t, scene.keypoints_world)
     assert np.all((pixels > 5) & (pixels < [scene.width - 5, scene.height - 5]))
     cam = api.post(
         f"/assets/{cam_a['asset_id']}/cameras",
-        json={"name": "C2", "mode": "color", "width": scene.width, "height": scene.height},
+        json={"name": name, "mode": "color", "width": scene.width, "height": scene.height},
     ).get_json()
     kps = [
         {"name": n, "x": float(q[0]), "y": float(q[1])}
@@ -45,6 +61,10 @@ def _add_camera_b(api, scene: MarkScene, cam_a: dict) -> tuple[dict, tuple]:
     r = api.post(f"/cameras/{cam['id']}/calibrate", json={}, role="operator")
     assert r.status_code == 201, r.get_json()
     return cam, (K, R, t)
+
+
+def _add_camera_b(api, scene: MarkScene, cam_a: dict) -> tuple[dict, tuple]:
+    return _add_camera(api, scene, cam_a, "C2", _camera_b(scene))
 
 
 def _on(api, cam_id: int, **query) -> dict:
@@ -114,6 +134,69 @@ def test_behind_the_camera_no_pixel_outside_the_image_flagged(api, scene):
     assert behind["marked_pixel"] is None
     assert outside["in_front"] and not outside["in_image"]
     assert outside["pixel"]["x"] > scene.width
+    # No model mesh: occlusion cannot be known, `visible` is "in front and in the image".
+    on_overlay = mark(api, cam_a["id"], 640.0, 512.0)
+    assert on_overlay.status_code == 201 and on_overlay.get_json()["surface"] == "overlay"
+    items = {a["id"]: a for a in _on(api, cam_a["id"])["items"]}
+    assert [items[i]["occluded"] for i in (*ids, on_overlay.get_json()["id"])] == [None] * 3
+    assert not items[ids[0]]["visible"] and not items[ids[1]]["visible"]
+    assert items[on_overlay.get_json()["id"]]["visible"]
+
+
+def test_a_pin_hidden_by_the_model_is_occluded_not_by_its_own_surface(api, scene):
+    """Pins marked on A: on the box's −y face, on the ground 10 cm off the box's +x face, and on
+    the ground 10 cm off its −y face. Each lies in all three images; it is occluded exactly for
+    the camera whose line of sight to it crosses the box (B, on the far side, for the −y face
+    and the ground before it; C, on the −y side, for the ground behind the +x face), and never
+    by the surface it lies on."""
+    site, cam_a = make_site(api, scene)
+    assert upload_model(api, site["id"], scene.glb).status_code == 200
+    cam_b, b = _add_camera_b(api, scene, cam_a)
+    cam_c, c = _add_camera(api, scene, cam_a, "C3", _camera_c(scene))
+    half = BOX_EXTENTS / 2
+    truth = {
+        "face": np.array([0.3, BOX_CENTER[1] - half[1], 1.9]),  # on the −y face
+        "ground +x": np.array([BOX_CENTER[0] + half[0] + 0.1, 0.2, 0.0]),
+        "ground -y": np.array([0.3, BOX_CENTER[1] - half[1] - 0.1, 0.0]),
+    }
+    hidden_from = {"face": {"B"}, "ground +x": {"C"}, "ground -y": {"B"}}
+    A = (scene.K, scene.R_cam_from_world, scene.t_cam_from_world)
+    ids = {}
+    for name, X in truth.items():
+        q = _project(*A, X[None, :])[0]
+        r = mark(api, cam_a["id"], float(q[0]), float(q[1]))
+        assert r.status_code == 201 and r.get_json()["surface"] == "mesh", r.get_json()
+        world = np.array([r.get_json()["world"][k] for k in "xyz"])
+        assert np.linalg.norm(world - X) < 1e-3, (name, world, X)
+        ids[name] = r.get_json()["id"]
+
+    for cam_name, cam_id, (_, R, t) in (
+        ("A", cam_a["id"], A),
+        ("B", cam_b["id"], b),
+        ("C", cam_c["id"], c),
+    ):
+        by_id = {a["id"]: a for a in _on(api, cam_id)["items"]}
+        eye = -R.T @ t
+        for name, X in truth.items():
+            a = by_id[ids[name]]
+            assert a["in_front"] and a["in_image"], (cam_name, name, a["pixel"])
+            hidden = cam_name in hidden_from[name]
+            assert a["occluded"] is hidden and a["visible"] is not hidden, (cam_name, name)
+            # trimesh's own ray caster agrees, and not by a hair: the box is ≥ 0.5 m nearer
+            # than a hidden pin; a visible pin's first hit is the pin itself.
+            first = trimesh_first_hit(scene, eye, X)
+            distance = np.linalg.norm(X - eye)
+            if hidden:
+                assert first < distance - 0.5, (cam_name, name, first, distance)
+            else:
+                assert abs(first - distance) < 1e-6, (cam_name, name, first, distance)
+
+
+def trimesh_first_hit(scene: MarkScene, eye: np.ndarray, X: np.ndarray) -> float:
+    """An independent first hit (trimesh's own ray caster) from `eye` towards `X`, metres."""
+    d = (X - eye) / np.linalg.norm(X - eye)
+    locations, _, _ = scene.mesh_world.ray.intersects_location([eye], [d])
+    return float(np.min(np.linalg.norm(locations - eye, axis=1)))
 
 
 def test_an_unregistered_camera_is_a_conflict_naming_camera_id(api, scene):

@@ -184,6 +184,29 @@ def mark_on_photo(page: Any, s: MarkScene, x: float, y: float, label: str, sever
     page.wait_for_selector("#mark-form[hidden]", state="attached")
 
 
+def wait_for_rows(page: Any, *ids: int) -> None:
+    """Until the list shows exactly these annotations: the count alone can match the list of
+    the previous filter while the new one is still loading."""
+    page.wait_for_function(
+        """(ids) => [...document.querySelectorAll(
+              '#annotations-table tbody tr[data-annotation-id]')]
+            .map((tr) => tr.dataset.annotationId).join(',') === ids.join(',')""",
+        arg=[str(i) for i in ids],
+    )
+
+
+def mark_behind_the_box(page: Any, built: Built, severity: str = "low") -> dict[str, Any]:
+    """A pin marked on A on the box's −y face: A sees it, B (on the far side) has it in its
+    image but behind the box."""
+    s = built.scene
+    X = np.array([0.3, BOX_CENTER[1] - BOX_EXTENTS[1] / 2, 1.9])
+    q = _project(s.K, s.R_cam_from_world, s.t_cam_from_world, X[None, :])[0]
+    body = {"x": float(q[0]), "y": float(q[1]), "label": "behind", "severity": severity}
+    r = api(page, "POST", f"cameras/{built.cam_a}/annotations?frame=wcs", body)
+    assert r["status"] == 201 and np.linalg.norm(world_of(r["body"]) - X) < 0.01, r
+    return r["body"]
+
+
 # ------------------------------------------------------------------------------------ tests
 
 
@@ -227,6 +250,30 @@ def test_mark_on_a_photo_shows_on_every_camera_and_follows_its_life_cycle(live_s
     assert abs(float(mark_b.get_attribute("data-x")) - expected[0]) < 1.0
     assert abs(float(mark_b.get_attribute("data-y")) - expected[1]) < 1.0
     assert abs(expected[0] - q[0]) > 50  # a different place than on A: really reprojected
+    # A pin the box hides from B: not drawn, counted; "show hidden marks" draws it faded,
+    # with a dashed ring and a title that says why.
+    behind = mark_behind_the_box(page, built)
+    page.reload()
+    page.wait_for_selector("#camera-page[data-ready=true]")
+    mark_b.wait_for()
+    status = page.locator("#marks-status")
+    assert status.get_attribute("data-hidden") == "1" and status.get_attribute("data-shown") == "1"
+    assert "1 hidden by the site model" in status.inner_text()
+    hidden = page.locator(f"#layer-marks g.mark[data-annotation-id='{behind['id']}']")
+    assert hidden.count() == 0
+    page.check("#show-hidden-marks")
+    hidden.wait_for()
+    assert "occluded" in hidden.get_attribute("class")
+    assert "hidden from this camera" in hidden.locator("title").text_content()
+    assert hidden.locator("circle.ring").get_attribute("stroke-dasharray")
+    assert float(hidden.evaluate("g => getComputedStyle(g).opacity")) < 0.6
+    expected_behind = _project(*built.b, world_of(behind)[None, :])[0]
+    assert abs(float(hidden.get_attribute("data-x")) - expected_behind[0]) < 1.0
+    page.uncheck("#show-hidden-marks")
+    page.wait_for_selector(
+        f"#layer-marks g.mark[data-annotation-id='{behind['id']}']", state="detached"
+    )
+    assert api(page, "DELETE", f"annotations/{behind['id']}")["status"] == 204
     mark_b.locator("circle.ring").click()  # a mark links to its annotation's page
     page.wait_for_url(f"**/admin/annotations/{aid}")
     page.wait_for_selector("#annotation-page[data-ready=true]")
@@ -267,12 +314,10 @@ def test_mark_on_a_photo_shows_on_every_camera_and_follows_its_life_cycle(live_s
 
     # Filters: severity, camera, assignee.
     page.select_option("#filter-severity", "low")
-    page.wait_for_selector("#ann-count[data-count='1']")
-    assert rows.first.get_attribute("data-annotation-id") == str(other["body"]["id"])
+    wait_for_rows(page, other["body"]["id"])
     page.select_option("#filter-severity", "")
     page.select_option("#filter-camera", str(built.cam_a))
-    page.wait_for_selector("#ann-count[data-count='1']")
-    assert rows.first.get_attribute("data-annotation-id") == str(aid)
+    wait_for_rows(page, aid)
     page.click("#filter-clear")
     page.wait_for_selector("#ann-count[data-count='2']")
 
@@ -354,8 +399,7 @@ def test_mark_on_a_photo_shows_on_every_camera_and_follows_its_life_cycle(live_s
     assert page.locator("#ann-count").get_attribute("data-count") == "1"
     assert rows.first.get_attribute("data-status") == "resolved"
     page.select_option("#filter-status", "open")
-    page.wait_for_selector("#ann-count[data-count='1']")
-    assert rows.first.get_attribute("data-annotation-id") == str(other["body"]["id"])
+    wait_for_rows(page, other["body"]["id"])
     assert page.console_errors == []
 
 
@@ -428,6 +472,31 @@ def test_pins_in_3d_and_marking_with_a_ray_from_the_view(live_server, signed_in)
     assert err.get_attribute("data-field") == "surface" and "Nothing was hit" in err.inner_text()
     listed = api(page, "GET", f"sites/{built.site_id}/annotations")["body"]["items"]
     assert len(listed) == 2
+
+    # Pins are depth-tested against the site model: a pin on the box's far side from B is
+    # not drawn from B; "Show pins through the model" draws it faded. From A it is on the face
+    # A sees: drawn in full, not hidden by the surface it lies on.
+    page.keyboard.press("Escape")
+    page.keyboard.press("Escape")
+    behind = mark_behind_the_box(page, built, "low")
+    page.wait_for_function("() => window.avregScene.pins().length === 3")
+    assert page.evaluate("() => window.avregScene.pinOcclusion()") == "hide"
+
+    def blue_near(pin_id: int) -> int:
+        at = page.evaluate(f"() => window.avregScene.projectPin({pin_id})")
+        rgb = _canvas(page)
+        ys, xs = np.mgrid[0 : rgb.shape[0], 0 : rgb.shape[1]]
+        near = np.hypot(xs + 0.5 - at["x"], ys + 0.5 - at["y"]) < 8
+        bluish = (rgb[..., 2] - rgb[..., 0] > 30) & (rgb[..., 2] > rgb[..., 1] + 15)
+        return int((near & bluish).sum())
+
+    assert blue_near(behind["id"]) > 20  # from A: on the face A sees
+    page.evaluate(f"() => window.avregScene.viewFrom({built.cam_b})")
+    page.evaluate("() => window.avregScene.settle()")
+    assert blue_near(behind["id"]) == 0  # from B: behind the box
+    page.check("#scene-pins-through")
+    assert page.evaluate("() => window.avregScene.pinOcclusion()") == "fade"
+    assert blue_near(behind["id"]) > 10  # drawn through the model, faded
     assert page.console_errors == []
 
 

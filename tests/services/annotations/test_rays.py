@@ -112,6 +112,62 @@ def test_mesh_refuses_bad_input():
         box_mesh().intersect((0, 0, 0), (0, 0, 0))
 
 
+@pytest.mark.parametrize("engine", ["embree", "numpy"])
+def test_first_hit_distances_in_one_batch_match_intersect(engine, monkeypatch):
+    if engine == "embree" and not rays.HAVE_EMBREE:
+        pytest.skip("embreex is not installed")
+    monkeypatch.setattr(rays, "HAVE_EMBREE", engine == "embree")
+    mesh = box_mesh(center=(5.0, 0.0, 1.0), extents=(2.0, 2.0, 2.0))
+    origins = [(0.0, 0.3, 1.2), (0.0, -1.0, 0.0), (0.0, 5.0, 0.0), (5.0, 0.0, 1.0)]
+    directions = [(2.0, 0.0, 0.0), (4.0, 1.5, 1.5), (1.0, 0.0, 0.0), (0.0, 0.0, 1.0)]
+    got = mesh.first_hit_distances(origins, directions)
+    assert got.shape == (4,)
+    assert got[0] == pytest.approx(4.0, abs=1e-12)  # direction normalised
+    assert got[1] == pytest.approx(math.dist((0, -1, 0), (4, 0.5, 1.5)), abs=1e-12)
+    assert got[2] == math.inf  # passes beside
+    assert got[3] == pytest.approx(1.0, abs=1e-12)  # from inside: the lid
+    for o, d, g in zip(origins, directions, got, strict=True):
+        hit = mesh.intersect(o, d)
+        assert (hit is None and g == math.inf) or hit.distance == g
+    assert mesh.first_hit_distances(np.zeros((0, 3)), np.zeros((0, 3))).shape == (0,)
+    with pytest.raises(GeometryError):
+        mesh.first_hit_distances([(0, 0, 0)], [(0, 0, 0)])
+    with pytest.raises(GeometryError):
+        mesh.first_hit_distances([(0, 0, 0)], [(1, 0, 0), (1, 0, 0)])
+
+
+@pytest.mark.parametrize("engine", ["embree", "numpy"])
+def test_occluded_from_hides_points_behind_a_box_but_not_on_their_surface(engine, monkeypatch):
+    if engine == "embree" and not rays.HAVE_EMBREE:
+        pytest.skip("embreex is not installed")
+    monkeypatch.setattr(rays, "HAVE_EMBREE", engine == "embree")
+    box = trimesh.creation.box(extents=(2.0, 2.0, 2.0))
+    box.apply_translation((0.0, 0.0, 1.0))
+    ground = trimesh.Trimesh(
+        [[-9, -9, 0], [9, -9, 0], [9, 9, 0], [-9, 9, 0]], [[0, 1, 2], [0, 2, 3]]
+    )
+    both = trimesh.util.concatenate([ground, box])
+    mesh = TriangleMesh(both.vertices, both.faces)
+    eye = np.array([8.0, 0.0, 1.5])
+    points = np.array(
+        [
+            [1.0, 0.2, 1.4],  # on the face towards the eye
+            [-1.0, 0.2, 1.4],  # on the far face: the box is in between
+            [1.3, 0.5, 0.0],  # on the ground before the box, seen at a grazing-ish angle
+            [-1.5, 0.0, 0.0],  # on the ground behind the box
+            [1.0 - 0.005, 0.2, 1.4],  # 5 mm inside the near face: within the tolerance
+            [1.0 - 0.05, 0.2, 1.4],  # 5 cm inside: hidden
+            eye,  # the eye itself
+        ]
+    )
+    hidden = rays.occluded_from(eye, points, mesh)
+    assert hidden.tolist() == [False, True, False, True, False, True, False]
+    # The tolerance grows with the distance: 0.1 % of it beyond 10 m.
+    far = np.array([[1.0 - 0.05, 0.2, 1.4]])
+    assert rays.occluded_from(eye + [92.0, 0, 0], far, mesh).tolist() == [False]
+    assert rays.occluded_from(eye + [92.0, 0, 0], far, mesh, rel_tol=1e-4).tolist() == [True]
+
+
 # ---- cylinders ---------------------------------------------------------------------------
 
 
