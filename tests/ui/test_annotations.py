@@ -36,6 +36,18 @@ class Built:
     b: tuple[np.ndarray, np.ndarray, np.ndarray]  # K, R, t of B
 
 
+def settled_box(locator, attempts: int = 50) -> dict:
+    """The element's box once it stays attached: the marks layer is redrawn when events
+    arrive, so a node found a moment ago may have been replaced (bounding_box → None)."""
+    for _ in range(attempts):
+        locator.wait_for()
+        box = locator.bounding_box()
+        if box is not None:
+            return box
+        locator.page.wait_for_timeout(100)
+    raise AssertionError(f"{locator} kept being replaced")
+
+
 def _camera_b(s: MarkScene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     az = np.radians(15.0)
     eye = BOX_CENTER + 11.0 * np.array([np.cos(az) * np.cos(0.4), np.sin(az) * np.cos(0.4), 0.4])
@@ -233,7 +245,7 @@ def test_mark_on_a_photo_shows_on_every_camera_and_follows_its_life_cycle(live_s
     mark.wait_for()
     assert abs(float(mark.get_attribute("data-x")) - q[0]) < 1.0
     assert abs(float(mark.get_attribute("data-y")) - q[1]) < 1.0
-    ring = mark.locator("circle.ring").bounding_box()
+    ring = settled_box(mark.locator("circle.ring"))
     sx, sy = page_xy(page, s, *q)
     assert (
         abs(ring["x"] + ring["width"] / 2 - sx) < 1.0
