@@ -7,8 +7,9 @@ from __future__ import annotations
 import csv
 import io
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 from flask import current_app, redirect, render_template, request, url_for
 from flask_login import current_user, login_required
@@ -25,6 +26,8 @@ from models.base import utcnow
 from services import catalog
 from services.alarms.operations import unacknowledged_count
 from services.errors import DomainError
+
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -77,6 +80,18 @@ def _validate(schema: type[BaseModel], data: dict[str, Any]) -> tuple[Any, FormE
 
 def _domain_errors(exc: DomainError) -> FormErrors:
     return {exc.field or "form": [exc.detail]}
+
+
+def _attempt(
+    create: Callable[[], T], target: Callable[[T], str]
+) -> tuple[Response | None, FormErrors]:
+    """One service call from a form: a redirect to `target(row)` when it succeeds, else its
+    refusal as form errors (the caller rolls back and re-renders the form with them)."""
+    try:
+        row = create()
+    except DomainError as exc:
+        return None, _domain_errors(exc)
+    return _hx_redirect(target(row)), {}
 
 
 def _hx_redirect(target: str) -> Response:
@@ -137,18 +152,18 @@ def create_site() -> Response | tuple[str, int]:
     data = _form_dict(("name", "kind", "description", "timezone"))
     body, errors = _validate(SiteIn, data)
     if body is not None:
-        try:
-            site = catalog.create_site(
+        done, errors = _attempt(
+            lambda: catalog.create_site(
                 db.session,
                 name=body.name,
                 kind=body.kind,
                 description=body.description,
                 timezone=body.timezone,
-            )
-        except DomainError as exc:
-            errors = _domain_errors(exc)
-        else:
-            return _hx_redirect(url_for("admin.site", site_id=site.id))
+            ),
+            lambda site: url_for("admin.site", site_id=site.id),
+        )
+        if done is not None:
+            return done
     db.rollback()
     return _render_sites(errors, data, 422)
 
@@ -186,14 +201,14 @@ def create_asset(site_id: int) -> Response | tuple[str, int]:
     data = _form_dict(("name", "kind", "scada_tag"))
     body, errors = _validate(AssetIn, data)
     if body is not None:
-        try:
-            asset = catalog.create_asset(
+        done, errors = _attempt(
+            lambda: catalog.create_asset(
                 db.session, site.id, name=body.name, kind=body.kind, scada_tag=body.scada_tag
-            )
-        except DomainError as exc:
-            errors = _domain_errors(exc)
-        else:
-            return _hx_redirect(url_for("admin.asset", asset_id=asset.id))
+            ),
+            lambda asset: url_for("admin.asset", asset_id=asset.id),
+        )
+        if done is not None:
+            return done
     db.rollback()
     return _render_site(catalog.get_site(db.session, site_id), errors, data, 422)
 
@@ -280,15 +295,21 @@ def save_model_keypoints(asset_id: int) -> Response | tuple[str, int]:
     ]
     points, errors = _parse_points(rows, "row ")
     if not errors:
-        try:
-            catalog.replace_model_keypoints(db.session, asset.id, points)
-        except DomainError as exc:
-            errors = _domain_errors(exc)
-        else:
-            return _hx_redirect(url_for("admin.asset", asset_id=asset.id, saved=len(points)))
+        done, errors = _replace_points(asset.id, points)
+        if done is not None:
+            return done
     db.rollback()
     asset = catalog.get_asset(db.session, asset_id)
     return _render_asset(asset, errors=errors, rows=rows, status=422)
+
+
+def _replace_points(
+    asset_id: int, points: list[tuple[str, float, float, float]]
+) -> tuple[Response | None, FormErrors]:
+    return _attempt(
+        lambda: catalog.replace_model_keypoints(db.session, asset_id, points),
+        lambda _: url_for("admin.asset", asset_id=asset_id, saved=len(points)),
+    )
 
 
 CSV_MAX_BYTES = 2 * 1024 * 1024
@@ -330,12 +351,9 @@ def import_model_keypoints(asset_id: int) -> Response | tuple[str, int]:
     points, parse_errors = _parse_points(rows, "line ")
     errors.update(parse_errors)
     if not errors:
-        try:
-            catalog.replace_model_keypoints(db.session, asset.id, points)
-        except DomainError as exc:
-            errors = _domain_errors(exc)
-        else:
-            return _hx_redirect(url_for("admin.asset", asset_id=asset.id, saved=len(points)))
+        done, errors = _replace_points(asset.id, points)
+        if done is not None:
+            return done
     db.rollback()
     asset = catalog.get_asset(db.session, asset_id)
     return _render_asset(asset, errors=errors, rows=rows or None, status=422)
@@ -351,8 +369,8 @@ def create_camera(asset_id: int) -> Response | tuple[str, int]:
     data = _form_dict(("name", "mode", "width", "height", "device", "preset", "dav_threshold_px"))
     body, errors = _validate(CameraIn, data)
     if body is not None:
-        try:
-            camera = catalog.create_camera(
+        done, errors = _attempt(
+            lambda: catalog.create_camera(
                 db.session,
                 asset.id,
                 name=body.name,
@@ -362,17 +380,11 @@ def create_camera(asset_id: int) -> Response | tuple[str, int]:
                 device=body.device,
                 preset=body.preset,
                 dav_threshold_px=body.dav_threshold_px,
-            )
-        except DomainError as exc:
-            errors = _domain_errors(exc)
-        else:
-            endpoint = (
-                "admin.camera" if "admin.camera" in current_app.view_functions else "admin.asset"
-            )
-            args = (
-                {"camera_id": camera.id} if endpoint == "admin.camera" else {"asset_id": asset.id}
-            )
-            return _hx_redirect(url_for(endpoint, **args))
+            ),
+            lambda camera: url_for("admin.camera", camera_id=camera.id),  # to place keypoints
+        )
+        if done is not None:
+            return done
     db.rollback()
     asset = catalog.get_asset(db.session, asset_id)
     return _render_asset(asset, errors=errors, camera_values=data, status=422)
