@@ -37,9 +37,6 @@ _SCENE = None
 # Earlier defaults' full runs (bench/RESULTS.md, same data and scoring; not re-run): the rows
 # this one is measured against.
 PREVIOUS_RUNS = (
-    "| template before hypotheses in several windows, ranking after refinement and the "
-    "ambiguity test, all 300 frames, run of 2026-12-13 14:12 UTC | 252/300 (84 %) | 3 | 9.3 | "
-    "0.45 | 0.074 (p90 0.22) | 0.6 | 300 | 137 |",
     "| template before multi-prior search and inlier-share test, all 300 frames, run of "
     "2026-12-13 13:52 UTC | 250/300 (83 %) | 11 | 9.4 | 0.46 | 0.078 (p90 0.32) | 0.6 | 297 | 155 |",
     "| kaze + gradient + p3p (default before template), all 300 frames, run of 2026-12-13 "
@@ -202,8 +199,7 @@ accepted more than 1° off. Of the undetermined ones, {len(und_ok)} are still lo
 Wrongly accepted (> 1° off): {len(wrong)} frame(s): {idx(wrong)} (true rotation errors \
 {", ".join(f"{r['rot']:.1f}°" for r in wrong) or "–"}; drift {big(wrong)}): the coarse search \
 settled on a pose whose edges line up with other edges (repeated bays, parallel walls) \
-consistently enough that neither the rotation uncertainty, the inlier share nor the ambiguity test \
-refuses it.
+consistently enough that neither the rotation uncertainty nor the inlier share refuses it.
 """
 
 
@@ -237,8 +233,7 @@ def main() -> None:
         lines.extend(PREVIOUS_RUNS if FRAMES == 300 else ())
         sub = list(np.linspace(0, FRAMES - 1, min(GRID_FRAMES, FRAMES)).astype(int))
         grid: list[dict] = [{}, {"shift_prior": False}, {"adapter": "clahe"},
-                            {"max_rotation_std_deg": 1.0}, {"min_inlier_share": 0.0},
-                            {"ambiguity_margin": 0.0}]  # fmt: skip
+                            {"max_rotation_std_deg": 1.0}, {"min_inlier_share": 0.0}]  # fmt: skip
         grid += [{"detector": d, "adapter": "gradient"} for d in ("kaze", "akaze", "sift", "orb")]
         for kw in grid:
             s = evaluate(pool, sub, kw)
@@ -258,18 +253,15 @@ Ours: the project's synthetic {FRAMES}-frame indoor walk (`services/localization
 seed {SEED}, 760×428, drift 1–90 px), `bench/localize.py`, wall time {wall / 60:.1f} min.
 Default = `detector=template` (services/localization/dense.py): render edge points lifted
 through the XYZ map, found in the photo by NCC of log-gradient patches in windows around their
-predicted places, coarse to fine. Coarse, at half resolution: one pose per prior and window —
-the phase-correlation shift and the four best peaks of a global log-gradient NCC at quarter
-resolution, each in a ±{pl.PRIOR_SEARCHES[0]} and a ±{pl.PRIOR_SEARCHES[1]} px window, and no shift (±40 px) — each scored by
-`dense.alignment_score` (mean NCC of the render's edge patches with the photo's where the pose
-puts them); the best {pl.COARSE_KEEP} matched again ±8 px around their re-projection and ranked by their score after that.
-Fine: full resolution ±3 px around the re-projection, twice, for the best refined hypothesis and
-those within {pl.FINE_MARGIN} of its score (at most {pl.FINE_KEEP}); the best by full-resolution score kept. Each fit
-is a weighted robust Gauss–Newton fit (an edge point counts only across its edge). A frame is
-refused when the fit's rotation uncertainty for 1 px of noise exceeds {gate}°
-(`max_rotation_std_deg`), when fewer than {pl.Params().min_inlier_share:.0%} of the fine matches are inliers
-(`min_inlier_share`), or when another hypothesis ends at least {pl.SAME_BASIN_DEG}° away within {pl.Params().ambiguity_margin} of the
-kept one's full-resolution score (`ambiguity_margin`: the image does not tell them apart). The grid rows change one thing from it on an
+predicted places, coarse to fine. Coarse, at half resolution: one pose per prior — the
+phase-correlation shift (±20 px), the two best peaks of a global log-gradient NCC at quarter
+resolution (±20 px) and no shift (±40 px) — each scored by `dense.alignment_score` (mean NCC of
+the render's edge patches with the photo's where the pose puts them); the best two matched again
+±8 px around their re-projection and the better kept. Fine: full resolution ±3 px around the
+re-projection, twice. Each fit is a weighted robust Gauss–Newton fit (an edge point counts only
+across its edge). A frame is refused when the fit's rotation uncertainty for 1 px of noise
+exceeds {gate}° (`max_rotation_std_deg`) or fewer than {pl.Params().min_inlier_share:.0%} of the
+fine matches are inliers (`min_inlier_share`). The grid rows change one thing from it on an
 evenly spaced subset; `detector=kaze, adapter=gradient` is the default before the template
 matcher (KAZE + gradient adapter + P3P/MSAC with search window, shift prior and guided
 re-matching). "Localised" is the pipeline's own verdict (status ok); "> 1° off" counts those

@@ -61,11 +61,6 @@ class MatchingOptions(In):
         description="template: refuse a fit with which fewer than this share of the fine "
         "matches agree (default 0.75)",
     )
-    ambiguity_margin: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] | None = Field(
-        None,
-        description="template: refuse a fit when another hypothesis, fitted to a pose at least "
-        "0.3° away, lines up with the photo within this of its alignment score (default 0.01)",
-    )
 
 
 class LocalizeParams(MatchingOptions):

@@ -9,12 +9,10 @@ an edge is; flat-shaded faces have nothing but edges). Coarse to fine:
 1. image-shift priors: the phase-correlation shift where its peak is clear, the best peaks of a
    global log-gradient NCC at quarter resolution (`shift_candidates`: plain walls, where phase
    correlation locks on to nothing), and no shift;
-2. half resolution, windows of a few widths around each prior (pipeline.PRIOR_SEARCHES; twice
-   `COARSE_SEARCH` around no shift) → pose → `alignment_score`; the best few again
-   ±`COARSE_REFINE` px around their re-projection (the parallax of close walls an image shift
-   cannot hold), ranked by their score after that;
-3. full resolution, ±3 px around the points re-projected with the best of those poses (and
-   of those scoring close to it) → pose, twice; the best by full-resolution score kept.
+2. half resolution, a ±`COARSE_SEARCH` px window around each prior (twice that around no
+   shift) → pose → `alignment_score`; the best two again ±`COARSE_REFINE` px around their
+   re-projection (the parallax of close walls an image shift cannot hold), the better kept;
+3. full resolution, ±3 px around the points re-projected with that pose → pose, twice.
 
 A point on a straight edge only fixes its position across the edge (the aperture problem), a
 corner fixes both: every correspondence carries a 2×2 weight from the render patch's structure
@@ -24,9 +22,8 @@ few lines still localises when its lines fix all six degrees of freedom — and 
 `rotation_std_deg` is the fit's rotation uncertainty for 1 px of matching noise, large when
 the visible edges leave the pose undetermined (a single pilaster on a plain wall). The
 pipeline also refuses a fit with which too few of the fine matches agree
-(`Params.min_inlier_share`: a pose locked on to the neighbouring one of repeated bays), and one
-that another hypothesis, fitted to a different pose, lines up with the photo as well as
-(`Params.ambiguity_margin`)."""
+(`Params.min_inlier_share`: a pose locked on to the neighbouring one of repeated bays).
+"""
 
 from __future__ import annotations
 

@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 
 from services.errors import InvalidInput
-from services.geometry.camera import camera_center, project_points, rotation_angle_deg
+from services.geometry.camera import camera_center, project_points
 from services.geometry.frames import AxisMapping, posed_camera
 from services.localization import adapters, dense, lifting, matching, pose
 
@@ -65,10 +65,6 @@ class Params:
     # …nor is one where fewer than this share of the fine matches agree with the fitted pose
     # (a pose locked on to the wrong one of repeated bays leaves a quarter or more astray)
     min_inlier_share: float = 0.75
-    # …nor is one that another hypothesis, carried through the fine stage to a pose at least
-    # SAME_BASIN_DEG away, lines up (full-resolution alignment score) within this of it: the
-    # image does not tell the two apart
-    ambiguity_margin: float = 0.01
 
     def adapter_name(self) -> str:
         if self.adapter is not None:
@@ -296,13 +292,10 @@ def _localize_template(
     timings: dict[str, float],
 ) -> Result:  # fmt: skip
     """`detector="template"` (services/localization/dense.py): edge points of the render
-    found in the photo coarse to fine — coarse poses from image-shift priors in windows of
-    several widths (`_coarse_hypotheses`), the best few by `dense.alignment_score` after a
-    refinement; those close to the best each carried through the fine stage (re-projection
-    and re-matching in a ±3 px window, twice) and the best by full-resolution score kept,
-    refused when another lands elsewhere as well aligned (`Params.ambiguity_margin`).
-    Residuals are weighted (`dense.EdgeSamples`): on an edge only the part across it counts,
-    in RMSE and inlier test alike."""
+    found in the photo coarse to fine — one coarse pose per image-shift prior, the best by
+    `dense.alignment_score` — robust weighted pose fit, re-projection and re-matching in a
+    ±3 px window twice. Residuals are weighted (`dense.EdgeSamples`): on an edge only the
+    part across it counts, in RMSE and inlier test alike."""
     R0, tv0 = np.asarray(R_drift, float), np.asarray(t_drift, float)
     samples = dense.edge_samples(g_render, xyz, camera_center(R0, tv0))
     n = len(samples.xy)
@@ -354,72 +347,67 @@ def _localize_template(
         return dense.alignment_score(photo_half, render_half, samples.xy[coarse] / 2,
                                      predicted / 2, half=dense.COARSE_HALF)  # fmt: skip
 
-    hypotheses = _coarse_hypotheses(priors, coarse_fit, verdict, samples, coarse, K, R0, tv0)
-    if not hypotheses:
-        return give_up(0, 0)
-    t1 = lap("coarse", t1)
-    rep_photo, rep_render = dense.log_gradient(g_photo), dense.log_gradient(g_render)
-
-    def fine(fit: dense.Fit) -> tuple[dense.Fit, np.ndarray, np.ndarray, float] | None:
-        """Every point, at full resolution, where the pose puts it; twice. → fit, matched
-        positions, which matched, full-resolution alignment score."""
-        for _ in range(2):
-            predicted = project_points(samples.points_world, K, fit.R_cam_from_world,
-                                       fit.t_cam_from_world)  # fmt: skip
-            m, score = dense.match_templates(
-                rep_photo, rep_render, samples.xy, predicted, half=dense.FINE_HALF,
-                search=dense.FINE_SEARCH,
-            )  # fmt: skip
-            ok = np.isfinite(m[:, 0]) & (score > dense.MIN_SCORE) & usable
-            if ok.sum() < 6:
-                return None
-            fit = dense.fit_pose(
-                samples.points_world[ok], m[ok], samples.weights[ok], samples.axes[ok], K,
-                fit.R_cam_from_world, fit.t_cam_from_world, scales=(3.0, 2.0, 1.5, 1.5),
-                kernel="tukey",
-            )  # fmt: skip
-        if not (np.all(np.isfinite(fit.R_cam_from_world))
-                and np.all(np.isfinite(fit.t_cam_from_world))):  # fmt: skip
-            return None
-        predicted = project_points(samples.points_world[usable], K, fit.R_cam_from_world,
+    # each prior: the strongest points in its window → pose → its alignment score; then the
+    # best two again with all coarse points around their re-projection (the parallax an image
+    # shift cannot hold) and the better of those kept
+    first = coarse[: dense.COARSE_FIRST]
+    candidates: list[tuple[float, dense.Fit, np.ndarray]] = []
+    tried: list[np.ndarray] = []
+    for shift, search in priors:
+        if any(np.hypot(*(shift - s)) < 8.0 for s in tried):
+            continue
+        tried.append(shift)
+        fit = coarse_fit(first, samples.xy[first] + shift, search, R0, tv0, (16.0, 8.0, 4.0, 4.0))
+        if fit is not None:
+            candidates.append((verdict(fit), fit, shift))
+    candidates.sort(key=lambda c: -c[0])
+    best: tuple[float, dense.Fit, np.ndarray] | None = None
+    for _, fit, shift in candidates[:2]:
+        predicted = project_points(samples.points_world[coarse], K, fit.R_cam_from_world,
                                    fit.t_cam_from_world)  # fmt: skip
-        aligned = dense.alignment_score(rep_photo, rep_render, samples.xy[usable], predicted,
-                                        half=dense.FINE_HALF)  # fmt: skip
-        return fit, m, ok, aligned
-
-    # the best hypothesis, and those whose coarse score comes close to it, carried through the
-    # fine stage: the full-resolution score tells the right basin from a neighbour's better
-    # than the half-resolution one
-    contenders = [h for h in hypotheses if h[0] >= hypotheses[0][0] - FINE_MARGIN][:FINE_KEEP]
-    finals = []
-    for h in contenders:
-        out = fine(h[1])
-        if out is not None:
-            finals.append((out, h[2]))
-    if not finals:
+        fit = coarse_fit(coarse, predicted, dense.COARSE_REFINE, fit.R_cam_from_world,
+                         fit.t_cam_from_world, (4.0, 2.0, 2.0)) or fit  # fmt: skip
+        v = verdict(fit)
+        if best is None or v > best[0]:
+            best = (v, fit, shift)
+    if best is None:
         return give_up(0, 0)
-    finals.sort(key=lambda f: -f[0][3])
-    (fit, m, ok, aligned), shift = finals[0]
-    timings["shift_px"] = round(float(np.hypot(*shift)), 1)
-    rivals = [(f[0][3], rotation_angle_deg(f[0][0].R_cam_from_world, fit.R_cam_from_world))
-              for f in finals[1:]]  # fmt: skip
-    rivals = [r for r in rivals if r[1] >= SAME_BASIN_DEG]
-    timings["hypotheses"] = len(hypotheses)
-    timings["fine_runs"] = len(contenders)
-    if rivals:
-        timings["rival_gap"] = round(aligned - rivals[0][0], 4)
-        timings["rival_deg"] = round(rivals[0][1], 2)
+    fit = best[1]
+    timings["shift_px"] = round(float(np.hypot(*best[2])), 1)
+    t1 = lap("coarse", t1)
+    # fine: every point, at full resolution, where the coarse pose puts it; twice
+    rep_photo, rep_render = dense.log_gradient(g_photo), dense.log_gradient(g_render)
+    for _ in range(2):
+        predicted = project_points(samples.points_world, K, fit.R_cam_from_world,
+                                   fit.t_cam_from_world)  # fmt: skip
+        m, score = dense.match_templates(
+            rep_photo, rep_render, samples.xy, predicted, half=dense.FINE_HALF,
+            search=dense.FINE_SEARCH,
+        )  # fmt: skip
+        ok = np.isfinite(m[:, 0]) & (score > dense.MIN_SCORE) & usable
+        if ok.sum() < 6:
+            return give_up(int(ok.sum()), int(ok.sum()))
+        fit = dense.fit_pose(
+            samples.points_world[ok], m[ok], samples.weights[ok], samples.axes[ok], K,
+            fit.R_cam_from_world, fit.t_cam_from_world, scales=(3.0, 2.0, 1.5, 1.5),
+            kernel="tukey",
+        )  # fmt: skip
     t1 = lap("fine", t1)
     X, uv, w, V = samples.points_world[ok], m[ok], samples.weights[ok], samples.axes[ok]
     inl = np.flatnonzero(fit.residuals <= p.ransac_threshold_px)
     before = np.linalg.norm(dense.weighted_residuals(X, uv, w, V, K, R0, tv0), axis=1)
     rmse_b = float(np.sqrt(np.mean(before[inl] ** 2))) if len(inl) else None
     std = dense.rotation_std_deg(fit.hessian)
+    predicted = project_points(samples.points_world[usable], K, fit.R_cam_from_world,
+                               fit.t_cam_from_world)  # fmt: skip
+    aligned = dense.alignment_score(rep_photo, rep_render, samples.xy[usable], predicted,
+                                    half=dense.FINE_HALF)  # fmt: skip
+    finite = np.all(np.isfinite(fit.R_cam_from_world)) and np.all(np.isfinite(fit.t_cam_from_world))
     refused = (
-        len(inl) < p.min_inliers
+        not finite
+        or len(inl) < p.min_inliers
         or not std <= p.max_rotation_std_deg
         or len(inl) < p.min_inlier_share * ok.sum()
-        or (bool(rivals) and aligned - rivals[0][0] < p.ambiguity_margin)
     )
     if refused:
         return give_up(int(ok.sum()), int(ok.sum()), int(len(inl)), rmse_b,
@@ -432,76 +420,6 @@ def _localize_template(
     )  # fmt: skip
 
 
-# coarse hypotheses: the priors' first fits kept for refinement, and the angle (°) between two
-# refined poses below which they are the same basin
-NCC_PEAKS = 4  # peaks of the global log-gradient NCC tried as shift priors
-# each shift prior is matched in windows of these half-widths (full-resolution px): which one
-# lands in the right basin differs frame to frame (a narrow window keeps the neighbouring bay
-# out, a wide one holds the parallax of close walls)
-PRIOR_SEARCHES = (12, 28)
-COARSE_KEEP = 3  # first fits refined (the best by their score before refinement)
-FINE_KEEP = 3  # refined hypotheses carried through the fine stage at most…
-FINE_MARGIN = 0.03  # …those within this of the best refined coarse score
-SAME_BASIN_DEG = 0.3  # two poses closer than this (°) are one hypothesis
-
-
-def _coarse_hypotheses(
-    priors: list[tuple[np.ndarray, float]], coarse_fit: Any, verdict: Any,
-    samples: dense.EdgeSamples, coarse: np.ndarray, K: np.ndarray, R0: np.ndarray,
-    tv0: np.ndarray,
-) -> list[tuple[float, dense.Fit, np.ndarray]]:  # fmt: skip
-    """(alignment score, coarse fit, shift prior) of each distinct basin the coarse stage
-    reaches, best first: per prior the strongest points in its window → pose; the best
-    `COARSE_KEEP` of those matched again with all coarse points ±`COARSE_REFINE` px around
-    their re-projection (the parallax an image shift cannot hold) and ranked by their score
-    after that refinement, not before (a prior in the right basin may start worse)."""
-    first = coarse[: dense.COARSE_FIRST]
-    candidates: list[tuple[float, dense.Fit, np.ndarray]] = []
-    tried: list[np.ndarray] = []
-    for shift, search in priors:
-        if any(np.hypot(*(shift - s)) < 8.0 for s in tried):
-            continue
-        tried.append(shift)
-        R, t = _turned_by(shift, K, R0, tv0)
-        for width in PRIOR_SEARCHES if search == dense.COARSE_SEARCH else (search,):
-            fit = coarse_fit(first, samples.xy[first] + shift, width, R, t, (16.0, 8.0, 4.0, 4.0))
-            if fit is not None:
-                candidates.append((verdict(fit), fit, shift))
-    candidates.sort(key=lambda c: -c[0])
-    refined: list[tuple[float, dense.Fit, np.ndarray]] = []
-    for _, fit, shift in candidates[:COARSE_KEEP]:
-        predicted = project_points(samples.points_world[coarse], K, fit.R_cam_from_world,
-                                   fit.t_cam_from_world)  # fmt: skip
-        fit = coarse_fit(coarse, predicted, dense.COARSE_REFINE, fit.R_cam_from_world,
-                         fit.t_cam_from_world, (4.0, 2.0, 2.0)) or fit  # fmt: skip
-        refined.append((verdict(fit), fit, shift))
-    refined.sort(key=lambda c: -c[0])
-    distinct: list[tuple[float, dense.Fit, np.ndarray]] = []
-    for c in refined:
-        if all(
-            rotation_angle_deg(c[1].R_cam_from_world, d[1].R_cam_from_world) >= SAME_BASIN_DEG
-            for d in distinct
-        ):
-            distinct.append(c)
-    return distinct
-
-
-def _turned_by(
-    shift: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """cam_from_world (R, t) turned about its own centre so that the image moves by `shift`
-    (2,) px at the principal point: the pose an image-shift prior stands for, from which its
-    coarse fit starts."""
-    d = np.linalg.solve(K, np.array([K[0, 2] + shift[0], K[1, 2] + shift[1], 1.0]))
-    d /= np.linalg.norm(d)
-    axis = np.cross([0.0, 0.0, 1.0], d)
-    s = np.linalg.norm(axis)
-    if s < 1e-12:
-        return R, t
-    turn = cv2.Rodrigues(axis / s * np.arctan2(s, d[2]))[0]
-    return turn @ R, turn @ t
-
-
 def _shift_priors(
     photo: np.ndarray, render: np.ndarray, cap: float
 ) -> list[tuple[np.ndarray, float]]:
@@ -511,7 +429,7 @@ def _shift_priors(
     shift = _global_shift(photo, render, cap)
     if shift is not None:
         priors.append((shift, float(dense.COARSE_SEARCH)))
-    for s in dense.shift_candidates(photo, render, cap, count=NCC_PEAKS):
+    for s in dense.shift_candidates(photo, render, cap):
         priors.append((s, float(dense.COARSE_SEARCH)))
     return priors
 

@@ -84,10 +84,6 @@ def test_template_options_are_validated_and_honoured(api):
     assert bad.status_code == 422
     unanimous = {"detector": "template", "min_inlier_share": 1.0, "min_inliers": 10}
     assert post(api, _form(fr, params=unanimous)).status_code == 200
-    bad = post(api, _form(fr, params={"detector": "template", "ambiguity_margin": -0.1}))
-    assert bad.status_code == 422
-    blind = {"detector": "template", "ambiguity_margin": 0.0}
-    assert post(api, _form(fr, params=blind)).get_json()["status"] == "ok"
 
 
 def test_an_unlocalisable_frame_is_200_insufficient_matches(api):
