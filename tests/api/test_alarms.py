@@ -13,6 +13,7 @@ from app.extensions import db
 from models import Camera
 from services import alarms
 from tests.support import unity
+from tests.support.api_setup import camera_with_keypoints
 from tests.support.inference_rows import store_inference
 from tests.support.scenes import disconnector_scene
 
@@ -27,24 +28,16 @@ def no_delay(app):
 
 
 def build(api, scene, tag="Q1"):
-    site = api.post("/sites", json={"name": "Sub", "kind": "substation"}).get_json()
-    asset = api.post(
-        f"/sites/{site['id']}/assets", json={"name": tag, "kind": "disconnector", "scada_tag": tag}
-    ).get_json()
-    model = [
-        {"name": n, "x": float(p[0]), "y": float(p[1]), "z": float(p[2])}
-        for n, p in zip(scene.names, scene.points_world, strict=True)
-    ]
-    assert api.put(f"/assets/{asset['id']}/model-keypoints", json=model).status_code == 200
-    cam = api.post(
-        f"/assets/{asset['id']}/cameras",
-        json={"name": "C1", "mode": "color", "width": scene.width, "height": scene.height},
-    ).get_json()
-    kps = [
-        {"name": n, "x": float(q[0]), "y": float(q[1])}
-        for n, q in zip(scene.names, scene.points_image, strict=True)
-    ]
-    assert api.put(f"/cameras/{cam['id']}/keypoints", json=kps).status_code == 200
+    site, asset, cam = camera_with_keypoints(
+        api,
+        scene.names,
+        scene.points_world,
+        scene.points_image,
+        scene.width,
+        scene.height,
+        site={"name": "Sub", "kind": "substation"},
+        asset={"name": tag, "kind": "disconnector", "scada_tag": tag},
+    )
     assert api.post(f"/cameras/{cam['id']}/calibrate", json={}, role="operator").status_code == 201
     return site, asset, cam
 

@@ -14,6 +14,7 @@ import trimesh
 
 from services.geometry.frames import AxisMapping, unity_from_world
 from tests.support.annotation_scene import MarkScene, build_scene
+from tests.support.api_setup import camera_with_keypoints
 from tests.support.multipart import multipart
 
 PROBLEM = "application/problem+json"
@@ -25,24 +26,16 @@ def scene() -> MarkScene:
 
 
 def make_site(api, scene: MarkScene, *, name="Yard", calibrate=True):
-    site = api.post("/sites", json={"name": name, "kind": "substation"}).get_json()
-    asset = api.post(
-        f"/sites/{site['id']}/assets", json={"name": "Cabinet", "kind": "cabinet"}
-    ).get_json()
-    model = [
-        {"name": n, "x": float(p[0]), "y": float(p[1]), "z": float(p[2])}
-        for n, p in zip(scene.keypoint_names, scene.keypoints_world, strict=True)
-    ]
-    assert api.put(f"/assets/{asset['id']}/model-keypoints", json=model).status_code == 200
-    cam = api.post(
-        f"/assets/{asset['id']}/cameras",
-        json={"name": "C1", "mode": "color", "width": scene.width, "height": scene.height},
-    ).get_json()
-    kps = [
-        {"name": n, "x": float(q[0]), "y": float(q[1])}
-        for n, q in zip(scene.keypoint_names, scene.keypoints_image, strict=True)
-    ]
-    assert api.put(f"/cameras/{cam['id']}/keypoints", json=kps).status_code == 200
+    site, _, cam = camera_with_keypoints(
+        api,
+        scene.keypoint_names,
+        scene.keypoints_world,
+        scene.keypoints_image,
+        scene.width,
+        scene.height,
+        site={"name": name, "kind": "substation"},
+        asset={"name": "Cabinet", "kind": "cabinet"},
+    )
     if calibrate:
         r = api.post(f"/cameras/{cam['id']}/calibrate", json={}, role="operator")
         assert r.status_code == 201, r.get_json()

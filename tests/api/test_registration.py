@@ -6,34 +6,26 @@ import numpy as np
 import pytest
 
 from tests.support import unity
+from tests.support.api_setup import camera_with_keypoints
 from tests.support.scenes import Scene, disconnector_scene
 
 PROBLEM = "application/problem+json"
 
 
 def build(api, scene: Scene, *, axis_mapping=None, keypoints=None):
-    body = {"name": "Site", "kind": "substation"}
+    site = {"name": "Site", "kind": "substation"}
     if axis_mapping:
-        body["axis_mapping"] = axis_mapping
-    site = api.post("/sites", json=body).get_json()
-    asset = api.post(
-        f"/sites/{site['id']}/assets", json={"name": "Q1", "kind": "disconnector"}
-    ).get_json()
-    model = [
-        {"name": n, "x": float(p[0]), "y": float(p[1]), "z": float(p[2])}
-        for n, p in zip(scene.names, scene.points_world, strict=True)
-    ]
-    assert api.put(f"/assets/{asset['id']}/model-keypoints", json=model).status_code == 200
-    cam = api.post(
-        f"/assets/{asset['id']}/cameras",
-        json={"name": "C1", "mode": "color", "width": scene.width, "height": scene.height},
-    ).get_json()
-    kps = keypoints or [
-        {"name": n, "x": float(q[0]), "y": float(q[1])}
-        for n, q in zip(scene.names, scene.points_image, strict=True)
-    ]
-    assert api.put(f"/cameras/{cam['id']}/keypoints", json=kps).status_code == 200
-    return site, asset, cam
+        site["axis_mapping"] = axis_mapping
+    return camera_with_keypoints(
+        api,
+        scene.names,
+        scene.points_world,
+        scene.points_image,
+        scene.width,
+        scene.height,
+        site=site,
+        keypoints=keypoints,
+    )
 
 
 def test_calibrate_and_place_a_unity_camera(api):
