@@ -310,7 +310,9 @@ def _parse_dt(value: str | None, where: str) -> dt.datetime | None:
     try:
         parsed = dt.datetime.fromisoformat(value.replace("Z", "+00:00"))
     except ValueError as exc:
-        raise InvalidInput(f"{where}: {value!r} is not an ISO 8601 date-time", "file") from exc
+        raise InvalidInput(
+            f"{where}: {value!r} is not an ISO 8601 date-time", field="file"
+        ) from exc
     return parsed if parsed.tzinfo else parsed.replace(tzinfo=dt.UTC)
 
 

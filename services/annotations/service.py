@@ -150,7 +150,7 @@ def cast_ray(
     that the ray meets in front of its origin. `surface` forces one; `overlay` needs the
     registration whose photo the ray came from. 422 (field `surface`) when nothing is hit."""
     if surface not in SURFACE_CHOICES:
-        raise InvalidInput(f"surface must be one of {', '.join(SURFACE_CHOICES)}", "surface")
+        raise InvalidInput(f"surface must be one of {', '.join(SURFACE_CHOICES)}", field="surface")
     tried: list[str] = []
     if surface in ("auto", "mesh"):
         row = site_model.site_model(session, site.id)
@@ -191,7 +191,7 @@ def cast_ray(
             detail = {"registration_id": registration.id, **h3.detail}
             return Hit(h3.point, h3.distance, h3.normal, "overlay", detail)
     elif surface == "overlay":
-        raise InvalidInput("the overlay plane needs a pixel of a registered photo", "surface")
+        raise InvalidInput("the overlay plane needs a pixel of a registered photo", field="surface")
     what = ", ".join(tried) if tried else "no surface (no model, cylinder or overlay)"
     raise InvalidInput(f"the ray hits no surface; tried {what}", field="surface")
 
@@ -253,7 +253,9 @@ def _photo_of(session: Session, photo_id: int, camera_id: int | None = None) -> 
     if photo is None:
         raise NotFound(f"photo {photo_id} does not exist", field="photo_id")
     if camera_id is not None and photo.camera_id != camera_id:
-        raise InvalidInput(f"photo {photo_id} is not a photo of camera {camera_id}", "photo_id")
+        raise InvalidInput(
+            f"photo {photo_id} is not a photo of camera {camera_id}", field="photo_id"
+        )
     return photo
 
 
@@ -392,14 +394,14 @@ def viewpoint_from_frame(frame: str, vp: ViewpointIn, mapping: AxisMapping) -> V
     aspect = vp.aspect_ratio if vp.aspect_ratio is not None else 4.0 / 3.0
     if vp.rotation is not None:
         if vp.direction is not None or vp.up is not None:
-            raise InvalidInput("give either rotation or direction + up", "viewpoint.rotation")
+            raise InvalidInput("give either rotation or direction + up", field="viewpoint.rotation")
         try:
             R_wc, centre = world_camera_from_frame(frame, vp.position, vp.rotation, mapping)
         except GeometryError as exc:
             raise InvalidInput(exc.message, field=exc.field and "viewpoint.rotation") from exc
         return make_viewpoint(centre, R_wc[:, 2], -R_wc[:, 1], vp.vertical_fov_deg, aspect)
     if vp.direction is None or vp.up is None:
-        raise InvalidInput("a viewpoint needs rotation, or direction and up", "viewpoint")
+        raise InvalidInput("a viewpoint needs rotation, or direction and up", field="viewpoint")
     centre = world_point_from_frame(frame, vp.position, mapping)
     d = world_direction_from_frame(frame, vp.direction, mapping)
     u = world_direction_from_frame(frame, vp.up, mapping)
@@ -448,7 +450,7 @@ def create_in_3d(
     if camera_id is not None:
         camera = get_camera(session, camera_id)
         if camera.asset.site_id != site.id:
-            raise InvalidInput(f"camera {camera_id} is not on site {site.id}", "camera_id")
+            raise InvalidInput(f"camera {camera_id} is not on site {site.id}", field="camera_id")
     photo = _photo_of(session, photo_id, camera_id) if photo_id is not None else None
     if photo is not None and camera is None:
         camera = get_camera(session, photo.camera_id)
