@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from apiflask import APIFlask
+from flask.json.provider import DefaultJSONProvider
 from flask.typing import ResponseReturnValue
 
 from app import config as config_module
@@ -42,6 +43,7 @@ def create_app(test_config: dict[str, Any] | None = None) -> AvregFlask:
         static_folder=str(ROOT / "static"),
     )
     _configure(app, test_config)
+    _configure_json(app)
     from app.logging import configure_logging
 
     configure_logging(app)
@@ -69,6 +71,25 @@ def _configure(app: APIFlask, test_config: dict[str, Any] | None) -> None:
     if test_config:
         app.config.update(test_config)
     config_module.finalise(app.config)  # type: ignore[arg-type]
+
+
+class StrictJSONProvider(DefaultJSONProvider):
+    """Strict JSON both ways (issue 12, item 3): bodies with bounded nesting and no NaN or
+    Infinity constants; answers never carry a non-finite number (a bug surfaces as a logged
+    500 rather than a document that clients cannot parse)."""
+
+    def dumps(self, obj: Any, **kwargs: Any) -> str:
+        kwargs.setdefault("allow_nan", False)
+        return super().dumps(obj, **kwargs)
+
+    def loads(self, s: str | bytes, **kwargs: Any) -> Any:
+        from services import safejson
+
+        return safejson.loads(s, field="body", allow_non_finite=True)
+
+
+def _configure_json(app: APIFlask) -> None:
+    app.json = StrictJSONProvider(app)
 
 
 def _configure_events(app: APIFlask) -> None:

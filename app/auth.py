@@ -17,6 +17,8 @@ class TokenOrSessionAuth(HTTPTokenAuth):
     session (its pages call this API from the browser)."""
 
     def authenticate(self, auth: Any, stored_password: Any) -> Any:
+        if "preauthenticated" in g:
+            return g.preauthenticated  # checked before the body was read (preauthenticate)
         if getattr(auth, "token", None):
             return super().authenticate(auth, stored_password)
         if "Authorization" in request.headers:
@@ -33,6 +35,25 @@ token_auth = TokenOrSessionAuth(
     "`flask --app wsgi tokens create --role ROLE --name NAME`. The admin UI's pages call "
     "the API with their session cookie instead, sending `X-CSRFToken` on unsafe methods.",
 )
+
+
+def preauthenticate(view: Any) -> Any:
+    """Authenticate and authorise a request for `view` from its headers alone, before its
+    body is read; answers (returns) the same 401/403 the view's `auth_required` would, or
+    None. The view's own check then reuses the principal found here."""
+    spec = getattr(view, "_spec", None) or {}
+    auth = spec.get("auth")
+    if auth is None:
+        return None
+    roles = spec.get("roles") or None
+    credentials = auth.get_auth()
+    user = auth.authenticate(credentials, auth.get_auth_password(credentials))
+    if user in (False, None):
+        return auth.auth_error_callback(401)
+    if not auth.authorize(roles, user, credentials):
+        return auth.auth_error_callback(403)
+    g.preauthenticated = user
+    return None
 
 
 def principal_cache() -> PrincipalCache:

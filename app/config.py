@@ -37,7 +37,11 @@ def defaults(instance_path: Path) -> dict[str, Any]:
         # "immediate" runs each job in-process right after its request commits.
         "JOBS_URL": f"sqlite:///{instance_path / 'jobs.sqlite3'}",
         "WORKER_THREADS": 2,
+        # Request bodies: multipart uploads at most MAX_CONTENT_LENGTH in all, JSON bodies at
+        # most JSON_MAX_BYTES (a route may document more); refused by Content-Length before
+        # anything is read, and while streaming for chunked bodies.
         "MAX_CONTENT_LENGTH": 64 * 1024 * 1024,
+        "JSON_MAX_BYTES": 4 * 1024 * 1024,
         "MAX_KEYPOINTS": 20000,
         # Seconds a verified token is remembered per process (0: check every request). A
         # token revoked through another process stops working within this time.

@@ -8,10 +8,11 @@ from typing import Any
 from apiflask import APIFlask
 from apiflask.exceptions import HTTPError
 from flask import Response, has_request_context, json, request
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy.exc import DataError, DBAPIError, IntegrityError, InterfaceError, OperationalError
 from werkzeug.exceptions import HTTPException
 
 from app.extensions import db
+from models.base import UnstorableValue
 from services.errors import DomainError
 from services.geometry.errors import GeometryError
 
@@ -32,6 +33,7 @@ _TITLES = {
     422: "Unprocessable content",
     429: "Too many requests",
     500: "Internal server error",
+    503: "Service unavailable",
 }
 _SLUGS = {
     400: "bad-request",
@@ -45,6 +47,7 @@ _SLUGS = {
     422: "validation-error",
     429: "too-many-requests",
     500: "internal-error",
+    503: "unavailable",
 }
 
 
@@ -109,6 +112,13 @@ def _admin_error(status: int, detail: str, headers: dict[str, str] | None = None
     return response
 
 
+def _safe_rollback() -> None:
+    try:
+        db.rollback()
+    except Exception:  # noqa: BLE001  (the connection is gone; the session is discarded)
+        log.debug("rollback failed on a lost connection", exc_info=True)
+
+
 def register_error_handlers(app: APIFlask) -> None:
     @app.error_processor
     def _apiflask_error(error: HTTPError) -> Response:
@@ -143,6 +153,37 @@ def register_error_handlers(app: APIFlask) -> None:
         db.rollback()
         field = error.field or "keypoints"
         return problem(422, str(error), errors=[{"field": field, "message": str(error)}])
+
+    @app.errorhandler(UnstorableValue)
+    def _unstorable(error: UnstorableValue) -> Response:
+        db.rollback()
+        if _is_admin_page():
+            return _admin_error(422, str(error))
+        return problem(422, str(error), errors=[{"field": error.field, "message": error.message}])
+
+    @app.errorhandler(DataError)
+    def _data_error(error: DataError) -> Response:
+        # The backend refused a value that got past validation and models/base.py's check.
+        db.rollback()
+        log.warning("data error: %s", error.orig)
+        return problem(
+            422,
+            "a value does not fit its column",
+            errors=[{"field": "body", "message": str(error.orig).splitlines()[0][:200]}],
+        )
+
+    @app.errorhandler(OperationalError)
+    @app.errorhandler(InterfaceError)
+    def _database_unavailable(error: DBAPIError) -> Response:
+        # The database is down or unreachable (or SQLite stayed locked past its busy
+        # timeout): nothing was written; the client may retry.
+        _safe_rollback()
+        log.error("database unavailable: %s", str(error.orig).splitlines()[0][:200])
+        return problem(
+            503,
+            "the database is unavailable; nothing was changed, retry shortly",
+            headers={"Retry-After": "5"},
+        )
 
     @app.errorhandler(IntegrityError)
     def _integrity_error(error: IntegrityError) -> Response:

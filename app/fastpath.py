@@ -11,6 +11,7 @@ which answers it (and its errors) the usual way.
 
 from __future__ import annotations
 
+import logging
 import re
 import time
 import uuid
@@ -24,6 +25,7 @@ from services.auth import authenticate_token
 from services.errors import NotFound
 from services.photos import serving
 
+log = logging.getLogger(__name__)
 _PATH = re.compile(r"/api/v1/cameras/([1-9][0-9]{0,9})/photos/latest\Z")
 LATEST_CACHE = "private, no-cache"
 
@@ -56,7 +58,13 @@ class LatestPhotoFastPath:
         if match is None or not auth.startswith("Bearer "):
             return self.next(environ, start_response)
         started = time.perf_counter()
-        answer = self._answer(int(match.group(1)), auth[7:].strip(), environ)
+        try:
+            answer = self._answer(int(match.group(1)), auth[7:].strip(), environ)
+        except Exception as exc:  # noqa: BLE001  (e.g. the database is down: Flask answers it)
+            # Anything unexpected goes to the full route, whose error handlers answer with
+            # problem+json (503 during a database outage), never the server's HTML 500.
+            log.warning("latest-photo fast path failed (%s); answering through Flask", exc)
+            answer = None
         if answer is None:
             return self.next(environ, start_response)
         status, headers, body = answer

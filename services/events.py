@@ -102,7 +102,7 @@ def event_dict(event: Event) -> dict[str, Any]:
 
 def event_json(event: dict[str, Any]) -> str:
     """The wire form (Redis messages): created_at as ISO 8601."""
-    return json.dumps(event, default=_json_default, separators=(",", ":"))
+    return json.dumps(event, default=_json_default, separators=(",", ":"), allow_nan=False)
 
 
 def _json_default(value: Any) -> Any:

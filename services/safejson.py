@@ -69,9 +69,9 @@ def loads(
 ) -> Any:
     """Parse a JSON text from a client, or raise InvalidInput naming `field`.
 
-    With `allow_non_finite`, an overflowing literal such as `1e999` parses to `inf` (so a
-    schema downstream can name the exact field it belongs to); `NaN`/`Infinity` are refused
-    either way, since they are not JSON.
+    With `allow_non_finite`, an overflowing literal such as `1e999` and the non-standard
+    `NaN`/`Infinity` parse to floats, so that a schema downstream (which must refuse them)
+    can name the exact field they were sent for; without it they are refused here.
     """
     raw = data.encode("utf-8", "surrogatepass") if isinstance(data, str) else bytes(data)
     depth = nesting_depth(raw)
@@ -83,7 +83,7 @@ def loads(
         text = raw.decode("utf-8-sig")
         return json.loads(
             text,
-            parse_constant=_constant,
+            parse_constant=float if allow_non_finite else _constant,
             parse_float=float if allow_non_finite else _finite_float,
             parse_int=_bounded_int,
         )

@@ -22,8 +22,29 @@ CameraMode = Literal["color", "thermal"]
 Role = Literal["viewer", "operator", "admin", "uploader", "scada"]
 
 
+def _has_nul(value: Any) -> bool:
+    if isinstance(value, str):
+        return "\x00" in value
+    if isinstance(value, (list, tuple)):
+        return any(_has_nul(v) for v in value)
+    if isinstance(value, dict):
+        return any(_has_nul(k) or _has_nul(v) for k, v in value.items())
+    return False
+
+
 class In(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    """Every request schema: unknown fields refused, numbers finite (1e999 is `inf` after
+    parsing, and a 422 naming its field here), no NUL in any text (PostgreSQL cannot store
+    it, SQLite would; both backends answer the same 422)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_nul(cls, value: Any) -> Any:
+        if _has_nul(value):
+            raise ValueError("text must not contain NUL (\\u0000) characters")
+        return value
 
 
 class Out(BaseModel):

@@ -16,7 +16,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from models import Asset, ScadaPoint, ScadaRejection, ScadaSample
-from models.base import utcnow
+from models.base import unstorable_reason, utcnow
 from services import events
 from services.scada.values import (
     ValueError_,
@@ -143,14 +143,18 @@ def record_problems(
     at = now or utcnow()
     for p in problems:
         payload = p.payload if isinstance(p.payload, dict) else {"value": repr(p.payload)[:2000]}
+        if unstorable_reason(payload):
+            # A refused item is kept as evidence even when it could not be stored as sent
+            # (a NUL, a non-finite number): as its repr, which every backend can hold.
+            payload = {"value": repr(p.payload)[:2000]}
         session.add(
             ScadaRejection(
                 received_at=at,
                 source=source,
                 principal=principal,
                 item_index=p.index,
-                field=p.path,
-                message=p.message,
+                field=p.path.replace("\x00", "\\u0000")[:120],
+                message=p.message.replace("\x00", "\\u0000"),
                 payload=payload if p.payload is not None else None,
             )
         )

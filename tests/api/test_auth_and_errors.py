@@ -65,7 +65,7 @@ def test_404_405_415_400_413_are_problems(api, app):
     assert r.status_code == 415 and r.mimetype == PROBLEM
     r = api.post("/sites", data="{not json", content_type="application/json")
     assert r.status_code == 400 and r.mimetype == PROBLEM and "JSON" in r.get_json()["detail"]
-    app.config["MAX_CONTENT_LENGTH"] = 1000
+    app.config["JSON_MAX_BYTES"] = 1000  # JSON routes; multipart ones: MAX_CONTENT_LENGTH
     r = api.post("/sites", data='{"name": "' + "x" * 5000 + '"}', content_type="application/json")
     assert r.status_code == 413 and r.mimetype == PROBLEM
     r = api.post("/sites", json=[1, 2, 3])
