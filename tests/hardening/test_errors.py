@@ -36,7 +36,7 @@ def test_domain_errors_are_never_given_the_field_positionally():
             name = func.id if isinstance(func, ast.Name) else getattr(func, "attr", None)
             if name in DOMAIN_ERRORS and len(node.args) > 1:
                 offenders.append(f"{path.relative_to(ROOT)}:{node.lineno} {name}")
-    assert DOMAIN_ERRORS >= {"InvalidInput", "NotFound", "Conflict"}
+    assert {"InvalidInput", "NotFound", "Conflict"} <= DOMAIN_ERRORS
     assert offenders == []
 
 
