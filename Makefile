@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 FLASK := $(BIN)/flask --app wsgi
 export AVREG_INSTANCE_PATH ?= $(CURDIR)/instance
 
-.PHONY: demo test venv venv-dev chromium serve migrate bench lint clean
+.PHONY: demo test venv venv-dev chromium serve migrate bench fuzz lint clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -62,7 +62,12 @@ bench: venv-dev
 	$(BIN)/python bench/inference.py
 	$(BIN)/python bench/alarms.py
 	$(BIN)/python bench/tunnel.py
+	$(BIN)/python bench/hardening.py
 	LOCALIZE_BENCH_FRAMES=$${LOCALIZE_BENCH_FRAMES:-300} $(BIN)/python bench/localize.py
+
+## schemathesis over the whole spec, every role, on a populated database (FUZZ_SECONDS=600).
+fuzz: venv-dev
+	$(BIN)/python bench/fuzz.py
 
 lint: venv-dev
 	$(BIN)/ruff check .

@@ -124,14 +124,21 @@ def test_deep_nesting_is_a_400_naming_the_body(api, depth):
     assert r.get_json()["errors"][0]["field"] == "body"
     assert "nested" in r.get_json()["detail"]
     # …and an object nesting does the same without a token: the token is checked first.
-    r = api.post("/sites", data='{"a":' * depth + "1" + "}" * depth, role=None,
-                 content_type="application/json")
+    r = api.post(
+        "/sites",
+        data='{"a":' * depth + "1" + "}" * depth,
+        role=None,
+        content_type="application/json",
+    )
     assert r.status_code == 401
 
 
 def test_moderate_nesting_reaches_the_schema(api):
-    r = api.post("/sites", data='{"name": [[[[["x"]]]]], "kind": "substation"}',
-                 content_type="application/json")
+    r = api.post(
+        "/sites",
+        data='{"name": [[[[["x"]]]]], "kind": "substation"}',
+        content_type="application/json",
+    )
     assert r.status_code == 422 and r.get_json()["errors"][0]["field"] == "name"
 
 
@@ -151,8 +158,11 @@ def test_non_finite_numbers_are_422s_naming_the_field(api, literal):
 
 
 def test_a_huge_integer_is_refused_not_overflowed(api):
-    r = api.post("/sites", data='{"name": "S", "kind": "substation", "x": ' + "9" * 400 + "}",
-                 content_type="application/json")
+    r = api.post(
+        "/sites",
+        data='{"name": "S", "kind": "substation", "x": ' + "9" * 400 + "}",
+        content_type="application/json",
+    )
     assert r.status_code == 400 and r.get_json()["errors"][0]["field"] == "body"
 
 

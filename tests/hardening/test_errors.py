@@ -56,9 +56,7 @@ def test_the_field_of_a_domain_error_is_keyword_only():
         ({"name": "S", "axis_mapping": {"label": "x\x00"}}, "axis_mapping"),
     ],
 )
-def test_the_models_refuse_what_one_backend_would_store_and_the_other_refuse(
-    app, values, field
-):
+def test_the_models_refuse_what_one_backend_would_store_and_the_other_refuse(app, values, field):
     with app.app_context():
         session = db.session
         session.add(Site(kind="substation", **values))
@@ -112,7 +110,5 @@ def test_the_fast_path_answers_a_503_problem_during_an_outage(app_without_databa
     # GET of the latest photo with a bearer token and no query is the fast path's own case.
     assert app_without_database.config["LATEST_PHOTO_FAST_PATH"]
     client = app_without_database.test_client()
-    r = client.get(
-        "/api/v1/cameras/7/photos/latest", headers={"Authorization": "Bearer avr_x"}
-    )
+    r = client.get("/api/v1/cameras/7/photos/latest", headers={"Authorization": "Bearer avr_x"})
     assert r.status_code == 503 and r.mimetype == PROBLEM
