@@ -136,9 +136,10 @@ def _configure_errors(app: APIFlask) -> None:
 
 
 def _configure_openapi(app: APIFlask) -> None:
-    from app.openapi import finish_spec
+    from app.openapi import docs_csp, finish_spec
 
     app.spec_processor(finish_spec)
+    app.config["DOCS_DECORATORS"] = [docs_csp]
 
 
 def _configure_cli(app: APIFlask) -> None:

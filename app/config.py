@@ -26,6 +26,9 @@ class ConfigError(RuntimeError):
     pass
 
 
+SWAGGER_UI = "/static/vendor/swagger-ui"  # vendored swagger-ui-dist (see its VERSION file)
+
+
 def defaults(instance_path: Path) -> dict[str, Any]:
     return {
         "ENV": "production",
@@ -120,6 +123,15 @@ def defaults(instance_path: Path) -> dict[str, Any]:
         "AUTH_ERROR_STATUS_CODE": 401,
         "SPEC_FORMAT": "json",
         "SYNC_LOCAL_SPEC": False,
+        # The docs page (/api/v1/docs) loads Swagger UI from static/vendor/swagger-ui/, never
+        # from a CDN: substations run air-gapped. APIFlask exposes no ReDoc page (docs_ui is
+        # swagger-ui), so there is nothing else to vendor.
+        "SWAGGER_UI_CSS": f"{SWAGGER_UI}/swagger-ui.css",
+        "SWAGGER_UI_BUNDLE_JS": f"{SWAGGER_UI}/swagger-ui-bundle.js",
+        "SWAGGER_UI_STANDALONE_PRESET_JS": f"{SWAGGER_UI}/swagger-ui-standalone-preset.js",
+        "DOCS_FAVICON": f"{SWAGGER_UI}/favicon-32x32.png",
+        # No badge from validator.swagger.io (the standalone layout would fetch one).
+        "SWAGGER_UI_CONFIG": {"validatorUrl": None},
         "INFO": {
             "description": (
                 "Registers fixed field cameras onto 3D digital twins and serves Unity-ready "

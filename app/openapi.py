@@ -1,8 +1,43 @@
-"""Post-processing of the generated OpenAPI 3.1 document: every error is problem+json."""
+"""Post-processing of the generated OpenAPI 3.1 document: every error is problem+json.
+Also the docs page's Content-Security-Policy."""
 
 from __future__ import annotations
 
+import base64
+import hashlib
+import re
+from collections.abc import Callable
+from functools import wraps
 from typing import Any
+
+from flask import make_response
+from flask.typing import ResponseReturnValue
+
+_INLINE_SCRIPT = re.compile(r"<script>(.*?)</script>", re.DOTALL)
+
+
+def docs_csp(view: Callable[..., ResponseReturnValue]) -> Callable[..., Any]:
+    """Give APIFlask's Swagger UI page (DOCS_DECORATORS) a policy of its own: scripts, styles,
+    images and fetches from this server only, so the page works, and is known to work, on an
+    air-gapped network. Its one inline script (the page's set-up, rendered with the title) is
+    allowed by its hash; Swagger UI's React components set inline styles."""
+
+    @wraps(view)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        response = make_response(view(*args, **kwargs))
+        hashes = " ".join(
+            "'sha256-" + base64.b64encode(hashlib.sha256(script.encode()).digest()).decode() + "'"
+            for script in _INLINE_SCRIPT.findall(response.get_data(as_text=True))
+        )
+        response.headers["Content-Security-Policy"] = (
+            f"default-src 'none'; script-src 'self' {hashes}; style-src 'self' 'unsafe-inline'; "
+            "img-src 'self' data:; font-src 'self' data:; connect-src 'self'; "
+            "base-uri 'none'; form-action 'self'; frame-ancestors 'none'"
+        )
+        return response
+
+    return wrapper
+
 
 PROBLEM_SCHEMA: dict[str, Any] = {
     "type": "object",

@@ -51,6 +51,7 @@ from app.api import (  # noqa: E402,F401  (routes register on bp)
     events,
     hdr,
     health,
+    index,
     inference,
     jobs,
     localize,

@@ -436,6 +436,25 @@ class TokenList(Out):
     items: list[TokenOut]
 
 
+class ApiLinks(Out):
+    openapi: str
+    docs: str
+    health: str
+    sites: str
+    cameras: str
+    alarms: str
+    scada_report: str
+    events: str
+    event_stream: str
+
+
+class ApiIndexOut(Out):
+    name: str
+    version: str
+    auth: str = Field(description="how to authenticate the collections' requests")
+    links: ApiLinks = Field(description="paths on this server")
+
+
 class HealthOut(Out):
     status: Literal["ok", "degraded"]
     database: Literal["ok", "unavailable"]
