@@ -61,7 +61,7 @@ from services.geometry.rays import (
     occluded_from,
     pixel_ray,
 )
-from services.geometry.reprojection import Reprojection, project_points
+from services.geometry.reprojection import BORDER_TOLERANCE_PX, Reprojection, project_points
 from services.geometry.viewpoints import (
     Viewpoint,
     direction_in_frame,
@@ -356,10 +356,14 @@ def create_from_pixel(
         photo = _photo_of(session, photo_id, camera.id)
         img_w, img_h = float(photo.width), float(photo.height)
     for name, value, limit in (("x", x, img_w), ("y", y, img_h)):
-        if not (np.isfinite(value) and 0.0 <= value <= limit):
+        # The tolerance of the reprojection's in_image: a pin's own pixel, read back from
+        # GET …/annotations (y = −1e-13 at the border on some CPUs), may be marked again.
+        tol = BORDER_TOLERANCE_PX
+        if not (np.isfinite(value) and -tol <= value <= limit + tol):
             raise InvalidInput(
                 f"pixel {name}={value:g} lies outside the image (0..{limit:g})", field=name
             )
+    x, y = min(max(x, 0.0), img_w), min(max(y, 0.0), img_h)
     px, py = x * w / img_w, y * h / img_h
     K, R, t = _arrays(reg)
     origin, direction = pixel_ray(K, R, t, (px, py))

@@ -5,6 +5,11 @@ pixel ``(fx·x/z + cx, fy·y/z + cy)`` of ``x_cam = (x, y, z)`` (DESIGN §4: ori
 top-left pixel corner, x right, y down) when ``z > 0``; a point with ``z ≤ 0`` is behind the
 camera (or on its centre's plane) and has no pixel. This is the inverse of
 :func:`services.geometry.rays.pixel_ray`: a pin cast from a pixel projects back onto it.
+
+"In the image" is ``[0, width] × [0, height]`` widened by ``BORDER_TOLERANCE_PX``: a pin cast
+from the border pixel (0, 0) comes back as, say, y = −1.1e-13 after the round trip through the
+pose, and how far off depends on the CPU's floating-point paths (issue 13 §4), so an exact
+comparison at the border would call the pin outside on some machines and inside on others.
 """
 
 from __future__ import annotations
@@ -19,13 +24,16 @@ from services.geometry.errors import GeometryError
 FloatArray = NDArray[np.float64]
 
 MIN_DEPTH = 1e-9  # metres along the optical axis: nearer (or behind) has no pixel
+# Pixels: far above a round trip's rounding (~1e-13 px at 1e3 px), far below anything visible.
+BORDER_TOLERANCE_PX = 1e-6
 
 
 @dataclass(frozen=True)
 class Reprojection:
     """One point in the image: ``x``, ``y`` pixels (``None`` behind the camera), ``depth``
     metres along the optical axis (negative behind), ``in_front`` (depth > 0) and
-    ``in_image`` (in front and inside ``[0, width] × [0, height]``)."""
+    ``in_image`` (in front and inside ``[0, width] × [0, height]``, give or take
+    ``BORDER_TOLERANCE_PX``)."""
 
     x: float | None
     y: float | None
@@ -65,9 +73,15 @@ def project_points(
             continue
         u = float(K[0, 0] * xc / zc + K[0, 1] * yc / zc + K[0, 2])
         v = float(K[1, 1] * yc / zc + K[1, 2])
-        inside = 0.0 <= u <= float(width) and 0.0 <= v <= float(height)
-        out.append(Reprojection(u, v, depth, True, inside))
+        out.append(Reprojection(u, v, depth, True, in_image(u, v, width, height)))
     return out
 
 
-__all__ = ["MIN_DEPTH", "Reprojection", "project_points"]
+def in_image(x: float, y: float, width: float, height: float) -> bool:
+    """Whether pixel ``(x, y)`` lies in the ``width × height`` image, borders included, give
+    or take ``BORDER_TOLERANCE_PX`` (see the module's docstring)."""
+    tol = BORDER_TOLERANCE_PX
+    return -tol <= x <= float(width) + tol and -tol <= y <= float(height) + tol
+
+
+__all__ = ["BORDER_TOLERANCE_PX", "MIN_DEPTH", "Reprojection", "in_image", "project_points"]

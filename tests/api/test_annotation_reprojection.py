@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.geometry.reprojection import project_points
+from services.geometry.reprojection import BORDER_TOLERANCE_PX, in_image, project_points
 from tests.api.test_annotations import make_site, mark, upload_model
 from tests.support.annotation_scene import (
     BOX_CENTER,
@@ -18,6 +18,8 @@ from tests.support.annotation_scene import (
     build_scene,
 )
 from tests.support.scenes import look_at
+
+CORNERS = ((0.0, 0.0), (1280.0, 0.0), (0.0, 1024.0), (1280.0, 1024.0))
 
 
 @pytest.fixture(scope="module")
@@ -213,10 +215,51 @@ def test_project_points_is_the_inverse_of_the_pixel_ray():
 
     K = np.array([[900.0, 0.3, 640.2], [0, 910.0, 511.7], [0, 0, 1]])
     R, t = look_at(np.array([3.0, -9.0, 2.0]), np.array([0.0, 0.0, 1.0]))
-    for px in ((0.0, 0.0), (640.0, 512.0), (1279.5, 1023.25)):
+    # The four exact corners and the middle of each border: the round trip lands a rounding
+    # error (~1e-13 px, its sign CPU-dependent) either side of the border, still in the image.
+    for px in (*CORNERS, (640.0, 0.0), (0.0, 512.0), (1280.0, 512.0), (640.0, 1024.0)):
         o, d = pixel_ray(K, R, t, px)
         (p,) = project_points(K, R, t, o + 7.3 * d, 1280, 1024)
-        assert p.in_front and p.in_image and p.depth > 0
+        assert p.in_front and p.in_image and p.depth > 0, (px, p)
         assert p.x == pytest.approx(px[0], abs=1e-9) and p.y == pytest.approx(px[1], abs=1e-9)
+    for px in ((640.0, 512.0), (1279.5, 1023.25)):
+        o, d = pixel_ray(K, R, t, px)
+        (p,) = project_points(K, R, t, o + 7.3 * d, 1280, 1024)
+        assert p.in_image and p.x == pytest.approx(px[0], abs=1e-9)
     (p,) = project_points(K, R, t, -R.T @ t, 1280, 1024)  # the centre itself
     assert p.x is None and not p.in_front
+
+
+def test_in_image_counts_the_border_give_or_take_a_rounding_error():
+    w, h = 1280, 1024
+    for x, y in CORNERS:
+        assert in_image(x, y, w, h)
+        for dx, dy in ((-1.1e-13, 0.0), (0.0, -1.1e-13), (1.1e-13, 1.1e-13)):
+            assert in_image(x + dx, y + dy, w, h), (x + dx, y + dy)
+    out = 10 * BORDER_TOLERANCE_PX  # a visible step past the border is still outside
+    for x, y in ((-out, 0.0), (0.0, -out), (w + out, h), (w, h + out)):
+        assert not in_image(x, y, w, h), (x, y)
+    assert not in_image(float("nan"), 0.0, w, h)
+
+
+def test_pins_at_the_exact_corners_are_in_the_image_and_can_be_marked_again(api, scene):
+    _, cam = make_site(api, scene)
+    w, h = float(scene.width), float(scene.height)
+    ids = []
+    for x, y in ((0.0, 0.0), (w, 0.0), (0.0, h), (w, h)):
+        r = mark(api, cam["id"], x, y)
+        assert r.status_code == 201, r.get_json()
+        ids.append(r.get_json()["id"])
+    items = {a["id"]: a for a in _on(api, cam["id"])["items"]}
+    for i, (x, y) in zip(ids, ((0.0, 0.0), (w, 0.0), (0.0, h), (w, h)), strict=True):
+        seen = items[i]
+        assert seen["in_image"] and seen["visible"], seen
+        assert seen["pixel"] == pytest.approx({"x": x, "y": y}, abs=1e-6)
+    # A pixel read back a rounding error outside the border is marked (at the border); a
+    # visible step outside is refused, naming the coordinate.
+    r = mark(api, cam["id"], -1.1e-13, h + 1.1e-13)
+    assert r.status_code == 201, r.get_json()
+    for x, y, field in ((-0.01, 10.0, "x"), (10.0, h + 0.01, "y")):
+        r = mark(api, cam["id"], x, y)
+        assert r.status_code == 422
+        assert [e["field"] for e in r.get_json()["errors"]] == [field]
