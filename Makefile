@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 FLASK := $(BIN)/flask --app wsgi
 export AVREG_INSTANCE_PATH ?= $(CURDIR)/instance
 
-.PHONY: demo test venv venv-dev chromium serve migrate bench lint clean
+.PHONY: demo test venv venv-dev chromium serve migrate simulate bench lint clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -40,6 +40,17 @@ demo: migrate $(AVREG_INSTANCE_PATH)/admin_password
 	@echo "--- serving on http://$${AVREG_BIND:-127.0.0.1:8000}  (API: /api/v1, spec: /api/v1/openapi.json)"
 	@# beside gunicorn: one job worker and the alarm clock (on-delays, stale images,
 	@# shelving expiry); both stop with the server
+	$(FLASK) worker & worker=$$!; $(FLASK) alarms tick --every 1 & tick=$$!; \
+	trap 'kill $$worker $$tick 2>/dev/null' EXIT INT TERM; \
+	$(BIN)/gunicorn -c gunicorn.conf.py wsgi:app
+
+## Beside a running `make demo` (another terminal): drive the demo's SCADA feed with switching
+## and injected discrepancies. Options pass through: make simulate ARGS="--period 2 --hold 10"
+simulate: migrate
+	$(FLASK) scada simulate $(ARGS)
+
+## Serve what `make demo` set up, without reloading the demo (AVREG_BIND picks the address).
+serve: migrate
 	$(FLASK) worker & worker=$$!; $(FLASK) alarms tick --every 1 & tick=$$!; \
 	trap 'kill $$worker $$tick 2>/dev/null' EXIT INT TERM; \
 	$(BIN)/gunicorn -c gunicorn.conf.py wsgi:app
