@@ -62,7 +62,9 @@ def test_box_hit_is_exact(engine, monkeypatch):
     mesh = box_mesh(center=(5.0, 0.0, 1.0), extents=(2.0, 2.0, 2.0))
     hit = mesh.intersect((0.0, 0.3, 1.2), (1.0, 0.0, 0.0))
     assert hit is not None and hit.surface == "mesh"
-    assert np.array_equal(hit.point, [4.0, 0.3, 1.2])
+    # Exact up to float64 rounding: the last bit of t·d differs with numpy's SIMD paths
+    # (AVX2 vs AVX-512) from one CPU to another (issue 13 §4).
+    np.testing.assert_allclose(hit.point, [4.0, 0.3, 1.2], rtol=0, atol=1e-12)
     assert hit.distance == pytest.approx(4.0, abs=1e-12)
     assert np.allclose(hit.normal, [-1, 0, 0])
     # Oblique: the face x = 4 at (4, y, z) on the line from (0, -1, 0) towards (4, 0.5, 1.5).
@@ -128,7 +130,8 @@ def test_first_hit_distances_in_one_batch_match_intersect(engine, monkeypatch):
     assert got[3] == pytest.approx(1.0, abs=1e-12)  # from inside: the lid
     for o, d, g in zip(origins, directions, got, strict=True):
         hit = mesh.intersect(o, d)
-        assert (hit is None and g == math.inf) or hit.distance == g
+        # The batch and the single ray take different numpy (SIMD) paths: equal up to rounding.
+        assert (hit is None and g == math.inf) or hit.distance == pytest.approx(g, abs=1e-12)
     assert mesh.first_hit_distances(np.zeros((0, 3)), np.zeros((0, 3))).shape == (0,)
     with pytest.raises(GeometryError):
         mesh.first_hit_distances([(0, 0, 0)], [(0, 0, 0)])

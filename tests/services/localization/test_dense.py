@@ -148,7 +148,8 @@ def test_alignment_score_is_highest_at_the_true_pose():
         return dense.alignment_score(a, b, s.xy, uv, half=dense.FINE_HALF)
 
     at_truth, at_drift = score(f.R_true, f.t_true), score(f.R_drifted, f.t_drifted)
-    assert 0.0 <= at_drift < at_truth <= 1.0
+    # An NCC of unit vectors is ≤ 1 only up to rounding.
+    assert 0.0 <= at_drift < at_truth <= 1.0 + 1e-9
     assert at_truth > 0.5
     # a point whose patch leaves the image counts 0, it does not raise
     off = np.full((len(s.xy), 2), np.nan)
