@@ -26,6 +26,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from bench._results import machine_description, write_section  # noqa: E402
+from tests.api.test_openapi import SPEC_CHECKS  # noqa: E402
 
 ROLES = ("viewer", "operator", "admin", "uploader", "scada")
 
@@ -59,7 +60,6 @@ def main() -> int:
     from app.cli import alembic_config
     from app.extensions import db
     from services.auth import create_token
-    from tests.api.test_openapi import SPEC_CHECKS
     from tests.conftest import Api
     from tests.support.populated import populate
 
@@ -106,30 +106,20 @@ def main() -> int:
                         break
                     label = f"{op.method.upper()} {op.path}"
 
-                    @given(case=op.as_strategy())
-                    @settings(
-                        max_examples=examples,
-                        deadline=None,
-                        database=None,
-                        derandomize=False,
-                        suppress_health_check=list(HealthCheck),
+                    run = _runner(
+                        op,
+                        role,
+                        label,
+                        app,
+                        tokens,
+                        examples,
+                        cases,
+                        failures,
+                        examples_seen,
+                        given,
+                        settings,
+                        HealthCheck,
                     )
-                    def run(case: Any, role: str = role, label: str = label) -> None:
-                        case.headers = {
-                            **(case.headers or {}),
-                            "Authorization": f"Bearer {tokens[role]}",
-                        }
-                        response = case.call(app=app)
-                        cases[label] += 1
-                        try:
-                            case.validate_response(response, checks=SPEC_CHECKS)
-                        except Exception as exc:  # noqa: BLE001  (count, keep going)
-                            for kind in _kinds(exc):
-                                failures[kind] += 1
-                                examples_seen.setdefault(
-                                    kind, f"{label} as {role}: {str(exc)[:600]}"
-                                )
-
                     try:
                         run()
                     except Exception as exc:  # noqa: BLE001
@@ -173,6 +163,45 @@ def main() -> int:
     if os.environ.get("FUZZ_WRITE", "1") == "1":
         write_section(f"Fuzzing ({backend})", body, machine_description())
     return 1 if server or schema_bad else 0
+
+
+def _runner(
+    op: Any,
+    role: str,
+    label: str,
+    app: Any,
+    tokens: dict[str, str],
+    examples: int,
+    cases: Any,
+    failures: Any,
+    examples_seen: dict[str, str],
+    given: Any,
+    settings: Any,
+    health_check: Any,
+) -> Any:
+    """A hypothesis test of one operation as one role (@given takes no default arguments,
+    so each closure is built here)."""
+
+    @given(case=op.as_strategy())
+    @settings(
+        max_examples=examples,
+        deadline=None,
+        database=None,
+        derandomize=False,
+        suppress_health_check=list(health_check),
+    )
+    def run(case: Any) -> None:
+        case.headers = {**(case.headers or {}), "Authorization": f"Bearer {tokens[role]}"}
+        response = case.call(app=app)
+        cases[label] += 1
+        try:
+            case.validate_response(response, checks=SPEC_CHECKS)
+        except Exception as exc:  # noqa: BLE001  (count, keep going)
+            for kind in _kinds(exc):
+                failures[kind] += 1
+                examples_seen.setdefault(kind, f"{label} as {role}: {str(exc)[:600]}")
+
+    return run
 
 
 def _kinds(exc: BaseException) -> list[str]:
