@@ -69,6 +69,7 @@ _ERROR_DESCRIPTIONS = {
     "413": "Content too large",
     "415": "Unsupported media type",
     "422": "Validation error; `errors` names each field",
+    "503": "The database is unavailable; nothing was changed, retry after `Retry-After` s",
 }
 
 
@@ -88,7 +89,7 @@ def finish_spec(spec: dict[str, Any]) -> dict[str, Any]:
             responses = op["responses"]
             secured = bool(op.get("security"))
             has_body = method in ("post", "put", "patch")
-            codes = {"404"} if "{" in path else set()
+            codes = {"404", "503"} if "{" in path else {"503"}
             if secured:
                 codes |= {"401", "403"}
             if has_body:

@@ -122,9 +122,12 @@ def main() -> int:
                     )
                     try:
                         run()
-                    except Exception as exc:  # noqa: BLE001
-                        failures["generation"] += 1
-                        examples_seen.setdefault("generation", f"{label}: {str(exc)[:300]}")
+                    except (KeyboardInterrupt, SystemExit):
+                        raise
+                    except BaseException as exc:  # noqa: BLE001  (schemathesis' FailureGroup)
+                        for kind in _kinds(exc):
+                            failures[kind] += 1
+                            examples_seen.setdefault(kind, f"{label} as {role}: {str(exc)[:600]}")
         elapsed = time.monotonic() - started
     finally:
         if drop is not None:
@@ -196,7 +199,9 @@ def _runner(
         cases[label] += 1
         try:
             case.validate_response(response, checks=SPEC_CHECKS)
-        except Exception as exc:  # noqa: BLE001  (count, keep going)
+        except (KeyboardInterrupt, SystemExit):
+            raise
+        except BaseException as exc:  # noqa: BLE001  (count, keep going)
             for kind in _kinds(exc):
                 failures[kind] += 1
                 examples_seen.setdefault(kind, f"{label} as {role}: {str(exc)[:600]}")

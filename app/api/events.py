@@ -80,7 +80,25 @@ SSE_DOC = {
         "description": "`text/event-stream`: `id: <event id>`, `event: <type>`, "
         "`data: <the event's data as JSON>` per message, `: keep-alive` comments when idle. "
         "Reconnect with `Last-Event-ID` to get exactly the events after it.",
-        "content": {"text/event-stream": {"schema": {"type": "string"}}},
+        # The schema of one message (as OpenAPI 3.2's itemSchema and SSE-aware tools read it).
+        "content": {
+            "text/event-stream": {
+                "schema": {
+                    "type": "object",
+                    "required": ["data"],
+                    "properties": {
+                        "id": {"type": "string", "pattern": "^[0-9]+$"},
+                        "event": {"type": "string"},
+                        "data": {
+                            "type": "string",
+                            "description": "the event's data, a JSON object",
+                            "contentMediaType": "application/json",
+                        },
+                        "retry": {"type": "integer"},
+                    },
+                }
+            }
+        },
     }
 }
 
