@@ -33,7 +33,7 @@ from app.api.annotations_schemas import (
 from app.api.schemas import FrameQuery
 from app.auth import current_principal, token_auth
 from app.extensions import db, storage
-from services.annotations import bcf, exports, service, site_model
+from services.annotations import bcf, bcf_import, exports, service, site_model
 from services.annotations.service import ListFilters, NewAnnotation, ViewpointIn
 from services.errors import PayloadTooLarge
 
@@ -369,7 +369,7 @@ def import_bcf(site_id: int, body: FileIn) -> dict[str, Any]:
     data = _read_upload(body, limit)
     if len(data) > limit:
         raise PayloadTooLarge(f"the BCF file exceeds {limit:,} bytes", field="file")
-    return bcf.import_bcf(db.session, storage(), site_id, data, by=_by())
+    return bcf_import.import_bcf(db.session, storage(), site_id, data, by=_by())
 
 
 # ---- pins on a camera's photos ------------------------------------------------------------
