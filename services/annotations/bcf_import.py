@@ -4,18 +4,30 @@ into the site's annotations (layout and sidecar: services/annotations/bcf.py).
 Topics are matched by GUID within the site and updated, or created. The pin comes from our
 sidecar, else from the first viewpoint Line's end point, else from casting the viewpoint's
 view direction on the site's model or cylinder; a topic without any of these is reported
-as skipped.
+as skipped. A topic whose fields equal the stored ones within the tolerances of
+services/annotations/checks.py is `unchanged` (and is left byte for byte as it was).
+
+Refused with 422 (field `file`, the detail naming the member and the element or key), all
+before anything is written: an archive or member that cannot be read (bad CRC, corrupt or
+truncated data, encryption, an unknown compression method), members that unpack past
+`MAX_MEMBER_BYTES` or together past `MAX_IMPORT_BYTES` (413), XML that is not well-formed or
+carries a DTD, a string with a NUL or longer than its column, a date that is not ISO 8601
+or not representable in UTC, a number that is not a finite number or lies beyond
+±checks.MAX_COORD_M, and a sidecar that is not strict JSON (services/safejson) or whose
+values are not what we write. Missing optional elements stay warnings, as before.
 """
 
 from __future__ import annotations
 
 import datetime as dt
 import io
-import json
+import lzma
+import math
 import re
 import uuid
 import xml.etree.ElementTree as ET
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -25,8 +37,10 @@ from sqlalchemy.orm import Session
 
 from models import Annotation, AnnotationComment, AnnotationPhoto, Camera, Photo, Site
 from models.base import utcnow
-from services.annotations import service
+from services import safejson
+from services.annotations import checks, service
 from services.annotations.bcf import SIDECAR
+from services.annotations.checks import LABEL_MAX, PERSON_MAX, TEXT_MAX
 from services.catalog import get_row, get_site
 from services.errors import InvalidInput, PayloadTooLarge
 from services.events import publish
@@ -61,6 +75,26 @@ _SEVERITY_ALIASES = {
 _GUID = re.compile(r"^[a-f0-9]{8}-[a-f0-9]{4}-[a-f0-9]{4}-[a-f0-9]{4}-[a-f0-9]{12}$")
 MAX_IMPORT_BYTES = 512 * 1024**2  # uncompressed, all members together
 MAX_MEMBER_BYTES = 64 * 1024**2
+MAX_MEMBERS = 100_000
+MAX_TOPICS = 10_000
+MAX_PHOTO_IDS = 1000  # photos linked from one sidecar
+MAX_DETAIL_KEYS = 32  # keys of a sidecar's surface_detail (ours hold one to four)
+MAX_DETAIL_TEXT = 200
+# What opening the archive or reading a member raises besides our own errors: a bad CRC or
+# header (BadZipFile), corrupt deflate/bzip2/lzma data, a truncated member (EOFError), a
+# seek past the end (OSError, ValueError), an encrypted member (RuntimeError), an unknown
+# compression method (NotImplementedError).
+_ZIP_ERRORS = (
+    zipfile.BadZipFile,
+    zlib.error,
+    lzma.LZMAError,
+    EOFError,
+    OSError,
+    RuntimeError,
+    NotImplementedError,
+    ValueError,
+)
+_SURFACES = ("mesh", "cylinder", "overlay", "manual")
 
 
 def _local(tag: str) -> str:
@@ -87,26 +121,46 @@ def _text(el: ET.Element | None, name: str) -> str | None:
     return c.text.strip() or None
 
 
+def _string(el: ET.Element | None, name: str, where: str, limit: int) -> str | None:
+    """The text of child `name`, checked for NUL and for the length of its column."""
+    return checks.clean_text(_text(el, name), f"{where}/{name}", limit, field="file")
+
+
 def _parse_dt(value: str | None, where: str) -> dt.datetime | None:
+    """An ISO 8601 date-time as aware UTC (a naive one is taken as UTC)."""
     if value is None:
         return None
     try:
         parsed = dt.datetime.fromisoformat(value.replace("Z", "+00:00"))
-    except ValueError as exc:
+        if parsed.tzinfo is None:
+            parsed = parsed.replace(tzinfo=dt.UTC)
+        # 0001-01-01T00:00+01:00 and 9999-12-31T23:59-01:00 parse but have no UTC value
+        return parsed.astimezone(dt.UTC)
+    except (ValueError, OverflowError) as exc:
         raise InvalidInput(
-            f"{where}: {value!r} is not an ISO 8601 date-time", field="file"
+            f"{where}: {value[:64]!r} is not an ISO 8601 date-time within years 1 to 9999 UTC",
+            field="file",
         ) from exc
-    return parsed if parsed.tzinfo else parsed.replace(tzinfo=dt.UTC)
 
 
-def _vec(el: ET.Element | None, name: str) -> np.ndarray | None:
+def _number(text: str | None, where: str, *, bound: float = checks.MAX_COORD_M) -> float:
+    try:
+        value = float(text)  # type: ignore[arg-type]
+    except (TypeError, ValueError) as exc:
+        raise InvalidInput(f"{where}: {str(text)[:64]!r} is not a number", field="file") from exc
+    if not math.isfinite(value) or abs(value) > bound:
+        raise InvalidInput(
+            f"{where}: {str(text)[:64]!r} is not a finite number within ±{bound:g}", field="file"
+        )
+    return value
+
+
+def _vec(el: ET.Element | None, name: str, where: str) -> np.ndarray | None:
+    """A BCF point or direction (X, Y, Z children); None when the element is absent."""
     c = _child(el, name)
     if c is None:
         return None
-    try:
-        return np.array([float(_text(c, k) or "nan") for k in ("X", "Y", "Z")])
-    except ValueError:
-        return None
+    return np.array([_number(_text(c, k), f"{where}/{name}/{k}") for k in ("X", "Y", "Z")])
 
 
 def _parse_xml(data: bytes, where: str) -> ET.Element:
@@ -160,12 +214,14 @@ def _parse_viewpoint(
     cam = _child(root, "PerspectiveCamera")
     vp = None
     if cam is not None:
+        where = f"{path} PerspectiveCamera"
         pos, d, up = (
-            _vec(cam, k) for k in ("CameraViewPoint", "CameraDirection", "CameraUpVector")
+            _vec(cam, k, where) for k in ("CameraViewPoint", "CameraDirection", "CameraUpVector")
         )
+        fov_text, aspect_text = _text(cam, "FieldOfView"), _text(cam, "AspectRatio")
+        fov = _number(fov_text, f"{where}/FieldOfView") if fov_text else math.nan
+        aspect = _number(aspect_text, f"{where}/AspectRatio") if aspect_text else 4.0 / 3.0
         try:
-            fov = float(_text(cam, "FieldOfView") or "nan")
-            aspect = float(_text(cam, "AspectRatio") or 4.0 / 3.0)
             vp = make_viewpoint(pos, d, up, fov, aspect)  # type: ignore[arg-type]
         except (GeometryError, ValueError, TypeError) as exc:
             warnings.append(f"viewpoint {name}: {exc}")
@@ -173,37 +229,66 @@ def _parse_viewpoint(
         warnings.append(f"viewpoint {name} has no perspective camera")
     line_end = None
     for line in _children(_child(root, "Lines"), "Line"):
-        end = _vec(line, "EndPoint")
-        if end is not None and np.all(np.isfinite(end)):
+        end = _vec(line, "EndPoint", f"{path} Lines/Line")
+        if end is not None:
             line_end = end
             break
     return vp, guid if guid and _GUID.match(guid) else None, line_end
 
 
 def _read(z: zipfile.ZipFile, name: str) -> bytes:
+    """One member's bytes; KeyError when absent, 413 when too large, 422 when unreadable."""
     info = z.getinfo(name)
     if info.file_size > MAX_MEMBER_BYTES:
         raise PayloadTooLarge(f"{name} is larger than {MAX_MEMBER_BYTES:,} bytes", field="file")
-    return z.read(info)
+    try:
+        with z.open(info) as member:
+            # never more than the cap, whatever the header claims
+            data = member.read(MAX_MEMBER_BYTES + 1)
+    except _ZIP_ERRORS as exc:
+        raise InvalidInput(f"{name} cannot be read from the archive: {exc}", field="file") from exc
+    if len(data) > MAX_MEMBER_BYTES:
+        raise PayloadTooLarge(f"{name} is larger than {MAX_MEMBER_BYTES:,} bytes", field="file")
+    return data
+
+
+def _has(z: zipfile.ZipFile, name: str) -> bool:
+    try:
+        z.getinfo(name)
+    except KeyError:
+        return False
+    return True
 
 
 def parse_bcf(data: bytes) -> list[ParsedTopic]:
     """Every topic of a ``.bcfzip``. 422 (field `file`) for a broken archive or XML."""
     try:
         z = zipfile.ZipFile(io.BytesIO(data))
-    except zipfile.BadZipFile as exc:
+    except _ZIP_ERRORS as exc:
         raise InvalidInput(f"the file is not a BCF zip: {exc}", field="file") from exc
     with z:
-        total = sum(i.file_size for i in z.infolist())
+        infos = z.infolist()
+        if len(infos) > MAX_MEMBERS:
+            raise PayloadTooLarge(
+                f"the BCF archive has {len(infos):,} members; at most {MAX_MEMBERS:,}",
+                field="file",
+            )
+        total = sum(i.file_size for i in infos)
         if total > MAX_IMPORT_BYTES:
             raise PayloadTooLarge("the BCF archive unpacks to too many bytes", field="file")
-        names = set(z.namelist())
+        names = {i.filename for i in infos}
         if "bcf.version" in names:
             version = _parse_xml(_read(z, "bcf.version"), "bcf.version").get("VersionId", "")
             if not version.startswith(("3.", "2.")):
-                raise InvalidInput(f"BCF version {version!r} is not supported", field="file")
+                raise InvalidInput(f"BCF version {version[:32]!r} is not supported", field="file")
+        markups = sorted(n for n in names if n.endswith("/markup.bcf") and n.count("/") == 1)
+        if len(markups) > MAX_TOPICS:
+            raise PayloadTooLarge(
+                f"the BCF archive has {len(markups):,} topics; at most {MAX_TOPICS:,}",
+                field="file",
+            )
         topics = []
-        for name in sorted(n for n in names if n.endswith("/markup.bcf") and n.count("/") == 1):
+        for name in markups:
             folder = name.split("/", 1)[0]
             topics.append(_parse_topic(z, folder, _parse_xml(_read(z, name), name)))
     return topics
@@ -216,41 +301,54 @@ def _index(el: ET.Element) -> int:
         return 0
 
 
+def _parse_comments(topic: ET.Element, root: ET.Element, where: str) -> list[dict[str, Any]]:
+    comment_els = _children(_child(topic, "Comments"), "Comment") or _children(root, "Comment")
+    comments = []
+    seen: set[str] = set()
+    for i, c in enumerate(comment_els):
+        at = f"{where} Comment[{i}]"
+        text = _string(c, "Comment", at, TEXT_MAX)
+        if not text:
+            continue
+        cguid = (c.get("Guid") or "").lower()
+        cguid = cguid if _GUID.match(cguid) else str(uuid.uuid4())
+        if cguid in seen:
+            raise InvalidInput(f"{at}: comment Guid {cguid} appears twice", field="file")
+        seen.add(cguid)
+        comments.append(
+            {
+                "guid": cguid,
+                "author": _string(c, "Author", at, PERSON_MAX),
+                "text": text,
+                "created_at": _parse_dt(_text(c, "Date"), f"{at}/Date"),
+                "modified_at": _parse_dt(_text(c, "ModifiedDate"), f"{at}/ModifiedDate"),
+                "modified_by": _string(c, "ModifiedAuthor", at, PERSON_MAX),
+            }
+        )
+    return comments
+
+
 def _parse_topic(z: zipfile.ZipFile, folder: str, root: ET.Element) -> ParsedTopic:
+    where = f"{folder}/markup.bcf"
     topic = _child(root, "Topic")
     if topic is None:
-        raise InvalidInput(f"{folder}/markup.bcf has no Topic", field="file")
+        raise InvalidInput(f"{where} has no Topic", field="file")
     guid = (topic.get("Guid") or folder).lower()
     if not _GUID.match(guid):
-        raise InvalidInput(f"{folder}: topic Guid {guid!r} is not a GUID", field="file")
+        raise InvalidInput(f"{folder}: topic Guid {guid[:64]!r} is not a GUID", field="file")
+    where = f"{where} Topic"
     warnings: list[str] = []
     status_raw = _norm(topic.get("TopicStatus"))
     status = _STATUS_ALIASES.get(status_raw.replace("_", "")) or _STATUS_ALIASES.get(status_raw)
     if status is None:
-        warnings.append(f"unknown status {topic.get('TopicStatus')!r}: open")
+        warnings.append(f"unknown status {topic.get('TopicStatus', '')[:64]!r}: open")
         status = "open"
     prio_raw = _norm(_text(topic, "Priority"))
     severity = _SEVERITY_ALIASES.get(prio_raw) if prio_raw else "medium"
     if severity is None:
-        warnings.append(f"unknown priority {_text(topic, 'Priority')!r}: medium")
+        warnings.append(f"unknown priority {(_text(topic, 'Priority') or '')[:64]!r}: medium")
         severity = "medium"
-    comment_els = _children(_child(topic, "Comments"), "Comment") or _children(root, "Comment")
-    comments = []
-    for c in comment_els:
-        text = _text(c, "Comment")
-        cguid = (c.get("Guid") or "").lower()
-        if not text:
-            continue
-        comments.append(
-            {
-                "guid": cguid if _GUID.match(cguid) else str(uuid.uuid4()),
-                "author": _text(c, "Author"),
-                "text": text,
-                "created_at": _parse_dt(_text(c, "Date"), f"{folder} comment"),
-                "modified_at": _parse_dt(_text(c, "ModifiedDate"), f"{folder} comment"),
-                "modified_by": _text(c, "ModifiedAuthor"),
-            }
-        )
+    comments = _parse_comments(topic, root, where)
     vp_els = _children(_child(topic, "Viewpoints"), "ViewPoint") or _children(root, "Viewpoints")
     vp_els.sort(key=_index)
     viewpoint = vp_guid = line_end = None
@@ -259,48 +357,126 @@ def _parse_topic(z: zipfile.ZipFile, folder: str, root: ET.Element) -> ParsedTop
         if viewpoint is not None:
             break
     sidecar = None
-    if f"{folder}/{SIDECAR}" in z.namelist():
-        try:
-            sidecar = json.loads(_read(z, f"{folder}/{SIDECAR}"))
-        except ValueError:
-            warnings.append(f"{SIDECAR} is not JSON; ignored")
+    if _has(z, f"{folder}/{SIDECAR}"):
+        sidecar = parse_sidecar(_read(z, f"{folder}/{SIDECAR}"), f"{folder}/{SIDECAR}")
     return ParsedTopic(
         guid=guid,
-        title=_text(topic, "Title") or "(untitled)",
+        title=_string(topic, "Title", where, LABEL_MAX) or "(untitled)",
         status=status,
         severity=severity,
-        assignee=_text(topic, "AssignedTo"),
-        note=_text(topic, "Description"),
-        created_at=_parse_dt(_text(topic, "CreationDate"), f"{folder} CreationDate"),
-        created_by=_text(topic, "CreationAuthor"),
-        updated_at=_parse_dt(_text(topic, "ModifiedDate"), f"{folder} ModifiedDate"),
-        updated_by=_text(topic, "ModifiedAuthor"),
+        assignee=_string(topic, "AssignedTo", where, PERSON_MAX),
+        note=_string(topic, "Description", where, TEXT_MAX),
+        created_at=_parse_dt(_text(topic, "CreationDate"), f"{where}/CreationDate"),
+        created_by=_string(topic, "CreationAuthor", where, PERSON_MAX),
+        updated_at=_parse_dt(_text(topic, "ModifiedDate"), f"{where}/ModifiedDate"),
+        updated_by=_string(topic, "ModifiedAuthor", where, PERSON_MAX),
         comments=comments,
         viewpoint=viewpoint,
         viewpoint_guid=vp_guid,
         line_end=line_end,
-        sidecar=sidecar if isinstance(sidecar, dict) else None,
+        sidecar=sidecar,
         warnings=warnings,
     )
 
 
-def _finite3(value: Any) -> np.ndarray | None:
-    try:
-        v = np.asarray(value, dtype=np.float64).reshape(3)
-    except (TypeError, ValueError):
+# --------------------------------------------------------------------------- sidecar
+
+
+def _id(value: Any, where: str) -> int | None:
+    if value is None:
         return None
-    return v if np.all(np.isfinite(v)) else None
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise InvalidInput(f"{where} must be an integer id", field="file")
+    return value
 
 
-def _owned_camera(session: Session, site: Site, camera_id: Any) -> int | None:
-    if not isinstance(camera_id, int):
+def _surface_detail(value: Any, where: str) -> dict[str, Any]:
+    """A flat object of short strings, finite numbers, booleans and nulls (what we write:
+    triangle and model hash, cylinder fit and chainage, plane coordinates, a source)."""
+    if value is None:
+        return {}
+    if not isinstance(value, dict) or len(value) > MAX_DETAIL_KEYS:
+        raise InvalidInput(
+            f"{where} must be an object of at most {MAX_DETAIL_KEYS} keys", field="file"
+        )
+    clean: dict[str, Any] = {}
+    for key, v in value.items():
+        name = checks.clean_text(key, f"{where} key", 64, field="file", required=True)
+        at = f"{where}.{name}"
+        if v is None or isinstance(v, bool):
+            clean[name] = v  # type: ignore[index]
+        elif isinstance(v, int | float):
+            number = checks.finite_number(v, at, field="file")
+            clean[name] = v if isinstance(v, int) else number  # type: ignore[index]
+        elif isinstance(v, str):
+            clean[name] = checks.clean_text(v, at, MAX_DETAIL_TEXT, field="file")  # type: ignore[index]
+        else:
+            raise InvalidInput(f"{at} must be a string, number, boolean or null", field="file")
+    return clean
+
+
+def parse_sidecar(data: bytes, where: str) -> dict[str, Any]:
+    """Our ``avreg-annotation.json``: strict JSON (services/safejson) whose values are checked
+    as the columns they fill; 422 naming `where` and the key otherwise."""
+    try:
+        # non-finite literals parse to inf here, so the check below names their key
+        doc = safejson.loads(data, field="file", allow_non_finite=True)
+    except InvalidInput as exc:
+        raise InvalidInput(f"{where}: {exc.detail}", field="file") from exc
+    if not isinstance(doc, dict):
+        raise InvalidInput(f"{where} must hold a JSON object", field="file")
+    if not doc:
+        return {}
+    side: dict[str, Any] = {}
+    if doc.get("world") is not None:
+        side["world"] = checks.coordinates(doc["world"], f"{where}: world", field="file")
+    surface = doc.get("surface")
+    side["surface"] = surface if surface in _SURFACES else "manual"
+    side["surface_detail"] = _surface_detail(doc.get("surface_detail"), f"{where}: surface_detail")
+    side["normal"] = None
+    if doc.get("normal") is not None:
+        n = checks.coordinates(doc["normal"], f"{where}: normal", field="file")
+        n = n / max(float(np.max(np.abs(n))), 1e-300)
+        norm = float(np.linalg.norm(n))
+        if not norm > 0:
+            raise InvalidInput(f"{where}: normal must not be zero", field="file")
+        side["normal"] = (n / norm).tolist()
+    side["distance"] = None
+    if doc.get("distance") is not None:
+        distance = checks.finite_number(
+            doc["distance"], f"{where}: distance", field="file", bound=checks.MAX_DISTANCE_M
+        )
+        if distance < 0:
+            raise InvalidInput(f"{where}: distance must not be negative", field="file")
+        side["distance"] = distance
+    side["pixel"] = None
+    if doc.get("pixel") is not None:
+        side["pixel"] = checks.coordinates(doc["pixel"], f"{where}: pixel", field="file", n=2)
+    for key in ("camera_id", "photo_id", "registration_id"):
+        side[key] = _id(doc.get(key), f"{where}: {key}")
+    photo_ids = doc.get("photo_ids")
+    if photo_ids is not None and (
+        not isinstance(photo_ids, list) or len(photo_ids) > MAX_PHOTO_IDS
+    ):
+        raise InvalidInput(
+            f"{where}: photo_ids must be a list of at most {MAX_PHOTO_IDS} ids", field="file"
+        )
+    side["photo_ids"] = [_id(v, f"{where}: photo_ids[{i}]") for i, v in enumerate(photo_ids or [])]
+    return side
+
+
+# --------------------------------------------------------------------------- import
+
+
+def _owned_camera(session: Session, site: Site, camera_id: int | None) -> int | None:
+    if camera_id is None:
         return None
     camera = get_row(session, Camera, camera_id)
     return camera.id if camera is not None and camera.asset.site_id == site.id else None
 
 
-def _owned_photo(session: Session, site: Site, photo_id: Any) -> int | None:
-    if not isinstance(photo_id, int):
+def _owned_photo(session: Session, site: Site, photo_id: int | None) -> int | None:
+    if photo_id is None:
         return None
     photo = get_row(session, Photo, photo_id)
     return photo.id if photo is not None and photo.camera.asset.site_id == site.id else None
@@ -314,7 +490,7 @@ def import_bcf(
     report: dict[str, Any] = {"created": [], "updated": [], "unchanged": [], "skipped": []}
     for t in parse_bcf(data):
         side = t.sidecar or {}
-        pin = _finite3(side.get("world"))
+        pin = side.get("world")
         surface_info: dict[str, Any] | None = None
         if pin is None and t.line_end is not None:
             pin = t.line_end
@@ -352,14 +528,14 @@ def import_bcf(
         _merge_comments(session, row, t.comments)
         _merge_photos(session, site, row, side.get("photo_ids"), by)
         session.flush()
-        after = _snapshot_fields(row)
         if created:
+            after = _snapshot_fields(row)
             service._record(session, row, "imported", {k: [None, v] for k, v in after.items()}, by)
             session.flush()
             publish(session, "annotation.created", service._event_data(row))
             report["created"].append(row.id)
         else:
-            diff = {k: [before[k], v] for k, v in after.items() if before[k] != v}  # type: ignore[index]
+            diff = _changes(row, before)  # type: ignore[arg-type]
             if diff:
                 service._record(session, row, "imported", diff, by)
                 session.flush()
@@ -388,6 +564,21 @@ def _snapshot_fields(row: Annotation) -> dict[str, Any]:
     }
 
 
+def _changes(row: Annotation, before: dict[str, Any]) -> dict[str, list[Any]]:
+    """{field: [old, new]} of what the import changed. The pin and the viewpoint count as
+    unchanged within the tolerances of checks.py (a re-derived viewpoint may differ in the
+    last digit), and are then put back exactly as they were, so "unchanged" is true of the
+    stored row too."""
+    after = _snapshot_fields(row)
+    if checks.same_position(before["world"], after["world"]):
+        row.x, row.y, row.z = before["world"]
+        after["world"] = before["world"]
+    if checks.same_viewpoint(before["viewpoint"], after["viewpoint"]):
+        row.viewpoint = before["viewpoint"]
+        after["viewpoint"] = before["viewpoint"]
+    return {k: [before[k], v] for k, v in after.items() if before[k] != v}
+
+
 def _apply_topic(
     session: Session,
     site: Site,
@@ -397,37 +588,28 @@ def _apply_topic(
     side: dict[str, Any],
     surface_info: dict[str, Any] | None,
 ) -> None:
-    row.label = t.title[:200]
+    row.label = t.title
     row.severity = t.severity
     row.status = t.status
-    row.assignee = t.assignee[:120] if t.assignee else None
+    row.assignee = t.assignee
     row.note = t.note
-    row.x, row.y, row.z = (float(v) for v in pin)
+    row.x, row.y, row.z = (float(v) for v in checks.check_point(pin, "the pin", field="file"))
     if t.created_at is not None:
         row.created_at = t.created_at
     row.created_by = t.created_by if t.created_by != "unknown" else None
     row.updated_at = t.updated_at or utcnow()
     row.updated_by = t.updated_by
     if side:
-        surface = side.get("surface")
-        row.surface = surface if surface in ("mesh", "cylinder", "overlay", "manual") else "manual"
-        detail = side.get("surface_detail")
-        row.surface_detail = detail if isinstance(detail, dict) else {}
-        normal = _finite3(side.get("normal"))
-        row.normal = normal.tolist() if normal is not None else None
-        distance = side.get("distance")
-        row.distance = float(distance) if isinstance(distance, int | float) else None
-        pixel = side.get("pixel")
-        if (
-            isinstance(pixel, list)
-            and len(pixel) == 2
-            and all(isinstance(v, int | float) for v in pixel)
-        ):
-            row.pixel_x, row.pixel_y = float(pixel[0]), float(pixel[1])
-        row.camera_id = _owned_camera(session, site, side.get("camera_id"))
-        row.photo_id = _owned_photo(session, site, side.get("photo_id"))
-        reg = side.get("registration_id")
-        owned = row.camera_id is not None and isinstance(reg, int)
+        row.surface = side["surface"]
+        row.surface_detail = side["surface_detail"]
+        row.normal = side["normal"]
+        row.distance = side["distance"]
+        if side["pixel"] is not None:
+            row.pixel_x, row.pixel_y = (float(v) for v in side["pixel"])
+        row.camera_id = _owned_camera(session, site, side["camera_id"])
+        row.photo_id = _owned_photo(session, site, side["photo_id"])
+        reg = side["registration_id"]
+        owned = row.camera_id is not None and reg is not None
         row.registration_id = reg if owned and _reg_of(session, reg, row.camera_id) else None
     elif surface_info is not None:
         row.surface = surface_info["surface"]
@@ -470,10 +652,10 @@ def _merge_comments(session: Session, row: Annotation, comments: list[dict[str, 
 
 
 def _merge_photos(
-    session: Session, site: Site, row: Annotation, photo_ids: Any, by: str | None
+    session: Session, site: Site, row: Annotation, photo_ids: list[int] | None, by: str | None
 ) -> None:
     have = {p.photo_id for p in row.photos}
-    for pid in photo_ids if isinstance(photo_ids, list) else []:
+    for pid in photo_ids or []:
         owned = _owned_photo(session, site, pid)
         if owned is not None and owned not in have:
             session.add(AnnotationPhoto(annotation=row, photo_id=owned, attached_by=by))

@@ -38,7 +38,7 @@ from models import (
     Site,
 )
 from models.base import utcnow
-from services.annotations import site_model
+from services.annotations import checks, site_model
 from services.catalog import axis_mapping_of, get_camera, get_row, get_site
 from services.errors import Conflict, InvalidInput, NotFound
 from services.events import publish
@@ -229,16 +229,7 @@ def _check_choice(value: str, choices: tuple[str, ...], field: str) -> str:
 
 
 def _check_text(value: str | None, field: str, limit: int, *, required: bool = False) -> Any:
-    if value is None:
-        if required:
-            raise InvalidInput(f"{field} is required", field=field)
-        return None
-    value = value.strip()
-    if required and not value:
-        raise InvalidInput(f"{field} must not be blank", field=field)
-    if len(value) > limit:
-        raise InvalidInput(f"{field} is longer than {limit} characters", field=field)
-    return value or None
+    return checks.clean_text(value, field, limit, field=field, required=required)
 
 
 def get_annotation(session: Session, annotation_id: int) -> Annotation:
@@ -434,14 +425,20 @@ def create_in_3d(
     if (position is None) == (ray is None):
         raise InvalidInput("give exactly one of position or ray", field="position")
     vp = viewpoint_from_frame(frame, viewpoint, mapping) if viewpoint is not None else None
+    if vp is not None:
+        checks.check_point(vp.position, "viewpoint.position", field="viewpoint.position")
     if position is not None:
         point = world_point_from_frame(frame, position, mapping)
+        checks.check_point(point, "position", field="position")
         hit = None
     else:
         origin = world_point_from_frame(frame, ray[0], mapping)  # type: ignore[index]
+        checks.check_point(origin, "ray.origin", field="ray.origin")
         d = world_direction_from_frame(frame, ray[1], mapping)  # type: ignore[index]
-        if not np.linalg.norm(d) > 0:
+        scale = float(np.max(np.abs(d)))
+        if not (np.isfinite(scale) and scale > 0):
             raise InvalidInput("ray direction must not be zero", field="ray.direction")
+        d = d / scale  # only the direction matters; ‖d‖ of 1e300-sized components overflows
         if surface == "overlay":
             raise InvalidInput("a 3D ray cannot use the overlay plane", field="surface")
         hit = cast_ray(session, storage, site, origin, d, surface=surface)

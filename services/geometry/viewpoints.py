@@ -78,6 +78,10 @@ def make_viewpoint(
     p = _vec(position, f"{field}.position")
     d = _vec(direction, f"{field}.direction")
     u = _vec(up, f"{field}.up")
+    # Only directions matter: scaling by the largest component first keeps ‖·‖ finite for
+    # components near 1e308 (whose squares overflow) and exact for ordinary ones.
+    d = d / max(float(np.max(np.abs(d))), 1e-300)
+    u = u / max(float(np.max(np.abs(u))), 1e-300)
     nd = float(np.linalg.norm(d))
     if nd < 1e-12:
         raise GeometryError("view direction must not be zero", field=f"{field}.direction")
