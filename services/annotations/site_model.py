@@ -9,14 +9,19 @@ is taken with its node transforms; points and lines are ignored.
 Stored content-addressed under ``models/ab/cd/<sha256>.<glb|gltf>`` (atomic per storage
 backend); the row is replaced in the caller's unit of work. Meshes are cached per process
 by content hash, so a model is parsed once per worker.
+
+Refused (422, field `file`): a JSON document (the .gltf, or the GLB's JSON chunk) that is
+not strict JSON (nested deeper than 64, NaN, 1e999: services/safejson), and any ``uri``
+that is not a ``data:`` URI, in GLB and glTF alike: the product stores the one uploaded
+file, and every viewer's browser would fetch an external or relative URI.
 """
 
 from __future__ import annotations
 
 import hashlib
 import io
-import json
 import logging
+import struct
 import threading
 from collections import OrderedDict
 from typing import Any
@@ -27,6 +32,7 @@ from sqlalchemy.orm import Session
 
 from models import SiteModel
 from models.base import utcnow
+from services import safejson
 from services.catalog import get_site
 from services.errors import InvalidInput, NotFound, PayloadTooLarge
 from services.geometry.frames import world_from_gltf
@@ -37,6 +43,7 @@ log = logging.getLogger(__name__)
 
 CONTENT_TYPES = {"glb": "model/gltf-binary", "gltf": "model/gltf+json"}
 DEFAULT_MAX_BYTES = 256 * 1024**2
+_GLB_JSON = 0x4E4F534A  # chunk type "JSON"
 _CACHE_SIZE = 8
 _cache: OrderedDict[str, TriangleMesh] = OrderedDict()
 _cache_lock = threading.Lock()
@@ -51,30 +58,71 @@ def sniff_format(data: bytes) -> str:
     raise InvalidInput("the model must be a GLB file or a glTF JSON document", field="file")
 
 
+def gltf_json(data: bytes, fmt: str) -> Any:
+    """The glTF JSON document of a .gltf file or of a GLB's first (JSON) chunk, parsed by
+    services/safejson (nesting at most 64 deep, finite numbers); 422 naming `file`."""
+    if fmt == "gltf":
+        return safejson.loads(data, field="file")
+    if len(data) < 20:
+        raise InvalidInput("the GLB is truncated: no JSON chunk header", field="file")
+    _, version, length, chunk_length, chunk_type = struct.unpack_from("<4sIIII", data)
+    if version != 2:
+        raise InvalidInput(f"GLB version {version} is not supported (glTF 2.0 only)", field="file")
+    if chunk_type != _GLB_JSON:
+        raise InvalidInput("the GLB's first chunk is not its JSON document", field="file")
+    if length > len(data) or 20 + chunk_length > min(length, len(data)):
+        raise InvalidInput("the GLB is truncated: its lengths exceed the file", field="file")
+    return safejson.loads(data[20 : 20 + chunk_length], field="file")
+
+
+def external_uris(doc: Any, path: str = "") -> list[str]:
+    """JSON paths (``buffers[0].uri``) of every ``uri`` that is not a ``data:`` URI.
+
+    glTF 2.0 puts URIs in ``buffers`` and ``images``, extensions elsewhere, so the whole
+    document but its ``extras`` is searched. Only ``data:`` URIs are embedded: anything
+    else (relative names included, since nothing beside the one uploaded file is stored)
+    would be fetched by every viewer's browser from wherever it points."""
+    found: list[str] = []
+    if isinstance(doc, dict):
+        for key, value in doc.items():
+            at = f"{path}.{key}" if path else str(key)
+            if key == "extras":  # application data, which no loader fetches
+                continue
+            if key == "uri" and not (isinstance(value, str) and _is_data_uri(value)):
+                found.append(at)
+            else:
+                found.extend(external_uris(value, at))
+    elif isinstance(doc, list):
+        for i, value in enumerate(doc):
+            found.extend(external_uris(value, f"{path}[{i}]"))
+    return found
+
+
+def _is_data_uri(uri: str) -> bool:
+    return uri.lstrip()[:5].lower() == "data:"  # schemes are case-insensitive (RFC 3986)
+
+
 def mesh_from_bytes(data: bytes, fmt: str | None = None) -> TriangleMesh:
     """Parse a GLB/glTF with trimesh and return its triangles in WCS.
 
-    Raises ``InvalidInput(field="file")`` when trimesh cannot read it, when a glTF refers to
-    external buffers or images (nothing beside the document is stored), or when it holds no
-    triangles.
+    Raises ``InvalidInput(field="file")`` when its JSON document is not strict JSON (nesting,
+    NaN, 1e999: services/safejson), when it refers to external buffers or images (any
+    ``uri`` but a ``data:`` one, in GLB and glTF alike), when trimesh cannot read it, or
+    when it holds no triangles.
     """
     import trimesh
 
     fmt = fmt or sniff_format(data)
-    if fmt == "gltf":
-        try:
-            doc = json.loads(data)
-        except (UnicodeDecodeError, ValueError) as exc:
-            raise InvalidInput(f"the glTF document is not JSON: {exc}", field="file") from exc
-        for kind in ("buffers", "images"):
-            for item in doc.get(kind, []) if isinstance(doc, dict) else []:
-                uri = item.get("uri") if isinstance(item, dict) else None
-                if uri is not None and not str(uri).startswith("data:"):
-                    raise InvalidInput(
-                        f"the glTF refers to an external file ({uri!r}): embed its buffers "
-                        "(data: URIs) or upload a GLB",
-                        field="file",
-                    )
+    doc = gltf_json(data, fmt)
+    if not isinstance(doc, dict):
+        raise InvalidInput("the glTF document must be a JSON object", field="file")
+    external = external_uris(doc)
+    if external:
+        raise InvalidInput(
+            f"the {fmt.upper()} refers to an external file at {external[0]}: embed its "
+            "buffers and images (data: URIs, or the GLB's binary chunk)",
+            field="file",
+        )
     try:
         scene = trimesh.load_scene(io.BytesIO(data), file_type=fmt)
     except Exception as exc:  # trimesh raises many kinds for a broken file
