@@ -5,6 +5,13 @@ and the total ‖error‖, with the image reprojection error and how many images
 the "Total" row is the RMS of each column. Table 11's image total (2.691 px) is the RMS over
 all image observations: sqrt(Σ nᵢ·eᵢ² / Σ nᵢ), each point's error counted once per image
 (without counts every point counts once).
+
+Every input is finite (the schema refuses the rest) but a finite input can still overflow
+the arithmetic: (1e200)² is infinite, and so is 1.7e308 − (−1.7e308). Norms and RMS are
+therefore computed scaled by the largest magnitude (‖e‖ = s·‖e/s‖), which is exact to a few
+ulp and finite whenever the answer is; means divide before they sum. What is left — an
+error (model − reference) or a total ‖error‖ beyond 1.8e308 m, which no float can hold — is
+a 422 naming the control point (`points.<i>`), never an `Infinity` in the answer.
 """
 
 from __future__ import annotations
@@ -36,8 +43,17 @@ def report(points: list[ControlPoint]) -> dict:
     R = np.array([p.reference for p in points], dtype=np.float64)
     if not (np.all(np.isfinite(M)) and np.all(np.isfinite(R))):
         raise InvalidInput("coordinates must be finite", field="points")
-    E = M - R
-    total = np.linalg.norm(E, axis=1)
+    with np.errstate(over="ignore"):
+        E = M - R
+        total = _scaled_norm(E)
+    overflowed = np.flatnonzero(~np.isfinite(total))
+    if overflowed.size:
+        i = int(overflowed[0])
+        raise InvalidInput(
+            f"control point {points[i].label!r}: its error (model − reference) is too large "
+            "for a float64 (beyond 1.8e308 m)",
+            field=f"points.{i}",
+        )
     rows = []
     for p, e, t in zip(points, E, total, strict=True):
         rows.append(
@@ -51,7 +67,8 @@ def report(points: list[ControlPoint]) -> dict:
                 "n_images": p.n_images,
             }
         )
-    rms = np.sqrt(np.mean(E**2, axis=0))
+    rms = _scaled_rms(E)
+    mean = (E / len(E)).sum(axis=0)  # divided first: the sum of 1e308s overflows
     img = [(p.image_error_px, p.n_images) for p in points if p.image_error_px is not None]
     image_rms = None
     n_images = None
@@ -59,7 +76,9 @@ def report(points: list[ControlPoint]) -> dict:
         weights = np.array([n if n is not None else 1 for _, n in img], dtype=np.float64)
         errors = np.array([e for e, _ in img], dtype=np.float64)
         if weights.sum() > 0:
-            image_rms = float(math.sqrt(float(weights @ errors**2) / float(weights.sum())))
+            s = float(errors.max())  # scaled: (1e200 px)² overflows
+            ratio = float(weights @ (errors / s) ** 2) / float(weights.sum()) if s > 0 else 0.0
+            image_rms = s * math.sqrt(ratio)
         if all(n is not None for _, n in img):
             n_images = int(weights.sum())
     return {
@@ -69,18 +88,34 @@ def report(points: list[ControlPoint]) -> dict:
             "x_error_m": float(rms[0]),
             "y_error_m": float(rms[1]),
             "z_error_m": float(rms[2]),
-            "total_m": float(math.sqrt(float(np.mean(total**2)))),
+            "total_m": float(_scaled_rms(total[:, None])[0]),
             "image_error_px": image_rms,
             "n_images": n_images,
         },
         "mean": {
-            "x_error_m": float(E[:, 0].mean()),
-            "y_error_m": float(E[:, 1].mean()),
-            "z_error_m": float(E[:, 2].mean()),
-            "total_m": float(total.mean()),
+            "x_error_m": float(mean[0]),
+            "y_error_m": float(mean[1]),
+            "z_error_m": float(mean[2]),
+            "total_m": float((total / len(total)).sum()),
         },
         "max_total_m": float(total.max()),
     }
+
+
+def _scaled_norm(E: np.ndarray) -> np.ndarray:
+    """Row norms of (n, k) `E` without squaring overflow: s·‖e/s‖, s = max |eᵢ| of the row."""
+    s = np.max(np.abs(E), axis=1)
+    safe = np.where(s > 0, s, 1.0)
+    with np.errstate(over="ignore", invalid="ignore"):
+        return s * np.linalg.norm(E / safe[:, None], axis=1)
+
+
+def _scaled_rms(E: np.ndarray) -> np.ndarray:
+    """Column RMS of (n, k) `E`, scaled by each column's largest magnitude (finite always:
+    the RMS never exceeds the largest magnitude)."""
+    s = np.max(np.abs(E), axis=0)
+    safe = np.where(s > 0, s, 1.0)
+    return s * np.sqrt(np.mean((E / safe) ** 2, axis=0))
 
 
 CSV_COLUMNS = (
