@@ -36,6 +36,9 @@ _ERROR_DESCRIPTIONS = {
     "422": "Validation error; `errors` names each field",
 }
 
+# What APIFlask writes when a route says nothing (its settings' *_DESCRIPTION defaults).
+_APIFLASK_DEFAULTS = {"Not found", "Validation error", "Authentication error", "Error"}
+
 
 def finish_spec(spec: dict[str, Any]) -> dict[str, Any]:
     schemas = spec.setdefault("components", {}).setdefault("schemas", {})
@@ -61,9 +64,10 @@ def finish_spec(spec: dict[str, Any]) -> dict[str, Any]:
             if op.get("parameters"):
                 codes.add("422")
             for code in codes | {c for c in responses if c.startswith(("4", "5"))}:
-                desc = _ERROR_DESCRIPTIONS.get(
-                    code, responses.get(code, {}).get("description", "Error")
-                )
+                # a route's own words (`@bp.doc(responses=...)`) win over the generic ones
+                own = responses.get(code, {}).get("description")
+                generic = own is None or own in _APIFLASK_DEFAULTS
+                desc = _ERROR_DESCRIPTIONS.get(code, own or "Error") if generic else own
                 responses[code] = {"description": desc, "content": problem_content}
     return spec
 

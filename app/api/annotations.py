@@ -106,7 +106,15 @@ def _model_limit() -> int:
 @bp.auth_required(token_auth, **EDIT)
 @bp.input(FileIn, location="form_and_files", arg_name="body")
 @bp.output(SiteModelOut)
-@bp.doc(responses={413: "the file exceeds SITE_MODEL_MAX_BYTES"})
+@bp.doc(
+    responses={
+        413: "the file exceeds SITE_MODEL_MAX_BYTES",
+        422: "field `file`: not a GLB or glTF 2.0; its JSON nested deeper than 64 levels or "
+        "holding NaN, Infinity, 1e999 or an integer of more than 308 digits; a `uri` that is "
+        "not a data: URI, in GLB or glTF (the detail names its JSON path, e.g. "
+        "buffers[0].uri); no triangles",
+    }
+)
 def put_site_model(site_id: int, body: FileIn) -> dict[str, Any]:
     """Upload the site's 3D model (multipart `file`: GLB, or glTF with embedded buffers; glTF
     frame, y up); kept byte for byte, replaces the previous one."""
@@ -362,9 +370,21 @@ def export_json(site_id: int, query: ExportQuery) -> Response:
 @bp.auth_required(token_auth, **EDIT)
 @bp.input(FileIn, location="form_and_files", arg_name="body")
 @bp.output(ImportOut)
+@bp.doc(
+    responses={
+        413: "the file exceeds BCF_MAX_BYTES, a member unpacks past 64 MiB, all past 512 MiB",
+        422: "field `file`, the detail naming the member and element: an unreadable archive "
+        "or member (bad CRC, corrupt, truncated, encrypted), XML not well-formed or with a "
+        "DTD, a NUL or a string longer than its column (Title 200, authors and AssignedTo "
+        "120, Description and comments 20,000), a date with no UTC value, a number not "
+        "finite or beyond ±1e9 m, a sidecar that is not strict JSON or holds values we do "
+        "not write. Nothing is imported then.",
+    }
+)
 def import_bcf(site_id: int, body: FileIn) -> dict[str, Any]:
     """Import a BCF 2.1/3.0 archive (multipart `file`): topics matched by GUID are updated,
-    new ones created; topics without a pin are reported as skipped."""
+    new ones created; topics without a pin are reported as skipped; `unchanged` when pin and
+    viewpoint agree within 1e-9 m and 1e-12 per unit-vector component."""
     limit = _limit("BCF_MAX_BYTES", BCF_MAX_BYTES)
     data = _read_upload(body, limit)
     if len(data) > limit:

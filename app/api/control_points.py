@@ -18,7 +18,14 @@ from services.inspection import control_points
 @bp.input(ControlPointReportIn, location="json", arg_name="body")
 @bp.input(ReportQuery, location="query", arg_name="query")
 @bp.output(ControlPointReportOut)
-@bp.doc(responses={200: {"description": "JSON, or CSV with ?format=csv / Accept: text/csv"}})
+@bp.doc(
+    responses={
+        200: {"description": "JSON, or CSV with ?format=csv / Accept: text/csv"},
+        422: {
+            "description": "a point whose error (model − reference) exceeds float64 (points.<i>)"
+        },
+    }
+)
 def control_point_report(
     site_id: int, body: ControlPointReportIn, query: ReportQuery
 ) -> dict[str, Any] | Response:

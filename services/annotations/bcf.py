@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import datetime as dt
 import io
-import json
 import uuid
 import xml.etree.ElementTree as ET
 import zipfile
@@ -36,6 +35,7 @@ import numpy as np
 from sqlalchemy.orm import Session
 
 from models import Annotation, Photo, Site
+from services import safejson
 from services.annotations import service
 from services.catalog import get_site
 from services.geometry.viewpoints import Viewpoint
@@ -235,5 +235,5 @@ def export_bcf(
                 z.writestr(f"{row.guid}/{row.viewpoint_guid}.bcfv", visinfo)
             if snap:
                 z.writestr(f"{row.guid}/{snap[0]}", snap[1])
-            z.writestr(f"{row.guid}/{SIDECAR}", json.dumps(_sidecar(row), indent=1))
+            z.writestr(f"{row.guid}/{SIDECAR}", safejson.dumps(_sidecar(row), indent=1))
     return buf.getvalue()

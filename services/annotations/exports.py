@@ -7,11 +7,11 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 from typing import Any
 
 from sqlalchemy.orm import Session
 
+from services import safejson
 from services.annotations import service
 from services.catalog import axis_mapping_of, get_site
 from services.geometry.frames import axis_mapping_name
@@ -118,4 +118,4 @@ def export_json(
         "units": "metres",
         "items": [service.present(r, frame) for r in rows],
     }
-    return json.dumps(doc, default=_iso, indent=1)
+    return safejson.dumps(doc, default=_iso, indent=1)  # never NaN/Infinity in a file
