@@ -163,12 +163,29 @@ def _vec(el: ET.Element | None, name: str, where: str) -> np.ndarray | None:
     return np.array([_number(_text(c, k), f"{where}/{name}/{k}") for k in ("X", "Y", "Z")])
 
 
+class _DoctypeFound(Exception):
+    pass
+
+
+class _NoDoctype(ET.TreeBuilder):
+    """A tree builder that stops at a DOCTYPE, whatever the document's encoding: the byte
+    test below misses a UTF-16 or UTF-7 `<!DOCTYPE` (and the entities it declares)."""
+
+    def doctype(self, name: str, pubid: str | None, system: str | None) -> None:
+        raise _DoctypeFound
+
+
 def _parse_xml(data: bytes, where: str) -> ET.Element:
+    dtd = InvalidInput(f"{where}: DTDs and entities are not accepted", field="file")
     if b"<!DOCTYPE" in data[:2048] or b"<!ENTITY" in data:
-        raise InvalidInput(f"{where}: DTDs and entities are not accepted", field="file")
+        raise dtd
+    parser = ET.XMLParser(target=_NoDoctype())
     try:
-        return ET.fromstring(data)
-    except ET.ParseError as exc:
+        parser.feed(data)
+        return parser.close()
+    except _DoctypeFound:
+        raise dtd from None
+    except (ET.ParseError, ValueError) as exc:  # ValueError: an encoding expat cannot read
         raise InvalidInput(f"{where} is not well-formed XML: {exc}", field="file") from exc
 
 

@@ -414,3 +414,18 @@ def test_bcf_round_trip_is_unchanged_when_a_viewpoint_differs_in_the_16th_digit(
     # a real change (1 µm of up-vector component) is still an update
     r = import_bcf(api, site_id, rewrite("CameraUpVector", lambda v: v + 1e-6))
     assert r.get_json()["updated"] == [stored["id"]]
+
+
+@pytest.mark.parametrize("encoding", ["utf-8", "utf-16"])
+def test_a_doctype_is_refused_in_any_encoding(api, encoding):
+    """The byte test for `<!DOCTYPE` cannot see one written in UTF-16; the parser can."""
+    site_id = new_site(api)
+    guid, members = one_topic()
+    text = markup(guid).decode().replace("<Title>crack</Title>", "<Title>&x;</Title>")
+    text = text.replace(
+        '<?xml version="1.0" encoding="utf-8"?>',
+        f'<?xml version="1.0" encoding="{encoding}"?><!DOCTYPE Markup [<!ENTITY x "boom">]>',
+    )
+    members[f"{guid}/markup.bcf"] = text.encode(encoding)
+    assert_problem(import_bcf(api, site_id, bcf_zip(members)), 422, "file", "DTD")
+    assert annotations(api, site_id) == []
