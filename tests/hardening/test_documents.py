@@ -429,3 +429,27 @@ def test_a_doctype_is_refused_in_any_encoding(api, encoding):
     members[f"{guid}/markup.bcf"] = text.encode(encoding)
     assert_problem(import_bcf(api, site_id, bcf_zip(members)), 422, "file", "DTD")
     assert annotations(api, site_id) == []
+
+
+def test_a_3d_pin_or_viewpoint_beyond_1e9_m_is_a_422_naming_it(api):
+    """A finite 1e300 m pin made `distance` (its norm to the viewpoint) infinite."""
+    site_id = new_site(api)
+    url = f"/sites/{site_id}/annotations"
+    view = {
+        "position": {"x": 0, "y": 0, "z": 0},
+        "direction": {"x": 1e300, "y": 1e300, "z": 0},  # huge but a fine direction
+        "up": {"x": 0, "y": 0, "z": 1},
+        "vertical_fov_deg": 60,
+    }
+    far = {"label": "x", "frame": "wcs", "position": {"x": 1e300, "y": 0, "z": 0}}
+    assert_problem(api.post(url, json={**far, "viewpoint": view}, role="operator"), 422, "position")
+    far_view = {**view, "position": {"x": 0, "y": -2e9, "z": 0}}
+    body = {"label": "x", "frame": "unity", "position": {"x": 1, "y": 2, "z": 3}}
+    r = api.post(url, json={**body, "viewpoint": far_view}, role="operator")
+    assert_problem(r, 422, "viewpoint.position")
+    r = api.post(url, json={**body, "frame": "wcs", "viewpoint": view}, role="operator")
+    assert r.status_code == 201, r.get_json()
+    a = strict_json(r.get_data(as_text=True))
+    assert a["viewpoint"]["direction"]["x"] == pytest.approx(math.sqrt(0.5), abs=1e-15)
+    assert a["distance"] == pytest.approx(math.sqrt(14), abs=1e-12)
+    assert len(annotations(api, site_id)) == 1
