@@ -2,9 +2,11 @@
 annotations are "the same" (the BCF import's `unchanged`).
 
 Strings: no NUL (PostgreSQL refuses it in text and JSONB, SQLite keeps it), no lone
-surrogate (no UTF-8 encoding exists for it, so the driver fails), and no longer than the
-column (PostgreSQL refuses, SQLite keeps): one rule on both backends, so a document that
-imports on a laptop imports on the server.
+surrogate (no UTF-8 encoding exists for it, so the driver fails), no other character XML 1.0
+cannot carry (C0 controls but tab, LF, CR; U+FFFE, U+FFFF: the BCF export would write a
+file no BCF reader, ours included, can parse), and no longer than the column (PostgreSQL
+refuses, SQLite keeps): one rule on both backends, so a document that imports on a laptop
+imports on the server, and whatever is stored exports as valid BCF.
 
 Numbers: finite, and coordinates within ±`MAX_COORD_M`. A bound is needed because the
 arithmetic done on a pin (distance to the viewpoint, frame offsets, reprojection) overflows
@@ -48,7 +50,7 @@ LABEL_MAX = 200
 PERSON_MAX = 120
 TEXT_MAX = 20000
 
-_BAD_CHARS = re.compile("[\x00\ud800-\udfff]")
+_BAD_CHARS = re.compile("[\x00-\x08\x0b\x0c\x0e-\x1f\ud800-\udfff\ufffe\uffff]")
 
 
 def clean_text(
@@ -62,7 +64,14 @@ def clean_text(
         return None
     bad = _BAD_CHARS.search(value)
     if bad is not None:
-        what = "a NUL character" if bad.group() == "\x00" else "a lone surrogate"
+        char = bad.group()
+        what = (
+            "a NUL character"
+            if char == "\x00"
+            else "a lone surrogate"
+            if "\ud800" <= char <= "\udfff"
+            else f"U+{ord(char):04X}, a character XML 1.0 cannot carry"
+        )
         raise InvalidInput(f"{where} contains {what} (at {bad.start()})", field=field)
     value = value.strip()
     if required and not value:

@@ -264,6 +264,10 @@ def test_a_nul_in_a_label_is_a_422_on_every_backend(api):
     assert_problem(
         api.post(f"/sites/{site_id}/annotations", json=body, role="operator"), 422, "label"
     )
+    # a control character XML cannot carry would make the BCF export unreadable
+    bell = {**body, "label": "crack\u0007"}
+    r = api.post(f"/sites/{site_id}/annotations", json=bell, role="operator")
+    assert_problem(r, 422, "label", "U+0007")
     # and inside a BCF sidecar, which no request-body guard sees
     side = b'{"world": [1, 2, 3], "surface_detail": {"source": "a\\u0000b"}}'
     _, members = one_topic(side)

@@ -84,6 +84,8 @@ def test_a_perturbed_16th_digit_survives_re_derivation():
     [
         ("a\x00b", 10, "NUL"),
         ("a\ud800", 10, "surrogate"),
+        ("bell\x07", 10, "U+0007"),
+        ("a\uffff", 10, "U+FFFF"),
         ("x" * 121, 120, "121 characters"),
         ("   ", 10, "blank"),
     ],
@@ -98,6 +100,9 @@ def test_clean_text_refuses_what_a_column_cannot_hold(value, limit, message):
 def test_clean_text_strips_and_keeps_exactly_the_limit():
     assert checks.clean_text("  " + "x" * 120 + " ", "a", 120, field="f") == "x" * 120
     assert checks.clean_text("", "a", 120, field="f") is None
+    assert checks.clean_text("tab\tline\nreturn\r ünï 😀", "a", 120, field="f") == (
+        "tab\tline\nreturn\r ünï 😀"
+    )
 
 
 @pytest.mark.parametrize("value", [True, "1", math.inf, -math.nan, 10**400, 1e10, [1]])
