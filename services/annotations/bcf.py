@@ -36,7 +36,7 @@ from sqlalchemy.orm import Session
 
 from models import Annotation, Photo, Site
 from services import safejson
-from services.annotations import service
+from services.annotations import checks, service
 from services.catalog import get_site
 from services.geometry.viewpoints import Viewpoint
 from services.photos.storage import StorageError
@@ -63,10 +63,16 @@ def _dt(value: dt.datetime | None) -> str | None:
     return value.astimezone(dt.UTC).isoformat()
 
 
+# Characters XML 1.0 cannot carry: ElementTree writes them as they are, and the file no
+# longer parses. Annotation strings refuse them (checks.py); a site or user name from
+# elsewhere may still hold one, so the export replaces them with U+FFFD.
+_NOT_XML = checks.NOT_XML
+
+
 def _sub(parent: ET.Element, tag: str, text: Any = None, **attrs: str) -> ET.Element:
-    el = ET.SubElement(parent, tag, attrs)
+    el = ET.SubElement(parent, tag, {k: _NOT_XML.sub("\ufffd", v) for k, v in attrs.items()})
     if text is not None:
-        el.text = str(text)
+        el.text = _NOT_XML.sub("\ufffd", str(text))
     return el
 
 

@@ -50,7 +50,8 @@ LABEL_MAX = 200
 PERSON_MAX = 120
 TEXT_MAX = 20000
 
-_BAD_CHARS = re.compile("[\x00-\x08\x0b\x0c\x0e-\x1f\ud800-\udfff\ufffe\uffff]")
+# NUL, lone surrogates and the other characters XML 1.0 cannot carry
+NOT_XML = re.compile("[\x00-\x08\x0b\x0c\x0e-\x1f\ud800-\udfff\ufffe\uffff]")
 
 
 def clean_text(
@@ -62,7 +63,7 @@ def clean_text(
         if required:
             raise InvalidInput(f"{where} is required", field=field)
         return None
-    bad = _BAD_CHARS.search(value)
+    bad = NOT_XML.search(value)
     if bad is not None:
         char = bad.group()
         what = (

@@ -149,3 +149,13 @@ def test_control_point_report_is_finite_for_large_inputs_and_exact_for_small_one
             ]
         )
     assert exc.value.field == "points.1" and "'Q'" in exc.value.detail
+
+
+def test_the_bcf_export_writes_parseable_xml_whatever_a_site_name_holds():
+    import xml.etree.ElementTree as ET
+
+    from models import Site
+    from services.annotations import bcf
+
+    root = ET.fromstring(bcf._project_xml(Site(id=3, name="Yard\x01\x1f\ufffe")))
+    assert root.find("Project/Name").text == "Yard\ufffd\ufffd\ufffd"
