@@ -79,7 +79,8 @@ def make_viewpoint(
     d = _vec(direction, f"{field}.direction")
     u = _vec(up, f"{field}.up")
     # Only directions matter: scaling by the largest component first keeps ‖·‖ finite for
-    # components near 1e308 (whose squares overflow) and exact for ordinary ones.
+    # components near 1e308 (whose squares overflow); ordinary ones move by an ulp at most,
+    # and the parallel-up test below becomes relative to ‖up‖.
     d = d / max(float(np.max(np.abs(d))), 1e-300)
     u = u / max(float(np.max(np.abs(u))), 1e-300)
     nd = float(np.linalg.norm(d))
