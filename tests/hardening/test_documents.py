@@ -169,7 +169,7 @@ def test_a_sidecar_distance_of_1e999_is_a_422_naming_it_and_nothing_is_imported(
     ("sidecar", "word"),
     [
         (b'{"world": [1, 2, 3], "distance": ' + b"1" + b"0" * 400 + b"}", "digits"),  # item 10
-        (b'{"world": [1, 2, 3], "distance": NaN}', "NaN"),
+        (b'{"world": [1, 2, 3], "distance": NaN}', "distance"),
         (b'{"world": [1e300, 2, 3]}', "world[0]"),
         (b'{"world": [1, 2, 3], "normal": [0, 0, 0]}', "normal"),
         (b'{"world": [1, 2, 3], "pixel": [1e999, 3]}', "pixel[0]"),
