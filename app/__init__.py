@@ -50,6 +50,7 @@ def create_app(test_config: dict[str, Any] | None = None) -> AvregFlask:
     _configure_jobs(app)
     _configure_events(app)
     _configure_blueprints(app)
+    _configure_security_headers(app)
     _configure_errors(app)
     _configure_openapi(app)
     _configure_cli(app)
@@ -127,6 +128,12 @@ def _configure_blueprints(app: APIFlask) -> None:
     @app.doc(hide=True)
     def root_health() -> tuple[dict[str, str], int]:
         return health_status()
+
+
+def _configure_security_headers(app: APIFlask) -> None:
+    from app.headers import configure_security_headers
+
+    configure_security_headers(app)
 
 
 def _configure_errors(app: APIFlask) -> None:

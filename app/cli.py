@@ -152,6 +152,35 @@ def register_commands(app: Flask) -> None:
             raise click.ClickException(exc.detail) from exc
         click.echo(f"user {user.id} {user.username}: password changed")
 
+    @users_group.command("end-sessions")
+    @click.option("--username", required=True)
+    def users_end_sessions(username: str) -> None:
+        """End every sign-in session of a user (they must sign in again)."""
+        from services.errors import DomainError
+        from services.sessions import end_sessions_of
+
+        try:
+            with db.unit_of_work() as session:
+                ended = end_sessions_of(session, username)
+        except DomainError as exc:
+            raise click.ClickException(exc.detail) from exc
+        click.echo(f"user {username}: {ended} session(s) ended")
+
+    @users_group.command("sessions")
+    @click.option("--username", required=True)
+    def users_sessions(username: str) -> None:
+        """List a user's live sign-in sessions."""
+        from services.errors import DomainError
+        from services.sessions import list_user_sessions
+
+        try:
+            rows = list_user_sessions(db.session, username)
+        except DomainError as exc:
+            raise click.ClickException(exc.detail) from exc
+        for s in rows:
+            seen = s.last_seen_at.isoformat(timespec="seconds")
+            click.echo(f"{s.id}\t{seen}\t{s.address or '-'}\t{s.user_agent}")
+
     _register_photo_commands(app)
 
     @app.cli.command("worker")

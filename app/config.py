@@ -106,11 +106,15 @@ def defaults(instance_path: Path) -> dict[str, Any]:
         "REMEMBER_COOKIE_HTTPONLY": True,
         "REMEMBER_COOKIE_SAMESITE": "Lax",
         "PERMANENT_SESSION_LIFETIME": 12 * 3600,
+        # A session is bound to its browser's User-Agent (services/sessions.py); True binds it
+        # to the client address as well (only where clients keep one address).
+        "SESSION_BIND_ADDRESS": False,
         # CSRF tokens live as long as the session (control-room pages stay open all shift).
         "WTF_CSRF_TIME_LIMIT": None,
         # Failed and successful sign-ins per client address (Flask-Limiter syntax); the
-        # counters live in Redis when REDIS_URL is set, else in the database, shared by every
-        # process (RATELIMIT_STORAGE_URI="memory://" counts in each process alone).
+        # counters live in Redis when REDIS_URL is set (in the database while Redis does not
+        # answer, services/ratelimit.py), else in the database, shared by every process
+        # (RATELIMIT_STORAGE_URI="memory://" counts in each process alone).
         "LOGIN_RATE_LIMIT": "10 per minute;100 per day",
         "RATELIMIT_STORAGE_URI": None,
         "RATELIMIT_HEADERS_ENABLED": True,
@@ -175,6 +179,13 @@ def finalise(config: dict[str, Any]) -> None:
     if not config.get("RATELIMIT_STORAGE_URI"):
         # Counters every process shares: in Redis when there is one, else in the database
         # (services/ratelimit.py). "memory://" (each process alone) only when asked for.
-        config["RATELIMIT_STORAGE_URI"] = config.get("REDIS_URL") or ratelimit.storage_uri(
-            config["DATABASE_URL"]
-        )
+        database = ratelimit.storage_uri(config["DATABASE_URL"])
+        if config.get("REDIS_URL"):
+            # Redis, with the database taking over while Redis does not answer.
+            config["RATELIMIT_STORAGE_URI"] = ratelimit.redis_storage_uri(config["REDIS_URL"])
+            config["RATELIMIT_STORAGE_OPTIONS"] = {
+                "fallback_uri": database,
+                **(config.get("RATELIMIT_STORAGE_OPTIONS") or {}),
+            }
+        else:
+            config["RATELIMIT_STORAGE_URI"] = database

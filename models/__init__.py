@@ -12,7 +12,7 @@ from models.annotation import (
     AnnotationPhoto,
     SiteModel,
 )
-from models.auth import ROLES, ApiToken, User
+from models.auth import ROLES, ApiToken, User, UserSession
 from models.base import Base
 from models.camera import CAMERA_MODES, Camera, Keypoint, Registration
 from models.inference import SWITCH_STATES, InferredState
@@ -75,6 +75,7 @@ __all__ = [
     "Registration",
     "Site",
     "User",
+    "UserSession",
     "POINT_CLOUD_STATES",
     "CameraResponse",
     "CylinderFit",

@@ -42,3 +42,28 @@ class ApiToken(Base):
     revoked_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime)
 
     user: Mapped[User | None] = relationship(back_populates="tokens")
+
+
+class UserSession(Base):
+    """A person's sign-in to the admin UI (app/admin/auth.py). The session cookie carries a
+    random id; only its SHA-256 is stored, like an API token's. A session ends when it is
+    revoked (sign-out, a new password or role, an admin, a changed User-Agent) or expires."""
+
+    __tablename__ = "user_sessions"
+
+    id: Mapped[intpk]
+    id_hash: Mapped[str] = mapped_column(String(64), nullable=False, unique=True)
+    user_id: Mapped[int] = mapped_column(
+        ForeignKey("users.id", ondelete="CASCADE"), nullable=False, index=True
+    )
+    created_at: Mapped[created_at_col]
+    last_seen_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, nullable=False)
+    expires_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, nullable=False)
+    # What binds the session: the browser's User-Agent as sent at sign-in (truncated).
+    user_agent: Mapped[str] = mapped_column(String(512), nullable=False)
+    # The client address at sign-in: shown to admins; binding only with SESSION_BIND_ADDRESS.
+    address: Mapped[str | None] = mapped_column(String(64))
+    revoked_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime)
+    end_reason: Mapped[str | None] = mapped_column(String(40))
+
+    user: Mapped[User] = relationship()

@@ -18,6 +18,7 @@ from sqlalchemy.orm import Session
 
 from models import ROLES, ApiToken, User
 from services.errors import Conflict, InvalidInput, NotFound
+from services.sessions import PASSWORD_CHANGED, ROLE_CHANGED, end_user_sessions
 
 TOKEN_PREFIX = "avr_"
 
@@ -186,30 +187,29 @@ def authenticate_user(session: Session, username: str, password: str) -> User | 
 
 
 def set_password(session: Session, user: User, password: str) -> None:
-    """A new password; every session signed in with the old one stops working
-    (`session_fingerprint` changes)."""
+    """A new password; every session signed in with the old one ends (services/sessions)."""
     if len(password) < 8:
         raise InvalidInput("password must have at least 8 characters", field="password")
     user.password_hash = _hasher.hash(password)
     session.flush()
+    end_user_sessions(session, user.id, PASSWORD_CHANGED)
 
 
 def update_user(
     session: Session, username: str, *, password: str | None = None, role: str | None = None
 ) -> User:
+    """A new password and/or role; either ends the user's sessions (a demoted person must
+    sign in again to get the new role's pages, a promoted one too)."""
     user = session.scalar(select(User).where(User.username == username.strip()))
     if user is None:
         raise NotFound(f"no user {username!r}", field="username")
     if role is not None:
         _check_role(role)
-        user.role = role
+        if role != user.role:
+            user.role = role
+            session.flush()
+            end_user_sessions(session, user.id, ROLE_CHANGED)
     if password is not None:
         set_password(session, user, password)
     session.flush()
     return user
-
-
-def session_fingerprint(user: User) -> str:
-    """Part of a signed-in session's id: changes with the password hash and the role, so a
-    new password or a demotion ends the sessions made before it."""
-    return hashlib.sha256(f"{user.password_hash}|{user.role}".encode()).hexdigest()[:16]

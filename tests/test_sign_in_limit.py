@@ -115,7 +115,8 @@ def test_memory_storage_counts_in_each_process_alone(tmp_path: Path):
     ("given", "expected"),
     [
         ({}, "avreg+sql://sqlite:////srv/avreg.sqlite3"),
-        ({"REDIS_URL": "redis://cache:6379/0"}, "redis://cache:6379/0"),
+        # Redis, with the database as fallback while Redis does not answer
+        ({"REDIS_URL": "redis://cache:6379/0"}, "avreg+redis://cache:6379/0"),
         ({"RATELIMIT_STORAGE_URI": "memory://"}, "memory://"),
         ({"REDIS_URL": "redis://cache:6379/0", "RATELIMIT_STORAGE_URI": "memory://"}, "memory://"),
         ({"DATABASE_URL": "sqlite://"}, "memory://"),

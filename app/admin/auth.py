@@ -19,27 +19,28 @@ from wtforms.validators import DataRequired, Length
 from app.admin import bp
 from app.extensions import db, limiter
 from models import User
-from services.auth import ROLE_GRANTS, Principal, authenticate_user, session_fingerprint
+from services import sessions
+from services.auth import ROLE_GRANTS, Principal, authenticate_user
 
 F = TypeVar("F", bound=Callable[..., Any])
 
 
 class SessionUser:
-    """The signed-in person as Flask-Login sees them. The id carries a fingerprint of the
-    password hash and role, so changing either ends older sessions."""
+    """The signed-in person as Flask-Login sees them. The id is the clear id of their row in
+    `user_sessions` (services/sessions.py), so ending that row ends the session."""
 
     is_active = True
     is_authenticated = True
     is_anonymous = False
 
-    def __init__(self, user: User) -> None:
+    def __init__(self, user: User, session_id: str) -> None:
         self.id = user.id
         self.username = user.username
         self.role = user.role
-        self._fingerprint = session_fingerprint(user)
+        self._session_id = session_id
 
     def get_id(self) -> str:
-        return f"{self.id}.{self._fingerprint}"
+        return self._session_id
 
     @property
     def roles(self) -> frozenset[str]:
@@ -52,22 +53,44 @@ class SessionUser:
         return Principal(name=self.username, role=self.role, user_id=self.id)
 
 
+def _client() -> sessions.Client:
+    return sessions.Client(
+        user_agent=request.headers.get("User-Agent", ""), address=request.remote_addr
+    )
+
+
 def configure_login(manager: LoginManager) -> None:
     manager.login_view = "admin.login"
     manager.login_message = "Sign in to continue."
     manager.login_message_category = "info"
-    # "strong": a session whose client address or user agent changed is dropped.
-    manager.session_protection = "strong"
+    # Flask-Login's own protection only marks a *permanent* session "not fresh" when the
+    # client changes, and every session here is permanent; services/sessions.py binds the
+    # session to its User-Agent (and, if configured, address) and revokes it on a mismatch.
+    manager.session_protection = None
 
     @manager.user_loader
     def _load(session_id: str) -> SessionUser | None:
-        user_id, _, fingerprint = session_id.partition(".")
-        if not user_id.isdigit():
+        # Every request with a session cookie comes here once (the admin pages and the
+        # API's session fallback in app/auth.py alike).
+        resumed = sessions.resume_session(
+            db.session,
+            session_id,
+            _client(),
+            bind_address=bool(current_app.config["SESSION_BIND_ADDRESS"]),
+        )
+        if resumed.ended:
+            # Kept even if this request fails: the loader is this revocation's boundary.
+            db.commit()
+            current_app.logger.warning(
+                "session ended: the client changed", extra={"reason": "binding"}
+            )
+        if resumed.row is None:
+            # Forget the dead id (not the whole session: the page may have put its CSRF
+            # token there already).
+            for key in ("_user_id", "_fresh", "_id"):
+                session.pop(key, None)
             return None
-        user = db.session.get(User, int(user_id))
-        if user is None or not user.active or session_fingerprint(user) != fingerprint:
-            return None
-        return SessionUser(user)
+        return SessionUser(resumed.row.user, session_id)
 
 
 def role_required(role: str) -> Callable[[F], F]:
@@ -113,7 +136,13 @@ def login() -> Response | str | tuple[str, int]:
         if user is not None:
             session.clear()  # no fixation: a fresh session for the signed-in person
             session.permanent = True
-            login_user(SessionUser(user))
+            _, session_id = sessions.start_session(
+                db.session,
+                user,
+                _client(),
+                lifetime_s=current_app.permanent_session_lifetime.total_seconds(),
+            )
+            login_user(SessionUser(user, session_id))
             current_app.logger.info("sign-in", extra={"user": user.username})
             return redirect(_safe_next(request.args.get("next")))
         form.password.errors = [*form.password.errors, "Wrong username or password."]
@@ -125,6 +154,7 @@ def login() -> Response | str | tuple[str, int]:
 @bp.post("/logout")
 @login_required
 def logout() -> Response:
+    sessions.end_session(db.session, current_user.get_id(), sessions.SIGNED_OUT)
     logout_user()
     session.clear()
     flash("Signed out.", "info")

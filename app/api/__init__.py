@@ -61,6 +61,7 @@ from app.api import (  # noqa: E402,F401  (routes register on bp)
     scene,
     sites,
     tokens,
+    users,
 )
 
 # Not in the list above: `annotations` is also the __future__ feature imported at the top, so

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 from typing import Any
 
-from models import ApiToken, Asset, Camera, Site
+from models import ApiToken, Asset, Camera, Site, UserSession
 from services.catalog import axis_mapping_of
 from services.pagination import Page
+from services.sessions import is_live
 
 
 def site(s: Site) -> dict[str, Any]:
@@ -63,6 +64,20 @@ def token(t: ApiToken) -> dict[str, Any]:
         "created_at": t.created_at,
         "last_used_at": t.last_used_at,
         "revoked_at": t.revoked_at,
+    }
+
+
+def user_session(s: UserSession) -> dict[str, Any]:
+    return {
+        "id": s.id,
+        "created_at": s.created_at,
+        "last_seen_at": s.last_seen_at,
+        "expires_at": s.expires_at,
+        "user_agent": s.user_agent,
+        "address": s.address,
+        "active": is_live(s),
+        "revoked_at": s.revoked_at,
+        "end_reason": s.end_reason,
     }
 
 

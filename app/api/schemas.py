@@ -436,9 +436,41 @@ class TokenList(Out):
     items: list[TokenOut]
 
 
+class UserSessionOut(Out):
+    id: int
+    created_at: dt.datetime
+    last_seen_at: dt.datetime = Field(description="updated at most once a minute")
+    expires_at: dt.datetime
+    user_agent: str = Field(description="the browser's User-Agent at sign-in; binds the session")
+    address: str | None = Field(description="the client address at sign-in")
+    active: bool
+    revoked_at: dt.datetime | None
+    end_reason: str | None = Field(
+        description="signed out, password changed, role changed, ended by an admin, "
+        "user agent changed or address changed"
+    )
+
+
+class UserSessionsQuery(In):
+    include_ended: bool = Field(False, description="also the revoked and expired sessions")
+
+
+class UserSessionList(Out):
+    items: list[UserSessionOut]
+
+
+class SessionsEndedOut(Out):
+    username: str
+    ended: int = Field(description="how many live sessions were ended")
+
+
 class HealthOut(Out):
     status: Literal["ok", "degraded"]
     database: Literal["ok", "unavailable"]
+    rate_limit: str = Field(
+        description='where sign-in attempts are counted: "ok", or "degraded: …" when Redis '
+        "does not answer and the database counts instead (status stays 200)"
+    )
     version: str
 
 

@@ -85,8 +85,8 @@ function photoWithPins(photo, pins, options = {}) {
   const W = photo.width, H = photo.height;
   const svg = svgEl("svg", {
     viewBox: `0 0 ${W} ${H}`, class: "ann-svg", role: "img", "aria-label": `photo ${photo.id} with the pin`,
-    style: `aspect-ratio: ${W} / ${H}`,
   });
+  svg.style.aspectRatio = `${W} / ${H}`; // CSSOM: the CSP allows no style attribute
   svg.dataset.photoId = String(photo.id);
   const side = Math.max(W, H);
   const thumb = options.maxSide && side > options.maxSide ? options.maxSide : null;

@@ -27,6 +27,8 @@ const annotationUrl = (id) => (root.dataset.annotationUrl ? root.dataset.annotat
 
 const el = (id) => document.getElementById(id);
 const svg = el("camera-svg");
+// Through the DOM, not a style attribute: the Content-Security-Policy allows no inline style.
+svg.style.aspectRatio = `${svg.viewBox.baseVal.width} / ${svg.viewBox.baseVal.height}`;
 const layers = {
   keypoints: el("layer-keypoints"),
   residuals: el("layer-residuals"),

@@ -8,8 +8,8 @@ from pathlib import Path
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
-from models import ApiToken, Base
-from services import auth
+from models import ApiToken, Base, UserSession
+from services import auth, sessions
 
 
 def _session(tmp_path: Path) -> Session:
@@ -53,12 +53,20 @@ def test_authenticate_user_refuses_unknown_inactive_and_wrong(tmp_path: Path):
     assert auth.authenticate_user(s, "ana", "long enough") is None
 
 
-def test_session_fingerprint_changes_with_password_and_role(tmp_path: Path):
+def test_new_password_or_role_ends_the_users_sessions_and_nobody_elses(tmp_path: Path):
     s = _session(tmp_path)
-    user = auth.create_user(s, username="bo", password="long enough", role="viewer")
-    first = auth.session_fingerprint(user)
-    assert auth.session_fingerprint(user) == first
+    bo = auth.create_user(s, username="bo", password="long enough", role="viewer")
+    cy = auth.create_user(s, username="cy", password="long enough", role="viewer")
+    client = sessions.Client(user_agent="UA/1")
+    _, bo_id = sessions.start_session(s, bo, client, lifetime_s=3600)
+    _, cy_id = sessions.start_session(s, cy, client, lifetime_s=3600)
+    auth.update_user(s, "bo", role="viewer")  # the same role: nothing changes
+    assert sessions.resume_session(s, bo_id, client).row is not None
     auth.update_user(s, "bo", role="operator")
-    second = auth.session_fingerprint(user)
+    assert sessions.resume_session(s, bo_id, client).row is None
+    _, bo_id = sessions.start_session(s, bo, client, lifetime_s=3600)
     auth.update_user(s, "bo", password="another long one")
-    assert len({first, second, auth.session_fingerprint(user)}) == 3
+    assert sessions.resume_session(s, bo_id, client).row is None
+    assert sessions.resume_session(s, cy_id, client).row is not None
+    reasons = s.scalars(sa.select(UserSession.end_reason).order_by(UserSession.id)).all()
+    assert reasons == [sessions.ROLE_CHANGED, None, sessions.PASSWORD_CHANGED]
