@@ -188,9 +188,9 @@ def test_sign_in_works_with_redis_down_counting_in_the_database(redis_down, capl
     assert _sign_in(client, "ana").status_code == 302  # signed in, no 500
     assert _session_open(client)
     health = client.get("/health")
+    degraded = "degraded: redis unreachable, counting in the database"
     assert health.status_code == 200
-    assert health.get_json()["status"] == "ok"
-    assert health.get_json()["rate_limit"] == "degraded: redis unreachable, counting in the database"
+    assert health.get_json()["status"] == "ok" and health.get_json()["rate_limit"] == degraded
     # The limit still holds, counted in the database: the third attempt in the minute is the
     # last one allowed.
     other = app.test_client()
