@@ -1,6 +1,7 @@
 """The database-backed `limits` storage (services/ratelimit.py) on SQLite and PostgreSQL:
 counting, windows that end, counters shared by engines (as by processes), increments from
-many threads at once, clear and reset, the purge of ended windows."""
+many threads at once, clear and reset, the purge of ended windows; and Redis falling back to
+it while Redis does not answer."""
 
 from __future__ import annotations
 
@@ -202,3 +203,80 @@ def test_storage_uri_names_the_database_or_memory_for_an_in_memory_one():
 def test_only_sqlite_and_postgresql_are_supported():
     with pytest.raises(ConfigurationError, match="SQLite or PostgreSQL"):
         SQLStorage("avreg+sql://mysql+pymysql://u@localhost/db")
+
+
+class Monotonic(Clock):
+    """Monotonic seconds that move only when told to (RedisWithFallback's retry clock)."""
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_redis_down_counts_in_the_database_and_comes_back_after_the_retry_interval(
+    database_url, tmp_path, caplog
+):
+    """Redis on a loopback port where nothing listens yet: the counts go to the database
+    with one warning; a Redis started there later takes over at the next retry."""
+    import logging
+    import shutil
+    import subprocess
+    import time
+
+    from services.ratelimit import RedisWithFallback
+
+    port = _free_port()
+    clock = Monotonic(100.0)
+    with caplog.at_level(logging.WARNING, logger="services.ratelimit"):
+        storage = storage_from_string(
+            f"avreg+redis://127.0.0.1:{port}/0",
+            fallback_uri=f"avreg+sql://{database_url}",
+            retry_interval_s=30,
+            clock=clock,
+        )
+        assert isinstance(storage, RedisWithFallback) and storage.status() == "ok"
+        limiter = strategies.FixedWindowRateLimiter(storage)
+        limit = parse("2 per minute")
+        assert [limiter.hit(limit, "login") for _ in range(3)] == [True, True, False]
+    assert storage.status() == "degraded: redis unreachable, counting in the database"
+    assert [r.getMessage().split(" (")[0] for r in caplog.records] == [
+        "rate limit: Redis does not answer"
+    ]  # one warning, not one per hit
+    assert [count for count, _ in _rows(database_url).values()] == [3]
+
+    server = shutil.which("redis-server")
+    if server is None:
+        pytest.skip("no redis-server to bring back")
+    proc = subprocess.Popen(
+        [server, "--port", str(port), "--bind", "127.0.0.1", "--save", "", "--appendonly", "no"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        import redis
+
+        probe = redis.Redis(host="127.0.0.1", port=port, socket_connect_timeout=1)
+        deadline = time.monotonic() + 10
+        while True:  # wait for the server (not through the storage, which would notice)
+            try:
+                probe.ping()
+                break
+            except redis.ConnectionError:
+                assert time.monotonic() < deadline, "redis-server did not start"
+                time.sleep(0.05)
+        probe.close()
+        clock.now += 10  # before the retry interval: still the database
+        assert limiter.hit(limit, "login") is False
+        assert storage.degraded
+        clock.now += 25  # past it: Redis again, whose window starts empty
+        with caplog.at_level(logging.WARNING, logger="services.ratelimit"):
+            assert limiter.hit(limit, "login") is True
+        assert storage.status() == "ok"
+        assert "Redis answers again" in caplog.records[-1].getMessage()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
