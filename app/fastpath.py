@@ -19,6 +19,7 @@ from typing import Any
 
 from werkzeug.http import http_date, parse_etags
 
+from app.headers import ALWAYS as SECURITY_HEADERS
 from app.logging import log_access
 from services.auth import authenticate_token
 from services.errors import NotFound
@@ -62,6 +63,7 @@ class LatestPhotoFastPath:
         status, headers, body = answer
         request_id = (environ.get("HTTP_X_REQUEST_ID") or uuid.uuid4().hex[:16])[:64]
         headers.append(("X-Request-ID", request_id))
+        headers += SECURITY_HEADERS.items()  # as app/headers.py adds to every Flask answer
         start_response(status, headers)
         log_access(
             method,

@@ -61,9 +61,9 @@ def configure_security_headers(app: Flask) -> None:
     def _security_headers(response: Response) -> Response:
         for name, value in ALWAYS.items():
             response.headers.setdefault(name, value)
-        if response.mimetype == "text/html" and not (
-            docs_path and request.path.startswith(docs_path)
-        ):
+        # A 304 has no body (and Flask labels it text/html whatever was cached).
+        html = response.mimetype == "text/html" and response.status_code != 304
+        if html and not (docs_path and request.path.startswith(docs_path)):
             response.headers.setdefault(
                 "Content-Security-Policy", content_security_policy(g.get("csp_nonce"))
             )
