@@ -1,4 +1,4 @@
-"""Command line: `flask --app wsgi db upgrade | demo | tokens create | users create`."""
+"""Command line: `flask --app wsgi db upgrade | demo | tokens … | users …` (sessions too)."""
 
 from __future__ import annotations
 

@@ -41,11 +41,15 @@ def test_spec_is_valid_openapi_31(api):
         "/api/v1/cameras/{camera_id}/registrations",
         "/api/v1/cameras/{camera_id}/registration/quality",
         "/api/v1/health",
+        "/api/v1/users/{username}/sessions",
+        "/api/v1/users/{username}/end-sessions",
     ):
         assert path in paths, path
     err = paths["/api/v1/sites"]["post"]["responses"]["422"]["content"]
     assert "application/problem+json" in err
     assert spec["components"]["securitySchemes"]
+    health = spec["components"]["schemas"]["HealthOut"]["properties"]
+    assert "rate_limit" in health and "degraded" in health["rate_limit"]["description"]
 
 
 @pytest.mark.parametrize("backend", ["sqlite"], indirect=False)
