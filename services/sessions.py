@@ -98,6 +98,8 @@ class Resumed:
 
     row: UserSession | None
     ended: bool = False
+    reason: str | None = None  # why this call ended it
+    username: str | None = None
 
 
 def resume_session(
@@ -130,7 +132,7 @@ def resume_session(
         row.revoked_at = at
         row.end_reason = reason
         session.flush()
-        return Resumed(None, ended=True)
+        return Resumed(None, ended=True, reason=reason, username=user.username)
     if (at - row.last_seen_at).total_seconds() >= touch_interval_s:
         row.last_seen_at = at
         session.flush()

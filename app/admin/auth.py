@@ -82,7 +82,7 @@ def configure_login(manager: LoginManager) -> None:
             # Kept even if this request fails: the loader is this revocation's boundary.
             db.commit()
             current_app.logger.warning(
-                "session ended: the client changed", extra={"reason": "binding"}
+                "session ended: %s", resumed.reason, extra={"user": resumed.username}
             )
         if resumed.row is None:
             # Forget the dead id (not the whole session: the page may have put its CSRF

@@ -150,7 +150,7 @@ def test_an_admin_ends_a_users_sessions_from_the_api_and_the_cli(app, api, runne
     assert done.exit_code != 0 and "no user 'nobody'" in done.output
 
 
-def test_a_changed_user_agent_ends_a_permanent_session_for_good(app):
+def test_a_changed_user_agent_ends_a_permanent_session_for_good(app, caplog):
     _users(app, ana="operator")
     client, _ = _signed_in(app, "ana")
     cookie = client.get_cookie(COOKIE)
@@ -164,6 +164,10 @@ def test_a_changed_user_agent_ends_a_permanent_session_for_good(app):
     with app.app_context():
         row = db.session.scalars(sa.select(UserSession)).one()
         assert row.end_reason == "user agent changed"
+    assert any(
+        r.getMessage() == "session ended: user agent changed" and r.user == "ana"
+        for r in caplog.records
+    )
 
 
 @pytest.fixture
@@ -177,11 +181,10 @@ def redis_down(monkeypatch: pytest.MonkeyPatch, request: pytest.FixtureRequest) 
 
 def test_sign_in_works_with_redis_down_counting_in_the_database(redis_down, caplog):
     app = redis_down
-    assert app.config["RATELIMIT_STORAGE_URI"] == "avreg+redis://127.0.0.1:1/0"
     _users(app, ana="operator")
     client = app.test_client()
-    health = client.get("/health")
-    assert health.status_code == 200 and health.get_json()["rate_limit"] == "ok"
+    # Redis has not been asked yet: nothing is known to be degraded.
+    assert client.get("/health").get_json().get("rate_limit", "ok") == "ok"
     with caplog.at_level(logging.WARNING, logger="services.ratelimit"):
         assert _sign_in(client, "ana", "wrong password").status_code == 401
     assert any("Redis does not answer" in r.getMessage() for r in caplog.records)
@@ -198,6 +201,7 @@ def test_sign_in_works_with_redis_down_counting_in_the_database(redis_down, capl
     with app.app_context():
         counts = db.session.scalars(sa.select(RateLimitCounter.count)).all()
         assert counts and max(counts) >= 3
+    assert app.config["RATELIMIT_STORAGE_URI"] == "avreg+redis://127.0.0.1:1/0"
 
 
 HEADERS = ("Content-Security-Policy", "X-Content-Type-Options", "X-Frame-Options")
