@@ -22,7 +22,7 @@ import hashlib
 import secrets
 from dataclasses import dataclass
 
-from sqlalchemy import select, update
+from sqlalchemy import delete, select, update
 from sqlalchemy.orm import Session
 
 from models import User, UserSession
@@ -30,6 +30,9 @@ from services.errors import NotFound
 
 USER_AGENT_MAX = 512
 ADDRESS_MAX = 64
+# Ended sessions stay listed (who signed in from where, why it ended) this long after their
+# expiry; a user's next sign-in deletes older rows, so the table does not grow without end.
+KEEP_ENDED = dt.timedelta(days=30)
 
 # Why a session ended (user_sessions.end_reason).
 SIGNED_OUT = "signed out"
@@ -73,8 +76,13 @@ def start_session(
     now: dt.datetime | None = None,
 ) -> tuple[UserSession, str]:
     """A new session for `user`; returns the row and the clear id for the cookie (never
-    stored)."""
+    stored). The user's sessions that expired over `KEEP_ENDED` ago are deleted."""
     at = _now(now)
+    session.execute(
+        delete(UserSession)
+        .where(UserSession.user_id == user.id, UserSession.expires_at < at - KEEP_ENDED)
+        .execution_options(synchronize_session=False)
+    )
     clear = secrets.token_urlsafe(32)
     row = UserSession(
         id_hash=_digest(clear),

@@ -98,3 +98,18 @@ def test_ending_one_session_or_all_of_a_users(tmp_path: Path):
     assert sessions.end_sessions_of(s, "ana", now=T0) == 0
     assert all(sessions.resume_session(s, i, UA, now=T0).row is None for i in ids)
     assert sessions.resume_session(s, bo_id, UA, now=T0).row is not None
+
+
+def test_a_sign_in_deletes_the_users_sessions_expired_a_month_ago(tmp_path: Path):
+    s = _session(tmp_path)
+    ana = auth.create_user(s, username="ana", password="long enough", role="viewer")
+    bo = auth.create_user(s, username="bo", password="long enough", role="viewer")
+    sessions.start_session(s, ana, UA, lifetime_s=3600, now=T0)
+    sessions.start_session(s, bo, UA, lifetime_s=3600, now=T0)
+    kept = T0 + sessions.KEEP_ENDED  # T0's sessions expired 30 days minus an hour ago
+    sessions.start_session(s, ana, UA, lifetime_s=3600, now=kept)
+    assert len(sessions.list_user_sessions(s, "ana", include_ended=True, now=kept)) == 2
+    later = kept + dt.timedelta(hours=2)
+    sessions.start_session(s, ana, UA, lifetime_s=3600, now=later)
+    assert len(sessions.list_user_sessions(s, "ana", include_ended=True, now=later)) == 2
+    assert len(sessions.list_user_sessions(s, "bo", include_ended=True, now=later)) == 1
