@@ -5,8 +5,9 @@ styles and connections: the pages have no inline script, event handler or style 
 (static/admin/*.js sets what they need through the DOM), and the one inline block, the
 3D view's import map, carries the request's nonce (`csp_nonce()` in a template).
 
-`img-src` and `worker-src` allow `blob:` (three.js decodes glTF textures and runs workers
-from blobs) and `img-src` `data:` (inline SVG icons in the stylesheet). The interactive API
+`img-src` allows `blob:`: three.js's GLTFLoader hands a GLB's embedded textures to the
+browser as blob URLs. Nothing else needs more than `'self'` (no workers, no data: URLs, no
+eval: base.html turns htmx's eval and inline indicator style off). The interactive API
 docs (Swagger UI: an inline script and a CDN) are left without a CSP; they hold no secret
 and take a token only when one is typed in.
 """
@@ -27,9 +28,8 @@ _CSP = {
     "default-src": "'self'",
     "script-src": "'self'",
     "style-src": "'self'",
-    "img-src": "'self' data: blob:",
+    "img-src": "'self' blob:",
     "connect-src": "'self'",
-    "worker-src": "'self' blob:",
     "font-src": "'self'",
     "object-src": "'none'",
     "base-uri": "'self'",

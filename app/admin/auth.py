@@ -134,6 +134,8 @@ def login() -> Response | str | tuple[str, int]:
     if form.validate_on_submit():
         user = authenticate_user(db.session, form.username.data or "", form.password.data or "")
         if user is not None:
+            if current_user.is_authenticated:  # signing in over a live session ends it
+                sessions.end_session(db.session, current_user.get_id(), sessions.SIGNED_OUT)
             session.clear()  # no fixation: a fresh session for the signed-in person
             session.permanent = True
             _, session_id = sessions.start_session(

@@ -93,6 +93,15 @@ def test_a_saved_cookie_is_dead_after_sign_out(app):
         assert row.revoked_at is not None and row.end_reason == "signed out"
 
 
+def test_signing_in_over_a_live_session_ends_that_session(app):
+    _users(app, ana="operator", bo="operator")
+    client, _ = _signed_in(app, "ana")
+    saved = client.get_cookie(COOKIE).value
+    assert _sign_in(client, "bo").status_code == 302
+    assert _session_open(client)  # as bo now
+    assert not _session_open(_replay(app, saved))
+
+
 def test_a_new_password_ends_the_users_sessions(app, runner):
     _users(app, ana="operator", bo="operator")
     ana, _ = _signed_in(app, "ana")
