@@ -133,3 +133,7 @@ def test_the_counters_live_in_redis_when_set_else_in_the_database(given, expecte
     }
     config_module.finalise(config)
     assert config["RATELIMIT_STORAGE_URI"] == expected
+    if expected.startswith("avreg+redis://"):
+        # While Redis does not answer, the counting goes on in the database.
+        fallback = config["RATELIMIT_STORAGE_OPTIONS"]["fallback_uri"]
+        assert fallback == "avreg+sql://sqlite:////srv/avreg.sqlite3"
