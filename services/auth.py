@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import contextlib
 import datetime as dt
-import hashlib
 import secrets
 import threading
 import time
@@ -18,7 +17,7 @@ from sqlalchemy.orm import Session
 
 from models import ROLES, ApiToken, User
 from services.errors import Conflict, InvalidInput, NotFound
-from services.sessions import PASSWORD_CHANGED, ROLE_CHANGED, end_user_sessions
+from services.sessions import PASSWORD_CHANGED, ROLE_CHANGED, end_user_sessions, secret_digest
 
 TOKEN_PREFIX = "avr_"
 
@@ -49,10 +48,6 @@ class Principal:
         return ROLE_GRANTS[self.role]
 
 
-def _digest(token: str) -> str:
-    return hashlib.sha256(token.encode()).hexdigest()
-
-
 def _check_role(role: str) -> None:
     if role not in ROLES:
         raise InvalidInput(f"role must be one of {', '.join(ROLES)}", field="role")
@@ -64,7 +59,9 @@ def create_token(session: Session, *, name: str, role: str) -> tuple[ApiToken, s
     if not name.strip():
         raise InvalidInput("name must not be empty", field="name")
     clear = TOKEN_PREFIX + secrets.token_urlsafe(32)
-    token = ApiToken(name=name.strip(), role=role, token_hash=_digest(clear), prefix=clear[:10])
+    token = ApiToken(
+        name=name.strip(), role=role, token_hash=secret_digest(clear), prefix=clear[:10]
+    )
     session.add(token)
     session.flush()
     return token, clear
@@ -114,7 +111,7 @@ def authenticate_token(
 ) -> Principal | None:
     if not clear or len(clear) > 200:
         return None
-    digest = _digest(clear)
+    digest = secret_digest(clear)
     if cache is not None and (hit := cache.get(digest)) is not None:
         return hit
     row = session.connection().execute(_TOKEN_SQL, {"h": digest}).first()

@@ -43,7 +43,9 @@ USER_AGENT_CHANGED = "user agent changed"
 ADDRESS_CHANGED = "address changed"
 
 
-def _digest(clear: str) -> str:
+def secret_digest(clear: str) -> str:
+    """What is stored of a high-entropy secret (a session id here, an API token in
+    services/auth.py): its SHA-256, hex."""
     return hashlib.sha256(clear.encode()).hexdigest()
 
 
@@ -85,7 +87,7 @@ def start_session(
     )
     clear = secrets.token_urlsafe(32)
     row = UserSession(
-        id_hash=_digest(clear),
+        id_hash=secret_digest(clear),
         user_id=user.id,
         created_at=at,
         last_seen_at=at,
@@ -125,7 +127,7 @@ def resume_session(
     if not clear or len(clear) > 200:
         return Resumed(None)
     at = _now(now)
-    row = session.scalar(select(UserSession).where(UserSession.id_hash == _digest(clear)))
+    row = session.scalar(select(UserSession).where(UserSession.id_hash == secret_digest(clear)))
     if row is None or row.revoked_at is not None or row.expires_at <= at:
         return Resumed(None)
     user = row.user
@@ -155,7 +157,7 @@ def end_session(
         return False
     done = session.execute(
         update(UserSession)
-        .where(UserSession.id_hash == _digest(clear), UserSession.revoked_at.is_(None))
+        .where(UserSession.id_hash == secret_digest(clear), UserSession.revoked_at.is_(None))
         .values(revoked_at=_now(now), end_reason=reason)
         .execution_options(synchronize_session=False)
     )
