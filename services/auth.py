@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import contextlib
 import datetime as dt
-import hashlib
 import secrets
 import threading
 import time
@@ -18,6 +17,7 @@ from sqlalchemy.orm import Session
 
 from models import ROLES, ApiToken, User
 from services.errors import Conflict, InvalidInput, NotFound
+from services.sessions import PASSWORD_CHANGED, ROLE_CHANGED, end_user_sessions, secret_digest
 
 TOKEN_PREFIX = "avr_"
 
@@ -48,10 +48,6 @@ class Principal:
         return ROLE_GRANTS[self.role]
 
 
-def _digest(token: str) -> str:
-    return hashlib.sha256(token.encode()).hexdigest()
-
-
 def _check_role(role: str) -> None:
     if role not in ROLES:
         raise InvalidInput(f"role must be one of {', '.join(ROLES)}", field="role")
@@ -63,7 +59,9 @@ def create_token(session: Session, *, name: str, role: str) -> tuple[ApiToken, s
     if not name.strip():
         raise InvalidInput("name must not be empty", field="name")
     clear = TOKEN_PREFIX + secrets.token_urlsafe(32)
-    token = ApiToken(name=name.strip(), role=role, token_hash=_digest(clear), prefix=clear[:10])
+    token = ApiToken(
+        name=name.strip(), role=role, token_hash=secret_digest(clear), prefix=clear[:10]
+    )
     session.add(token)
     session.flush()
     return token, clear
@@ -113,7 +111,7 @@ def authenticate_token(
 ) -> Principal | None:
     if not clear or len(clear) > 200:
         return None
-    digest = _digest(clear)
+    digest = secret_digest(clear)
     if cache is not None and (hit := cache.get(digest)) is not None:
         return hit
     row = session.connection().execute(_TOKEN_SQL, {"h": digest}).first()
@@ -186,30 +184,29 @@ def authenticate_user(session: Session, username: str, password: str) -> User | 
 
 
 def set_password(session: Session, user: User, password: str) -> None:
-    """A new password; every session signed in with the old one stops working
-    (`session_fingerprint` changes)."""
+    """A new password; every session signed in with the old one ends (services/sessions)."""
     if len(password) < 8:
         raise InvalidInput("password must have at least 8 characters", field="password")
     user.password_hash = _hasher.hash(password)
     session.flush()
+    end_user_sessions(session, user.id, PASSWORD_CHANGED)
 
 
 def update_user(
     session: Session, username: str, *, password: str | None = None, role: str | None = None
 ) -> User:
+    """A new password and/or role; either ends the user's sessions (a demoted person must
+    sign in again to get the new role's pages, a promoted one too)."""
     user = session.scalar(select(User).where(User.username == username.strip()))
     if user is None:
         raise NotFound(f"no user {username!r}", field="username")
     if role is not None:
         _check_role(role)
-        user.role = role
+        if role != user.role:
+            user.role = role
+            session.flush()
+            end_user_sessions(session, user.id, ROLE_CHANGED)
     if password is not None:
         set_password(session, user, password)
     session.flush()
     return user
-
-
-def session_fingerprint(user: User) -> str:
-    """Part of a signed-in session's id: changes with the password hash and the role, so a
-    new password or a demotion ends the sessions made before it."""
-    return hashlib.sha256(f"{user.password_hash}|{user.role}".encode()).hexdigest()[:16]

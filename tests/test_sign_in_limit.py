@@ -115,7 +115,8 @@ def test_memory_storage_counts_in_each_process_alone(tmp_path: Path):
     ("given", "expected"),
     [
         ({}, "avreg+sql://sqlite:////srv/avreg.sqlite3"),
-        ({"REDIS_URL": "redis://cache:6379/0"}, "redis://cache:6379/0"),
+        # Redis, with the database as fallback while Redis does not answer
+        ({"REDIS_URL": "redis://cache:6379/0"}, "avreg+redis://cache:6379/0"),
         ({"RATELIMIT_STORAGE_URI": "memory://"}, "memory://"),
         ({"REDIS_URL": "redis://cache:6379/0", "RATELIMIT_STORAGE_URI": "memory://"}, "memory://"),
         ({"DATABASE_URL": "sqlite://"}, "memory://"),
@@ -132,3 +133,7 @@ def test_the_counters_live_in_redis_when_set_else_in_the_database(given, expecte
     }
     config_module.finalise(config)
     assert config["RATELIMIT_STORAGE_URI"] == expected
+    if expected.startswith("avreg+redis://"):
+        # While Redis does not answer, the counting goes on in the database.
+        fallback = config["RATELIMIT_STORAGE_OPTIONS"]["fallback_uri"]
+        assert fallback == "avreg+sql://sqlite:////srv/avreg.sqlite3"
