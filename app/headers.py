@@ -8,8 +8,8 @@ styles and connections: the pages have no inline script, event handler or style 
 `img-src` allows `blob:`: three.js's GLTFLoader hands a GLB's embedded textures to the
 browser as blob URLs. Nothing else needs more than `'self'` (no workers, no data: URLs, no
 eval: base.html turns htmx's eval and inline indicator style off). The interactive API
-docs (Swagger UI: an inline script and a CDN) are left without a CSP; they hold no secret
-and take a token only when one is typed in.
+docs (the vendored Swagger UI) carry their own, stricter policy (app/openapi.py `docs_csp`:
+its one inline script allowed by hash), so this one is not added there.
 """
 
 from __future__ import annotations
