@@ -45,6 +45,7 @@ def defaults(instance_path: Path) -> dict[str, Any]:
         # anything is read, and while streaming for chunked bodies.
         "MAX_CONTENT_LENGTH": 64 * 1024 * 1024,
         "JSON_MAX_BYTES": 4 * 1024 * 1024,
+        "ADMIN_FORM_MAX_BYTES": 4 * 1024 * 1024,  # admin page forms (a keypoint CSV: 2 MB)
         "MAX_KEYPOINTS": 20000,
         # Seconds a verified token is remembered per process (0: check every request). A
         # token revoked through another process stops working within this time.

@@ -33,6 +33,27 @@ def _skip_session_for_cookieless_requests(app: Flask, manager: Any) -> None:
     funcs.append(update_remember_cookie)
 
 
+UNSAFE = frozenset({"POST", "PUT", "PATCH", "DELETE"})
+OPEN_FORMS = frozenset({"admin.login"})  # the only form a signed-out browser may send
+
+
+def _guard_form_bodies() -> Any:
+    from flask import abort, current_app
+    from flask_login import current_user
+
+    from app.extensions import login_manager
+
+    if request.method not in UNSAFE or not request.path.startswith("/admin"):
+        return None
+    limit = int(current_app.config["ADMIN_FORM_MAX_BYTES"])
+    if request.content_length is not None and request.content_length > limit:
+        abort(413, f"a form of {request.content_length} bytes; at most {limit} are accepted")
+    request.max_content_length = limit
+    if request.endpoint not in OPEN_FORMS and not current_user.is_authenticated:
+        return login_manager.unauthorized()
+    return None
+
+
 def init_app(app: Flask) -> None:
     from app.admin import auth
     from app.api import bp as api_bp
@@ -41,6 +62,9 @@ def init_app(app: Flask) -> None:
     login_manager.init_app(app)
     _skip_session_for_cookieless_requests(app, login_manager)
     auth.configure_login(login_manager)
+    # Before CSRFProtect, which parses the form to find its token: an unsigned-in POST is
+    # refused, and every form capped, before a byte of its body is read (issue 12, item 1).
+    app.before_request(_guard_form_bodies)
     csrf.init_app(app)
     # The API authenticates by bearer token; a browser session calling it is checked for
     # the CSRF header in app/auth.py instead (a token cannot be forged cross-site).

@@ -191,3 +191,23 @@ def test_a_nul_in_a_scada_tag_is_recorded_and_refused(api):
     r = api.post("/scada/states", json=[{"tag": "Q1\u0000", "state": "open"}], role="scada")
     assert r.status_code == 422 and r.mimetype == PROBLEM
     assert r.get_json()["errors"][0]["field"].startswith("[0].tag")
+
+
+def test_an_admin_form_from_a_signed_out_browser_is_refused_unread(client):
+    """CSRFProtect parses a form to find its token; a signed-out POST never gets that far."""
+    stream = CountingStream(3 << 20, unit=b"a=b&")
+    r = _post_stream(
+        client, "/admin/sites", stream, content_type="application/x-www-form-urlencoded"
+    )
+    assert r.status_code in (302, 401)
+    assert "/admin/login" in r.headers.get("Location", "/admin/login")
+    assert stream.read_bytes == 0
+
+
+def test_an_admin_form_over_the_cap_is_refused_by_its_length_unread(app, client):
+    stream = CountingStream(app.config["ADMIN_FORM_MAX_BYTES"] + 1, unit=b"a=b&")
+    r = _post_stream(
+        client, "/admin/login", stream, content_type="application/x-www-form-urlencoded"
+    )
+    assert r.status_code == 413
+    assert stream.read_bytes == 0
