@@ -209,6 +209,7 @@ def _ingest_one(camera_id: int, uploaded_by: str):  # type: ignore[no-untyped-de
                 uploaded_by=uploaded_by,
                 max_bytes=cfg["PHOTO_MAX_BYTES"],
                 max_pixels=cfg["PHOTO_MAX_PIXELS"],
+                max_clock_skew_s=float(cfg["PHOTO_MAX_CLOCK_SKEW_S"]),
             )
 
     return ingest_one

@@ -46,6 +46,10 @@ def defaults(instance_path: Path) -> dict[str, Any]:
         # Serve plain latest-photo requests beneath Flask (app/fastpath.py); off = always Flask.
         "LATEST_PHOTO_FAST_PATH": True,
         "PHOTO_MAX_PIXELS": 64_000_000,
+        # A photo's capture time (form field or EXIF) may lie this far ahead of the server's
+        # clock before the upload is refused (422): a photo from the future would stay the
+        # camera's latest until the calendar caught up with it.
+        "PHOTO_MAX_CLOCK_SKEW_S": 300.0,
         "PHOTO_CACHE_BYTES": 128 * 1024 * 1024,  # per process, immutable photos by hash
         "PHOTO_SWEEP_GRACE_S": 600,  # files younger than this may belong to an upload in flight
         "PAGE_LIMIT_DEFAULT": 50,

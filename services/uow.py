@@ -1,6 +1,11 @@
 """Hooks on the unit of work: run compensations when a transaction rolls back (e.g. remove a
 photo file whose row was never committed) and follow-ups once it commits. Services register
-them; the request/job boundary that commits or rolls back triggers them."""
+them; the request/job boundary that commits or rolls back triggers them.
+
+A compensation runs once whenever its transaction ends without a commit: on a rollback, when
+the COMMIT itself raised (SQLAlchemy rolls back then), and when the rollback could not reach
+the database either (the session is closed with its transaction undone: `after_transaction_end`
+catches what `after_rollback` never saw)."""
 
 from __future__ import annotations
 
@@ -8,7 +13,7 @@ import logging
 from collections.abc import Callable
 
 from sqlalchemy import event
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, SessionTransaction
 
 log = logging.getLogger(__name__)
 
@@ -42,3 +47,12 @@ def _committed(session: Session) -> None:
 def _rolled_back(session: Session) -> None:
     session.info.pop(_COMMIT, None)
     _run(session.info.pop(_ROLLBACK, []), "rollback")
+
+
+@event.listens_for(Session, "after_transaction_end")
+def _ended(session: Session, transaction: SessionTransaction) -> None:
+    """The outermost transaction ended; compensations still pending mean it never committed
+    (after_commit pops them) and after_rollback did not run (a DBAPI rollback that failed)."""
+    if transaction.parent is None and session.info.get(_ROLLBACK):
+        session.info.pop(_COMMIT, None)
+        _run(session.info.pop(_ROLLBACK, []), "rollback")

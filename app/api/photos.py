@@ -65,7 +65,15 @@ def send_blob(blob: Blob, cache_control: str) -> Response:
 @bp.auth_required(token_auth, **UPLOAD)
 @bp.input(PhotoUploadIn, location="form_and_files", arg_name="body")
 @bp.output(PhotoOut, status_code=201)
-@bp.doc(responses={200: "the same bytes were uploaded before: the existing photo", 201: "stored"})
+@bp.doc(
+    responses={
+        200: "the same bytes were uploaded before: the existing photo",
+        201: "stored",
+        413: "more than PHOTO_MAX_BYTES",
+        422: "not an accepted image, the wrong size, too many pixels, or a capture time "
+        "beyond now + PHOTO_MAX_CLOCK_SKEW_S (the field names form or EXIF)",
+    }
+)
 def upload_photo(camera_id: int, body: PhotoUploadIn) -> tuple[dict[str, Any], int, dict[str, str]]:
     """Upload a photo (multipart `file`, optional `captured_at`); idempotent by content."""
     limit = current_app.config["PHOTO_MAX_BYTES"]
@@ -83,6 +91,7 @@ def upload_photo(camera_id: int, body: PhotoUploadIn) -> tuple[dict[str, Any], i
         uploaded_by=current_principal().name,
         max_bytes=limit,
         max_pixels=current_app.config["PHOTO_MAX_PIXELS"],
+        max_clock_skew_s=float(current_app.config["PHOTO_MAX_CLOCK_SKEW_S"]),
         queue=jobs(),
     )
     meta = serving.photo_meta(result.photo)

@@ -448,9 +448,15 @@ from apiflask.fields import UploadFile  # noqa: E402
 
 
 class PhotoUploadIn(In):
-    file: UploadFile = Field(description="JPEG, PNG or TIFF, 8 or 16 bit, the camera's size")
+    file: UploadFile = Field(
+        description="JPEG, PNG or TIFF, 8 or 16 bit, the camera's size (checked from the "
+        "header, before decoding), at most PHOTO_MAX_BYTES and PHOTO_MAX_PIXELS"
+    )
     captured_at: dt.datetime | None = Field(
-        None, description="camera clock, ISO 8601; without an offset: the site's time zone"
+        None,
+        description="camera clock, ISO 8601; without an offset: the site's time zone. Without "
+        "it, the EXIF DateTimeOriginal (else DateTime), else the receive time. Either is "
+        "refused (422) when later than the server's clock plus PHOTO_MAX_CLOCK_SKEW_S",
     )
     exposure_s: Annotated[float, Field(gt=0, le=3600, allow_inf_nan=False)] | None = None
 

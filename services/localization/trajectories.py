@@ -33,11 +33,12 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from models import DeviceAlignment, Job, Site, Trajectory, TrajectoryFrame
-from services import jobs
+from services import jobs, uow
 from services.errors import InvalidInput, NotFound, PayloadTooLarge
 from services.geometry.camera import camera_center, rotation_angle_deg
 from services.localization import alignment as align
 from services.localization import pipeline
+from services.photos.ingest import remove_unless_referenced
 
 MANIFEST = "manifest.json"
 MAX_FRAMES = 5000
@@ -156,8 +157,12 @@ def create_trajectory(
     )
     session.add(traj)
     session.flush()
-    traj.storage_key = f"trajectories/{traj.id}/upload.zip"
-    storage.put(traj.storage_key, data)
+    key = traj.storage_key = f"trajectories/{traj.id}/upload.zip"
+    storage.put(key, data)
+    # A commit that fails (the database went away) must not leave the zip behind.
+    uow.on_rollback(
+        session, lambda: remove_unless_referenced(session, storage, key, Trajectory.storage_key)
+    )
     job = jobs.submit(session, queue, JOB_KIND, {"trajectory_id": traj.id}, created_by=created_by)
     traj.job_id = job.id
     session.flush()

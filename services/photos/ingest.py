@@ -13,11 +13,13 @@ import hashlib
 import io
 import logging
 import zoneinfo
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 from PIL import Image, UnidentifiedImageError
 from sqlalchemy import and_, or_, select, update
+from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session
 
 from models import Camera, Photo
@@ -32,6 +34,10 @@ log = logging.getLogger(__name__)
 # process-wide limit; we check the header's pixel count ourselves against the configured
 # limit instead, which is thread-safe and gives a clear 422.
 Image.MAX_IMAGE_PIXELS = None
+
+# A capture time may run this far ahead of the server's clock (camera clocks drift); the
+# app's PHOTO_MAX_CLOCK_SKEW_S overrides it.
+DEFAULT_MAX_CLOCK_SKEW_S = 300.0
 
 FORMATS = {
     "JPEG": ("image/jpeg", "jpg"),
@@ -54,6 +60,7 @@ class DecodedImage:
     bit_depth: int
     channels: int
     exif_captured_at: dt.datetime | None  # aware if the EXIF carried an offset, else naive
+    exif_tag: str | None = None  # the EXIF tag it came from: DateTimeOriginal or DateTime
 
 
 def _bit_depth(img: Image.Image, data: bytes) -> int:
@@ -68,19 +75,24 @@ def _bit_depth(img: Image.Image, data: bytes) -> int:
     return {"1": 1, "I": 32, "F": 32}.get(img.mode, 8)
 
 
-def _exif_time(img: Image.Image) -> dt.datetime | None:
+def _exif_time(img: Image.Image) -> tuple[dt.datetime | None, str | None]:
+    """The EXIF capture time and the tag it came from (DateTimeOriginal, else DateTime)."""
     try:
         exif = img.getexif()
     except Exception:  # noqa: BLE001  (unreadable EXIF is no reason to refuse a photo)
-        return None
-    ifd = exif.get_ifd(_EXIF_IFD) if exif else {}
-    raw = ifd.get(_DATETIME_ORIGINAL) or exif.get(_DATETIME) if exif else None
+        return None, None
+    if not exif:
+        return None, None
+    ifd = exif.get_ifd(_EXIF_IFD)
+    raw, tag = ifd.get(_DATETIME_ORIGINAL), "DateTimeOriginal"
+    if not raw:
+        raw, tag = exif.get(_DATETIME), "DateTime"
     if not raw or not isinstance(raw, str):
-        return None
+        return None, None
     try:
         when = dt.datetime.strptime(raw.strip().rstrip("\x00"), "%Y:%m:%d %H:%M:%S")
     except ValueError:
-        return None
+        return None, None
     offset = ifd.get(_OFFSET_TIME_ORIGINAL)
     if isinstance(offset, str):
         try:
@@ -91,11 +103,20 @@ def _exif_time(img: Image.Image) -> dt.datetime | None:
             )
         except ValueError:
             pass
-    return when
+    return when, tag
 
 
-def inspect_image(data: bytes, *, max_pixels: int) -> DecodedImage:
-    """Decode the whole image (not only its header) or refuse it with the reason."""
+def inspect_image(
+    data: bytes,
+    *,
+    max_pixels: int,
+    check_size: Callable[[int, int], None] | None = None,
+) -> DecodedImage:
+    """Refuse what the header already condemns (format, pixel count, `check_size(width,
+    height)`, which raises), then decode the whole image or refuse it with the reason.
+
+    `Image.open` reads the header only; nothing is decoded before every header check passed,
+    so an 8000×8000 16-bit PNG of the wrong size costs a header read, not 2 s and 210 MB."""
     if not data:
         raise InvalidInput("the file is empty", field="file")
     try:
@@ -116,11 +137,14 @@ def inspect_image(data: bytes, *, max_pixels: int) -> DecodedImage:
                 f"{max_pixels:,} (a decompression bomb?)",
                 field="file",
             )
+        if check_size is not None:
+            check_size(width, height)
         try:
             img.load()
         except (OSError, ValueError, SyntaxError, EOFError) as exc:
             raise InvalidInput(f"the image cannot be decoded: {exc}", field="file") from exc
         content_type, ext = FORMATS[img.format]
+        exif_time, exif_tag = _exif_time(img)
         return DecodedImage(
             format=img.format,
             content_type=content_type,
@@ -129,7 +153,8 @@ def inspect_image(data: bytes, *, max_pixels: int) -> DecodedImage:
             height=height,
             bit_depth=_bit_depth(img, data),
             channels=len(img.getbands()),
-            exif_captured_at=_exif_time(img),
+            exif_captured_at=exif_time,
+            exif_tag=exif_tag,
         )
 
 
@@ -164,11 +189,15 @@ def ingest_photo(
     uploaded_by: str | None = None,
     max_bytes: int,
     max_pixels: int,
+    max_clock_skew_s: float = DEFAULT_MAX_CLOCK_SKEW_S,
     exposure_s: float | None = None,
     now: dt.datetime | None = None,
     queue: Any = None,
 ) -> IngestResult:
-    """Store one photo of a camera. The same bytes again give the existing photo."""
+    """Store one photo of a camera. The same bytes again give the existing photo.
+
+    A capture time (form or EXIF) later than `now + max_clock_skew_s` is refused: it would
+    stay the camera's latest photo until the calendar caught up with it."""
     camera = get_camera(session, camera_id)
     if len(data) > max_bytes:
         raise PayloadTooLarge(
@@ -180,21 +209,33 @@ def ingest_photo(
     )
     if existing is not None:
         return IngestResult(existing, created=False)
-    image = inspect_image(data, max_pixels=max_pixels)
-    if (image.width, image.height) != (camera.width, camera.height):
-        raise InvalidInput(
-            f"the photo is {image.width}×{image.height}; camera {camera.id} takes "
-            f"{camera.width}×{camera.height}",
-            field="file",
-        )
+
+    def check_size(width: int, height: int) -> None:
+        if (width, height) != (camera.width, camera.height):
+            raise InvalidInput(
+                f"the photo is {width}×{height}; camera {camera.id} takes "
+                f"{camera.width}×{camera.height}",
+                field="file",
+            )
+
+    image = inspect_image(data, max_pixels=max_pixels, check_size=check_size)
     received = now or dt.datetime.now(dt.UTC)
     tz_name = camera.asset.site.timezone
     if captured_at is not None:
         when, source = _aware(captured_at, tz_name), "form"
+        field = "captured_at"
     elif image.exif_captured_at is not None:
         when, source = _aware(image.exif_captured_at, tz_name), "exif"
+        field = f"file.exif.{image.exif_tag}"
     else:
-        when, source = received, "received"
+        when, source, field = received, "received", ""
+    if when > received + dt.timedelta(seconds=max_clock_skew_s):
+        raise InvalidInput(
+            f"captured at {when.isoformat()} ({source}), later than the server's clock "
+            f"{received.isoformat()} plus the allowed skew of {max_clock_skew_s:g} s "
+            "(PHOTO_MAX_CLOCK_SKEW_S): is the camera's clock set?",
+            field=field,
+        )
     key = photo_key(camera.id, sha, image.ext)
     already_stored = storage.exists(key)
     storage.put(key, data)  # atomic: temp file, fsync, rename
@@ -218,7 +259,9 @@ def ingest_photo(
     )
     session.add(photo)
     session.flush()
-    _advance_latest(session, camera, photo)
+    _advance_latest(
+        session, camera, photo, future=received + dt.timedelta(seconds=max_clock_skew_s)
+    )
     from services.events import publish
 
     publish(session, "photo.created", photo_event(photo, camera))
@@ -229,15 +272,21 @@ def ingest_photo(
     return IngestResult(photo, created=True)
 
 
-def _advance_latest(session: Session, camera: Camera, photo: Photo) -> None:
+def _advance_latest(session: Session, camera: Camera, photo: Photo, *, future: dt.datetime) -> None:
     """Point the camera at this photo if it is the newest by capture time (atomic UPDATE, so
-    concurrent uploads cannot move it backwards)."""
+    concurrent uploads cannot move it backwards). A latest photo captured after `future`
+    (now plus the allowed skew: stored before such times were refused) gives way too, so it
+    cannot pin "latest" forever."""
     newer = select(Photo.captured_at).where(Photo.id == Camera.latest_photo_id).scalar_subquery()
     session.execute(
         update(Camera)
         .where(
             Camera.id == camera.id,
-            or_(Camera.latest_photo_id.is_(None), and_(newer <= photo.captured_at)),
+            or_(
+                Camera.latest_photo_id.is_(None),
+                and_(newer <= photo.captured_at),
+                and_(newer > future),
+            ),
         )
         .values(latest_photo_id=photo.id)
         .execution_options(synchronize_session=False)
@@ -275,10 +324,28 @@ def photo_event(photo: Photo, camera: Camera) -> dict[str, object]:
 
 
 def remove_if_orphan(session: Session, storage: Storage, key: str) -> None:
-    """After a rollback: delete the file unless a committed row refers to it."""
-    bind = session.get_bind()
-    with bind.connect() as conn:
-        used = conn.execute(select(Photo.id).where(Photo.storage_key == key).limit(1)).first()
+    """After a rollback: delete the file unless a committed row refers to it.
+
+    The question is asked on a fresh connection, since the session's own may be the one
+    that broke. When the database cannot answer at all (the outage that made the commit
+    fail), the file is deleted anyway: the transaction that wrote it is known to have rolled
+    back, and the only committed row that could share this content-addressed key is a
+    concurrent upload of the same bytes to the same camera that also found no file before
+    writing. A COMMIT whose reply was lost is the rare case this gets wrong; `flask photos
+    sweep` reports such a row as a photo whose file is missing."""
+    remove_unless_referenced(session, storage, key, Photo.storage_key)
+
+
+def remove_unless_referenced(session: Session, storage: Storage, key: str, column: Any) -> None:
+    """Delete `key` from storage unless a committed row has `column == key` (see
+    `remove_if_orphan`); a database that cannot be asked does not keep the file."""
+    try:
+        bind = session.get_bind()
+        with bind.connect() as conn:
+            used = conn.execute(select(column).where(column == key).limit(1)).first()
+    except SQLAlchemyError as exc:
+        log.warning("cannot check whether %s is still used (%s); removing it", key, exc)
+        used = None
     if used is None:
         storage.delete(key)
-        log.info("removed %s: its photo row was rolled back", key)
+        log.info("removed %s: its row was rolled back", key)
