@@ -15,6 +15,7 @@ from app.api.localize_schemas import (
     TrajectoryFramesOut,
     TrajectoryIn,
     TrajectoryOut,
+    matching_options,
 )
 from app.auth import current_principal, token_auth
 from app.extensions import db, storage
@@ -70,11 +71,13 @@ def create_trajectory(body: TrajectoryIn) -> dict[str, Any]:
     """Upload a zipped sequence (manifest.json + frames); it is localised in a job."""
     traj = trajectories.create_trajectory(
         db.session, storage(), queue(), _read(body.file), name=body.name,
-        params=body.params.model_dump(exclude_none=True) if body.params else {},
+        params=body.params.model_dump(exclude_unset=True, exclude_none=True)
+        if body.params else {},
         alignment_id=body.alignment_id,
         limits={"max_bytes": _setting("TRAJECTORY_MAX_BYTES"),
-                "max_uncompressed": _setting("TRAJECTORY_MAX_UNCOMPRESSED")},
-        created_by=current_principal().name,
+                "max_uncompressed": _setting("TRAJECTORY_MAX_UNCOMPRESSED"),
+                "max_pixels": _setting("LOCALIZE_MAX_PIXELS")},
+        check_params=matching_options, created_by=current_principal().name,
     )  # fmt: skip
     return trajectories.trajectory_dict(db.session, traj)
 

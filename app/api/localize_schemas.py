@@ -7,9 +7,10 @@ import datetime as dt
 from typing import Annotated, Any, Literal
 
 from apiflask.fields import UploadFile
-from pydantic import Field, Json
+from pydantic import Field, Json, ValidationError
 
 from app.api.schemas import Finite, In, JobOut, Out
+from services.errors import InvalidInput
 from services.localization.adapters import ADAPTERS
 from services.localization.matching import DETECTORS
 from services.localization.pose import ESTIMATORS
@@ -61,6 +62,20 @@ class MatchingOptions(In):
         description="template: refuse a fit with which fewer than this share of the fine "
         "matches agree (default 0.75)",
     )
+
+
+def matching_options(spec: Any, field: str) -> dict[str, Any]:
+    """`spec` (a trajectory manifest's `params`) validated as POST /localize's options:
+    the options it sets, or InvalidInput naming the first bad one (`manifest.params.x`)."""
+    try:
+        options = MatchingOptions.model_validate(spec)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        loc = ".".join(str(part) for part in first["loc"])
+        raise InvalidInput(
+            f"{loc or 'params'}: {first['msg']}", field=f"{field}.{loc}" if loc else field
+        ) from exc
+    return options.model_dump(exclude_unset=True, exclude_none=True)
 
 
 class LocalizeParams(MatchingOptions):

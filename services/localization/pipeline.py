@@ -18,12 +18,12 @@ from __future__ import annotations
 import io
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import IO, Any
 
 import cv2
 import numpy as np
 
-from services.errors import InvalidInput
+from services.errors import InvalidInput, PayloadTooLarge
 from services.geometry.camera import camera_center, project_points
 from services.geometry.frames import AxisMapping, posed_camera
 from services.localization import adapters, dense, lifting, matching, pose
@@ -130,6 +130,25 @@ def load_xyz(data: bytes, shape: tuple[int, int], field_name: str = "xyz") -> np
             f"{field_name} is NaN everywhere: the render shows nothing", field=field_name
         )
     return arr
+
+
+def check_xyz_header(stream: IO[bytes], shape: tuple[int, int], field_name: str) -> None:
+    """`load_xyz`'s dtype and shape rules from the .npy header alone (nothing else read)."""
+    try:
+        fmt = np.lib.format
+        version = fmt.read_magic(stream)
+        read = fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0
+        arr_shape, _, dtype = read(stream)
+    except Exception as exc:  # noqa: BLE001  (numpy raises ValueError, EOFError, OSError…)
+        raise InvalidInput(f"{field_name} is not a readable .npy array", field=field_name) from exc
+    if dtype != np.float32:
+        raise InvalidInput(f"{field_name} must be float32, not {dtype}", field=field_name)
+    h, w = shape
+    if tuple(arr_shape) != (h, w, 3):
+        raise InvalidInput(
+            f"{field_name} must have shape ({h}, {w}, 3) like the image, not {tuple(arr_shape)}",
+            field=field_name,
+        )
 
 
 def check_intrinsics(K: Any, width: int, height: int, field_name: str = "params.K") -> np.ndarray:
@@ -489,17 +508,34 @@ def _num(v: float | None) -> float | None:
     return None if v is None or not np.isfinite(v) else float(v)
 
 
-def image_size(data: bytes, field_name: str) -> tuple[int, int]:
-    """(width, height) from the header alone (no decoding), 422 naming the field."""
+def image_size(source: bytes | IO[bytes], field_name: str) -> tuple[int, int]:
+    """(width, height) from the header alone (no decoding), 422 naming the field. `source`
+    is the bytes or a readable file (a zip member: only its first bytes are inflated)."""
     from PIL import Image, UnidentifiedImageError
 
+    stream = io.BytesIO(source) if isinstance(source, bytes | bytearray) else source
     try:
-        with Image.open(io.BytesIO(data)) as im:
+        with Image.open(stream) as im:
             return im.size
-    except (UnidentifiedImageError, OSError, ValueError) as exc:
+    except Image.DecompressionBombError as exc:  # when Pillow's own limit is switched on
+        raise PayloadTooLarge(f"{field_name} has too many pixels", field=field_name) from exc
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
         raise InvalidInput(
             f"{field_name} is not a readable PNG or JPEG image", field=field_name
         ) from exc
+
+
+def check_image_pixels(
+    source: bytes | IO[bytes], field_name: str, max_pixels: int
+) -> tuple[int, int]:
+    """(width, height) from the header, 413 naming the field when there are more than
+    `max_pixels` (LOCALIZE_MAX_PIXELS): refused before anything is decoded."""
+    w, h = image_size(source, field_name)
+    if w * h > max_pixels:
+        raise PayloadTooLarge(
+            f"{field_name} has {w}×{h} pixels, more than {max_pixels}", field=field_name
+        )
+    return w, h
 
 
 def localize_upload(
@@ -513,12 +549,8 @@ def localize_upload(
     onnx_range: str = "tanh",
 ) -> dict[str, Any]:
     """POST /localize: validate the three files and the parameters, localise, answer."""
-    from services.errors import PayloadTooLarge
-
     for data, name in ((image, "image"), (render, "render")):
-        w, h = image_size(data, name)
-        if w * h > max_pixels:
-            raise PayloadTooLarge(f"{name} has {w}×{h} pixels, more than {max_pixels}", field=name)
+        check_image_pixels(data, name, max_pixels)
     photo = decode_image(image, "image")
     model = decode_image(render, "render")
     check_pair(photo, model)

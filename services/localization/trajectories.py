@@ -26,14 +26,15 @@ import io
 import json
 import posixpath
 import zipfile
-from typing import Any
+from collections.abc import Callable
+from typing import IO, Any
 
 import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from models import DeviceAlignment, Job, Site, Trajectory, TrajectoryFrame
-from services import jobs, uow
+from services import jobs, safejson, uow
 from services.errors import InvalidInput, NotFound, PayloadTooLarge
 from services.geometry.camera import camera_center, rotation_angle_deg
 from services.localization import alignment as align
@@ -86,9 +87,11 @@ def read_manifest(
     if MANIFEST not in members:
         raise InvalidInput(f"the zip has no {MANIFEST} at its top level", field="file")
     try:
-        manifest = json.loads(zf.read(members[MANIFEST]).decode("utf-8"))
-    except (ValueError, UnicodeDecodeError, zipfile.BadZipFile) as exc:
-        raise InvalidInput(f"{MANIFEST} is not valid JSON: {exc}", field="manifest") from exc
+        raw = zf.read(members[MANIFEST])
+    except (zipfile.BadZipFile, ValueError, OSError) as exc:
+        raise InvalidInput(f"{MANIFEST} cannot be read from the zip", field=MANIFEST) from exc
+    # bounded nesting, finite numbers: `"[" * 1000` is a 422, not a RecursionError
+    manifest = safejson.loads(raw, field=MANIFEST)
     _check_manifest(manifest, members)
     return manifest, members
 
@@ -126,6 +129,42 @@ def _check_manifest(manifest: Any, members: dict[str, zipfile.ZipInfo]) -> None:
             pipeline.check_pose(pose["R"], pose["t"], prefix=f"{where}.{key}")
 
 
+def check_frames(
+    data: bytes,
+    manifest: dict[str, Any],
+    members: dict[str, zipfile.ZipInfo],
+    *,
+    max_pixels: int,
+) -> None:
+    """What the job would refuse frame by frame, refused at upload from the headers alone
+    (nothing is decoded): too many pixels (413, /localize's LOCALIZE_MAX_PIXELS), a render
+    of another size, K that does not fit the image, an .npy map of the wrong dtype or shape.
+    Each error names the frame: `manifest.frames[3].image`."""
+    zf = zipfile.ZipFile(io.BytesIO(data))
+
+    def member(fr: dict[str, Any], key: str) -> IO[bytes]:
+        return zf.open(members[posixpath.normpath(fr[key])])
+
+    for i, fr in enumerate(manifest["frames"]):
+        where = f"manifest.frames[{i}]"
+        with member(fr, "image") as f:
+            w, h = pipeline.check_image_pixels(f, f"{where}.image", max_pixels)
+        with member(fr, "render") as f:
+            size = pipeline.check_image_pixels(f, f"{where}.render", max_pixels)
+        if size != (w, h):
+            raise InvalidInput(
+                f"the render is {size[0]}×{size[1]} but the image is {w}×{h}: they must be "
+                "the same size",
+                field=f"{where}.render",
+            )
+        own_k = fr.get("K") is not None
+        pipeline.check_intrinsics(
+            fr["K"] if own_k else manifest.get("K"), w, h, f"{where}.K" if own_k else "manifest.K"
+        )
+        with member(fr, "xyz") as f:
+            pipeline.check_xyz_header(f, (h, w), f"{where}.xyz")
+
+
 def create_trajectory(
     session: Session,
     storage: Any,
@@ -136,17 +175,22 @@ def create_trajectory(
     params: dict[str, Any],
     alignment_id: int | None,
     limits: dict[str, int],
+    check_params: Callable[[Any, str], dict[str, Any]],
     created_by: str | None,
 ) -> Trajectory:
-    """Validate, store the zip, record the trajectory and queue its job."""
-    manifest, _ = read_manifest(
+    """Validate the whole upload (`check_params(spec, field)` validates the manifest's
+    `params` as POST /localize's options, raising InvalidInput naming the field), store the
+    zip, record the trajectory and queue its job."""
+    manifest, members = read_manifest(
         data, max_bytes=limits["max_bytes"], max_uncompressed=limits["max_uncompressed"]
     )
+    manifest_params = check_params(manifest.get("params") or {}, "manifest.params")
+    check_frames(data, manifest, members, max_pixels=limits["max_pixels"])
     if manifest.get("pose_frame", "model") == "device" and alignment_id is None:
         raise InvalidInput("device poses need an alignment_id", field="alignment_id")
     if alignment_id is not None and session.get(DeviceAlignment, alignment_id) is None:
         raise InvalidInput(f"device alignment {alignment_id} does not exist", field="alignment_id")
-    merged = {**(manifest.get("params") or {}), **params}
+    merged = {**manifest_params, **params}
     traj = Trajectory(
         name=name or manifest.get("name"),
         alignment_id=alignment_id,

@@ -83,7 +83,7 @@ def _bad_zips():
         "not_a_zip": (b"PK\x03\x04 certainly not a zip", "file"),
         "no_manifest": (_zip(manifest="", extra=None).replace(b"manifest.json", b"manifest.jsox"),
                         "file"),  # fmt: skip
-        "manifest_not_json": (_zip(manifest="{oops"), "manifest"),
+        "manifest_not_json": (_zip(manifest="{oops"), "manifest.json"),
         "missing_file": (_zip(drop="f1/xyz.npy"), "manifest.frames[1].xyz"),
         "zip_slip": (_zip(extra={"../../etc/evil": b"x"}), "file"),
         "no_frames": (_zip(manifest={"K": fr.K.tolist(), "frames": []}), "manifest.frames"),
