@@ -164,15 +164,26 @@ class IngestResult:
     created: bool
 
 
-def _aware(when: dt.datetime, tz_name: str) -> dt.datetime:
+def _aware(when: dt.datetime, tz_name: str, field: str) -> dt.datetime:
     """Camera clocks without an offset are read in the site's time zone."""
-    if when.tzinfo is not None:
-        return when.astimezone(dt.UTC)
     try:
-        zone = zoneinfo.ZoneInfo(tz_name)
-    except (zoneinfo.ZoneInfoNotFoundError, ValueError):
-        zone = zoneinfo.ZoneInfo("UTC")
-    return when.replace(tzinfo=zone).astimezone(dt.UTC)
+        if when.tzinfo is not None:
+            return when.astimezone(dt.UTC)
+        try:
+            zone = zoneinfo.ZoneInfo(tz_name)
+        except (zoneinfo.ZoneInfoNotFoundError, ValueError):
+            zone = zoneinfo.ZoneInfo("UTC")
+        return when.replace(tzinfo=zone).astimezone(dt.UTC)
+    except OverflowError as exc:  # 9999-12-31T23:59-05:00 has no UTC time
+        raise InvalidInput(f"{when.isoformat()} is out of range in UTC", field=field) from exc
+
+
+def _plus_seconds(when: dt.datetime, seconds: float) -> dt.datetime:
+    """`when + seconds`, saturating at the largest datetime (a skew set very large)."""
+    try:
+        return when + dt.timedelta(seconds=seconds)
+    except OverflowError:
+        return dt.datetime.max.replace(tzinfo=dt.UTC)
 
 
 def photo_key(camera_id: int, sha256: str, ext: str) -> str:
@@ -222,14 +233,15 @@ def ingest_photo(
     received = now or dt.datetime.now(dt.UTC)
     tz_name = camera.asset.site.timezone
     if captured_at is not None:
-        when, source = _aware(captured_at, tz_name), "form"
         field = "captured_at"
+        when, source = _aware(captured_at, tz_name, field), "form"
     elif image.exif_captured_at is not None:
-        when, source = _aware(image.exif_captured_at, tz_name), "exif"
         field = f"file.exif.{image.exif_tag}"
+        when, source = _aware(image.exif_captured_at, tz_name, field), "exif"
     else:
         when, source, field = received, "received", ""
-    if when > received + dt.timedelta(seconds=max_clock_skew_s):
+    latest_allowed = _plus_seconds(received, max_clock_skew_s)
+    if when > latest_allowed:
         raise InvalidInput(
             f"captured at {when.isoformat()} ({source}), later than the server's clock "
             f"{received.isoformat()} plus the allowed skew of {max_clock_skew_s:g} s "
@@ -259,9 +271,7 @@ def ingest_photo(
     )
     session.add(photo)
     session.flush()
-    _advance_latest(
-        session, camera, photo, future=received + dt.timedelta(seconds=max_clock_skew_s)
-    )
+    _advance_latest(session, camera, photo, future=latest_allowed)
     from services.events import publish
 
     publish(session, "photo.created", photo_event(photo, camera))
