@@ -422,7 +422,8 @@ def plots(results: list[dict[str, Any]]) -> tuple[bytes, bytes]:
     ax.set_ylabel("share of localised frames")
     ax.set_ylim(0, 1.02)
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(loc="lower right")
+    if ax.get_legend_handles_labels()[0]:  # no localised frame: no curve, no legend (a warning)
+        ax.legend(loc="lower right")
     fig.tight_layout()
     return rmse_png, _png(fig)
 

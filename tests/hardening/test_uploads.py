@@ -175,6 +175,9 @@ def test_a_bad_frame_is_refused_at_upload_naming_the_frame(api, app):
     )
     assert r.status_code == 202, r.get_json()
     assert r.get_json()["params"] == {"min_inliers": 12, "detector": "akaze"}
+    # its job ran (JOBS_URL=immediate) and, with no frame localised, still made its plots
+    job = api.get(r.get_json()["job"]["url"], role="viewer").get_json()
+    assert job["status"] == "done", job
 
 
 def test_a_deeply_nested_manifest_is_422_not_a_500(api, app):
