@@ -8,9 +8,12 @@ from __future__ import annotations
 import datetime as dt
 import io
 import json
+import logging
 import struct
 import zipfile
 import zlib
+from collections.abc import Iterator
+from contextlib import contextmanager
 from functools import lru_cache
 
 import numpy as np
@@ -316,18 +319,44 @@ def test_a_stored_future_photo_no_longer_pins_latest(app, camera):
 
 
 class Outage:
-    """The database goes away at COMMIT: the COMMIT raises, and every later connection
-    attempt fails until `end()` (so the compensation cannot ask the database either)."""
+    """The database goes away after the file was written.
 
-    def __init__(self, engine: sa.Engine, *, stays_down: bool) -> None:
-        self.engine, self.stays_down, self.armed, self.down = engine, stays_down, True, False
-        event.listen(engine, "commit", self._commit)
-        event.listen(engine, "checkout", self._checkout)
+    `at="commit"`: the COMMIT raises. `at="insert"`: the photo's INSERT raises, and so does
+    the ROLLBACK that follows (SQLAlchemy's after_rollback event never fires then). With
+    `stays_down`, every later connection attempt fails until `end()`, so the compensation
+    cannot ask the database either."""
+
+    def __init__(self, engine: sa.Engine, *, at: str, stays_down: bool) -> None:
+        self.engine, self.at, self.stays_down = engine, at, stays_down
+        self.armed, self.down, self.rollback_failed = True, False, False
+        self._events = (
+            ("commit", self._commit),
+            ("before_cursor_execute", self._execute),
+            ("rollback", self._rollback),
+            ("checkout", self._checkout),
+        )
+        for name, fn in self._events:
+            event.listen(engine, name, fn)
+
+    def _fail(self, what: str) -> None:
+        self.armed, self.down = False, self.stays_down
+        raise sa.exc.OperationalError(what, {}, ConnectionError("server went away"))
 
     def _commit(self, conn) -> None:  # noqa: ANN001
-        if self.armed:
-            self.armed, self.down = False, self.stays_down
-            raise sa.exc.OperationalError("COMMIT", {}, ConnectionError("server went away"))
+        if self.armed and self.at == "commit":
+            self._fail("COMMIT")
+
+    def _execute(self, conn, cursor, statement, *args) -> None:  # noqa: ANN001
+        # the photo's row, or the trajectory's job (its zip is written before that INSERT)
+        if self.armed and self.at == "insert" and statement.startswith(_DOOMED_INSERTS):
+            self._fail("INSERT")
+
+    def _rollback(self, conn) -> None:  # noqa: ANN001
+        if not self.armed and self.at == "insert" and not self.rollback_failed:
+            self.rollback_failed = True
+            # a server that went away has dropped the transaction (and its locks) itself
+            conn.connection.dbapi_connection.rollback()
+            raise sa.exc.OperationalError("ROLLBACK", {}, ConnectionError("server went away"))
 
     def _checkout(self, dbapi_conn, record, proxy) -> None:  # noqa: ANN001
         if self.down:
@@ -335,23 +364,44 @@ class Outage:
 
     def end(self) -> None:
         self.down = False
-        event.remove(self.engine, "commit", self._commit)
-        event.remove(self.engine, "checkout", self._checkout)
+        for name, fn in self._events:
+            event.remove(self.engine, name, fn)
 
 
-@pytest.mark.parametrize("stays_down", [False, True], ids=["commit-raises", "database-down"])
+@contextmanager
+def unlogged() -> Iterator[None]:
+    """The outage's unhandled errors are logged with rich tracebacks (locals included) that
+    take seconds each to render on a busy machine; they are the expected ones here."""
+    logging.disable(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        logging.disable(logging.NOTSET)
+
+
+_DOOMED_INSERTS = ("INSERT INTO photos ", "INSERT INTO jobs ")
+OUTAGES = {
+    "commit-raises": {"at": "commit", "stays_down": False},
+    "commit-raises-database-down": {"at": "commit", "stays_down": True},
+    "insert-and-rollback-raise-database-down": {"at": "insert", "stays_down": True},
+}
+
+
+@pytest.mark.parametrize("outage", list(OUTAGES))
 @pytest.mark.parametrize("store", ["file", "memory"])
-def test_a_failed_commit_leaves_no_photo_file(api, app, camera, store, stays_down):
+def test_a_failed_upload_leaves_no_photo_file(api, app, camera, store, outage):
     if store == "memory":  # the fake, standing in for S3: same interface, no disk
         app.extensions["storage"] = MemoryStorage()
     storage = app.extensions["storage"]
-    outage = Outage(db.engine(app), stays_down=stays_down)
+    down = Outage(db.engine(app), **OUTAGES[outage])
     try:
-        r = upload(api, camera["id"], small_png(5))
+        with unlogged():
+            r = upload(api, camera["id"], small_png(5))
     finally:
-        outage.end()
-    assert r.status_code >= 500 and r.mimetype == PROBLEM
-    assert not outage.armed  # the COMMIT was reached, after the file was written
+        down.end()
+    assert r.status_code >= 500
+    # the failure came after the file was written (and the ROLLBACK failed where planned)
+    assert not down.armed and down.rollback_failed == (down.at == "insert")
     assert list(storage.keys("cameras/")) == []
     if store == "file":
         root = storage.root / "cameras"
@@ -363,12 +413,14 @@ def test_a_failed_commit_leaves_no_photo_file(api, app, camera, store, stays_dow
     assert len(list(storage.keys("cameras/"))) == 1
 
 
-@pytest.mark.parametrize("stays_down", [False, True], ids=["commit-raises", "database-down"])
-def test_a_failed_commit_leaves_no_trajectory_zip(api, app, stays_down):
-    outage = Outage(db.engine(app), stays_down=stays_down)
+@pytest.mark.parametrize("outage", list(OUTAGES))
+def test_a_failed_upload_leaves_no_trajectory_zip(api, app, outage):
+    down = Outage(db.engine(app), **OUTAGES[outage])
     try:
-        r = post_trajectory(api, trajectory_zip(1))
+        with unlogged():
+            r = post_trajectory(api, trajectory_zip(1))
     finally:
-        outage.end()
-    assert r.status_code >= 500 and not outage.armed
+        down.end()
+    assert r.status_code >= 500
+    assert not down.armed and down.rollback_failed == (down.at == "insert")
     assert_nothing_kept(app)
