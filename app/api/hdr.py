@@ -35,6 +35,7 @@ def upload_hdr(camera_id: int, body: HdrUploadIn) -> tuple[dict[str, Any], int, 
         uploaded_by=current_principal().name,
         max_bytes=limit,
         max_pixels=current_app.config["PHOTO_MAX_PIXELS"],
+        max_clock_skew_s=float(current_app.config["PHOTO_MAX_CLOCK_SKEW_S"]),
     )
     out = hdr.hdr_set_dict(db.session, hdr_set)
     return out, 201, {"Location": out["photo"]["url"]}

@@ -30,7 +30,7 @@ from sqlalchemy.orm import Session
 from models import CameraResponse, HdrSet, Photo
 from services.catalog import get_camera
 from services.errors import InvalidInput
-from services.photos.ingest import ingest_photo
+from services.photos.ingest import DEFAULT_MAX_CLOCK_SKEW_S, ingest_photo
 from services.photos.serving import photo_meta
 
 METHODS = ("debevec", "mertens")
@@ -207,6 +207,7 @@ def create_hdr_set(
     uploaded_by: str | None = None,
     max_bytes: int,
     max_pixels: int,
+    max_clock_skew_s: float = DEFAULT_MAX_CLOCK_SKEW_S,
 ) -> HdrSet:
     """Keep the brackets as photos (with their exposure), merge them, keep the merge as a
     16-bit and an 8-bit photo (the 8-bit one becomes the camera's latest)."""
@@ -232,6 +233,7 @@ def create_hdr_set(
                 uploaded_by=uploaded_by,
                 max_bytes=max_bytes,
                 max_pixels=max_pixels,
+                max_clock_skew_s=max_clock_skew_s,
             ).photo
         )
     images = [decode(b) for b in brackets]
@@ -263,6 +265,7 @@ def create_hdr_set(
         uploaded_by=uploaded_by,
         max_bytes=max_bytes * 4,
         max_pixels=max_pixels,
+        max_clock_skew_s=max_clock_skew_s,
     ).photo
     photo8 = ingest_photo(
         session,
@@ -273,6 +276,7 @@ def create_hdr_set(
         uploaded_by=uploaded_by,
         max_bytes=max_bytes * 4,
         max_pixels=max_pixels,
+        max_clock_skew_s=max_clock_skew_s,
     ).photo
     stats: dict[str, Any] = {
         "elapsed_ms": elapsed_ms,
