@@ -67,6 +67,16 @@ def localize(body: LocalizeIn) -> dict[str, Any]:
 @bp.auth_required(token_auth, **EDIT)
 @bp.input(TrajectoryIn, location="form_and_files", arg_name="body")
 @bp.output(TrajectoryOut, status_code=202)
+@bp.doc(
+    responses={
+        413: "the zip exceeds TRAJECTORY_MAX_BYTES or TRAJECTORY_MAX_UNCOMPRESSED, or a "
+        "frame's image or render has more than LOCALIZE_MAX_PIXELS (field "
+        "manifest.frames[i].image)",
+        422: "checked before anything is stored: the zip, manifest.json (JSON nested at most "
+        "64 deep, finite numbers), manifest.params (as /localize's options), and each frame "
+        "from its headers (manifest.frames[i].render size, .K, .xyz dtype and shape)",
+    }
+)
 def create_trajectory(body: TrajectoryIn) -> dict[str, Any]:
     """Upload a zipped sequence (manifest.json + frames); it is localised in a job."""
     traj = trajectories.create_trajectory(
