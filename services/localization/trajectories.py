@@ -26,7 +26,9 @@ import io
 import json
 import posixpath
 import zipfile
-from collections.abc import Callable
+import zlib
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import IO, Any
 
 import numpy as np
@@ -44,6 +46,9 @@ from services.photos.ingest import remove_unless_referenced
 MANIFEST = "manifest.json"
 MAX_FRAMES = 5000
 JOB_KIND = "localize.trajectory"
+# What reading a member of a hostile zip can raise (zlib.error is not an OSError).
+_ZIP_READ_ERRORS = (zipfile.BadZipFile, NotImplementedError, RuntimeError, OSError, EOFError,
+                    zlib.error)  # fmt: skip
 CSV_COLUMNS = (
     "index", "name", "status", "inliers", "matches", "rmse_before_px", "rmse_after_px",
     "rotation_error_deg", "translation_error_m", "rotation_error_before_deg",
@@ -88,7 +93,7 @@ def read_manifest(
         raise InvalidInput(f"the zip has no {MANIFEST} at its top level", field="file")
     try:
         raw = zf.read(members[MANIFEST])
-    except (zipfile.BadZipFile, ValueError, OSError) as exc:
+    except (*_ZIP_READ_ERRORS, ValueError) as exc:
         raise InvalidInput(f"{MANIFEST} cannot be read from the zip", field=MANIFEST) from exc
     # bounded nesting, finite numbers: `"[" * 1000` is a 422, not a RecursionError
     manifest = safejson.loads(raw, field=MANIFEST)
@@ -142,14 +147,19 @@ def check_frames(
     Each error names the frame: `manifest.frames[3].image`."""
     zf = zipfile.ZipFile(io.BytesIO(data))
 
-    def member(fr: dict[str, Any], key: str) -> IO[bytes]:
-        return zf.open(members[posixpath.normpath(fr[key])])
+    @contextmanager
+    def member(fr: dict[str, Any], key: str, field: str) -> Iterator[IO[bytes]]:
+        try:
+            with zf.open(members[posixpath.normpath(fr[key])]) as f:
+                yield f
+        except _ZIP_READ_ERRORS as exc:  # a corrupt or unsupported member, e.g. Deflate64
+            raise InvalidInput(f"{fr[key]!r} cannot be read from the zip", field=field) from exc
 
     for i, fr in enumerate(manifest["frames"]):
         where = f"manifest.frames[{i}]"
-        with member(fr, "image") as f:
+        with member(fr, "image", f"{where}.image") as f:
             w, h = pipeline.check_image_pixels(f, f"{where}.image", max_pixels)
-        with member(fr, "render") as f:
+        with member(fr, "render", f"{where}.render") as f:
             size = pipeline.check_image_pixels(f, f"{where}.render", max_pixels)
         if size != (w, h):
             raise InvalidInput(
@@ -161,7 +171,7 @@ def check_frames(
         pipeline.check_intrinsics(
             fr["K"] if own_k else manifest.get("K"), w, h, f"{where}.K" if own_k else "manifest.K"
         )
-        with member(fr, "xyz") as f:
+        with member(fr, "xyz", f"{where}.xyz") as f:
             pipeline.check_xyz_header(f, (h, w), f"{where}.xyz")
 
 

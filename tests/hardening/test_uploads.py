@@ -76,13 +76,16 @@ def K_for(width: int, height: int) -> list[list[float]]:
 IDENTITY = {"R": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "t": [0, 0, 0]}
 
 
-def trajectory_zip(n: int = 4, *, images_by_frame=None, manifest_extra=None, frame_extra=None):
+def trajectory_zip(
+    n: int = 4, *, images_by_frame=None, manifest_extra=None, frame_extra=None, deflate=False
+):
     """A zip of `n` small frames; `images_by_frame[i]` replaces frame i's image bytes,
     `frame_extra[i]` adds keys to frame i's entry, `manifest_extra` to the manifest."""
     buf = io.BytesIO()
     frames = []
     xyz = np.zeros((H, W, 3), np.float32)
-    with zipfile.ZipFile(buf, "w") as z:
+    method = zipfile.ZIP_DEFLATED if deflate else zipfile.ZIP_STORED
+    with zipfile.ZipFile(buf, "w", method) as z:
         for i in range(n):
             names = {"image": f"f{i}.png", "render": f"f{i}_r.png", "xyz": f"f{i}.npy"}
             z.writestr(names["image"], (images_by_frame or {}).get(i) or small_png(i))
@@ -169,6 +172,14 @@ def test_a_bad_frame_is_refused_at_upload_naming_the_frame(api, app):
         r = post_trajectory(api, data)
         assert r.status_code == 422, (field, r.get_json())
         assert field_of(r) == field, r.get_json()
+    # a member whose deflate stream is damaged (zlib.error, not an OSError) is a 422 too
+    data = bytearray(trajectory_zip(frame_extra={}, deflate=True))
+    info = zipfile.ZipFile(io.BytesIO(bytes(data))).getinfo("f2.png")
+    start = info.header_offset + 30 + len(info.filename) + len(info.extra)
+    data[start : start + 16] = b"\xff" * 16
+    r = post_trajectory(api, bytes(data))
+    assert r.status_code == 422, r.get_json()
+    assert field_of(r) == "manifest.frames[2].image", r.get_json()
     assert_nothing_kept(app)
     # the same checks let a sound upload through, with the params it set (not the defaults)
     r = post_trajectory(
