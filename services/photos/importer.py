@@ -14,7 +14,7 @@ from pathlib import Path
 from sqlalchemy.orm import Session
 
 from services.errors import DomainError
-from services.photos.ingest import IngestResult, inspect_image
+from services.photos.ingest import IngestResult, exif_capture_time
 from services.photos.storage import Storage
 
 log = logging.getLogger(__name__)
@@ -112,11 +112,8 @@ def watch(
 
 def file_time(path: Path) -> dt.datetime:
     """A file's capture time: its EXIF time if it has one, else its modification time."""
-    data = path.read_bytes()
-    try:
-        exif = inspect_image(data, max_pixels=10**9).exif_captured_at
-    except DomainError:
-        exif = None
+    # the header is enough: sorting a folder by time must not decode every photo in it
+    exif = exif_capture_time(path.read_bytes())
     if exif is not None:
         return exif if exif.tzinfo else exif.replace(tzinfo=dt.UTC)
     return dt.datetime.fromtimestamp(path.stat().st_mtime, dt.UTC)

@@ -158,6 +158,16 @@ def inspect_image(
         )
 
 
+def exif_capture_time(data: bytes) -> dt.datetime | None:
+    """The EXIF capture time of an image, read from its header alone (no pixel is decoded);
+    None when there is none or the bytes are no image."""
+    try:
+        with Image.open(io.BytesIO(data)) as img:
+            return _exif_time(img)[0]
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError, EOFError):
+        return None
+
+
 @dataclass(frozen=True)
 class IngestResult:
     photo: Photo

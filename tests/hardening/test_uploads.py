@@ -435,3 +435,18 @@ def test_a_failed_upload_leaves_no_trajectory_zip(api, app, outage):
     assert r.status_code >= 500
     assert not down.armed and down.rollback_failed == (down.at == "insert")
     assert_nothing_kept(app)
+
+
+def test_a_folder_is_sorted_by_exif_time_without_decoding_it(tmp_path, decode_spy):
+    """`flask photos replay` orders a folder by capture time: from the headers alone."""
+    from services.photos.importer import file_time
+
+    when = dt.datetime(2021, 5, 4, 3, 2, 1)
+    path = tmp_path / "a.jpg"
+    path.write_bytes(images.jpeg(W, H, seed=9, when=when, offset="+02:00"))
+    got = file_time(path)
+    assert got == when.replace(tzinfo=dt.timezone(dt.timedelta(hours=2)))
+    assert decode_spy == []
+    broken = tmp_path / "b.jpg"
+    broken.write_bytes(b"not an image")
+    assert file_time(broken).tzinfo is not None  # its modification time
