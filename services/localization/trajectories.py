@@ -26,22 +26,29 @@ import io
 import json
 import posixpath
 import zipfile
-from typing import Any
+import zlib
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from typing import IO, Any
 
 import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from models import DeviceAlignment, Job, Site, Trajectory, TrajectoryFrame
-from services import jobs
+from services import jobs, safejson, uow
 from services.errors import InvalidInput, NotFound, PayloadTooLarge
 from services.geometry.camera import camera_center, rotation_angle_deg
 from services.localization import alignment as align
 from services.localization import pipeline
+from services.photos.ingest import remove_unless_referenced
 
 MANIFEST = "manifest.json"
 MAX_FRAMES = 5000
 JOB_KIND = "localize.trajectory"
+# What reading a member of a hostile zip can raise (zlib.error is not an OSError).
+_ZIP_READ_ERRORS = (zipfile.BadZipFile, NotImplementedError, RuntimeError, OSError, EOFError,
+                    zlib.error)  # fmt: skip
 CSV_COLUMNS = (
     "index", "name", "status", "inliers", "matches", "rmse_before_px", "rmse_after_px",
     "rotation_error_deg", "translation_error_m", "rotation_error_before_deg",
@@ -85,9 +92,11 @@ def read_manifest(
     if MANIFEST not in members:
         raise InvalidInput(f"the zip has no {MANIFEST} at its top level", field="file")
     try:
-        manifest = json.loads(zf.read(members[MANIFEST]).decode("utf-8"))
-    except (ValueError, UnicodeDecodeError, zipfile.BadZipFile) as exc:
-        raise InvalidInput(f"{MANIFEST} is not valid JSON: {exc}", field="manifest") from exc
+        raw = zf.read(members[MANIFEST])
+    except (*_ZIP_READ_ERRORS, ValueError) as exc:
+        raise InvalidInput(f"{MANIFEST} cannot be read from the zip", field=MANIFEST) from exc
+    # bounded nesting, finite numbers: `"[" * 1000` is a 422, not a RecursionError
+    manifest = safejson.loads(raw, field=MANIFEST)
     _check_manifest(manifest, members)
     return manifest, members
 
@@ -125,6 +134,47 @@ def _check_manifest(manifest: Any, members: dict[str, zipfile.ZipInfo]) -> None:
             pipeline.check_pose(pose["R"], pose["t"], prefix=f"{where}.{key}")
 
 
+def check_frames(
+    data: bytes,
+    manifest: dict[str, Any],
+    members: dict[str, zipfile.ZipInfo],
+    *,
+    max_pixels: int,
+) -> None:
+    """What the job would refuse frame by frame, refused at upload from the headers alone
+    (nothing is decoded): too many pixels (413, /localize's LOCALIZE_MAX_PIXELS), a render
+    of another size, K that does not fit the image, an .npy map of the wrong dtype or shape.
+    Each error names the frame: `manifest.frames[3].image`."""
+    zf = zipfile.ZipFile(io.BytesIO(data))
+
+    @contextmanager
+    def member(fr: dict[str, Any], key: str, field: str) -> Iterator[IO[bytes]]:
+        try:
+            with zf.open(members[posixpath.normpath(fr[key])]) as f:
+                yield f
+        except _ZIP_READ_ERRORS as exc:  # a corrupt or unsupported member, e.g. Deflate64
+            raise InvalidInput(f"{fr[key]!r} cannot be read from the zip", field=field) from exc
+
+    for i, fr in enumerate(manifest["frames"]):
+        where = f"manifest.frames[{i}]"
+        with member(fr, "image", f"{where}.image") as f:
+            w, h = pipeline.check_image_pixels(f, f"{where}.image", max_pixels)
+        with member(fr, "render", f"{where}.render") as f:
+            size = pipeline.check_image_pixels(f, f"{where}.render", max_pixels)
+        if size != (w, h):
+            raise InvalidInput(
+                f"the render is {size[0]}×{size[1]} but the image is {w}×{h}: they must be "
+                "the same size",
+                field=f"{where}.render",
+            )
+        own_k = fr.get("K") is not None
+        pipeline.check_intrinsics(
+            fr["K"] if own_k else manifest.get("K"), w, h, f"{where}.K" if own_k else "manifest.K"
+        )
+        with member(fr, "xyz", f"{where}.xyz") as f:
+            pipeline.check_xyz_header(f, (h, w), f"{where}.xyz")
+
+
 def create_trajectory(
     session: Session,
     storage: Any,
@@ -135,17 +185,22 @@ def create_trajectory(
     params: dict[str, Any],
     alignment_id: int | None,
     limits: dict[str, int],
+    check_params: Callable[[Any, str], dict[str, Any]],
     created_by: str | None,
 ) -> Trajectory:
-    """Validate, store the zip, record the trajectory and queue its job."""
-    manifest, _ = read_manifest(
+    """Validate the whole upload (`check_params(spec, field)` validates the manifest's
+    `params` as POST /localize's options, raising InvalidInput naming the field), store the
+    zip, record the trajectory and queue its job."""
+    manifest, members = read_manifest(
         data, max_bytes=limits["max_bytes"], max_uncompressed=limits["max_uncompressed"]
     )
+    manifest_params = check_params(manifest.get("params") or {}, "manifest.params")
+    check_frames(data, manifest, members, max_pixels=limits["max_pixels"])
     if manifest.get("pose_frame", "model") == "device" and alignment_id is None:
         raise InvalidInput("device poses need an alignment_id", field="alignment_id")
     if alignment_id is not None and session.get(DeviceAlignment, alignment_id) is None:
         raise InvalidInput(f"device alignment {alignment_id} does not exist", field="alignment_id")
-    merged = {**(manifest.get("params") or {}), **params}
+    merged = {**manifest_params, **params}
     traj = Trajectory(
         name=name or manifest.get("name"),
         alignment_id=alignment_id,
@@ -156,8 +211,12 @@ def create_trajectory(
     )
     session.add(traj)
     session.flush()
-    traj.storage_key = f"trajectories/{traj.id}/upload.zip"
-    storage.put(traj.storage_key, data)
+    key = traj.storage_key = f"trajectories/{traj.id}/upload.zip"
+    storage.put(key, data)
+    # A commit that fails (the database went away) must not leave the zip behind.
+    uow.on_rollback(
+        session, lambda: remove_unless_referenced(session, storage, key, Trajectory.storage_key)
+    )
     job = jobs.submit(session, queue, JOB_KIND, {"trajectory_id": traj.id}, created_by=created_by)
     traj.job_id = job.id
     session.flush()
@@ -373,7 +432,8 @@ def plots(results: list[dict[str, Any]]) -> tuple[bytes, bytes]:
     ax.set_ylabel("share of localised frames")
     ax.set_ylim(0, 1.02)
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(loc="lower right")
+    if ax.get_legend_handles_labels()[0]:  # no localised frame: no curve, no legend (a warning)
+        ax.legend(loc="lower right")
     fig.tight_layout()
     return rmse_png, _png(fig)
 
