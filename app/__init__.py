@@ -53,6 +53,9 @@ def create_app(test_config: dict[str, Any] | None = None) -> AvregFlask:
     _configure_errors(app)
     _configure_openapi(app)
     _configure_cli(app)
+    from app import metrics
+
+    metrics.init_app(app)
     if app.config["LATEST_PHOTO_FAST_PATH"]:
         from app.fastpath import LatestPhotoFastPath
 
@@ -127,6 +130,13 @@ def _configure_blueprints(app: APIFlask) -> None:
     @app.doc(hide=True)
     def root_health() -> tuple[dict[str, str], int]:
         return health_status()
+
+    @app.get("/metrics")
+    @app.doc(hide=True)
+    def root_metrics() -> Any:
+        from app.metrics import scrape
+
+        return scrape()
 
 
 def _configure_errors(app: APIFlask) -> None:

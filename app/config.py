@@ -48,6 +48,12 @@ def defaults(instance_path: Path) -> dict[str, Any]:
         "PHOTO_MAX_PIXELS": 64_000_000,
         "PHOTO_CACHE_BYTES": 128 * 1024 * 1024,  # per process, immutable photos by hash
         "PHOTO_SWEEP_GRACE_S": 600,  # files younger than this may belong to an upload in flight
+        # GET /metrics (app/metrics.py): scrapes from these addresses (CIDRs, comma-separated)
+        # need no token unless relayed by a proxy; others need a token with METRICS_ROLE.
+        # Multiprocess files live in PROMETHEUS_MULTIPROC_DIR, default METRICS_DIR.
+        "METRICS_ALLOW": "127.0.0.1/32,::1/128",
+        "METRICS_ROLE": "viewer",
+        "METRICS_DIR": str(instance_path / "prometheus"),
         "PAGE_LIMIT_DEFAULT": 50,
         "PAGE_LIMIT_MAX": 500,
         "LOG_LEVEL": "INFO",

@@ -20,12 +20,15 @@ from typing import Any
 from werkzeug.http import http_date, parse_etags
 
 from app.logging import log_access
+from services import metrics
 from services.auth import authenticate_token
 from services.errors import NotFound
 from services.photos import serving
 
 _PATH = re.compile(r"/api/v1/cameras/([1-9][0-9]{0,9})/photos/latest\Z")
 LATEST_CACHE = "private, no-cache"
+# the route template Flask would name: one metrics series whichever path answers
+LATEST_RULE = "/api/v1/cameras/<int:camera_id>/photos/latest"
 
 WSGIApp = Callable[[dict[str, Any], Callable[..., Any]], Iterable[bytes]]
 
@@ -63,13 +66,9 @@ class LatestPhotoFastPath:
         request_id = (environ.get("HTTP_X_REQUEST_ID") or uuid.uuid4().hex[:16])[:64]
         headers.append(("X-Request-ID", request_id))
         start_response(status, headers)
-        log_access(
-            method,
-            environ["PATH_INFO"],
-            int(status[:3]),
-            (time.perf_counter() - started) * 1000,
-            request_id,
-        )
+        elapsed = time.perf_counter() - started
+        log_access(method, environ["PATH_INFO"], int(status[:3]), elapsed * 1000, request_id)
+        metrics.observe_request(LATEST_RULE, method, int(status[:3]), elapsed)
         return [b""] if method == "HEAD" else [body]
 
     def _answer(

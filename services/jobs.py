@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import datetime as dt
 import logging
+import time
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -23,7 +24,7 @@ from huey import Huey, MemoryHuey, RedisHuey, SqliteHuey
 from sqlalchemy.orm import Session, sessionmaker
 
 from models import Job
-from services import uow
+from services import metrics, uow
 from services.errors import DomainError, NotFound
 
 log = logging.getLogger(__name__)
@@ -114,6 +115,8 @@ def run_job(session_factory: sessionmaker[Session], job_id: int, context: JobCon
         if job.status != "queued":
             return  # already run (a retried delivery)
         job.status, job.started_at = "running", dt.datetime.now(dt.UTC)
+        started, kind = time.perf_counter(), job.kind
+        wait_s = _seconds_between(job.created_at, job.started_at)
         session.commit()
         fn = _HANDLERS.get(job.kind)
         try:
@@ -134,7 +137,17 @@ def run_job(session_factory: sessionmaker[Session], job_id: int, context: JobCon
                 "job %s (%s) failed: %s\n%s", job_id, job.kind, job.error, traceback.format_exc()
             )
         job.finished_at = dt.datetime.now(dt.UTC)
+        status = job.status
         session.commit()
+    metrics.observe_job(kind, status, wait_s, time.perf_counter() - started)
+
+
+def _seconds_between(earlier: dt.datetime | None, later: dt.datetime) -> float | None:
+    if earlier is None:
+        return None
+    if earlier.tzinfo is None:
+        earlier = earlier.replace(tzinfo=dt.UTC)
+    return (later - earlier).total_seconds()
 
 
 def get_job(session: Session, job_id: int) -> Job:

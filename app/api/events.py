@@ -17,7 +17,7 @@ from app.api.schemas import In, Out
 from app.auth import token_auth
 from app.errors import problem
 from app.extensions import db
-from services import events
+from services import events, metrics
 
 VIEW = {"roles": ["viewer"]}
 _TYPE = re.compile(r"^[a-z][a-z0-9_]*(\.[a-z0-9_]+)*(\.\*)?$")
@@ -130,12 +130,17 @@ def _capped(value: float | None, cap: float | None) -> float | None:
 
 def _sse(batches: Iterator[list[dict[str, Any]]], *, retry_ms: int) -> Iterator[str]:
     yield f"retry: {retry_ms}\n\n"
+    live = False  # the first batch replays the backlog: its age is not fan-out lag
     for batch in batches:
         if not batch:
+            live = True
             yield ": keep-alive\n\n"
         for event in batch:
             data = json.dumps(event["data"], separators=(",", ":"), ensure_ascii=False)
             yield f"id: {event['id']}\nevent: {event['type']}\ndata: {data}\n\n"
+            if live:
+                metrics.observe_event_lag(event.get("created_at"))
+        live = True
 
 
 @bp.get("/events")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from flask import Response
 from sqlalchemy import text
 from sqlalchemy.exc import SQLAlchemyError
 
@@ -30,3 +31,30 @@ def health_status() -> tuple[dict[str, str], int]:
 def health() -> tuple[dict[str, str], int]:
     """Liveness and readiness."""
     return health_status()
+
+
+METRICS_DOC = {
+    200: {
+        "description": "Prometheus text exposition format 0.0.4 (see the README's Metrics "
+        "section for the metric names).",
+        "content": {"text/plain; version=0.0.4": {"schema": {"type": "string"}}},
+    },
+    401: "no token, from an address outside METRICS_ALLOW",
+    403: "the token's role does not include METRICS_ROLE",
+}
+
+
+@bp.get("/metrics")
+@bp.doc(
+    responses=METRICS_DOC,
+    description="Request latencies per route, photo ingests and rejections, job durations "
+    "and queue depth, event fan-out lag, alarms by state, SCADA last-update age per source "
+    "and registration quality per camera, summed over every gunicorn worker and job worker. "
+    "No token from an address in METRICS_ALLOW (default loopback) unless relayed by a proxy "
+    "(X-Forwarded-For); otherwise a bearer token whose role includes METRICS_ROLE (viewer).",
+)
+def metrics() -> Response:
+    """Prometheus metrics (also served at /metrics)."""
+    from app.metrics import scrape
+
+    return scrape()
