@@ -2,6 +2,7 @@
 Override with environment variables, e.g. AVREG_BIND=0.0.0.0:8000 AVREG_WORKERS=4."""
 
 import os
+from pathlib import Path
 
 bind = os.environ.get("AVREG_BIND", "127.0.0.1:8000")
 workers = int(os.environ.get("AVREG_WORKERS", "2"))
@@ -21,3 +22,26 @@ loglevel = os.environ.get("AVREG_GUNICORN_LOGLEVEL", "info")
 # connections alive, and without it the first worker to wake takes most of them and
 # saturates its core while the other idles.
 reuse_port = True
+
+# Prometheus multiprocess mode (GET /metrics sums every worker's and job worker's files):
+# the folder must be in the environment before any worker imports prometheus_client.
+_instance = os.environ.get("AVREG_INSTANCE_PATH") or str(
+    Path(__file__).resolve().parent / "instance"
+)
+os.environ.setdefault("PROMETHEUS_MULTIPROC_DIR", str(Path(_instance) / "prometheus"))
+
+
+def on_starting(server):  # noqa: ARG001  (gunicorn's hook signature)
+    """A fresh start counts afresh: drop the files of processes that no longer run (a job
+    worker that is running keeps its own)."""
+    from services.metrics import clean_multiprocess_dir, pid_alive
+
+    folder = os.environ["PROMETHEUS_MULTIPROC_DIR"]
+    os.makedirs(folder, exist_ok=True)
+    clean_multiprocess_dir(folder, pid_alive)
+
+
+def child_exit(server, worker):  # noqa: ARG001
+    from prometheus_client import multiprocess
+
+    multiprocess.mark_process_dead(worker.pid)

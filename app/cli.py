@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import click
@@ -160,6 +161,13 @@ def register_commands(app: Flask) -> None:
         """Run background jobs (state inference, trajectories, point clouds) until stopped."""
         import services.job_handlers  # noqa: F401  (registers every handler)
 
+        if not current_app.testing:
+            # Job metrics go to the folder gunicorn's /metrics reads (services/metrics.py);
+            # set before anything imports prometheus_client.
+            folder = os.environ.setdefault(
+                "PROMETHEUS_MULTIPROC_DIR", current_app.config["METRICS_DIR"]
+            )
+            os.makedirs(folder, exist_ok=True)
         queue = current_app.extensions["jobs"]
         if queue.immediate:
             raise click.ClickException("JOBS_URL=immediate runs jobs in-process; no worker")
