@@ -56,7 +56,7 @@ def create_app(test_config: dict[str, Any] | None = None) -> AvregFlask:
     from app import metrics
 
     metrics.init_app(app)
-    if app.config["LATEST_PHOTO_FAST_PATH"]:
+    if app.config["LATEST_PHOTO_FAST_PATH"] or app.config["REGISTRATION_FAST_PATH"]:
         from app.fastpath import LatestPhotoFastPath
 
         app.wsgi_app = LatestPhotoFastPath(app, app.wsgi_app)  # type: ignore[method-assign]
@@ -96,10 +96,14 @@ def _configure_storage(app: APIFlask) -> None:
     from services.auth import PrincipalCache
     from services.photos.serving import BytesCache
     from services.photos.storage import storage_from_url
+    from services.registration_serving import PresentationCache
 
     app.extensions["principal_cache"] = PrincipalCache(float(app.config["AUTH_CACHE_TTL_S"]))
     app.extensions["storage"] = storage_from_url(app.config["STORAGE_URL"])
     app.extensions["photo_cache"] = BytesCache(int(app.config["PHOTO_CACHE_BYTES"]))
+    app.extensions["registration_cache"] = PresentationCache(
+        int(app.config["REGISTRATION_CACHE_ENTRIES"])
+    )
 
 
 def _configure_jobs(app: APIFlask) -> None:

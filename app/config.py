@@ -46,6 +46,10 @@ def defaults(instance_path: Path) -> dict[str, Any]:
         # Serve plain latest-photo requests beneath Flask (app/fastpath.py); off = always Flask.
         "LATEST_PHOTO_FAST_PATH": True,
         "PHOTO_MAX_PIXELS": 64_000_000,
+        # Serialised current registrations kept per process, by ETag (registration, frame,
+        # axis mapping); and GET …/registration answered beneath Flask (app/fastpath.py).
+        "REGISTRATION_CACHE_ENTRIES": 1024,
+        "REGISTRATION_FAST_PATH": True,
         "PHOTO_CACHE_BYTES": 128 * 1024 * 1024,  # per process, immutable photos by hash
         "PHOTO_SWEEP_GRACE_S": 600,  # files younger than this may belong to an upload in flight
         # GET /metrics (app/metrics.py): scrapes from these addresses (CIDRs, comma-separated)

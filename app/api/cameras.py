@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from flask import current_app
+from flask import Response, current_app, request
 
 from app.api import bp, presenters
 from app.api.focal_scan_schemas import FocalScanOut, FocalScanQuery
@@ -26,7 +26,7 @@ from app.api.schemas import (
 )
 from app.auth import current_principal, token_auth
 from app.extensions import db
-from services import catalog, registration
+from services import catalog, registration, registration_serving
 from services.registration import CalibrationRequest, Viewer
 
 VIEW = {"roles": ["viewer"]}
@@ -132,14 +132,55 @@ def focal_scan(camera_id: int, query: FocalScanQuery) -> dict[str, Any]:
     )
 
 
+REGISTRATION_CACHE = "private, no-cache"  # a new calibration may come at any time
+REGISTRATION_HEADERS = {
+    "ETag": {
+        "schema": {"type": "string"},
+        "description": "strong: changes with the registration, the frame and the site's "
+        "axis mapping; send it back in If-None-Match",
+    },
+    "Cache-Control": {"schema": {"type": "string"}},
+}
+
+
 @bp.get("/cameras/<int:camera_id>/registration")
 @bp.auth_required(token_auth, **VIEW)
 @bp.input(FrameQuery, location="query", arg_name="query")
 @bp.output(RegistrationOut)
-def get_registration(camera_id: int, query: FrameQuery) -> dict[str, Any]:
+@bp.doc(
+    responses={
+        200: {"description": "the current registration", "headers": REGISTRATION_HEADERS},
+        304: {"description": "not modified (If-None-Match matched): no body"},
+    }
+)
+def get_registration(camera_id: int, query: FrameQuery) -> Response:
     """The current registration, posed in the requested frame (default unity)."""
-    reg = registration.current_registration(db.session, camera_id)
-    return registration.present_registration(reg, query.frame)
+    version = registration_serving.current_version(db.session, camera_id, query.frame)
+    return registration_response(version)
+
+
+def presented_registration(version: registration_serving.RegistrationVersion) -> bytes:
+    """The serialised body of `version`, from this process's cache or built once."""
+    cache = current_app.extensions["registration_cache"]
+    body: bytes | None = cache.get(version.etag)
+    if body is None:
+        reg = registration_serving.registration_of(db.session, version)
+        data = RegistrationOut.model_validate(registration.present_registration(reg, version.frame))
+        body = current_app.json.dumps(data.model_dump(mode="json", by_alias=True)).encode()
+        cache.put(version.etag, body)
+    return body
+
+
+def registration_response(version: registration_serving.RegistrationVersion) -> Response:
+    """200 with the body, or 304 when the client's If-None-Match names this version."""
+    if request.if_none_match.contains(version.etag) or request.if_none_match.star_tag:
+        response = Response(status=304)
+    else:
+        response = Response(presented_registration(version), mimetype="application/json")
+    response.set_etag(version.etag)
+    response.headers["Cache-Control"] = REGISTRATION_CACHE
+    response.headers["X-Registration-Id"] = str(version.registration_id)
+    return response
 
 
 @bp.get("/cameras/<int:camera_id>/registrations")
