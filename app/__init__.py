@@ -60,6 +60,12 @@ def create_app(test_config: dict[str, Any] | None = None) -> AvregFlask:
         from app.fastpath import LatestPhotoFastPath
 
         app.wsgi_app = LatestPhotoFastPath(app, app.wsgi_app)  # type: ignore[method-assign]
+    if hops := int(app.config["PROXY_HOPS"]):
+        from werkzeug.middleware.proxy_fix import ProxyFix
+
+        app.wsgi_app = ProxyFix(  # type: ignore[method-assign]
+            app.wsgi_app, x_for=hops, x_proto=hops, x_host=hops
+        )
     return app
 
 

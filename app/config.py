@@ -58,6 +58,9 @@ def defaults(instance_path: Path) -> dict[str, Any]:
         "METRICS_ALLOW": "127.0.0.1/32,::1/128",
         "METRICS_ROLE": "viewer",
         "METRICS_DIR": str(instance_path / "prometheus"),
+        # Proxies in front (nginx: 1) whose X-Forwarded-For/-Proto/-Host are trusted for the
+        # client address (login limits, logs) and https URLs; 0 = served directly.
+        "PROXY_HOPS": 0,
         "PAGE_LIMIT_DEFAULT": 50,
         "PAGE_LIMIT_MAX": 500,
         "LOG_LEVEL": "INFO",
