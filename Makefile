@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 FLASK := $(BIN)/flask --app wsgi
 export AVREG_INSTANCE_PATH ?= $(CURDIR)/instance
 
-.PHONY: demo test venv venv-dev chromium serve migrate bench lint clean
+.PHONY: demo test venv venv-dev chromium nginx serve migrate bench lint clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -45,7 +45,7 @@ demo: migrate $(AVREG_INSTANCE_PATH)/admin_password
 	$(BIN)/gunicorn -c gunicorn.conf.py wsgi:app
 
 ## Install what the tests need and run the whole suite.
-test: venv-dev chromium
+test: venv-dev chromium nginx
 	$(BIN)/python -m pytest -q
 
 # The browser tests drive Debian's Chromium (tests/ui); Playwright downloads no browser.
@@ -53,6 +53,12 @@ chromium:
 	@command -v chromium >/dev/null || { \
 	  SUDO=$$(command -v sudo >/dev/null && [ "$$(id -u)" != 0 ] && echo sudo); \
 	  $$SUDO apt-get install -y -q chromium || { $$SUDO apt-get update -q && $$SUDO apt-get install -y -q chromium; }; }
+
+# The scale-out test (tests/test_scale_out.py) puts Debian's nginx in front of two gunicorns.
+nginx:
+	@command -v nginx >/dev/null || [ -x /usr/sbin/nginx ] || { \
+	  SUDO=$$(command -v sudo >/dev/null && [ "$$(id -u)" != 0 ] && echo sudo); \
+	  $$SUDO apt-get install -y -q nginx-light || { $$SUDO apt-get update -q && $$SUDO apt-get install -y -q nginx-light; }; }
 
 bench: venv-dev
 	command -v wrk >/dev/null || (apt-get install -y -q wrk || sudo apt-get install -y -q wrk)

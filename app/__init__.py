@@ -116,7 +116,9 @@ def _configure_jobs(app: APIFlask) -> None:
     from services.jobs import JobContext, JobQueue
 
     context = JobContext(storage=app.extensions["storage"], config=dict(app.config))
-    app.extensions["jobs"] = JobQueue(app.config["JOBS_URL"], db.session_factory(app), context)
+    app.extensions["jobs"] = JobQueue(
+        app.config["JOBS_URL"], db.session_factory(app), context, name=app.config["JOBS_QUEUE"]
+    )
 
 
 def _configure_blueprints(app: APIFlask) -> None:

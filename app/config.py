@@ -36,6 +36,7 @@ def defaults(instance_path: Path) -> dict[str, Any]:
         # Background jobs: SqliteHuey beside the database; redis://… to scale out;
         # "immediate" runs each job in-process right after its request commits.
         "JOBS_URL": f"sqlite:///{instance_path / 'jobs.sqlite3'}",
+        "JOBS_QUEUE": "avreg",  # the queue's name (Redis keys): apart per deployment on one Redis
         "WORKER_THREADS": 2,
         "MAX_CONTENT_LENGTH": 64 * 1024 * 1024,
         "MAX_KEYPOINTS": 20000,

@@ -57,12 +57,17 @@ class JobQueue:
     """One huey instance and the session factory its worker uses."""
 
     def __init__(
-        self, url: str, session_factory: sessionmaker[Session], context: JobContext
+        self,
+        url: str,
+        session_factory: sessionmaker[Session],
+        context: JobContext,
+        *,
+        name: str = "avreg",
     ) -> None:
         self.url = url
         self.session_factory = session_factory
         self.context = context
-        self.huey = make_huey(url)
+        self.huey = make_huey(url, name)
         self.immediate = bool(self.huey.immediate)
         self._task = self.huey.task(name="avreg.run_job")(self._run)
 
@@ -73,16 +78,17 @@ class JobQueue:
         run_job(self.session_factory, job_id, self.context)
 
 
-def make_huey(url: str) -> Huey:
+def make_huey(url: str, name: str = "avreg") -> Huey:
+    """`name` keys the queue: deployments (or test runs) sharing one Redis keep apart."""
     if url == "immediate":
-        return MemoryHuey("avreg", immediate=True)
+        return MemoryHuey(name, immediate=True)
     parts = urlsplit(url)
     if parts.scheme == "sqlite":
         path = Path(parts.path if parts.netloc == "" else parts.netloc + parts.path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        return SqliteHuey("avreg", filename=str(path))
+        return SqliteHuey(name, filename=str(path))
     if parts.scheme in ("redis", "rediss"):
-        return RedisHuey("avreg", url=url)
+        return RedisHuey(name, url=url)
     raise DomainError(f"JOBS_URL must be sqlite:///…, redis://… or immediate, not {url!r}")
 
 

@@ -79,3 +79,52 @@ def kill_group(proc: subprocess.Popen[bytes], sig: int = signal.SIGKILL) -> None
     with contextlib.suppress(ProcessLookupError):
         os.killpg(proc.pid, sig)
     proc.wait(10)
+
+
+def _wait_for_process_port(proc: subprocess.Popen[bytes], port: int, deadline: float) -> bool:
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            return False  # died: most likely the port was taken between probe and bind
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.5):
+                return True
+        except OSError:
+            time.sleep(0.1)
+    return False
+
+
+def stop(proc: subprocess.Popen[bytes]) -> None:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)
+
+
+@contextmanager
+def moto_s3(log_path: Path, timeout_s: float = 30.0) -> Iterator[str]:
+    """A moto S3 server process on loopback; yields `http://127.0.0.1:<port>`."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("AWS_")}
+    env["AWS_EC2_METADATA_DISABLED"] = "true"
+    for _attempt in range(3):
+        port = free_port()
+        # A file, not a pipe, for its request log: a full pipe would stall the server.
+        with log_path.open("ab") as log:
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                env=env,
+            )
+        if _wait_for_process_port(proc, port, time.monotonic() + timeout_s):
+            break
+        stop(proc)
+    else:
+        raise RuntimeError(f"moto S3 server did not start; log:\n{log_path.read_text()[-2000:]}")
+    try:
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        stop(proc)

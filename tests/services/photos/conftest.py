@@ -4,10 +4,6 @@
 from __future__ import annotations
 
 import os
-import socket
-import subprocess
-import sys
-import time
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
@@ -15,65 +11,18 @@ from pathlib import Path
 import pytest
 
 from services.photos.storage import Storage, storage_from_url
+from tests.support.servers import moto_s3
 
 S3_REGION = "us-east-1"
 _SERVER_START_TIMEOUT_S = 30.0
-
-
-def _free_loopback_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
-def _wait_for_port(proc: subprocess.Popen[bytes], port: int, deadline: float) -> bool:
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            return False  # died: most likely the port was taken between probe and bind
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.5):
-                return True
-        except OSError:
-            time.sleep(0.1)
-    return False
 
 
 @pytest.fixture(scope="session")
 def s3_endpoint(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     """`http://127.0.0.1:<port>` of a moto S3 server process started for this test session."""
     log_path = tmp_path_factory.mktemp("moto") / "server.log"
-    env = {k: v for k, v in os.environ.items() if not k.startswith("AWS_")}
-    env["AWS_EC2_METADATA_DISABLED"] = "true"
-    for _attempt in range(3):
-        port = _free_loopback_port()
-        # A file, not a pipe, for its request log: a full pipe would stall the server.
-        with log_path.open("ab") as log:
-            proc = subprocess.Popen(
-                [sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
-                stdout=log,
-                stderr=subprocess.STDOUT,
-                stdin=subprocess.DEVNULL,
-                env=env,
-            )
-        if _wait_for_port(proc, port, time.monotonic() + _SERVER_START_TIMEOUT_S):
-            break
-        _stop(proc)
-    else:
-        pytest.fail(f"moto S3 server did not start; log:\n{log_path.read_text()[-2000:]}")
-    try:
-        yield f"http://127.0.0.1:{port}"
-    finally:
-        _stop(proc)
-
-
-def _stop(proc: subprocess.Popen[bytes]) -> None:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=10)
+    with moto_s3(log_path, timeout_s=_SERVER_START_TIMEOUT_S) as endpoint:
+        yield endpoint
 
 
 @pytest.fixture
