@@ -65,6 +65,7 @@ bench: venv-dev
 	$(BIN)/python bench/registration.py
 	$(BIN)/python bench/api_registration.py
 	$(BIN)/python bench/photos.py
+	$(BIN)/python bench/registration_poll.py
 	$(BIN)/python bench/inference.py
 	$(BIN)/python bench/alarms.py
 	$(BIN)/python bench/tunnel.py

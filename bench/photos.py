@@ -86,11 +86,16 @@ def _ms(text: str) -> float:
 
 
 def wrk(
-    url: str, headers: dict[str, str], duration: int, *, hz: float | None = None
+    url: str,
+    headers: dict[str, str],
+    duration: int,
+    *,
+    hz: float | None = None,
+    connections: int = CONNECTIONS,
 ) -> dict[str, float]:
     """Saturating (each connection sends as soon as it has its answer) or, with `hz`, paced:
-    each of the CONNECTIONS clients polls `hz` times a second (bench/paced.lua)."""
-    cmd = ["wrk", "-t2", f"-c{CONNECTIONS}", f"-d{duration}s", "--latency", "--timeout", "5s"]
+    each of the `connections` clients polls `hz` times a second (bench/paced.lua)."""
+    cmd = ["wrk", "-t2", f"-c{connections}", f"-d{duration}s", "--latency", "--timeout", "5s"]
     env = dict(os.environ)
     if hz is not None:
         cmd += ["-s", str(ROOT / "bench" / "paced.lua")]
