@@ -87,7 +87,20 @@ def calibrated_camera(port: int, token: str) -> tuple[int, str]:
 
 
 def load() -> str:
-    return Path("/proc/loadavg").read_text().split(" ", 3)[:3].__str__()
+    return "/".join(Path("/proc/loadavg").read_text().split()[:3])
+
+
+def warm(port: int, token: str, path: str, n: int = 40) -> None:
+    """Until every worker has imported the app and answered (gunicorn's master listens
+    before its workers are ready; a wrk run must not start into that)."""
+    for _ in range(n):
+        conn = http.client.HTTPConnection("127.0.0.1", port, timeout=60)
+        conn.request("GET", path, headers={"Authorization": f"Bearer {token}"})
+        r = conn.getresponse()
+        r.read()
+        conn.close()
+        if r.status != 200:
+            raise RuntimeError(f"warm-up: {path} answered {r.status}")
 
 
 def main() -> None:
@@ -102,6 +115,8 @@ def main() -> None:
     with gunicorn(env, workers=2) as port:
         camera, etag = calibrated_camera(port, token)
         upload(port, token, camera, photo_jpeg(0))
+        warm(port, token, f"/api/v1/cameras/{camera}/registration")
+        warm(port, token, f"/api/v1/cameras/{camera}/photos/latest")
         base = f"http://127.0.0.1:{port}"
         auth = {"Authorization": f"Bearer {token}"}
         reg = f"{base}/api/v1/cameras/{camera}/registration"
@@ -124,6 +139,7 @@ def main() -> None:
     env_flask = {**env, "AVREG_REGISTRATION_FAST_PATH": "false"}
     with gunicorn(env_flask, workers=2) as port:
         reg = f"http://127.0.0.1:{port}/api/v1/cameras/{camera}/registration"
+        warm(port, token, f"/api/v1/cameras/{camera}/registration")
         print("saturating registration through Flask alone…", flush=True)
         rows["flask 200"] = wrk(reg, auth, DURATION, connections=SATURATING)
         rows["flask 304"] = wrk(
@@ -144,8 +160,9 @@ def main() -> None:
         "gunicorn, 2 gthread workers × 64 threads with SO_REUSEPORT, SQLite (WAL); a camera "
         "calibrated from 32 keypoints, answers in the Unity frame (~6 kB of JSON); wrk on the "
         f"same 2-core machine, {DURATION} s per line, all lines from one run. Load averages "
-        f"(1, 5, 15 min) at the start, after the fast-path runs and at the end: "
-        f"{' → '.join(loads)} — the machine was shared with other engineers' test runs.",
+        f"(1/5/15 min) at the start, after the fast-path runs and at the end: "
+        f"{' → '.join(loads)} (2 cores: above 2 the CPU is oversubscribed; the machine was "
+        "shared with other engineers' test runs).",
         "",
         f"**Saturating, {SATURATING} connections** (the issue's measurement: 286 requests/s "
         "for the registration before this change, 1,835 for the latest photo):",
