@@ -16,6 +16,7 @@ import http.client
 import json
 import os
 import shutil
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -51,7 +52,7 @@ def call(port: int, token: str, method: str, path: str, body: object) -> dict:
         conn.close()
 
 
-def calibrated_camera(port: int, token: str) -> tuple[int, str]:
+def calibrated_camera(port: int, token: str) -> tuple[int, str, int]:
     scene = disconnector_scene(seed=32, n=32, width=1280, height=1024, focal_scale=1.8)
     site = call(port, token, "POST", "/sites", {"name": "Bench", "kind": "substation"})
     asset = call(port, token, "POST", f"/sites/{site['id']}/assets", {"name": "Q", "kind": "d"})
@@ -80,14 +81,24 @@ def calibrated_camera(port: int, token: str) -> tuple[int, str]:
         headers={"Authorization": f"Bearer {token}"},
     )
     r = conn.getresponse()
-    r.read()
+    size = len(r.read())
     etag = r.getheader("ETag")
     conn.close()
-    return int(cam["id"]), str(etag)
+    return int(cam["id"]), str(etag), size
 
 
 def load() -> str:
     return "/".join(Path("/proc/loadavg").read_text().split()[:3])
+
+
+def lscpu() -> str:
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return "lscpu unavailable"
+    keep = ("Model name", "CPU(s)", "Thread(s) per core", "Hypervisor vendor")
+    fields = dict(line.split(":", 1) for line in out.splitlines() if ":" in line)
+    return "lscpu: " + ", ".join(f"{k} {fields[k].strip()}" for k in keep if k in fields)
 
 
 def warm(port: int, token: str, path: str, n: int = 40) -> None:
@@ -113,7 +124,7 @@ def main() -> None:
     rows: dict[str, dict[str, float]] = {}
     loads = [load()]
     with gunicorn(env, workers=2) as port:
-        camera, etag = calibrated_camera(port, token)
+        camera, etag, size = calibrated_camera(port, token)
         upload(port, token, camera, photo_jpeg(0))
         warm(port, token, f"/api/v1/cameras/{camera}/registration")
         warm(port, token, f"/api/v1/cameras/{camera}/photos/latest")
@@ -158,7 +169,8 @@ def main() -> None:
     ok = lambda c: "met" if c else "**not met**"  # noqa: E731
     lines = [
         "gunicorn, 2 gthread workers × 64 threads with SO_REUSEPORT, SQLite (WAL); a camera "
-        "calibrated from 32 keypoints, answers in the Unity frame (~6 kB of JSON); wrk on the "
+        f"calibrated from 32 keypoints, answers in the Unity frame ({size:,} bytes of JSON); "
+        f"{lscpu()}; wrk on the "
         f"same 2-core machine, {DURATION} s per line, all lines from one run. Load averages "
         f"(1/5/15 min) at the start, after the fast-path runs and at the end: "
         f"{' → '.join(loads)} (2 cores: above 2 the CPU is oversubscribed; the machine was "
