@@ -238,3 +238,20 @@ def test_cleaning_the_multiprocess_dir_keeps_live_processes(tmp_path):
     removed = metrics.clean_multiprocess_dir(str(tmp_path), alive=lambda pid: pid == 222)
     assert removed == ["gauge_livesum_111.db", "histogram_111.db"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["counter_222.db", "notes.txt"]
+
+
+def test_event_fanout_lag_counts_live_events_not_the_replay(api):
+    from app.api.events import _sse
+
+    now = dt.datetime.now(dt.UTC)
+    old = {"id": 1, "type": "photo.created", "data": {}, "created_at": now - dt.timedelta(days=2)}
+    live = {"id": 2, "type": "photo.created", "data": {}, "created_at": now}
+    before = scrape(api)
+    lines = list(_sse(iter([[old], [], [live]]), retry_ms=100))
+    after = scrape(api)
+    assert lines[0] == "retry: 100\n\n" and lines[2] == ": keep-alive\n\n"
+    assert lines[1].startswith("id: 1\n") and lines[3].startswith("id: 2\n")
+    name = "avreg_event_fanout_lag_seconds"
+    assert value(after, f"{name}_count") - value(before, f"{name}_count") == pytest.approx(1)
+    lag = value(after, f"{name}_sum") - value(before, f"{name}_sum")
+    assert 0 <= lag < 60  # the live event's age, not the replayed one's two days
