@@ -16,14 +16,20 @@ from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import text
 from sqlalchemy.orm import Session
 
-from models import Asset, Camera, Registration, Site
+from models import Registration
 from services.errors import InvalidInput, NotFound
 from services.geometry.frames import FRAMES
 
 PRESENTATION_VERSION = "1"
+
+# Polled by every VR client: one join as a plain statement (no ORM, no compilation per call).
+_VERSION_SQL = text(
+    "SELECT c.current_registration_id, s.axis_mapping FROM cameras c "
+    "JOIN assets a ON a.id = c.asset_id JOIN sites s ON s.id = a.site_id WHERE c.id = :camera_id"
+)
 
 
 @dataclass(frozen=True)
@@ -46,12 +52,7 @@ def current_version(session: Session, camera_id: int, frame: str) -> Registratio
     if frame not in FRAMES:
         raise InvalidInput(f"frame must be one of {', '.join(FRAMES)}", field="frame")
     row = (
-        session.execute(
-            select(Camera.current_registration_id, Site.axis_mapping)
-            .join(Asset, Asset.id == Camera.asset_id)
-            .join(Site, Site.id == Asset.site_id)
-            .where(Camera.id == camera_id)
-        ).first()
+        session.connection().execute(_VERSION_SQL, {"camera_id": camera_id}).first()
         if 0 < camera_id <= 2**31 - 1
         else None
     )
@@ -62,9 +63,10 @@ def current_version(session: Session, camera_id: int, frame: str) -> Registratio
             f"camera {camera_id} has no registration yet: POST /cameras/{camera_id}/calibrate"
         )
     reg_id = int(row.current_registration_id)
-    return RegistrationVersion(
-        camera_id, reg_id, frame, registration_etag(reg_id, frame, row.axis_mapping)
-    )
+    mapping = row.axis_mapping
+    if isinstance(mapping, str):  # SQLite hands JSON back as text to a plain statement
+        mapping = json.loads(mapping)
+    return RegistrationVersion(camera_id, reg_id, frame, registration_etag(reg_id, frame, mapping))
 
 
 def registration_of(session: Session, version: RegistrationVersion) -> Registration:
