@@ -71,6 +71,9 @@ http {{
         server 127.0.0.1:{b} max_fails=1 fail_timeout=30s;
         keepalive 16;
     }}
+    upstream avreg_local {{
+        server 127.0.0.1:{a};
+    }}
     server {{
         listen 127.0.0.1:{port};
         include {snippet};
