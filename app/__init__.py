@@ -56,10 +56,19 @@ def create_app(test_config: dict[str, Any] | None = None) -> AvregFlask:
     _configure_errors(app)
     _configure_openapi(app)
     _configure_cli(app)
-    if app.config["LATEST_PHOTO_FAST_PATH"]:
+    from app import metrics
+
+    metrics.init_app(app)
+    if app.config["LATEST_PHOTO_FAST_PATH"] or app.config["REGISTRATION_FAST_PATH"]:
         from app.fastpath import LatestPhotoFastPath
 
         app.wsgi_app = LatestPhotoFastPath(app, app.wsgi_app)  # type: ignore[method-assign]
+    if hops := int(app.config["PROXY_HOPS"]):
+        from werkzeug.middleware.proxy_fix import ProxyFix
+
+        app.wsgi_app = ProxyFix(  # type: ignore[method-assign]
+            app.wsgi_app, x_for=hops, x_proto=hops, x_host=hops
+        )
     return app
 
 
@@ -115,17 +124,23 @@ def _configure_storage(app: APIFlask) -> None:
     from services.auth import PrincipalCache
     from services.photos.serving import BytesCache
     from services.photos.storage import storage_from_url
+    from services.registration_serving import PresentationCache
 
     app.extensions["principal_cache"] = PrincipalCache(float(app.config["AUTH_CACHE_TTL_S"]))
     app.extensions["storage"] = storage_from_url(app.config["STORAGE_URL"])
     app.extensions["photo_cache"] = BytesCache(int(app.config["PHOTO_CACHE_BYTES"]))
+    app.extensions["registration_cache"] = PresentationCache(
+        int(app.config["REGISTRATION_CACHE_ENTRIES"])
+    )
 
 
 def _configure_jobs(app: APIFlask) -> None:
     from services.jobs import JobContext, JobQueue
 
     context = JobContext(storage=app.extensions["storage"], config=dict(app.config))
-    app.extensions["jobs"] = JobQueue(app.config["JOBS_URL"], db.session_factory(app), context)
+    app.extensions["jobs"] = JobQueue(
+        app.config["JOBS_URL"], db.session_factory(app), context, name=app.config["JOBS_QUEUE"]
+    )
 
 
 def _configure_blueprints(app: APIFlask) -> None:
@@ -149,6 +164,13 @@ def _configure_blueprints(app: APIFlask) -> None:
     @app.doc(hide=True)
     def root_health() -> tuple[dict[str, str], int]:
         return health_status()
+
+    @app.get("/metrics")
+    @app.doc(hide=True)
+    def root_metrics() -> Any:
+        from app.metrics import scrape
+
+        return scrape()
 
 
 def _configure_security_headers(app: APIFlask) -> None:

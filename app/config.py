@@ -39,6 +39,7 @@ def defaults(instance_path: Path) -> dict[str, Any]:
         # Background jobs: SqliteHuey beside the database; redis://… to scale out;
         # "immediate" runs each job in-process right after its request commits.
         "JOBS_URL": f"sqlite:///{instance_path / 'jobs.sqlite3'}",
+        "JOBS_QUEUE": "avreg",  # the queue's name (Redis keys): apart per deployment on one Redis
         "WORKER_THREADS": 2,
         # Request bodies: multipart uploads at most MAX_CONTENT_LENGTH in all, JSON bodies at
         # most JSON_MAX_BYTES (a route may document more); refused by Content-Length before
@@ -58,8 +59,21 @@ def defaults(instance_path: Path) -> dict[str, Any]:
         # clock before the upload is refused (422): a photo from the future would stay the
         # camera's latest until the calendar caught up with it.
         "PHOTO_MAX_CLOCK_SKEW_S": 300.0,
+        # Serialised current registrations kept per process, by ETag (registration, frame,
+        # axis mapping); and GET …/registration answered beneath Flask (app/fastpath.py).
+        "REGISTRATION_CACHE_ENTRIES": 1024,
+        "REGISTRATION_FAST_PATH": True,
         "PHOTO_CACHE_BYTES": 128 * 1024 * 1024,  # per process, immutable photos by hash
         "PHOTO_SWEEP_GRACE_S": 600,  # files younger than this may belong to an upload in flight
+        # GET /metrics (app/metrics.py): scrapes from these addresses (CIDRs, comma-separated)
+        # need no token unless relayed by a proxy; others need a token with METRICS_ROLE.
+        # Multiprocess files live in PROMETHEUS_MULTIPROC_DIR, default METRICS_DIR.
+        "METRICS_ALLOW": "127.0.0.1/32,::1/128",
+        "METRICS_ROLE": "viewer",
+        "METRICS_DIR": str(instance_path / "prometheus"),
+        # Proxies in front (nginx: 1) whose X-Forwarded-For/-Proto/-Host are trusted for the
+        # client address (login limits, logs) and https URLs; 0 = served directly.
+        "PROXY_HOPS": 0,
         "PAGE_LIMIT_DEFAULT": 50,
         "PAGE_LIMIT_MAX": 500,
         "LOG_LEVEL": "INFO",

@@ -86,11 +86,16 @@ def _ms(text: str) -> float:
 
 
 def wrk(
-    url: str, headers: dict[str, str], duration: int, *, hz: float | None = None
+    url: str,
+    headers: dict[str, str],
+    duration: int,
+    *,
+    hz: float | None = None,
+    connections: int = CONNECTIONS,
 ) -> dict[str, float]:
     """Saturating (each connection sends as soon as it has its answer) or, with `hz`, paced:
-    each of the CONNECTIONS clients polls `hz` times a second (bench/paced.lua)."""
-    cmd = ["wrk", "-t2", f"-c{CONNECTIONS}", f"-d{duration}s", "--latency", "--timeout", "5s"]
+    each of the `connections` clients polls `hz` times a second (bench/paced.lua)."""
+    cmd = ["wrk", "-t2", f"-c{connections}", f"-d{duration}s", "--latency", "--timeout", "5s"]
     env = dict(os.environ)
     if hz is not None:
         cmd += ["-s", str(ROOT / "bench" / "paced.lua")]
@@ -98,7 +103,9 @@ def wrk(
     for k, v in headers.items():
         cmd += ["-H", f"{k}: {v}"]
     out = subprocess.run([*cmd, url], check=True, capture_output=True, text=True, env=env).stdout
-    lat = dict(re.findall(r"^\s+(50|99)%\s+(\S+)$", out, re.M))
+    lat = dict(re.findall(r"^\s+(50|99)(?:\.0+)?%\s+(\S+)$", out, re.M))
+    if "99" not in lat:
+        raise RuntimeError(f"no latency distribution from wrk:\n{out}")
     rps = float(re.search(r"Requests/sec:\s+([\d.]+)", out).group(1))
     non2xx = re.search(r"Non-2xx or 3xx responses: (\d+)", out)
     errors = re.search(r"Socket errors: (.*)", out)

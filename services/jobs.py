@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import datetime as dt
 import logging
+import time
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -23,7 +24,7 @@ from huey import Huey, MemoryHuey, RedisHuey, SqliteHuey
 from sqlalchemy.orm import Session, sessionmaker
 
 from models import Job
-from services import uow
+from services import metrics, uow
 from services.errors import DomainError, NotFound
 
 log = logging.getLogger(__name__)
@@ -56,12 +57,17 @@ class JobQueue:
     """One huey instance and the session factory its worker uses."""
 
     def __init__(
-        self, url: str, session_factory: sessionmaker[Session], context: JobContext
+        self,
+        url: str,
+        session_factory: sessionmaker[Session],
+        context: JobContext,
+        *,
+        name: str = "avreg",
     ) -> None:
         self.url = url
         self.session_factory = session_factory
         self.context = context
-        self.huey = make_huey(url)
+        self.huey = make_huey(url, name)
         self.immediate = bool(self.huey.immediate)
         self._task = self.huey.task(name="avreg.run_job")(self._run)
 
@@ -72,16 +78,17 @@ class JobQueue:
         run_job(self.session_factory, job_id, self.context)
 
 
-def make_huey(url: str) -> Huey:
+def make_huey(url: str, name: str = "avreg") -> Huey:
+    """`name` keys the queue: deployments (or test runs) sharing one Redis keep apart."""
     if url == "immediate":
-        return MemoryHuey("avreg", immediate=True)
+        return MemoryHuey(name, immediate=True)
     parts = urlsplit(url)
     if parts.scheme == "sqlite":
         path = Path(parts.path if parts.netloc == "" else parts.netloc + parts.path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        return SqliteHuey("avreg", filename=str(path))
+        return SqliteHuey(name, filename=str(path))
     if parts.scheme in ("redis", "rediss"):
-        return RedisHuey("avreg", url=url)
+        return RedisHuey(name, url=url)
     raise DomainError(f"JOBS_URL must be sqlite:///…, redis://… or immediate, not {url!r}")
 
 
@@ -114,6 +121,8 @@ def run_job(session_factory: sessionmaker[Session], job_id: int, context: JobCon
         if job.status != "queued":
             return  # already run (a retried delivery)
         job.status, job.started_at = "running", dt.datetime.now(dt.UTC)
+        started, kind = time.perf_counter(), job.kind
+        wait_s = _seconds_between(job.created_at, job.started_at)
         session.commit()
         fn = _HANDLERS.get(job.kind)
         try:
@@ -134,7 +143,17 @@ def run_job(session_factory: sessionmaker[Session], job_id: int, context: JobCon
                 "job %s (%s) failed: %s\n%s", job_id, job.kind, job.error, traceback.format_exc()
             )
         job.finished_at = dt.datetime.now(dt.UTC)
+        status = job.status
         session.commit()
+    metrics.observe_job(kind, status, wait_s, time.perf_counter() - started)
+
+
+def _seconds_between(earlier: dt.datetime | None, later: dt.datetime) -> float | None:
+    if earlier is None:
+        return None
+    if earlier.tzinfo is None:
+        earlier = earlier.replace(tzinfo=dt.UTC)
+    return (later - earlier).total_seconds()
 
 
 def get_job(session: Session, job_id: int) -> Job:
