@@ -4,6 +4,7 @@ newcomer sees registrations at once (issue: Registration core, scope 5)."""
 from __future__ import annotations
 
 import datetime as dt
+import zoneinfo
 from typing import Any
 
 from sqlalchemy import select
@@ -12,6 +13,7 @@ from sqlalchemy.orm import Session
 from models import Site
 from services import catalog, registration
 from services.demo.substation import build_substation
+from services.errors import InvalidInput
 
 DEMO_SITE_NAME = "Demo substation"
 
@@ -24,12 +26,21 @@ def load_demo(
     queue: Any = None,
     photo_limits: tuple[int, int] = (50 * 1024 * 1024, 64_000_000),
     tunnel: bool = True,
+    timezone: str = "UTC",
+    now: dt.datetime | None = None,
 ) -> list[str]:
     """Create the demo site if it is absent; returns a report, one line per camera.
 
     With `storage`, each camera also gets generated photos of its disconnector (closed, open,
     half way, closed; colour cameras a night shot too dark to judge), queued for state
-    inference on `queue`, and the site gets the synthetic tunnel of paper 000 (issue 7)."""
+    inference on `queue`, and the site gets the synthetic tunnel of paper 000 (issue 7).
+    `timezone` is the site's (the feed's day and night follow it); `now` the load's clock."""
+    try:
+        zoneinfo.ZoneInfo(timezone)
+    except (zoneinfo.ZoneInfoNotFoundError, ValueError) as exc:
+        raise InvalidInput(
+            f"{timezone!r} is not an IANA time zone (e.g. Europe/Lisbon)", field="timezone"
+        ) from exc
     scene = build_substation(seed=seed)
     name = scene.site.get("name", DEMO_SITE_NAME)
     existing = session.scalar(select(Site).where(Site.name == name))
@@ -40,6 +51,7 @@ def load_demo(
         name=name,
         kind=scene.site.get("kind", "substation"),
         description=scene.site.get("description"),
+        timezone=timezone,
     )
     assets = {}
     for spec in scene.assets:
@@ -80,7 +92,9 @@ def load_demo(
         )
         cameras[cam.name] = camera.id
     if storage is not None:
-        report += _load_photos(session, scene, seed, storage, queue, cameras, photo_limits)
+        report += _load_photos(
+            session, scene, seed, storage, queue, cameras, photo_limits, now=now
+        )
         report += _load_model_and_annotation(session, scene, storage, site.id, cameras)
         if tunnel:
             from services.inspection.synthetic import load_tunnel_demo
@@ -134,14 +148,17 @@ def _load_photos(
     queue: Any,
     cameras: dict[str, int],
     limits: tuple[int, int],
+    *,
+    now: dt.datetime | None = None,
 ) -> list[str]:
     from services.inference.generator import demo_photos
     from services.photos.ingest import ingest_photo
 
-    # Times end now, so the photos are current when the demo starts.
-    start = dt.datetime.now(dt.UTC).replace(microsecond=0) - dt.timedelta(minutes=40)
+    # Every camera's newest photo is taken now (a daylight one), so that none is stale
+    # before the feed (`flask demo feed`) sends the next.
+    end = (now or dt.datetime.now(dt.UTC)).replace(microsecond=0)
     n = 0
-    for name, rows in demo_photos(scene, seed, start=start).items():
+    for name, rows in demo_photos(scene, seed, end=end).items():
         for data, _angle, when in rows:
             ingest_photo(
                 session,
@@ -153,6 +170,7 @@ def _load_photos(
                 max_bytes=limits[0],
                 max_pixels=limits[1],
                 queue=queue,
+                now=now,
             )
             n += 1
     return [f"  {n} generated photos, queued for state inference"]

@@ -296,22 +296,37 @@ DEMO_ANGLES = (0.0, 90.0, 45.0, 0.0)
 
 
 def demo_photos(
-    scene: Any, seed: int = 0, *, start: dt.datetime | None = None
+    scene: Any,
+    seed: int = 0,
+    *,
+    start: dt.datetime | None = None,
+    end: dt.datetime | None = None,
 ) -> dict[str, list[tuple[bytes, float, dt.datetime]]]:
     """Photos for the demo: per camera name, (encoded bytes, true angle, captured_at), oldest
-    first, ten minutes apart: closed, open, half way, closed again; colour cameras add a
-    night photo (too dark to judge, as the paper's 123 dropped photos) taken last."""
-    start = start or dt.datetime(2018, 1, 1, 12, 0, tzinfo=dt.UTC)
+    first, ten minutes apart. Colour cameras begin with a night photo (too dark to judge, as
+    the paper's 123 dropped photos); then every camera shows its disconnector closed, open,
+    half way and closed again, so that the newest photo is a daylight one of a closed switch.
+
+    `end` puts every camera's newest photo at that time (the demo loads with `end` = now, so
+    its photos are fresh); else `start` is the time of the oldest colour photo."""
+    n_max = len(DEMO_ANGLES) + 1  # the colour cameras' night photo, then the day sequence
+    if end is None:
+        start = start or dt.datetime(2018, 1, 1, 12, 0, tzinfo=dt.UTC)
+        end = start + dt.timedelta(minutes=10 * (n_max - 1))
     out: dict[str, list[tuple[bytes, float, dt.datetime]]] = {}
     for i, cam in enumerate(scene.cameras):
-        rows = []
-        for j, angle in enumerate(DEMO_ANGLES):
-            photo = render_for_scene_camera(scene, cam.name, angle, seed=seed * 1000 + i * 10 + j)
-            rows.append((photo.encode(), angle, start + dt.timedelta(minutes=10 * j)))
+        shots: list[tuple[GeneratedPhoto, float]] = []
         if cam.mode == "color":
             night = render_for_scene_camera(
                 scene, cam.name, 0.0, light=0.03, seed=seed * 1000 + i * 10 + 9
             )
-            rows.append((night.encode(), 0.0, start + dt.timedelta(minutes=10 * len(DEMO_ANGLES))))
-        out[cam.name] = rows
+            shots.append((night, 0.0))
+        for j, angle in enumerate(DEMO_ANGLES):
+            photo = render_for_scene_camera(scene, cam.name, angle, seed=seed * 1000 + i * 10 + j)
+            shots.append((photo, angle))
+        n = len(shots)
+        out[cam.name] = [
+            (photo.encode(), angle, end - dt.timedelta(minutes=10 * (n - 1 - k)))
+            for k, (photo, angle) in enumerate(shots)
+        ]
     return out

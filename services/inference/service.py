@@ -3,6 +3,7 @@ job run on every new photo, and the latest inferences of photos and assets."""
 
 from __future__ import annotations
 
+import datetime as dt
 import time
 from typing import Any
 
@@ -119,8 +120,11 @@ def on_photo_created(session: Session, queue: jobs.JobQueue, photo: Photo) -> Jo
     return jobs.submit(session, queue, JOB_KIND, {"photo_id": photo.id})
 
 
-def infer_photo(session: Session, storage: Any, photo_id: int) -> InferredState:
-    """Run the method on one stored photo, store the result and announce it."""
+def infer_photo(
+    session: Session, storage: Any, photo_id: int, *, now: dt.datetime | None = None
+) -> InferredState:
+    """Run the method on one stored photo, store the result and announce it; the asset's
+    alarms are evaluated at `now` (the wall clock unless a test injects one)."""
     from services.events import publish
 
     photo = session.get(Photo, photo_id) if 0 < photo_id <= 2**31 - 1 else None
@@ -161,7 +165,7 @@ def infer_photo(session: Session, storage: Any, photo_id: int) -> InferredState:
     # in the same unit of work (an unusable photo never drives an alarm on its own).
     from services.alarms import on_inferred_state
 
-    on_inferred_state(session, row)
+    on_inferred_state(session, row, now)
     return row
 
 
