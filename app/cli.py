@@ -1,4 +1,5 @@
-"""Command line: `flask --app wsgi db upgrade | demo | tokens create | users create`."""
+"""Command line: `flask --app wsgi db upgrade | tokens create | users create | worker`; the
+demo's commands are in app/cli_demo.py, SCADA and alarms in app/cli_scada.py."""
 
 from __future__ import annotations
 
@@ -22,9 +23,11 @@ def alembic_config(url: str) -> AlembicConfig:
 
 
 def register_commands(app: Flask) -> None:
+    from app.cli_demo import register_demo_commands
     from app.cli_scada import register_scada_commands
 
     register_scada_commands(app)
+    register_demo_commands(app)
 
     @app.cli.group("db")
     def db_group() -> None:
@@ -166,29 +169,6 @@ def register_commands(app: Flask) -> None:
         n = threads or int(current_app.config["WORKER_THREADS"])
         click.echo(f"worker: {n} thread(s) on {queue.url}")
         queue.huey.create_consumer(workers=n, worker_type="thread").run()
-
-    @app.cli.command("demo")
-    @click.option("--seed", default=0, show_default=True)
-    @click.option("--photos/--no-photos", default=True, help="generated photos per camera")
-    @click.option("--tunnel/--no-tunnel", default=True, help="the synthetic tunnel cloud")
-    def demo(seed: int, photos: bool, tunnel: bool) -> None:
-        """Load the demo substation (paper 001's experiments T1–T3, C1–C5), calibrated, with
-        generated photos (inferred by the worker) and the synthetic tunnel of paper 000."""
-        from app.extensions import jobs, storage
-        from services.demo.load import load_demo
-
-        cfg = current_app.config
-        with db.unit_of_work() as session:
-            report = load_demo(
-                session,
-                seed=seed,
-                storage=storage() if photos else None,
-                queue=jobs(),
-                photo_limits=(cfg["PHOTO_MAX_BYTES"], cfg["PHOTO_MAX_PIXELS"]),
-                tunnel=tunnel,
-            )
-        for line in report:
-            click.echo(line)
 
 
 def _ingest_one(camera_id: int, uploaded_by: str):  # type: ignore[no-untyped-def]

@@ -92,9 +92,7 @@ def load_demo(
         )
         cameras[cam.name] = camera.id
     if storage is not None:
-        report += _load_photos(
-            session, scene, seed, storage, queue, cameras, photo_limits, now=now
-        )
+        report += _load_photos(session, scene, seed, storage, queue, cameras, photo_limits, now=now)
         report += _load_model_and_annotation(session, scene, storage, site.id, cameras)
         if tunnel:
             from services.inspection.synthetic import load_tunnel_demo

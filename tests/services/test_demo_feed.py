@@ -202,10 +202,10 @@ def _long_run(app, site_id, *, hours, step_s, contradict_at_s):
 @pytest.mark.parametrize("backend", ["sqlite"])
 def test_hours_of_demo_time_idle_raise_nothing_a_contradiction_raises_one(app, backend):
     site_id = _load(app)
-    # Six hours, a photo per camera every 12 minutes (under the 15 min staleness), SCADA
-    # contradicting the field from hour 3 on.
+    # Six hours, a photo per camera every 14 minutes (just under the 15 min staleness; the
+    # demo's feed sends one every 30 s), SCADA contradicting the field from hour 3 on.
     rows, before, (seen_day, seen_night), q1_id = _long_run(
-        app, site_id, hours=6, step_s=720, contradict_at_s=3 * 3600
+        app, site_id, hours=6, step_s=840, contradict_at_s=3 * 3600
     )
     assert seen_day and seen_night  # 16:00 → 22:00 in Lisbon: day, then night
     assert before == 0, "an idle demo raised an alarm"
@@ -218,7 +218,9 @@ def test_hours_of_demo_time_idle_raise_nothing_a_contradiction_raises_one(app, b
         states = set(
             session.scalars(
                 select(InferredState.state).where(
-                    InferredState.asset_id == q1_id, InferredState.usable.is_(True)
+                    InferredState.asset_id == q1_id,
+                    InferredState.usable.is_(True),
+                    InferredState.captured_at > T0,
                 )
             )
         )
@@ -233,4 +235,4 @@ def test_hours_of_demo_time_idle_raise_nothing_a_contradiction_raises_one(app, b
         )
         assert reasons == {"too_dark"}
         n_photos = session.scalar(select(func.count(Photo.id)).where(Photo.uploaded_by == "feed"))
-        assert n_photos == 8 * 30  # every 12 min from 15:12 to 21:00 UTC, 8 cameras
+        assert n_photos == 8 * 25  # every 14 min from 15:14 to 20:50 UTC, 8 cameras
