@@ -6,6 +6,7 @@ contradicting SCADA state has raised exactly one position_mismatch."""
 from __future__ import annotations
 
 import datetime as dt
+import os
 
 import pytest
 from sqlalchemy import func, select
@@ -139,7 +140,7 @@ def test_a_shot_shows_the_field_state_by_day_and_night(app):
             assert (result.usable, result.state) == (True, shot.state), shot.camera_name
 
 
-def _long_run(app, site_id, *, hours, step_s, contradict_at_s):
+def _long_run(app, site_id, *, start, hours, step_s, contradict_at_s):
     """Feed every camera every `step_s` through the ingest service, infer, and tick the
     alarm clock every 60 s of demo time; at `contradict_at_s` SCADA starts to report
     Disconnector 1 open (the field stays closed). Returns the alarms and per-step counts."""
@@ -148,7 +149,7 @@ def _long_run(app, site_id, *, hours, step_s, contradict_at_s):
         session = db.session
         q1 = session.scalar(select(Asset).where(Asset.name == "Disconnector 1"))
         tags = list(session.scalars(select(Asset.scada_tag).order_by(Asset.id)))
-        t = T0
+        t = start
         with db.unit_of_work() as s:
             _infer_all(s, t)
             ingest_batch(
@@ -160,12 +161,12 @@ def _long_run(app, site_id, *, hours, step_s, contradict_at_s):
                 atomic=True,
             )
         alarms_before_contradiction = None
-        next_feed = T0 + dt.timedelta(seconds=step_s)
+        next_feed = start + dt.timedelta(seconds=step_s)
         contradicted = False
-        while t < T0 + dt.timedelta(hours=hours):
+        while t < start + dt.timedelta(hours=hours):
             t += dt.timedelta(seconds=60)
             with db.unit_of_work() as s:
-                if not contradicted and (t - T0).total_seconds() >= contradict_at_s:
+                if not contradicted and (t - start).total_seconds() >= contradict_at_s:
                     alarms_before_contradiction = s.scalar(select(func.count(Alarm.id)))
                     ingest_batch(
                         s,
@@ -199,15 +200,20 @@ def _long_run(app, site_id, *, hours, step_s, contradict_at_s):
         return rows, alarms_before_contradiction, (seen_day, seen_night), q1.id
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backend", ["sqlite"])
 def test_hours_of_demo_time_idle_raise_nothing_a_contradiction_raises_one(app, backend):
-    site_id = _load(app)
-    # Six hours, a photo per camera every 14 minutes (just under the 15 min staleness; the
-    # demo's feed sends one every 30 s), SCADA contradicting the field from hour 3 on.
+    # Six hours from 16:00 in Lisbon with RUN_SLOW=1 (about 80 s of CPU), else the two hours
+    # around dusk (18:00 → 20:00); a photo per camera every 14 minutes (just under the 15 min
+    # staleness; the demo's feed sends one every 30 s); SCADA contradicts the field (reports
+    # Disconnector 1 open while it stands closed) for the second half.
+    hours = 6 if os.environ.get("RUN_SLOW") == "1" else 2
+    start = T0 if hours == 6 else T0 + dt.timedelta(hours=2)
+    site_id = _load(app, now=start)
     rows, before, (seen_day, seen_night), q1_id = _long_run(
-        app, site_id, hours=6, step_s=840, contradict_at_s=3 * 3600
+        app, site_id, start=start, hours=hours, step_s=840, contradict_at_s=hours * 1800
     )
-    assert seen_day and seen_night  # 16:00 → 22:00 in Lisbon: day, then night
+    assert seen_day and seen_night  # the run crosses 19:00 in Lisbon: day, then night
     assert before == 0, "an idle demo raised an alarm"
     assert [(a.condition, a.asset_id, a.active) for a in rows] == [
         ("position_mismatch", q1_id, True)
@@ -220,19 +226,30 @@ def test_hours_of_demo_time_idle_raise_nothing_a_contradiction_raises_one(app, b
                 select(InferredState.state).where(
                     InferredState.asset_id == q1_id,
                     InferredState.usable.is_(True),
-                    InferredState.captured_at > T0,
+                    InferredState.captured_at > start,
                 )
             )
         )
         assert states == {"closed"}
         # At night the colour photos were too dark to judge; the thermal ones carried on.
+        night = start.replace(hour=18, minute=0)  # 19:00 in Lisbon
         reasons = set(
             session.scalars(
                 select(InferredState.reason)
                 .join(Camera, InferredState.camera_id == Camera.id)
-                .where(Camera.mode == "color", InferredState.captured_at >= T0.replace(hour=19))
+                .where(Camera.mode == "color", InferredState.captured_at >= night)
             )
         )
         assert reasons == {"too_dark"}
+        thermal_at_night = session.scalar(
+            select(func.count(InferredState.id))
+            .join(Camera, InferredState.camera_id == Camera.id)
+            .where(
+                Camera.mode == "thermal",
+                InferredState.captured_at >= night,
+                InferredState.usable.is_(True),
+            )
+        )
+        assert thermal_at_night >= 3
         n_photos = session.scalar(select(func.count(Photo.id)).where(Photo.uploaded_by == "feed"))
-        assert n_photos == 8 * 25  # every 14 min from 15:14 to 20:50 UTC, 8 cameras
+        assert n_photos == 8 * (hours * 60 // 14)  # every 14 min after the start, 8 cameras
