@@ -4,6 +4,8 @@ VENV := .venv
 BIN := $(VENV)/bin
 FLASK := $(BIN)/flask --app wsgi
 export AVREG_INSTANCE_PATH ?= $(CURDIR)/instance
+# The demo site's time zone when it is first loaded: its cameras see day or night by it.
+DEMO_TIMEZONE ?= UTC
 
 .PHONY: demo test venv venv-dev chromium serve migrate bench lint clean
 
@@ -28,21 +30,26 @@ $(AVREG_INSTANCE_PATH)/admin_password:
 migrate: venv $(AVREG_INSTANCE_PATH)/secret_key
 	$(FLASK) db upgrade
 
-## Install, migrate, load the demo substation, print an admin token, serve on :8000.
+## Install, migrate, load the demo substation, then serve it live on $AVREG_BIND (:8000):
+## gunicorn, one job worker (state inference and the alarm clock) and the demo feed (a fresh
+## photo per camera every 30 s); Ctrl-C stops them all. The sign-in line and the admin API
+## token (kept in instance/admin_token, 0600) are printed last, once the server answers.
 demo: migrate $(AVREG_INSTANCE_PATH)/admin_password
-	$(FLASK) demo
+	$(FLASK) demo --timezone $(DEMO_TIMEZONE)
 	@$(FLASK) users create --username admin --role admin --update-existing \
 	  --password "$$(cat $(AVREG_INSTANCE_PATH)/admin_password)" >/dev/null
-	@echo "--- sign in at http://$${AVREG_BIND:-127.0.0.1:8000}/admin/ as admin," \
-	  "password $$(cat $(AVREG_INSTANCE_PATH)/admin_password)  (kept in instance/admin_password)"
-	@echo "--- an admin API token for trying the API (a new one each run):"
-	@$(FLASK) tokens create --role admin --name "demo admin $$(date +%s)" | tail -n 1
-	@echo "--- serving on http://$${AVREG_BIND:-127.0.0.1:8000}  (API: /api/v1, spec: /api/v1/openapi.json)"
-	@# beside gunicorn: one job worker and the alarm clock (on-delays, stale images,
-	@# shelving expiry); both stop with the server
-	$(FLASK) worker & worker=$$!; $(FLASK) alarms tick --every 1 & tick=$$!; \
-	trap 'kill $$worker $$tick 2>/dev/null' EXIT INT TERM; \
-	$(BIN)/gunicorn -c gunicorn.conf.py wsgi:app
+	@url=http://$${AVREG_BIND:-127.0.0.1:8000}; \
+	$(FLASK) worker & worker=$$!; \
+	$(BIN)/gunicorn -c gunicorn.conf.py wsgi:app & server=$$!; \
+	$(FLASK) demo feed --url $$url & feed=$$!; \
+	trap 'kill $$feed $$worker $$server 2>/dev/null; wait' EXIT INT TERM; \
+	$(FLASK) demo wait --url $$url --pid $$server --timeout 120 && sleep 2 && \
+	echo "--- serving on $$url  (API: /api/v1, spec: /api/v1/openapi.json; Ctrl-C stops)" && \
+	echo "--- sign in at $$url/admin/ as admin, password" \
+	  "$$(cat $(AVREG_INSTANCE_PATH)/admin_password)  (kept in instance/admin_password)" && \
+	echo "--- an admin API token (kept in instance/admin_token):" && \
+	$(FLASK) demo token --role admin --file $(AVREG_INSTANCE_PATH)/admin_token | tail -n 1; \
+	wait $$server
 
 ## Install what the tests need and run the whole suite.
 test: venv-dev chromium

@@ -61,10 +61,21 @@ def saved_token(path: Path, *, role: str, name: str) -> tuple[str, bool]:
     return clear, True
 
 
-def wait_for_health(url: str, timeout_s: float) -> bool:
-    """Poll `url`/health until it answers 200 or `timeout_s` passes."""
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def wait_for_health(url: str, timeout_s: float, *, pid: int | None = None) -> bool:
+    """Poll `url`/health until it answers 200 or `timeout_s` passes, or the server's
+    process `pid` (when given) is gone."""
     deadline = time.monotonic() + timeout_s
-    while True:
+    while pid is None or _alive(pid):
         try:
             with urllib.request.urlopen(url.rstrip("/") + "/health", timeout=2.0) as r:
                 if r.status == 200:
@@ -74,6 +85,7 @@ def wait_for_health(url: str, timeout_s: float) -> bool:
         if time.monotonic() >= deadline:
             return False
         time.sleep(0.25)
+    return False
 
 
 def _multipart(fields: dict[str, str], filename: str, data: bytes, content_type: str):  # type: ignore[no-untyped-def]
@@ -177,11 +189,15 @@ def register_demo_commands(app: Flask) -> None:
     @demo.command("wait")
     @click.option("--url", default=None, help="the server (default http://$AVREG_BIND)")
     @click.option("--timeout", type=float, default=60.0, show_default=True, help="seconds")
-    def demo_wait(url: str | None, timeout: float) -> None:
-        """Wait until the server answers GET /health (exit 1 after --timeout)."""
+    @click.option("--pid", type=int, default=None, help="give up if this process (the server) ends")
+    def demo_wait(url: str | None, timeout: float, pid: int | None) -> None:
+        """Wait until the server answers GET /health (exit 1 after --timeout, or once the
+        process --pid has ended)."""
         url = url or default_url()
-        if not wait_for_health(url, timeout):
-            raise click.ClickException(f"{url}/health did not answer within {timeout:g} s")
+        if not wait_for_health(url, timeout, pid=pid):
+            gone = pid is not None and not _alive(pid)
+            why = f"the server (pid {pid}) ended" if gone else f"not within {timeout:g} s"
+            raise click.ClickException(f"{url}/health did not answer: {why}")
 
     @demo.command("feed")
     @click.option("--url", default=None, help="the server (default http://$AVREG_BIND)")
