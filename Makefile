@@ -33,12 +33,16 @@ migrate: venv $(AVREG_INSTANCE_PATH)/secret_key
 ## Install, migrate, load the demo substation, then serve it live on $AVREG_BIND (:8000):
 ## gunicorn, one job worker (state inference and the alarm clock) and the demo feed (a fresh
 ## photo per camera every 30 s); Ctrl-C stops them all. The sign-in line and the admin API
-## token (kept in instance/admin_token, 0600) are printed last, once the server answers.
+## token (kept in instance/admin_token, 0600) are printed last, once the server answers;
+## they log warnings only (AVREG_LOG_LEVEL=INFO make demo shows every request and job).
 demo: migrate $(AVREG_INSTANCE_PATH)/admin_password
 	$(FLASK) demo --timezone $(DEMO_TIMEZONE)
 	@$(FLASK) users create --username admin --role admin --update-existing \
 	  --password "$$(cat $(AVREG_INSTANCE_PATH)/admin_password)" >/dev/null
 	@url=http://$${AVREG_BIND:-127.0.0.1:8000}; \
+	token=$$($(FLASK) demo token --role admin --file $(AVREG_INSTANCE_PATH)/admin_token | tail -n 1); \
+	[ -n "$$token" ] || exit 1; \
+	export AVREG_LOG_LEVEL=$${AVREG_LOG_LEVEL:-WARNING}; \
 	$(FLASK) worker & worker=$$!; \
 	$(BIN)/gunicorn -c gunicorn.conf.py wsgi:app & server=$$!; \
 	$(FLASK) demo feed --url $$url & feed=$$!; \
@@ -48,7 +52,7 @@ demo: migrate $(AVREG_INSTANCE_PATH)/admin_password
 	echo "--- sign in at $$url/admin/ as admin, password" \
 	  "$$(cat $(AVREG_INSTANCE_PATH)/admin_password)  (kept in instance/admin_password)" && \
 	echo "--- an admin API token (kept in instance/admin_token):" && \
-	$(FLASK) demo token --role admin --file $(AVREG_INSTANCE_PATH)/admin_token | tail -n 1; \
+	echo "$$token"; \
 	wait $$server
 
 ## Install what the tests need and run the whole suite.

@@ -7,6 +7,7 @@ from __future__ import annotations
 import datetime as dt
 import json
 import os
+import signal
 import time
 import urllib.error
 import urllib.request
@@ -131,6 +132,10 @@ def upload_shot(url: str, token: str, shot: Any, timeout_s: float = 30.0) -> tup
         return status, raw.decode(errors="replace")[:200]
 
 
+def _stop(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
 def register_demo_commands(app: Flask) -> None:
     @app.cli.group("demo", invoke_without_command=True)
     @click.option("--seed", default=0, show_default=True)
@@ -249,6 +254,11 @@ def register_demo_commands(app: Flask) -> None:
         )
         if not wait_for_health(url, wait_s):
             raise click.ClickException(f"{url}/health did not answer within {wait_s:g} s")
+        # Started in the background by `make demo`, the shell may have us ignore SIGINT, and
+        # a library's crash handler (glog, via pycolmap) would dump a stack on SIGTERM: both
+        # stop the feed quietly instead.
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGTERM, _stop)
         path = token_file or Path(current_app.config["INSTANCE_PATH"]) / UPLOADER_TOKEN_FILE
         token, _ = saved_token(path, role="uploader", name="demo feed")
         seen: dict[int, tuple[str, bool]] = {}
