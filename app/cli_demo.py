@@ -215,6 +215,13 @@ def register_demo_commands(app: Flask) -> None:
         help=f"the uploader token (0600); default instance/{UPLOADER_TOKEN_FILE}",
     )
     @click.option(
+        "--field",
+        "field_specs",
+        multiple=True,
+        help="TAG=STATE: this switch stands open|closed|intermediate in the field "
+        "(default: all closed, as loaded); repeatable",
+    )
+    @click.option(
         "--wait",
         "wait_s",
         type=float,
@@ -228,22 +235,32 @@ def register_demo_commands(app: Flask) -> None:
         site_id: int | None,
         rounds: int,
         token_file: Path | None,
+        field_specs: tuple[str, ...],
         wait_s: float,
     ) -> None:
         """The living demo: every --every s, each registered camera of the site uploads a
         fresh photo of its disconnector in the field's state (day or night by the site's
         local time) through POST /api/v1/cameras/{id}/photos, as a camera server would.
-        Prints what changes (day/night, a switch's state, failures), not every round."""
+        Prints what changes (day and night, failures), not every round."""
         from services.demo import feed
         from services.errors import DomainError
 
         if every <= 0:
             raise click.BadParameter("must be > 0", param_hint="--every")
         url = url or default_url()
+        overrides = {}
+        for spec in field_specs:
+            tag, sep, state = spec.rpartition("=")
+            if not sep or not tag:
+                raise click.BadParameter(f"{spec!r} is not TAG=STATE", param_hint="--field")
+            overrides[tag] = state
         try:
             site = feed.demo_site_id(db.session, site_id)
             n_cameras = len(feed.feed_cameras(db.session, site))
+            field = feed.field_states(db.session, site, overrides)
         except DomainError as exc:
+            if exc.field == "field":
+                raise click.BadParameter(exc.detail, param_hint="--field") from exc
             raise click.ClickException(exc.detail) from exc
         finally:
             db.session.rollback()
@@ -269,7 +286,7 @@ def register_demo_commands(app: Flask) -> None:
             while not rounds or n < rounds:
                 now = dt.datetime.now(dt.UTC)
                 try:
-                    shots = feed.feed_round(db.session, site, now)
+                    shots = feed.feed_round(db.session, site, now, field)
                 finally:
                     db.session.rollback()  # the next round reads the field afresh
                 for shot in shots:

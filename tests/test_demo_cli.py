@@ -100,6 +100,9 @@ def test_feed_refuses_bad_options(demo_server):
     assert r.exit_code == 2 and "--every" in r.output
     r = runner.invoke(args=["demo", "feed", "--url", url, "--site-id", "999", "--rounds", "1"])
     assert r.exit_code == 1 and "site 999 does not exist" in r.output
+    for spec, message in (("SS1.Q9=open", "'SS1.Q9'"), ("SS1.Q1=ajar", "one of"), ("Q1", "TAG")):
+        r = runner.invoke(args=["demo", "feed", "--url", url, "--field", spec, "--rounds", "1"])
+        assert r.exit_code == 2 and "--field" in r.output and message in r.output, r.output
 
 
 def test_token_is_saved_0600_and_reused_while_it_works(demo_server):

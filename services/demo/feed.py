@@ -4,11 +4,17 @@ field as it is now (`flask --app wsgi demo feed` uploads them through the real u
 A photo is rendered from what the server knows of the camera — its current registration
 (K, R, t), its size and mode, and its asset's model keypoints — so it is the view the
 registration predicts, not the scene's hidden truth. The disconnector is drawn in the
-field's state, which is the SCADA simulator's truth (services/scada/simulator.py): the
-asset's latest usable inferred state, i.e. what its photos show; before any photo was judged,
-the state the demo loaded (closed). An injected discrepancy is SCADA disagreeing with the
-field, so the feed never follows SCADA: the photos keep showing the field and the mismatch
-stands until the simulator puts SCADA right.
+field's state, which the feed owns: every switch stands as the demo loaded it (closed) unless
+the feed is told otherwise (`--field SS1.Q1=open`). The SCADA simulator's truth is what the
+photos show (services/scada/simulator.py follows an asset's latest usable inference), so it
+follows the feed; an injected discrepancy is SCADA disagreeing with the field, and the feed
+never follows SCADA: the photos keep showing the field and the mismatch stands until the
+simulator puts SCADA right.
+
+The field is not read back from the inferred states: that is circular (a feed photo decides
+the next feed photo) and races the worker — at start, before the loaded photos are all
+inferred, the newest inference may be the loaded "open" or "half way" one, and the feed
+would draw it, and keep drawing it.
 
 Day and night follow the site's local time (`Site.timezone`): between DAY_START_HOUR and
 DAY_END_HOUR colour cameras see daylight, else the generator's night light, too dark to
@@ -21,6 +27,7 @@ from __future__ import annotations
 
 import datetime as dt
 import zoneinfo
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,9 +36,8 @@ from sqlalchemy.orm import Session, selectinload
 
 from models import Asset, Camera, Site
 from services.demo.load import DEMO_SITE_NAME
-from services.errors import NotFound
+from services.errors import InvalidInput, NotFound
 from services.inference.generator import render_photo
-from services.scada.report import latest_usable_inference
 
 DAY_START_HOUR = 7  # local time, inclusive
 DAY_END_HOUR = 19  # local time, exclusive
@@ -56,13 +62,28 @@ def is_daytime(now: dt.datetime, timezone: str) -> bool:
     return DAY_START_HOUR <= local_time(now, timezone).hour < DAY_END_HOUR
 
 
-def field_state(session: Session, asset_id: int) -> str:
-    """The switch's state in the field: what its latest usable photo shows (the simulator's
-    truth), else the state the demo loaded."""
-    inferred = latest_usable_inference(session, asset_id)
-    if inferred is not None and inferred.state in ANGLE_OF_STATE:
-        return str(inferred.state)
-    return LOADED_STATE
+def field_states(
+    session: Session, site_id: int, overrides: Mapping[str, str] | None = None
+) -> dict[int, str]:
+    """The state of each asset of the site in the field: LOADED_STATE, or the state
+    `overrides` gives its SCADA tag or name (InvalidInput naming `field` otherwise)."""
+    overrides = dict(overrides or {})
+    out: dict[int, str] = {}
+    for asset in session.scalars(select(Asset).where(Asset.site_id == site_id)):
+        key = next((k for k in (asset.scada_tag, asset.name) if k in overrides), None)
+        state = overrides.pop(key) if key is not None else LOADED_STATE
+        if state not in ANGLE_OF_STATE:
+            raise InvalidInput(
+                f"{key}: the field state must be one of {', '.join(ANGLE_OF_STATE)}",
+                field="field",
+            )
+        out[asset.id] = state
+    if overrides:
+        raise InvalidInput(
+            f"no asset of site {site_id} has the tag or name {sorted(overrides)[0]!r}",
+            field="field",
+        )
+    return out
 
 
 @dataclass(frozen=True)
@@ -119,14 +140,17 @@ def _seed(camera_id: int, now: dt.datetime) -> int:
     return (camera_id * 1_000_003 + int(now.timestamp() * 1000)) % 2**32
 
 
-def render_shot(session: Session, camera: Camera, now: dt.datetime) -> Shot:
-    """The camera's photo at `now`: its registration's view of the field's state, by day or
-    night at the site's local time."""
+def render_shot(
+    session: Session, camera: Camera, now: dt.datetime, state: str = LOADED_STATE
+) -> Shot:
+    """The camera's photo at `now`: its registration's view of its switch in `state`, by day
+    or night at the site's local time."""
     reg = camera.current_registration
     if reg is None:
         raise NotFound(f"camera {camera.id} has no registration to render from", field="camera")
     asset = camera.asset
-    state = field_state(session, asset.id)
+    if state not in ANGLE_OF_STATE:
+        raise InvalidInput(f"unknown switch state {state!r}", field="state")
     daytime = is_daytime(now, asset.site.timezone)
     k = reg.intrinsics
     K = np.array([[k["fx"], 0.0, k["cx"]], [0.0, k["fy"], k["cy"]], [0.0, 0.0, 1.0]])
@@ -155,6 +179,13 @@ def render_shot(session: Session, camera: Camera, now: dt.datetime) -> Shot:
     )
 
 
-def feed_round(session: Session, site_id: int, now: dt.datetime) -> list[Shot]:
-    """One photo of every feedable camera of the site at `now` (reads, writes nothing)."""
-    return [render_shot(session, camera, now) for camera in feed_cameras(session, site_id)]
+def feed_round(
+    session: Session, site_id: int, now: dt.datetime, field: Mapping[int, str] | None = None
+) -> list[Shot]:
+    """One photo of every feedable camera of the site at `now`, its switch in the state
+    `field` gives its asset (default LOADED_STATE); reads, writes nothing."""
+    field = field or {}
+    return [
+        render_shot(session, camera, now, field.get(camera.asset_id, LOADED_STATE))
+        for camera in feed_cameras(session, site_id)
+    ]

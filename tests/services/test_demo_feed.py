@@ -101,22 +101,24 @@ def test_loaded_photos_end_fresh_with_daylight(app, backend):
                 assert _mean(storage().get(oldest.storage_key)) < NIGHT_MEAN_BELOW, cam.name
 
 
+def test_field_states_default_to_the_loaded_state_and_take_overrides(app):
+    site_id = _load(app)
+    with app.app_context():
+        session = db.session
+        ids = list(session.scalars(select(Asset.id).order_by(Asset.id)))
+        assert feed.field_states(session, site_id) == dict.fromkeys(ids, "closed")
+        got = feed.field_states(session, site_id, {"SS1.Q2": "open", "Disconnector 3": "open"})
+        assert got == {ids[0]: "closed", ids[1]: "open", ids[2]: "open"}
+        for bad in ({"SS1.Q9": "open"}, {"SS1.Q1": "ajar"}):
+            with pytest.raises(InvalidInput) as exc:
+                feed.field_states(session, site_id, bad)
+            assert exc.value.field == "field"
+
+
 def test_a_shot_shows_the_field_state_by_day_and_night(app):
     site_id = _load(app)
     with app.app_context(), db.unit_of_work() as session:
         _infer_all(session, T0)
-        assets = list(session.scalars(select(Asset).order_by(Asset.id)))
-        assert [feed.field_state(session, a.id) for a in assets] == ["closed"] * 3
-        # SCADA disagreeing with the field does not change what the cameras see.
-        ingest_batch(
-            session,
-            [{"tag": assets[0].scada_tag, "state": "open", "source_time": T0.isoformat()}],
-            source="test",
-            principal="test",
-            now=T0,
-            atomic=True,
-        )
-        assert feed.field_state(session, assets[0].id) == "closed"
         cam = session.scalar(select(Camera).where(Camera.name == "C1"))
         day = feed.render_shot(session, cam, T0)  # 16:00 in Lisbon
         night = feed.render_shot(session, cam, T0 + dt.timedelta(hours=7))  # 23:00
@@ -124,20 +126,25 @@ def test_a_shot_shows_the_field_state_by_day_and_night(app):
         assert day.captured_at == T0 and day.content_type == "image/jpeg"
         assert _mean(day.data) > DAY_MEAN_ABOVE > NIGHT_MEAN_BELOW > _mean(night.data)
         assert day.data != feed.render_shot(session, cam, T0 + dt.timedelta(seconds=1)).data
-        shots = feed.feed_round(session, site_id, T0)
+        q2 = session.scalar(select(Asset.id).where(Asset.scada_tag == "SS1.Q2"))
+        shots = feed.feed_round(session, site_id, T0, {q2: "open"})
         assert sorted(s.camera_name for s in shots) == [f"C{i}" for i in range(1, 6)] + [
             "T1",
             "T2",
             "T3",
         ]
-        # Each shot is what the camera's registration predicts: the method reads the state.
+        # Each shot is what the camera's registration predicts: the method reads the state
+        # the field gives it (Disconnector 2 open, the others closed), by colour and thermal.
         from services.inference.service import effective_geometry
 
         for shot in shots:
+            assert shot.state == ("open" if shot.asset_id == q2 else "closed")
             camera = session.get(Camera, shot.camera_id)
             geometry, _ = effective_geometry(session, camera)
             result = deflection.infer(deflection.decode(shot.data), shot.mode, geometry)
             assert (result.usable, result.state) == (True, shot.state), shot.camera_name
+        with pytest.raises(InvalidInput):
+            feed.render_shot(session, cam, T0, "ajar")
 
 
 def _long_run(app, site_id, *, start, hours, step_s, contradict_at_s):
