@@ -89,7 +89,9 @@ def wait_for_health(url: str, timeout_s: float, *, pid: int | None = None) -> bo
     return False
 
 
-def _multipart(fields: dict[str, str], filename: str, data: bytes, content_type: str):  # type: ignore[no-untyped-def]
+def _multipart(
+    fields: dict[str, str], filename: str, data: bytes, content_type: str
+) -> tuple[bytes, str]:
     boundary = "avreg-feed-" + uuid.uuid4().hex
     parts = []
     for k, v in fields.items():
@@ -269,50 +271,66 @@ def register_demo_commands(app: Flask) -> None:
         click.echo(
             f"feed: {n_cameras} cameras of site {site}, a photo each every {every:g} s to {url}"
         )
-        if not wait_for_health(url, wait_s):
-            raise click.ClickException(f"{url}/health did not answer within {wait_s:g} s")
         # Started in the background by `make demo`, the shell may have us ignore SIGINT, and
         # a library's crash handler (glog, via pycolmap) would dump a stack on SIGTERM: both
         # stop the feed quietly instead.
-        signal.signal(signal.SIGINT, signal.default_int_handler)
-        signal.signal(signal.SIGTERM, _stop)
-        path = token_file or Path(current_app.config["INSTANCE_PATH"]) / UPLOADER_TOKEN_FILE
-        token, _ = saved_token(path, role="uploader", name="demo feed")
-        seen: dict[int, tuple[str, bool]] = {}
-        failing: set[int] = set()
-        n = 0
-        next_round = time.monotonic()
+        previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+        previous_term = signal.signal(signal.SIGTERM, _stop)
         try:
-            while not rounds or n < rounds:
-                now = dt.datetime.now(dt.UTC)
-                try:
-                    shots = feed.feed_round(db.session, site, now, field)
-                finally:
-                    db.session.rollback()  # the next round reads the field afresh
-                for shot in shots:
-                    status, answer = upload_shot(url, token, shot)
-                    if status == 401:  # the saved token was revoked: a new one, once
-                        path.unlink(missing_ok=True)
-                        token, _ = saved_token(path, role="uploader", name="demo feed")
-                        status, answer = upload_shot(url, token, shot)
-                    if status in (200, 201):
-                        if shot.camera_id in failing:
-                            failing.discard(shot.camera_id)
-                            click.echo(f"feed: {shot.camera_name} uploads again")
-                        now_showing = (shot.state, shot.daytime)
-                        before = seen.get(shot.camera_id)
-                        if before is not None and before != now_showing:
-                            light = "day" if shot.daytime else "night"
-                            click.echo(f"feed: {shot.camera_name} now shows {shot.state} ({light})")
-                        seen[shot.camera_id] = now_showing
-                    elif shot.camera_id not in failing:
-                        failing.add(shot.camera_id)
-                        click.echo(
-                            f"feed: {shot.camera_name} upload failed: {status} {answer}", err=True
-                        )
-                n += 1
-                next_round += every
-                if not rounds or n < rounds:
-                    time.sleep(max(0.0, next_round - time.monotonic()))
+            _feed_loop(feed, url, every, site, rounds, token_file, field, wait_s)
         except KeyboardInterrupt:
             click.echo("feed: stopped")
+        finally:
+            signal.signal(signal.SIGINT, previous)
+            signal.signal(signal.SIGTERM, previous_term)
+
+
+def _feed_loop(
+    feed: Any,
+    url: str,
+    every: float,
+    site: int,
+    rounds: int,
+    token_file: Path | None,
+    field: dict[int, str],
+    wait_s: float,
+) -> None:
+    """Upload a round of shots every `every` s until `rounds` are done (0: until stopped)."""
+    if not wait_for_health(url, wait_s):
+        raise click.ClickException(f"{url}/health did not answer within {wait_s:g} s")
+    path = token_file or Path(current_app.config["INSTANCE_PATH"]) / UPLOADER_TOKEN_FILE
+    token, _ = saved_token(path, role="uploader", name="demo feed")
+    seen: dict[int, bool] = {}  # camera → daytime of its last photo
+    failing: set[int] = set()
+    n = 0
+    next_round = time.monotonic()
+    while not rounds or n < rounds:
+        try:
+            shots = feed.feed_round(db.session, site, dt.datetime.now(dt.UTC), field)
+        finally:
+            db.session.rollback()  # each round reads the cameras' registrations afresh
+        for shot in shots:
+            status, answer = upload_shot(url, token, shot)
+            if status == 401:  # the saved token was revoked: a new one, once
+                path.unlink(missing_ok=True)
+                token, _ = saved_token(path, role="uploader", name="demo feed")
+                status, answer = upload_shot(url, token, shot)
+            if status not in (200, 201):
+                if shot.camera_id not in failing:
+                    failing.add(shot.camera_id)
+                    click.echo(
+                        f"feed: {shot.camera_name} upload failed: {status} {answer}", err=True
+                    )
+                continue
+            if shot.camera_id in failing:
+                failing.discard(shot.camera_id)
+                click.echo(f"feed: {shot.camera_name} uploads again")
+            if seen.get(shot.camera_id, shot.daytime) != shot.daytime:
+                light = "day" if shot.daytime else "night"
+                click.echo(f"feed: {light} at the site; {shot.camera_name} shows {shot.state}")
+            seen[shot.camera_id] = shot.daytime
+        n += 1
+        # A round slower than --every starts the next at once, without a burst to catch up.
+        next_round = max(next_round + every, time.monotonic())
+        if not rounds or n < rounds:
+            time.sleep(max(0.0, next_round - time.monotonic()))

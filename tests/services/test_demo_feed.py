@@ -101,7 +101,7 @@ def test_loaded_photos_end_fresh_with_daylight(app, backend):
                 assert _mean(storage().get(oldest.storage_key)) < NIGHT_MEAN_BELOW, cam.name
 
 
-def test_field_states_default_to_the_loaded_state_and_take_overrides(app):
+def test_field_states_default_to_the_loaded_state_and_take_overrides(app, backend):
     site_id = _load(app)
     with app.app_context():
         session = db.session
