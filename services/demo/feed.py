@@ -29,15 +29,17 @@ import datetime as dt
 import zoneinfo
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session, selectinload
 
-from models import Asset, Camera, Site
+from models import Asset, Camera, Photo, Site
 from services.demo.load import DEMO_SITE_NAME
 from services.errors import InvalidInput, NotFound
 from services.inference.generator import render_photo
+from services.photos.ingest import ingest_photo
 
 DAY_START_HOUR = 7  # local time, inclusive
 DAY_END_HOUR = 19  # local time, exclusive
@@ -189,3 +191,34 @@ def feed_round(
         render_shot(session, camera, now, field.get(camera.asset_id, LOADED_STATE))
         for camera in feed_cameras(session, site_id)
     ]
+
+
+def ingest_round(
+    session: Session,
+    storage: Any,
+    site_id: int,
+    now: dt.datetime,
+    *,
+    limits: tuple[int, int],
+    queue: Any = None,
+    field: Mapping[int, str] | None = None,
+    uploaded_by: str = "demo feed",
+) -> list[Photo]:
+    """A round of shots stored in-process through the upload path's service (what
+    `demo feed` sends over HTTP): for a demo that starts again after a pause, and tests."""
+    photos = []
+    for shot in feed_round(session, site_id, now, field):
+        result = ingest_photo(
+            session,
+            storage,
+            shot.camera_id,
+            shot.data,
+            captured_at=shot.captured_at,
+            uploaded_by=uploaded_by,
+            max_bytes=limits[0],
+            max_pixels=limits[1],
+            queue=queue,
+            now=now,
+        )
+        photos.append(result.photo)
+    return photos

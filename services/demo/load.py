@@ -31,6 +31,8 @@ def load_demo(
 ) -> list[str]:
     """Create the demo site if it is absent; returns a report, one line per camera.
 
+    An existing demo site with `storage` gets one fresh photo per camera instead.
+
     With `storage`, each camera also gets generated photos of its disconnector (closed, open,
     half way, closed; colour cameras a night shot too dark to judge), queued for state
     inference on `queue`, and the site gets the synthetic tunnel of paper 000 (issue 7).
@@ -45,7 +47,19 @@ def load_demo(
     name = scene.site.get("name", DEMO_SITE_NAME)
     existing = session.scalar(select(Site).where(Site.name == name))
     if existing is not None:
-        return [f"demo site {name!r} already loaded (site {existing.id}); nothing to do"]
+        report = [f"demo site {name!r} already loaded (site {existing.id}); nothing to do"]
+        if storage is not None:
+            # Started again after a pause: its newest photos may be stale, and the alarm
+            # clock would raise image_stale before the feed's first round. One fresh photo
+            # per camera now, as the feed would take it.
+            from services.demo.feed import ingest_round
+
+            when = now or dt.datetime.now(dt.UTC)
+            fresh = ingest_round(
+                session, storage, existing.id, when, limits=photo_limits, queue=queue
+            )
+            report.append(f"  {len(fresh)} fresh photos, queued for state inference")
+        return report
     site = catalog.create_site(
         session,
         name=name,

@@ -19,7 +19,6 @@ from services.demo.load import load_demo
 from services.errors import InvalidInput, NotFound
 from services.inference import deflection
 from services.inference.service import infer_photo
-from services.photos.ingest import ingest_photo
 from services.scada.ingest import ingest_batch
 
 UTC = dt.UTC
@@ -185,22 +184,11 @@ def _long_run(app, site_id, *, start, hours, step_s, contradict_at_s):
                     )
                     contradicted = True
                 if t >= next_feed:
-                    for shot in feed.feed_round(s, site_id, t):
-                        seen_day |= shot.daytime
-                        seen_night |= not shot.daytime
-                        r = ingest_photo(
-                            s,
-                            storage(),
-                            shot.camera_id,
-                            shot.data,
-                            captured_at=shot.captured_at,
-                            uploaded_by="feed",
-                            max_bytes=LIMITS[0],
-                            max_pixels=LIMITS[1],
-                            now=t,
-                        )
-                        assert r.created, shot.camera_name
-                        infer_photo(s, storage(), r.photo.id, now=t)
+                    for photo in feed.ingest_round(s, storage(), site_id, t, limits=LIMITS):
+                        infer_photo(s, storage(), photo.id, now=t)
+                        shot_daytime = feed.is_daytime(t, "Europe/Lisbon")
+                        seen_day |= shot_daytime
+                        seen_night |= not shot_daytime
                     next_feed = t + dt.timedelta(seconds=step_s)
                 alarms.tick(s, t)
         rows = list(session.scalars(select(Alarm).order_by(Alarm.id)))
@@ -258,5 +246,22 @@ def test_hours_of_demo_time_idle_raise_nothing_a_contradiction_raises_one(app, b
             )
         )
         assert thermal_at_night >= 3
-        n_photos = session.scalar(select(func.count(Photo.id)).where(Photo.uploaded_by == "feed"))
+        n_photos = session.scalar(
+            select(func.count(Photo.id)).where(Photo.uploaded_by == "demo feed")
+        )
         assert n_photos == 8 * (hours * 60 // 14)  # every 14 min after the start, 8 cameras
+
+
+def test_a_demo_started_again_after_a_pause_gets_fresh_photos(app):
+    site_id = _load(app)
+    later = T0 + dt.timedelta(hours=20)  # 12:00 the next day in Lisbon
+    with app.app_context(), db.unit_of_work() as session:
+        report = load_demo(session, storage=storage(), tunnel=False, now=later)
+        assert "already loaded" in report[0] and "8 fresh photos" in report[1], report
+    with app.app_context(), db.unit_of_work() as session:
+        _infer_all(session, later)
+        for cam in session.scalars(select(Camera)):
+            latest = session.get(Photo, cam.latest_photo_id)
+            assert latest.captured_at == later and latest.uploaded_by == "demo feed", cam.name
+        assert alarms.tick(session, later + dt.timedelta(seconds=1))["raised"] == 0
+        assert feed.feed_cameras(session, site_id)
