@@ -47,7 +47,7 @@ def load_demo(
     name = scene.site.get("name", DEMO_SITE_NAME)
     existing = session.scalar(select(Site).where(Site.name == name))
     if existing is not None:
-        report = [f"demo site {name!r} already loaded (site {existing.id}); nothing to do"]
+        report = [f"demo site {name!r} already loaded (site {existing.id})"]
         if storage is not None:
             # Started again after a pause: its newest photos may be stale, and the alarm
             # clock would raise image_stale before the feed's first round. One fresh photo
