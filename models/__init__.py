@@ -26,7 +26,7 @@ from models.inspection import (
     RigCamera,
     RigCapture,
 )
-from models.job import JOB_STATES, Job
+from models.job import JOB_STATES, Job, Lease
 from models.localization import DeviceAlignment, Trajectory, TrajectoryFrame
 from models.photo import Event, Photo, Thumbnail
 from models.ratelimit import RateLimitCounter
@@ -61,6 +61,7 @@ __all__ = [
     "SWITCH_STATES",
     "JOB_STATES",
     "Job",
+    "Lease",
     "Photo",
     "Thumbnail",
     "RateLimitCounter",
