@@ -100,10 +100,15 @@ def _configure_storage(app: APIFlask) -> None:
 
 
 def _configure_jobs(app: APIFlask) -> None:
-    from services.jobs import JobContext, JobQueue
+    from services.jobs import JobContext, JobQueue, JobSettings
 
     context = JobContext(storage=app.extensions["storage"], config=dict(app.config))
-    app.extensions["jobs"] = JobQueue(app.config["JOBS_URL"], db.session_factory(app), context)
+    app.extensions["jobs"] = JobQueue(
+        app.config["JOBS_URL"],
+        db.session_factory(app),
+        context,
+        JobSettings.from_config(app.config),
+    )
 
 
 def _configure_blueprints(app: APIFlask) -> None:

@@ -37,6 +37,14 @@ def defaults(instance_path: Path) -> dict[str, Any]:
         # "immediate" runs each job in-process right after its request commits.
         "JOBS_URL": f"sqlite:///{instance_path / 'jobs.sqlite3'}",
         "WORKER_THREADS": 2,
+        # Job leases (services/jobs.py): a running job's worker renews its lease every
+        # JOB_HEARTBEAT_S; a job whose lease is JOB_LEASE_S old lost its worker and runs
+        # again (at most JOB_MAX_ATTEMPTS runs); every worker's reaper looks every JOB_REAP_S.
+        "JOB_LEASE_S": 30.0,
+        "JOB_HEARTBEAT_S": 5.0,
+        "JOB_MAX_ATTEMPTS": 3,
+        "JOB_REAP_S": 10.0,
+        "JOB_PROGRESS_INTERVAL_S": 0.5,
         "MAX_CONTENT_LENGTH": 64 * 1024 * 1024,
         "MAX_KEYPOINTS": 20000,
         # Seconds a verified token is remembered per process (0: check every request). A
@@ -94,7 +102,9 @@ def defaults(instance_path: Path) -> dict[str, Any]:
         "ALARM_SHELVE_MAX_MIN": 480.0,
         "ALARM_OPERATORS": 1,
         "ALARM_PRIORITIES": {},
-        "ALARM_TICK_S": 0.5,
+        # The alarm clock's period: the worker holding the "alarms.tick" lease evaluates
+        # on-delays, stuck intermediates, stale images and shelving expiry this often.
+        "ALARM_TICK_S": 1.0,
         # Admin UI sign-in (app/admin): session cookies are Secure, HttpOnly, SameSite=Lax
         # (browsers accept Secure cookies from http://127.0.0.1 and localhost, so the demo works
         # on loopback; anything else must be served over HTTPS). Sessions last 12 hours.

@@ -497,6 +497,12 @@ class JobOut(Out):
     kind: str
     status: Literal["queued", "running", "done", "failed"]
     progress: float
+    stage: str | None = Field(None, description="what the job is doing now, e.g. frame 12/40")
+    attempts: int = Field(description="runs started; a run whose worker died counts")
+    max_attempts: int
+    heartbeat_at: dt.datetime | None = Field(
+        None, description="the running worker's last sign of life"
+    )
     result: dict[str, Any] | None
     error: str | None
     created_at: dt.datetime

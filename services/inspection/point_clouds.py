@@ -12,7 +12,7 @@ import hashlib
 import logging
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -188,14 +188,31 @@ def _local_copy(storage: Any, key: str) -> Iterator[Path]:
 
 
 def process_point_cloud(session: Session, storage: Any, point_cloud_id: int) -> dict[str, Any]:
-    """Fit, deviation, unrolled images, defects and the LAS export of one cloud (flushes)."""
+    """Fit, deviation, unrolled images, defects and the LAS export of one cloud (flushes).
+    In one go, for scripts (the demo); the job runs the same three stages with no
+    transaction open during the compute."""
+    inputs = _prepare(session, point_cloud_id)
+    return _store(session, _compute(inputs, storage, jobs.JobContext(storage, {}).report))
+
+
+def _prepare(session: Session, point_cloud_id: int) -> dict[str, Any]:
     pc = get_point_cloud(session, point_cloud_id)
-    params = check_params(pc.params or {})
+    return {"id": pc.id, "source_key": pc.source_key, "params": check_params(pc.params or {})}
+
+
+def _compute(
+    inputs: dict[str, Any], storage: Any, report: Callable[[float, str | None], None]
+) -> dict[str, Any]:
+    """The work, reporting progress per stage; no session. Files go to fixed keys that a
+    retried run overwrites."""
+    params = inputs["params"]
     timings: dict[str, float] = {}
+    report(0.0, "read")
     t0 = time.perf_counter()
-    with _local_copy(storage, pc.source_key) as path:
+    with _local_copy(storage, inputs["source_key"]) as path:
         cloud = point_io.read_cloud(path)
     timings["read_s"] = time.perf_counter() - t0
+    report(0.15, "fit")
     use = np.ones(cloud.n_points, dtype=bool)
     if params["min_confidence"] is not None and cloud.confidence is not None:
         use = cloud.confidence >= float(params["min_confidence"])  # paper 000: threshold c
@@ -212,6 +229,7 @@ def process_point_cloud(session: Session, storage: Any, point_cloud_id: int) -> 
         X, rng, axis=params["axis"], segment_length_m=float(params["segment_length_m"])
     )
     timings["fit_s"] = time.perf_counter() - t1
+    report(0.5, "deviation and unrolling")
     t2 = time.perf_counter()
     coords = tunnel.coordinates(cloud.xyz, fit)
     summary = tunnel.fit_summary(fit, cloud.offset, _subset(coords, use))
@@ -237,7 +255,8 @@ def process_point_cloud(session: Session, storage: Any, point_cloud_id: int) -> 
         tolerance_mm=tolerance,
     )
     timings["deviation_unroll_s"] = time.perf_counter() - t2
-    prefix = f"pointclouds/{pc.id}"
+    report(0.7, "images")
+    prefix = f"pointclouds/{inputs['id']}"
     layers = {}
     for layer in LAYERS:
         if layer == "rgb" and grid.rgb is None:
@@ -245,6 +264,7 @@ def process_point_cloud(session: Session, storage: Any, point_cloud_id: int) -> 
         key = f"{prefix}/unrolled-{layer}.png"
         storage.put(key, unroll.render_png(grid, layer, tolerance_mm=tolerance))
         layers[layer] = key
+    report(0.8, "LAS export")
     t3 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="export-") as tmp:
         out = Path(tmp) / "export.las"
@@ -262,8 +282,24 @@ def process_point_cloud(session: Session, storage: Any, point_cloud_id: int) -> 
         )
         storage.put_file(f"{prefix}/export.las", out)
     timings["export_s"] = time.perf_counter() - t3
-    elapsed_ms = timings["fit_s"] * 1000
-    summary["elapsed_ms"] = elapsed_ms
+    report(0.95, "saving")
+    summary["elapsed_ms"] = timings["fit_s"] * 1000
+    return {
+        "id": inputs["id"],
+        "summary": summary,
+        "offset": [float(v) for v in cloud.offset],
+        "n_used": n_used,
+        "defects": defects,
+        "unrolled": {**grid.meta(), "layers": layers, "tolerance_mm": tolerance},
+        "export_key": f"{prefix}/export.las",
+        "timings": timings,
+    }
+
+
+def _store(session: Session, outputs: dict[str, Any]) -> dict[str, Any]:
+    """The fit row and the cloud's results in one short transaction."""
+    pc = get_point_cloud(session, outputs["id"])
+    summary, timings = outputs["summary"], outputs["timings"]
     row = CylinderFit(
         point_cloud_id=pc.id,
         mode=summary["mode"],
@@ -273,19 +309,20 @@ def process_point_cloud(session: Session, storage: Any, point_cloud_id: int) -> 
         rms_mm=summary["rms_mm"],
         inlier_ratio=summary["inlier_ratio"],
         summary=summary,
-        elapsed_ms=elapsed_ms,
+        elapsed_ms=summary["elapsed_ms"],
     )
     session.add(row)
-    pc.offset_x, pc.offset_y, pc.offset_z = (float(v) for v in cloud.offset)
-    pc.n_used = n_used
-    pc.defects = defects
-    pc.unrolled = {**grid.meta(), "layers": layers, "tolerance_mm": tolerance}
-    pc.export_key = f"{prefix}/export.las"
+    pc.offset_x, pc.offset_y, pc.offset_z = outputs["offset"]
+    pc.n_used = outputs["n_used"]
+    pc.defects = outputs["defects"]
+    pc.unrolled = outputs["unrolled"]
+    pc.export_key = outputs["export_key"]
     pc.timings = timings
     pc.status = "done"
     pc.error = None
     pc.processed_at = dt.datetime.now(dt.UTC)
     session.flush()
+    defects = outputs["defects"]
     return {"point_cloud_id": pc.id, "fit_id": row.id, "n_defects": len(defects), **timings}
 
 
@@ -297,11 +334,14 @@ def _subset(coords: tunnel.Coordinates, use: np.ndarray) -> tunnel.Coordinates:
     )
 
 
-@jobs.handler(JOB_KIND)
-def _process_job(
-    session: Session, job: Job, payload: dict[str, Any], ctx: jobs.JobContext
-) -> dict[str, Any]:
-    return process_point_cloud(session, ctx.storage, int(payload["point_cloud_id"]))
+jobs.staged(
+    JOB_KIND,
+    jobs.Stages(
+        prepare=lambda session, payload, ctx: _prepare(session, int(payload["point_cloud_id"])),
+        compute=lambda inputs, ctx: _compute(inputs, ctx.storage, ctx.report),
+        store=lambda session, outputs, ctx: _store(session, outputs),
+    ),
+)
 
 
 def get_point_cloud(session: Session, point_cloud_id: int) -> PointCloud:

@@ -217,53 +217,78 @@ def result_file(session: Session, storage: Any, trajectory_id: int, name: str) -
 # ----------------------------------------------------------------------------- the job
 
 
-@jobs.handler(JOB_KIND)
-def run_trajectory(
-    session: Session, job: Job, payload: dict[str, Any], ctx: jobs.JobContext
-) -> dict[str, Any]:
-    """Localise every frame; store per-frame rows, CSV and plots; answer with the summary."""
-    import cv2
-
+def _prepare(session: Session, payload: dict[str, Any], ctx: jobs.JobContext) -> dict[str, Any]:
+    """Read what the run needs (the trajectory, its alignment); writes nothing."""
     traj = get_trajectory(session, int(payload["trajectory_id"]))
-    data = ctx.storage.get(traj.storage_key)
-    manifest, members = read_manifest(data, max_bytes=len(data) + 1, max_uncompressed=2**62)
-    zf = zipfile.ZipFile(io.BytesIO(data))
-    params = params_from(traj.params, ctx.config)
     fit = None
     if traj.alignment_id is not None:
         a = session.get(DeviceAlignment, traj.alignment_id)
         if a is not None:
             M = np.asarray(a.model_from_device, float)
             fit = align.Similarity(M[:3, :3] / a.scale, M[:3, 3], a.scale)
-    device = manifest.get("pose_frame", "model") == "device"
-    for row in list(traj.frames):
-        session.delete(row)
-    session.flush()
+    return {
+        "trajectory_id": traj.id,
+        "storage_key": traj.storage_key,
+        "params": params_from(traj.params, ctx.config),
+        "fit": fit,
+    }
+
+
+def _compute(inputs: dict[str, Any], ctx: jobs.JobContext) -> dict[str, Any]:
+    """Localise every frame (progress per frame) and write the result files; no session."""
+    import cv2
+
+    data = ctx.storage.get(inputs["storage_key"])
+    manifest, members = read_manifest(data, max_bytes=len(data) + 1, max_uncompressed=2**62)
+    zf = zipfile.ZipFile(io.BytesIO(data))
+    fit = inputs["fit"] if manifest.get("pose_frame", "model") == "device" else None
     cv2.setNumThreads(1)
     results = []
     n = len(manifest["frames"])
+    ctx.report(0.0, f"frame 0/{n}")
     for i, fr in enumerate(manifest["frames"]):
         name = str(fr.get("name") or i)
 
         def read(key: str, fr: dict[str, Any] = fr) -> bytes:
             return zf.read(members[posixpath.normpath(fr[key])])
 
-        out = _one_frame(read, fr, manifest, params, fit if device else None, i)
+        out = _one_frame(read, fr, manifest, inputs["params"], fit, i)
         results.append({"index": i, "name": name, **out})
-        session.add(TrajectoryFrame(trajectory_id=traj.id, index=i, name=name[:200],
-                                    status=out["status"], result=out))  # fmt: skip
-        job.progress = (i + 1) / n
-        session.flush()
-    summary = summarise(results)
-    prefix = f"trajectories/{traj.id}/"
+        # The last frame is reported at 0.99: 1.0 is the outcome, written with the results.
+        ctx.report(min((i + 1) / n, 0.99), f"frame {i + 1}/{n}")
+    ctx.report(0.99, "plots")
+    # Fixed keys, overwritten by a retried run.
+    prefix = f"trajectories/{inputs['trajectory_id']}/"
     ctx.storage.put(prefix + "frames.json", json.dumps(results).encode())
     ctx.storage.put(prefix + "results.csv", to_csv(results))
     rmse_png, cdf_png = plots(results)
     ctx.storage.put(prefix + "rmse.png", rmse_png)
     ctx.storage.put(prefix + "cdf.png", cdf_png)
+    return {"trajectory_id": inputs["trajectory_id"], "results": results}
+
+
+def _store(session: Session, outputs: dict[str, Any], ctx: jobs.JobContext) -> dict[str, Any]:
+    """Per-frame rows and the summary in one short transaction; rows of an earlier run that
+    never committed cannot exist, those of a committed one are replaced (idempotent)."""
+    traj = get_trajectory(session, outputs["trajectory_id"])
+    for row in list(traj.frames):
+        session.delete(row)
+    session.flush()
+    results = outputs["results"]
+    for r in results:
+        session.add(TrajectoryFrame(trajectory_id=traj.id, index=r["index"],
+                                    name=r["name"][:200], status=r["status"],
+                                    result={k: v for k, v in r.items()
+                                            if k not in ("index", "name")}))  # fmt: skip
+    summary = summarise(results)
     traj.summary = summary
     session.flush()
     return {"trajectory_id": traj.id, **summary}
+
+
+run_trajectory = jobs.staged(
+    JOB_KIND, jobs.Stages(prepare=_prepare, compute=_compute, store=_store)
+)
 
 
 def params_from(spec: dict[str, Any], config: dict[str, Any]) -> pipeline.Params:
