@@ -53,6 +53,10 @@ def create_app(test_config: dict[str, Any] | None = None) -> AvregFlask:
     _configure_errors(app)
     _configure_openapi(app)
     _configure_cli(app)
+    # Stop on SIGTERM without pycolmap's native stack trace (every process builds the app).
+    from app.signals import keep_python_sigterm
+
+    keep_python_sigterm()
     if app.config["LATEST_PHOTO_FAST_PATH"]:
         from app.fastpath import LatestPhotoFastPath
 

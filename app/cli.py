@@ -157,15 +157,13 @@ def register_commands(app: Flask) -> None:
     @app.cli.command("worker")
     @click.option("--threads", type=int, default=None, help="default: WORKER_THREADS")
     def worker(threads: int | None) -> None:
-        """Run background jobs (state inference, trajectories, point clouds) until stopped."""
-        import services.job_handlers  # noqa: F401  (registers every handler)
+        """Run background jobs (state inference, trajectories, point clouds) and the
+        periodic alarm evaluation until stopped (SIGTERM/Ctrl-C hands running jobs back)."""
+        from app.worker import run_worker
 
-        queue = current_app.extensions["jobs"]
-        if queue.immediate:
-            raise click.ClickException("JOBS_URL=immediate runs jobs in-process; no worker")
-        n = threads or int(current_app.config["WORKER_THREADS"])
-        click.echo(f"worker: {n} thread(s) on {queue.url}")
-        queue.huey.create_consumer(workers=n, worker_type="thread").run()
+        run_worker(
+            current_app._get_current_object(), threads or int(current_app.config["WORKER_THREADS"])
+        )  # type: ignore[attr-defined]
 
     @app.cli.command("demo")
     @click.option("--seed", default=0, show_default=True)

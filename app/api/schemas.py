@@ -514,3 +514,9 @@ class JobOut(Out):
 class SelftestIn(In):
     echo: str | None = Field(None, max_length=200)
     fail: bool = False
+    sleep_s: float = Field(
+        0.0,
+        ge=0.0,
+        le=120.0,
+        description="stay busy this long, reporting progress (to watch leases and retries)",
+    )
