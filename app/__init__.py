@@ -26,6 +26,10 @@ class AvregFlask(APIFlask):
 
 
 def create_app(test_config: dict[str, Any] | None = None) -> AvregFlask:
+    # First: stop on SIGTERM without pycolmap's native stack trace (app/signals.py).
+    from app.signals import keep_python_sigterm
+
+    keep_python_sigterm()
     instance_path = Path(
         (test_config or {}).get("INSTANCE_PATH")
         or os.environ.get("AVREG_INSTANCE_PATH")
@@ -53,10 +57,6 @@ def create_app(test_config: dict[str, Any] | None = None) -> AvregFlask:
     _configure_errors(app)
     _configure_openapi(app)
     _configure_cli(app)
-    # Stop on SIGTERM without pycolmap's native stack trace (every process builds the app).
-    from app.signals import keep_python_sigterm
-
-    keep_python_sigterm()
     if app.config["LATEST_PHOTO_FAST_PATH"]:
         from app.fastpath import LatestPhotoFastPath
 
