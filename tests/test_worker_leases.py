@@ -56,17 +56,6 @@ def _setup(tmp_path: Path, **extra: str) -> tuple[dict[str, str], str]:
 
 
 def _client(port: int, token: str) -> Callable[..., Any]:
-    # gunicorn listens before its worker has built the app (seconds on a loaded machine).
-    deadline = time.monotonic() + 60
-    while True:
-        try:
-            with urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=30):
-                break
-        except OSError:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.2)
-
     def call(method: str, path: str, body: Any = None) -> Any:
         req = urllib.request.Request(
             f"http://127.0.0.1:{port}/api/v1{path}",

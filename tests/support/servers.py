@@ -33,6 +33,25 @@ def wait_for_port(port: int, timeout_s: float = 20.0) -> None:
     raise TimeoutError(f"nothing listens on 127.0.0.1:{port}")
 
 
+def wait_for_app(port: int, timeout_s: float = 90.0) -> None:
+    """gunicorn's master listens before its worker has built the app, which takes seconds on
+    a loaded machine: wait until a request is answered (any status)."""
+    import urllib.error
+    import urllib.request
+
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=30):
+                return
+        except urllib.error.HTTPError:
+            return  # answered
+        except OSError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+
+
 def server_env(instance: Path, **extra: str) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if k != "REDIS_URL"}
     env.update(
@@ -70,6 +89,7 @@ def gunicorn(env: dict[str, str], *, workers: int = 2) -> Iterator[int]:
     )
     try:
         wait_for_port(port)
+        wait_for_app(port)
         yield port
     finally:
         kill_group(proc)
