@@ -358,3 +358,55 @@ def test_the_alarm_tick_runs_under_the_worker_lease(app):
     assert tick_a.period_s == pytest.approx(float(app.config["ALARM_TICK_S"]))
     assert [tick_a.run_once(), tick_b.run_once()] == [True, False]
     assert tick_a.last_result == {"assets": 0, "raised": 0, "unshelved": 0}
+
+
+@pytest.fixture
+def reports(monkeypatch: pytest.MonkeyPatch) -> list[tuple[float, str | None, str]]:
+    """Every progress report committed, with the job's status another connection saw then."""
+    seen: list[tuple[float, str | None, str]] = []
+    original = jobs._Progress.__call__
+
+    def record(self: Any, fraction: float, stage: str | None = None) -> None:
+        original(self, fraction, stage)
+        session_factory, job_id = self.args[0], self.args[1]
+        with session_factory() as s:
+            row = s.execute(
+                text("SELECT progress, stage, status FROM jobs WHERE id = :i"), {"i": job_id}
+            ).one()
+        seen.append((row[0], row[1], row[2]))
+
+    monkeypatch.setattr(jobs._Progress, "__call__", record)
+    return seen
+
+
+def test_trajectory_progress_per_frame_is_visible_while_it_runs(app, api, reports):
+    from tests.api.test_trajectories import _zip, upload
+
+    r = upload(api, _zip(frames=3), name="walk")
+    assert r.status_code == 202, r.get_json()
+    stages = [stage for _, stage, _ in reports]
+    assert stages == ["frame 0/3", "frame 1/3", "frame 2/3", "frame 3/3", "plots"], stages
+    assert all(status == "running" for _, _, status in reports)
+    fractions = [p for p, _, _ in reports]
+    assert fractions[:4] == pytest.approx([0.0, 1 / 3, 2 / 3, 0.99])
+    frames = api.get(f"/trajectories/{r.get_json()['id']}/frames", role="viewer").get_json()
+    assert len(frames["items"]) == 3
+
+
+def test_point_cloud_progress_per_stage_is_visible_while_it_runs(app, api, reports, tmp_path):
+    from services.inspection import point_io
+    from services.inspection.synthetic import make_tunnel
+    from tests.support.multipart import multipart
+
+    t = make_tunnel(8_000, length_m=12.0, seed=5, azimuth_deg=0.0, slope=0.0)
+    point_io.write_ply(tmp_path / "t.ply", t.points, colors=t.colors, confidence=t.confidence)
+    site = api.post("/sites", json={"name": "T", "kind": "tunnel"}).get_json()
+    body, ctype = multipart([("file", ((tmp_path / "t.ply").read_bytes(), "t.ply"))])
+    r = api.post(f"/sites/{site['id']}/point-clouds", data=body, content_type=ctype,
+                 role="operator")  # fmt: skip
+    assert r.status_code == 202, r.get_json()
+    stages = [stage for _, stage, _ in reports]
+    assert stages == ["read", "fit", "deviation and unrolling", "images", "LAS export", "saving"]
+    assert all(status == "running" for _, _, status in reports)
+    pc = api.get(f"/point-clouds/{r.get_json()['id']}", role="viewer").get_json()
+    assert pc["status"] == "done", pc
