@@ -130,8 +130,27 @@ def register_scada_commands(app: Flask) -> None:
             run_gateway(sources, write, tick_fn if tick else None, tick_s=float(c["ALARM_TICK_S"]))
         )
 
+    leased_tick: list[Any] = []
+
     def tick_fn() -> None:
-        tick()
+        # Under the workers' alarm-clock lease: one evaluation per period, whoever runs it.
+        if not leased_tick:
+            import os
+            import socket
+
+            from app.worker import ALARM_LEASE
+            from services.leases import LeasedTask
+
+            leased_tick.append(
+                LeasedTask(
+                    ALARM_LEASE,
+                    float(app.config["ALARM_TICK_S"]),
+                    alarms.tick,
+                    db.session_factory(app),
+                    f"{socket.gethostname()}:{os.getpid()}:gateway",
+                )
+            )
+        leased_tick[0].run_once()
 
     @app.cli.group("scada")
     def scada_group() -> None:

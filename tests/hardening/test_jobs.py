@@ -408,5 +408,5 @@ def test_point_cloud_progress_per_stage_is_visible_while_it_runs(app, api, repor
     stages = [stage for _, stage, _ in reports]
     assert stages == ["read", "fit", "deviation and unrolling", "images", "LAS export", "saving"]
     assert all(status == "running" for _, _, status in reports)
-    pc = api.get(f"/point-clouds/{r.get_json()['id']}", role="viewer").get_json()
+    pc = api.get(f"/point-clouds/{r.get_json()['point_cloud']['id']}", role="viewer").get_json()
     assert pc["status"] == "done", pc
