@@ -73,8 +73,11 @@ def run_worker(app: Flask, threads: int, *, stop_within_s: float = 8.0) -> None:
     while not stop.wait(1.0):
         pass
     started = time.monotonic()
-    consumer.stop(graceful=False)  # no new jobs; threads mid-job are daemons
+    queue.stopping = True  # a job a consumer thread takes from now on goes back on huey
+    consumer.stop(graceful=False)  # threads mid-job are daemons
     handed = queue.hand_back()
+    time.sleep(0.3)  # a thread that was claiming as the signal came has registered by now
+    handed += queue.hand_back()
     for task in tasks:
         task.join(max(0.1, stop_within_s / 2 - (time.monotonic() - started)))
         task.release()

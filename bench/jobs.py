@@ -110,6 +110,8 @@ def kill_nine(tmp: Path, root: Path) -> dict[str, object]:
         killed = time.monotonic()
         second = start_worker(env, root, log)
         try:
+            got = wait_job(api, job["id"], lambda j: j.get("attempts", 1) > 1, 150)
+            retried_after = time.monotonic() - killed if got.get("attempts", 1) > 1 else None
             got = wait_job(api, job["id"], lambda j: j["status"] in ("done", "failed"), 150)
             done_after = time.monotonic() - killed
         finally:
@@ -119,6 +121,7 @@ def kill_nine(tmp: Path, root: Path) -> dict[str, object]:
         "status": got["status"],
         "after_s": done_after if got["status"] == "done" else None,
         "progress_at_kill": progress_at_kill,
+        "retried_s": retried_after,
         "attempts": got.get("attempts", "n/a"),
     }
 
@@ -162,11 +165,16 @@ def long_job(tmp: Path, root: Path) -> dict[str, object]:
         photos = [photo_jpeg(seed) for seed in range(24)]
         worker = start_worker(env, root, log)
         try:
-            # Calibrate the frame count on this machine, now, with a short job.
-            t = post_trajectory(api, 4)
-            probe = wait_job(api, t["job"]["id"], lambda j: j["status"] in ("done", "failed"), 300)
-            per_frame = (_ts(probe["finished_at"]) - _ts(probe["started_at"])) / 4
-            frames = max(8, int(TRAJ_TARGET_S / max(per_frame, 1e-3)))
+            # Calibrate the frame count on this machine, now: the slope between a 2- and an
+            # 8-frame job (a job's fixed cost, the plots, is not a frame's).
+            took = []
+            for n in (2, 8):
+                t = post_trajectory(api, n)
+                probe = wait_job(api, t["job"]["id"], lambda j: j["status"] in ("done", "failed"),
+                                 300)  # fmt: skip
+                took.append(_ts(probe["finished_at"]) - _ts(probe["started_at"]))
+            per_frame = max((took[1] - took[0]) / 6, 0.05)
+            frames = max(8, int((TRAJ_TARGET_S - took[0]) / per_frame))
             traj = post_trajectory(api, frames)
             job_id = traj["job"]["id"]
             codes: dict[str, collections.Counter[int]] = {
@@ -266,6 +274,10 @@ class gunicorn_at:  # noqa: N801  (a context manager like servers.gunicorn, for 
         servers.kill_group(self.proc)
 
 
+def _secs(value: float | None) -> str:
+    return "never" if value is None else f"{value:.1f} s"
+
+
 def _codes(c: collections.Counter[int]) -> str:
     total = sum(c.values())
     failed = sum(n for code, n in c.items() if code >= 400)
@@ -291,7 +303,8 @@ def main() -> None:
         "|---|---|---|",
         f"| {label} | kill -9 of the worker mid-trajectory (16 frames; progress "
         f"{k['progress_at_kill']:.2f} seen), new worker started at once | "
-        f"{k['status']}: {after} after the kill, {k['attempts']} runs |",
+        f"{k['status']}: {after} after the kill, {k['attempts']} runs (the retry started "
+        f"{_secs(k['retried_s'])} after the kill) |",
         f"| {label} | {j['frames']}-frame trajectory job on SQLite | {j['status']} in "
         f"{j['duration_s']:.1f} s |",
         f"| {label} | uploads (4 concurrent) during the job: failed | {_codes(j['uploads'])} |",

@@ -150,12 +150,16 @@ class JobQueue:
         self.huey = make_huey(url)
         self.immediate = bool(self.huey.immediate)
         self.running: dict[int, str] = {}  # job id → lease owner, of this process
+        self.stopping = False
         self._task = self.huey.task(name="avreg.run_job")(self._run)
 
     def enqueue(self, job_id: int) -> None:
         self._task(job_id)
 
     def _run(self, job_id: int) -> None:
+        if self.stopping:  # taken off huey while this worker stops: leave it for the next
+            self.enqueue(job_id)
+            return
         run_job(
             self.session_factory,
             job_id,
@@ -166,6 +170,7 @@ class JobQueue:
 
     def hand_back(self) -> list[int]:
         """Shutdown: this process's running jobs back to the queue (DB and huey)."""
+        self.stopping = True
         handed = hand_back(self.session_factory, self.running)
         for job_id in handed:
             self.enqueue(job_id)
