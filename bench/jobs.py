@@ -110,9 +110,11 @@ def kill_nine(tmp: Path, root: Path) -> dict[str, object]:
         killed = time.monotonic()
         second = start_worker(env, root, log)
         try:
-            got = wait_job(api, job["id"], lambda j: j.get("attempts", 1) > 1, 150)
+            got = wait_job(api, job["id"], lambda j: j.get("attempts", 1) > 1
+                           or j["status"] in ("done", "failed"), 150)  # fmt: skip
             retried_after = time.monotonic() - killed if got.get("attempts", 1) > 1 else None
-            got = wait_job(api, job["id"], lambda j: j["status"] in ("done", "failed"), 150)
+            if retried_after is not None:
+                got = wait_job(api, job["id"], lambda j: j["status"] in ("done", "failed"), 150)
             done_after = time.monotonic() - killed
         finally:
             second.kill()
