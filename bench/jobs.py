@@ -167,16 +167,15 @@ def long_job(tmp: Path, root: Path) -> dict[str, object]:
         photos = [photo_jpeg(seed) for seed in range(24)]
         worker = start_worker(env, root, log)
         try:
-            # Calibrate the frame count on this machine, now: the slope between a 2- and an
-            # 8-frame job (a job's fixed cost, the plots, is not a frame's).
+            # Calibrate the frame count on this machine, now: a 1-frame job warms the worker
+            # up (imports, the first plot), then a 10-frame job gives the time per frame.
             took = []
-            for n in (2, 8):
+            for n in (1, 10):
                 t = post_trajectory(api, n)
                 probe = wait_job(api, t["job"]["id"], lambda j: j["status"] in ("done", "failed"),
                                  300)  # fmt: skip
                 took.append(_ts(probe["finished_at"]) - _ts(probe["started_at"]))
-            per_frame = max((took[1] - took[0]) / 6, 0.05)
-            frames = max(8, int((TRAJ_TARGET_S - took[0]) / per_frame))
+            frames = min(400, max(8, round(TRAJ_TARGET_S / max(took[1] / 10, 0.05))))
             traj = post_trajectory(api, frames)
             job_id = traj["job"]["id"]
             codes: dict[str, collections.Counter[int]] = {
@@ -276,6 +275,16 @@ class gunicorn_at:  # noqa: N801  (a context manager like servers.gunicorn, for 
         servers.kill_group(self.proc)
 
 
+def _lscpu() -> str:
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return "unavailable"
+    keep = ("Model name", "CPU(s)", "Thread(s) per core", "Core(s) per socket", "L3 cache")
+    fields = dict(line.split(":", 1) for line in out.splitlines() if ":" in line)
+    return "; ".join(f"{k} {fields[k].strip()}" for k in keep if k in fields)
+
+
 def _secs(value: float | None) -> str:
     return "never" if value is None else f"{value:.1f} s"
 
@@ -326,7 +335,7 @@ def main() -> None:
             "`python bench/jobs.py` (gunicorn 2 gthread workers, one `flask --app wsgi worker` "
             "with 2 threads, SQLite, default leases: JOB_LEASE_S 30, JOB_HEARTBEAT_S 5, "
             "JOB_REAP_S 10). A killed worker's job is retried once its lease expires "
-            "(≤ lease + reap period after the kill).\n\n" + table,
+            "(≤ lease + reap period after the kill).\n\n`lscpu`: " + _lscpu() + "\n\n" + table,
             machine_description(),
         )
 
