@@ -18,6 +18,7 @@ from typing import Any
 
 import click
 from flask import Flask
+from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session
 
 from app.extensions import db
@@ -75,11 +76,16 @@ def run_worker(app: Flask, threads: int, *, stop_within_s: float = 8.0) -> None:
     started = time.monotonic()
     queue.stopping = True  # a job a consumer thread takes from now on goes back on huey
     consumer.stop(graceful=False)  # threads mid-job are daemons
-    handed = queue.hand_back()
-    time.sleep(0.3)  # a thread that was claiming as the signal came has registered by now
-    handed += queue.hand_back()
+    handed: list[int] = []
+    try:
+        handed += queue.hand_back()
+        time.sleep(0.3)  # a thread that was claiming as the signal came has registered by now
+        handed += queue.hand_back()
+    except SQLAlchemyError as exc:  # the reaper retries them once their leases expire
+        log.warning("could not hand running jobs back: %s", exc)
+    deadline = started + stop_within_s / 2
     for task in tasks:
-        task.join(max(0.1, stop_within_s / 2 - (time.monotonic() - started)))
+        task.join(max(0.0, deadline - time.monotonic()))
         task.release()
     name = signal.Signals(received[0]).name if received else "stop"
     click.echo(
