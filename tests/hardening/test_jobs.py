@@ -343,21 +343,36 @@ def test_a_failing_period_rolls_back_and_keeps_nothing(app):
         assert holder(session, "test.boom", clock()) is None  # the lease was rolled back too
 
 
-def test_the_alarm_tick_runs_under_the_worker_lease(app):
-    """The worker's alarm clock: a pending mismatch is raised after the on-delay by whichever
-    of two workers holds the lease, once."""
+def test_the_alarm_tick_runs_under_the_worker_lease(app, api):
+    """The worker's alarm clock: a contradicting SCADA state is raised after the on-delay by
+    whichever of two workers holds the lease, exactly once."""
     from app.worker import ALARM_LEASE, periodic_tasks
+    from tests.api.test_alarms import build, infer
+    from tests.support.scenes import disconnector_scene
 
-    clock = Clock()
-    tasks_a = periodic_tasks(app, "worker-a")
-    tasks_b = periodic_tasks(app, "worker-b")
-    for t in tasks_a + tasks_b:
-        t.clock = clock
-    tick_a = next(t for t in tasks_a if t.name == ALARM_LEASE)
-    tick_b = next(t for t in tasks_b if t.name == ALARM_LEASE)
-    assert tick_a.period_s == pytest.approx(float(app.config["ALARM_TICK_S"]))
-    assert [tick_a.run_once(), tick_b.run_once()] == [True, False]
-    assert tick_a.last_result == {"assets": 0, "raised": 0, "unshelved": 0}
+    _, asset, cam = build(api, disconnector_scene(seed=3, focal_scale=1.8))
+    infer(app, cam["id"], "closed")
+    r = api.post("/scada/states", json=[{"tag": "Q1", "state": "open"}], role="scada")
+    assert r.status_code == 200
+    assert api.get("/alarms", role="viewer").get_json()["items"] == []  # on-delay: pending
+    on_delay = float(app.config["ALARM_ON_DELAY_S"])
+    clock = Clock(dt.datetime.now(dt.UTC) + dt.timedelta(seconds=on_delay / 2))
+    ticks = []
+    for owner in ("worker-a", "worker-b"):
+        (task,) = [t for t in periodic_tasks(app, owner) if t.name == ALARM_LEASE]
+        task.clock = clock
+        ticks.append(task)
+    assert ticks[0].period_s == pytest.approx(float(app.config["ALARM_TICK_S"]))
+    assert [t.run_once() for t in ticks] == [True, False]
+    assert ticks[0].last_result["raised"] == 0  # within the on-delay
+    clock.advance(on_delay)
+    assert [t.run_once() for t in reversed(ticks)] == [False, True]
+    assert ticks[0].last_result["raised"] == 1
+    clock.advance(1.0)
+    assert [t.run_once() for t in ticks] == [True, False]
+    assert ticks[0].last_result["raised"] == 0  # no duplicate while the condition stands
+    items = api.get("/alarms", role="viewer").get_json()["items"]
+    assert [(a["condition"], a["asset_id"]) for a in items] == [("position_mismatch", asset["id"])]
 
 
 @pytest.fixture
