@@ -352,7 +352,9 @@ def test_the_alarm_tick_runs_under_the_worker_lease(app, api):
 
     _, asset, cam = build(api, disconnector_scene(seed=3, focal_scale=1.8))
     infer(app, cam["id"], "closed")
+    before = dt.datetime.now(dt.UTC)
     r = api.post("/scada/states", json=[{"tag": "Q1", "state": "open"}], role="scada")
+    after = dt.datetime.now(dt.UTC)
     assert r.status_code == 200
     assert api.get("/alarms", role="viewer").get_json()["items"] == []  # on-delay: pending
     on_delay = float(app.config["ALARM_ON_DELAY_S"])
@@ -363,14 +365,18 @@ def test_the_alarm_tick_runs_under_the_worker_lease(app, api):
         task.clock = clock
         ticks.append(task)
     assert ticks[0].period_s == pytest.approx(float(app.config["ALARM_TICK_S"]))
-    assert [t.run_once() for t in ticks] == [True, False]
-    assert ticks[0].last_result["raised"] == 0  # within the on-delay
-    clock.advance(on_delay)
-    assert [t.run_once() for t in reversed(ticks)] == [False, True]
-    assert ticks[0].last_result["raised"] == 1
-    clock.advance(1.0)
-    assert [t.run_once() for t in ticks] == [True, False]
-    assert ticks[0].last_result["raised"] == 0  # no duplicate while the condition stands
+    raised_at = []
+    for step in range(int(on_delay) + 3):  # one period at a time, past the on-delay
+        order = ticks if step % 2 == 0 else ticks[::-1]  # either may ask first
+        ran = [t for t in order if t.run_once()]
+        assert len(ran) == 1, step  # exactly one evaluates each period
+        if ran[0].last_result["raised"]:
+            raised_at.append(clock())
+        clock.advance(1.0)
+    # Raised once, in the period that crossed the on-delay; none while it stands.
+    assert len(raised_at) == 1, raised_at
+    delay = dt.timedelta(seconds=on_delay)
+    assert before + delay <= raised_at[0] < after + delay + dt.timedelta(seconds=1.0)
     items = api.get("/alarms", role="viewer").get_json()["items"]
     assert [(a["condition"], a["asset_id"]) for a in items] == [("position_mismatch", asset["id"])]
 
