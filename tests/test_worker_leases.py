@@ -185,7 +185,9 @@ def test_the_worker_raises_position_mismatch_after_the_on_delay(tmp_path: Path, 
         time.sleep(1.0)
         pushed = time.monotonic()
         push("POST", "/scada/states", [{"tag": "Q1", "state": "open"}])  # contradicts
-        assert call("GET", "/alarms")["items"] == []  # within the on-delay: pending
+        early = call("GET", "/alarms")["items"]
+        if time.monotonic() - pushed < on_delay_s - 0.5:  # answered within the on-delay
+            assert early == [], early  # pending, not raised
         deadline = pushed + on_delay_s + 15
         while time.monotonic() < deadline:
             items = call("GET", "/alarms")["items"]
@@ -196,3 +198,6 @@ def test_the_worker_raises_position_mismatch_after_the_on_delay(tmp_path: Path, 
         assert [a["condition"] for a in items] == ["position_mismatch"], items
         assert items[0]["asset_id"] == asset["id"]
         assert raised_after >= on_delay_s - 0.3, raised_after
+        since = dt.datetime.fromisoformat(items[0]["condition_since"].replace("Z", "+00:00"))
+        raised = dt.datetime.fromisoformat(items[0]["raised_at"].replace("Z", "+00:00"))
+        assert (raised - since).total_seconds() >= on_delay_s - 1e-3, (since, raised)
