@@ -45,6 +45,9 @@ def defaults(instance_path: Path) -> dict[str, Any]:
         "JOB_MAX_ATTEMPTS": 3,
         "JOB_REAP_S": 10.0,
         "JOB_PROGRESS_INTERVAL_S": 0.5,
+        # A job queued this long and never claimed is put on the queue again (its message
+        # may have been lost between the web process's commit and its enqueue).
+        "JOB_REDELIVER_AFTER_S": 600.0,
         "MAX_CONTENT_LENGTH": 64 * 1024 * 1024,
         "MAX_KEYPOINTS": 20000,
         # Seconds a verified token is remembered per process (0: check every request). A

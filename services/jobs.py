@@ -37,7 +37,7 @@ from typing import Any
 from urllib.parse import urlsplit
 
 from huey import Huey, MemoryHuey, RedisHuey, SqliteHuey
-from sqlalchemy import and_, or_, select, update
+from sqlalchemy import and_, func, or_, select, update
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -74,6 +74,10 @@ class JobSettings:
     max_attempts: int = 3
     reap_s: float = 10.0
     progress_interval_s: float = 0.5
+    # A job queued this long and never claimed may have lost its huey message (the web
+    # process died between its commit and the enqueue, the queue was wiped): put it on the
+    # queue again. A duplicate message costs one claim that finds nothing to do.
+    redeliver_after_s: float = 600.0
 
     @classmethod
     def from_config(cls, config: dict[str, Any]) -> JobSettings:
@@ -85,11 +89,14 @@ class JobSettings:
             progress_interval_s=float(
                 config.get("JOB_PROGRESS_INTERVAL_S", cls.progress_interval_s)
             ),
+            redeliver_after_s=float(config.get("JOB_REDELIVER_AFTER_S", cls.redeliver_after_s)),
         )
         if not 0 < s.heartbeat_s < s.lease_s:
             raise DomainError("JOB_HEARTBEAT_S must be > 0 and below JOB_LEASE_S")
-        if s.max_attempts < 1 or s.reap_s <= 0:
-            raise DomainError("JOB_MAX_ATTEMPTS must be >= 1 and JOB_REAP_S > 0")
+        if s.max_attempts < 1 or s.reap_s <= 0 or s.redeliver_after_s <= 0:
+            raise DomainError(
+                "JOB_MAX_ATTEMPTS must be >= 1, JOB_REAP_S and JOB_REDELIVER_AFTER_S > 0"
+            )
         return s
 
 
@@ -505,7 +512,8 @@ def hand_back(session_factory: sessionmaker[Session], running: dict[int, str]) -
 def reap(session: Session, now: dt.datetime, queue: JobQueue | None = None) -> dict[str, int]:
     """Find running jobs whose lease expired (their worker died): queue each again while it
     has attempts left (onto huey once the transaction commits), else mark it failed with
-    the reason. Flushes; the periodic task's boundary commits."""
+    the reason. Queued jobs never claimed for `redeliver_after_s` are put on huey again.
+    Flushes; the periodic task's boundary commits."""
     rows = session.execute(
         select(Job.id, Job.attempts, Job.max_attempts, Job.heartbeat_at).where(
             Job.status == "running",
@@ -545,7 +553,27 @@ def reap(session: Session, now: dt.datetime, queue: JobQueue | None = None) -> d
         else:
             failed += 1
             log.warning("job %s failed: worker lost %s times", job_id, attempts)
-    return {"requeued": requeued, "failed": failed}
+    settings = queue.settings if queue is not None else JobSettings()
+    stale = now - dt.timedelta(seconds=settings.redeliver_after_s)
+    last_sent = func.coalesce(Job.heartbeat_at, Job.created_at)
+    redelivered = 0
+    for job_id in session.scalars(
+        select(Job.id).where(Job.status == "queued", last_sent < stale).order_by(Job.id).limit(500)
+    ).all():
+        done = session.execute(
+            update(Job)
+            .where(Job.id == job_id, Job.status == "queued", last_sent < stale)
+            .values(heartbeat_at=now)  # for a queued job: when it was last put on the queue
+            .execution_options(synchronize_session=False)
+        )
+        if done.rowcount == 1:  # type: ignore[attr-defined]
+            redelivered += 1
+            if queue is not None:
+                uow.after_commit(session, lambda job_id=job_id: queue.enqueue(job_id))
+    if redelivered:
+        log.warning("%s job(s) queued for over %.0f s put on the queue again",
+                    redelivered, settings.redeliver_after_s)  # fmt: skip
+    return {"requeued": requeued, "failed": failed, "redelivered": redelivered}
 
 
 def get_job(session: Session, job_id: int) -> Job:

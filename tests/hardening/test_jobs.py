@@ -93,11 +93,19 @@ def test_a_job_whose_worker_died_is_retried_then_done(app):
     queue = app.extensions["jobs"]  # JOBS_URL=immediate: enqueue runs the job at commit
     assert jobs.claim(_factory(app), job_id, "dead-worker", SETTINGS, T0)
     with _factory(app)() as session:  # before the lease expires: nothing to reap
-        assert queue.reap(session, T0 + dt.timedelta(seconds=20)) == {"requeued": 0, "failed": 0}
+        assert queue.reap(session, T0 + dt.timedelta(seconds=20)) == {
+            "requeued": 0,
+            "failed": 0,
+            "redelivered": 0,
+        }
         session.commit()
     assert _job(app, job_id).status == "running"
     with _factory(app)() as session:
-        assert queue.reap(session, T0 + dt.timedelta(seconds=31)) == {"requeued": 1, "failed": 0}
+        assert queue.reap(session, T0 + dt.timedelta(seconds=31)) == {
+            "requeued": 1,
+            "failed": 0,
+            "redelivered": 0,
+        }
         session.commit()  # after the commit the job is on the queue again, and runs
     job = _job(app, job_id)
     assert job.status == "done", job.error
@@ -115,7 +123,9 @@ def test_a_job_that_keeps_killing_its_worker_fails_with_the_reason(app):
             result = jobs.reap(session, clock())  # no queue: the test claims it again itself
             session.commit()
         assert result == (
-            {"requeued": 1, "failed": 0} if attempt < 3 else {"requeued": 0, "failed": 1}
+            {"requeued": 1, "failed": 0, "redelivered": 0}
+            if attempt < 3
+            else {"requeued": 0, "failed": 1, "redelivered": 0}
         )
     job = _job(app, job_id)
     assert job.status == "failed" and job.lease_owner is None
@@ -123,6 +133,25 @@ def test_a_job_that_keeps_killing_its_worker_fails_with_the_reason(app):
     assert job.finished_at == clock()
     # Not claimable any more, even though its lease is gone.
     assert jobs.claim(f, job_id, "w", SETTINGS, clock()) is False
+
+
+def test_a_queued_job_whose_message_was_lost_is_put_on_the_queue_again(app):
+    """The web process died between its commit and the enqueue: the row says queued, huey
+    has nothing. After `redeliver_after_s` the reaper sends it again, once per period."""
+    job_id = _queued(app, payload={"echo": "late"})  # committed, never enqueued
+    with _factory(app)() as session:
+        created = session.get(Job, job_id).created_at
+    queue = app.extensions["jobs"]
+    wait = queue.settings.redeliver_after_s
+    with _factory(app)() as session:
+        assert queue.reap(session, created + dt.timedelta(seconds=wait - 1))["redelivered"] == 0
+        session.commit()
+    assert _job(app, job_id).status == "queued"
+    with _factory(app)() as session:
+        assert queue.reap(session, created + dt.timedelta(seconds=wait + 1))["redelivered"] == 1
+        session.commit()  # on the queue again: JOBS_URL=immediate runs it now
+    job = _job(app, job_id)
+    assert job.status == "done" and job.result["echo"] == "late" and job.attempts == 1
 
 
 def test_a_running_job_from_before_leases_is_reaped(app):
