@@ -11,7 +11,11 @@ worker_class = "gthread"
 threads = int(os.environ.get("AVREG_THREADS", "64"))
 # Calibrations of thousands of keypoints and slow clients must not be killed early.
 timeout = int(os.environ.get("AVREG_TIMEOUT", "60"))
-graceful_timeout = 20
+# On SIGTERM/Ctrl-C, requests in flight get this long before the workers are killed; an open
+# event stream never ends by itself and would hold the shutdown for the whole timeout (it
+# reconnects with Last-Event-ID to the next server, losing nothing). 8 s: every process of
+# the deployment stops within 10 s.
+graceful_timeout = int(os.environ.get("AVREG_GRACEFUL_TIMEOUT", "8"))
 keepalive = 5
 accesslog = None  # the app logs each request itself, structured, with its request id
 errorlog = "-"

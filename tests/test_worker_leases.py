@@ -201,3 +201,39 @@ def test_the_worker_raises_position_mismatch_after_the_on_delay(tmp_path: Path, 
         since = dt.datetime.fromisoformat(items[0]["condition_since"].replace("Z", "+00:00"))
         raised = dt.datetime.fromisoformat(items[0]["raised_at"].replace("Z", "+00:00"))
         assert (raised - since).total_seconds() >= on_delay_s - 1e-3, (since, raised)
+
+
+def test_sigterm_stops_gunicorn_within_10_s_despite_an_open_event_stream(tmp_path: Path):
+    """An SSE stream never ends by itself; gunicorn's graceful timeout bounds the shutdown
+    (8 s), and no worker prints glog's native trace."""
+    import http.client
+
+    from tests.support.servers import free_port, kill_group, wait_for_app, wait_for_port
+
+    env, token = _setup(tmp_path)
+    port = free_port()
+    with (tmp_path / "gunicorn.log").open("wb") as err:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "gunicorn", "-c", "gunicorn.conf.py", "wsgi:app"],
+            cwd=ROOT,
+            env={**env, "AVREG_BIND": f"127.0.0.1:{port}", "AVREG_WORKERS": "2"},
+            stdout=subprocess.DEVNULL,
+            stderr=err,
+            start_new_session=True,
+        )
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
+    try:
+        wait_for_port(port)
+        wait_for_app(port)
+        conn.request("GET", "/api/v1/events/stream", headers={"Authorization": f"Bearer {token}"})
+        assert conn.getresponse().status == 200  # open, never read to its end
+        sent = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(10)
+        assert time.monotonic() - sent < 10.0
+    finally:
+        conn.close()
+        if proc.poll() is None:
+            kill_group(proc)
+    log = (tmp_path / "gunicorn.log").read_text()
+    assert "*** Aborted" not in log and "SIGTERM received" not in log, log[-2000:]
