@@ -60,10 +60,11 @@ demo: migrate $(AVREG_INSTANCE_PATH)/admin_password
 simulate: migrate
 	$(FLASK) scada simulate $(ARGS)
 
-## Serve what `make demo` set up, without reloading the demo (AVREG_BIND picks the address).
+## Serve what `make demo` set up, without reloading the demo (AVREG_BIND picks the address):
+## gunicorn and one job worker, which also runs the alarm clock (DESIGN §12).
 serve: migrate
-	$(FLASK) worker & worker=$$!; $(FLASK) alarms tick --every 1 & tick=$$!; \
-	trap 'kill $$worker $$tick 2>/dev/null' EXIT INT TERM; \
+	$(FLASK) worker & worker=$$!; \
+	trap 'kill $$worker 2>/dev/null' EXIT INT TERM; \
 	$(BIN)/gunicorn -c gunicorn.conf.py wsgi:app
 
 ## Install what the tests need and run the whole suite.
@@ -92,6 +93,8 @@ bench: venv-dev
 	$(BIN)/python bench/alarms.py
 	$(BIN)/python bench/tunnel.py
 	$(BIN)/python bench/hardening.py
+	$(BIN)/python bench/jobs.py
+	$(BIN)/python bench/registration_poll.py
 	LOCALIZE_BENCH_FRAMES=$${LOCALIZE_BENCH_FRAMES:-300} $(BIN)/python bench/localize.py
 
 ## schemathesis over the whole spec, every role, on a populated database (FUZZ_SECONDS=600).

@@ -27,6 +27,10 @@ class AvregFlask(APIFlask):
 
 
 def create_app(test_config: dict[str, Any] | None = None) -> AvregFlask:
+    # First: stop on SIGTERM without pycolmap's native stack trace (app/signals.py).
+    from app.signals import keep_python_sigterm
+
+    keep_python_sigterm()
     instance_path = Path(
         (test_config or {}).get("INSTANCE_PATH")
         or os.environ.get("AVREG_INSTANCE_PATH")
@@ -135,11 +139,15 @@ def _configure_storage(app: APIFlask) -> None:
 
 
 def _configure_jobs(app: APIFlask) -> None:
-    from services.jobs import JobContext, JobQueue
+    from services.jobs import JobContext, JobQueue, JobSettings
 
     context = JobContext(storage=app.extensions["storage"], config=dict(app.config))
     app.extensions["jobs"] = JobQueue(
-        app.config["JOBS_URL"], db.session_factory(app), context, name=app.config["JOBS_QUEUE"]
+        app.config["JOBS_URL"],
+        db.session_factory(app),
+        context,
+        JobSettings.from_config(app.config),
+        name=app.config["JOBS_QUEUE"],
     )
 
 

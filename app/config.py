@@ -41,6 +41,17 @@ def defaults(instance_path: Path) -> dict[str, Any]:
         "JOBS_URL": f"sqlite:///{instance_path / 'jobs.sqlite3'}",
         "JOBS_QUEUE": "avreg",  # the queue's name (Redis keys): apart per deployment on one Redis
         "WORKER_THREADS": 2,
+        # Job leases (services/jobs.py): a running job's worker renews its lease every
+        # JOB_HEARTBEAT_S; a job whose lease is JOB_LEASE_S old lost its worker and runs
+        # again (at most JOB_MAX_ATTEMPTS runs); every worker's reaper looks every JOB_REAP_S.
+        "JOB_LEASE_S": 30.0,
+        "JOB_HEARTBEAT_S": 5.0,
+        "JOB_MAX_ATTEMPTS": 3,
+        "JOB_REAP_S": 10.0,
+        "JOB_PROGRESS_INTERVAL_S": 0.5,
+        # A job queued this long and never claimed is put on the queue again (its message
+        # may have been lost between the web process's commit and its enqueue).
+        "JOB_REDELIVER_AFTER_S": 600.0,
         # Request bodies: multipart uploads at most MAX_CONTENT_LENGTH in all, JSON bodies at
         # most JSON_MAX_BYTES (a route may document more); refused by Content-Length before
         # anything is read, and while streaming for chunked bodies.
@@ -120,7 +131,9 @@ def defaults(instance_path: Path) -> dict[str, Any]:
         "ALARM_SHELVE_MAX_MIN": 480.0,
         "ALARM_OPERATORS": 1,
         "ALARM_PRIORITIES": {},
-        "ALARM_TICK_S": 0.5,
+        # The alarm clock's period: the worker holding the "alarms.tick" lease evaluates
+        # on-delays, stuck intermediates, stale images and shelving expiry this often.
+        "ALARM_TICK_S": 1.0,
         # Admin UI sign-in (app/admin): session cookies are Secure, HttpOnly, SameSite=Lax
         # (browsers accept Secure cookies from http://127.0.0.1 and localhost, so the demo works
         # on loopback; anything else must be served over HTTPS). Sessions last 12 hours.
