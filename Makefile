@@ -94,7 +94,6 @@ bench: venv-dev
 	$(BIN)/python bench/tunnel.py
 	$(BIN)/python bench/hardening.py
 	$(BIN)/python bench/jobs.py
-	$(BIN)/python bench/registration_poll.py
 	LOCALIZE_BENCH_FRAMES=$${LOCALIZE_BENCH_FRAMES:-300} $(BIN)/python bench/localize.py
 
 ## schemathesis over the whole spec, every role, on a populated database (FUZZ_SECONDS=600).
