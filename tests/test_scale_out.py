@@ -6,7 +6,8 @@ It shows: a photo uploaded through instance A is served by B; an SSE client on A
 event published on B; every job runs exactly once and both workers take jobs (and their
 job metrics reach the /metrics of the instance sharing their folder); killing the instance
 that holds a stream, the client reconnects through nginx with Last-Event-ID and misses
-nothing. (The alarm clock's once-per-period check comes with the database lease.)
+nothing; the alarm clock runs in one worker at a time (one lease holder renewing each
+period), and the other takes it over when that worker is killed.
 
 Short form by default; RUN_SLOW=1 publishes more events around the kill and more photos.
 """
@@ -21,6 +22,7 @@ import os
 import re
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -33,6 +35,7 @@ from typing import Any
 
 import pytest
 import requests
+import sqlalchemy as sa
 from prometheus_client.parser import text_string_to_metric_families
 
 from tests.support import images
@@ -107,6 +110,7 @@ class Cluster:
     workers: list[tuple[subprocess.Popen[bytes], Path]]
     admin: str
     viewer: str
+    database_url: str = ""
     procs: list[subprocess.Popen[bytes]] = field(default_factory=list)
 
     def via_nginx(self, path: str) -> str:
@@ -293,6 +297,7 @@ def cluster(tmp_path: Path, fresh_pg_database: str) -> Iterator[Cluster]:
             workers,
             admin,
             viewer,
+            fresh_pg_database,
         )
 
 
@@ -540,3 +545,32 @@ def test_two_instances_behind_nginx_share_everything(cluster: Cluster) -> None:
         assert 502 not in client.statuses  # nginx moved to the live instance itself
     finally:
         client.stop()
+
+    # 6. The alarm clock runs once per period: of the two workers exactly one holds the
+    # alarm clock's lease and renews it each period; when it dies, the other takes over
+    # within a few periods (services/leases.py; the unit tests count the evaluations).
+    engine = sa.create_engine(cluster.database_url)
+    owners = {f"{socket.gethostname()}:{proc.pid}": proc for proc, _ in cluster.workers}
+
+    def holder() -> tuple[str | None, Any]:
+        with engine.connect() as conn:
+            row = conn.execute(
+                sa.text("SELECT owner, expires_at FROM leases WHERE name = 'alarms.tick'")
+            ).first()
+        return (row[0], row[1]) if row else (None, None)
+
+    try:
+        _wait(lambda: holder()[0] in owners, 15, "a worker to hold the alarm clock")
+        seen = []
+        for _ in range(4):
+            seen.append(holder())
+            time.sleep(1.1)  # ALARM_TICK_S is 1 s: one renewal a period
+        assert {owner for owner, _ in seen} == {seen[0][0]}, seen  # one holder, not two
+        expiries = [expires for _, expires in seen]
+        assert expiries == sorted(expiries) and expiries[-1] > expiries[0], seen
+        dead = seen[0][0]
+        _kill(owners[dead])
+        _wait(lambda: holder()[0] not in (None, dead), 15, "the other worker to take over")
+        assert holder()[0] in owners
+    finally:
+        engine.dispose()
