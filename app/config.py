@@ -52,6 +52,8 @@ def defaults(instance_path: Path) -> dict[str, Any]:
         # A job queued this long and never claimed is put on the queue again (its message
         # may have been lost between the web process's commit and its enqueue).
         "JOB_REDELIVER_AFTER_S": 600.0,
+        # POST /jobs/selftest may ask its job to stay busy this long (at most 120 s).
+        "JOB_SELFTEST_MAX_SLEEP_S": 120.0,
         # Request bodies: multipart uploads at most MAX_CONTENT_LENGTH in all, JSON bodies at
         # most JSON_MAX_BYTES (a route may document more); refused by Content-Length before
         # anything is read, and while streaming for chunked bodies.

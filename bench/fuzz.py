@@ -82,6 +82,7 @@ def main() -> int:
                 "EVENTS_STREAM_MAX_S": 0.3,
                 "EVENTS_WAIT_MAX_S": 0.1,
                 "JOBS_URL": "immediate",
+                "JOB_SELFTEST_MAX_SLEEP_S": 0.2,  # immediate jobs sleep in the request
             }
         )
         tokens = {}

@@ -12,6 +12,7 @@ from sqlalchemy.orm import Session
 
 import services.inspection.point_clouds  # noqa: F401  (registers point_cloud.process)
 from services import jobs
+from services.errors import InvalidInput
 from services.inference import service as _inference  # noqa: F401  (registers infer_state)
 from services.localization import trajectories as _trajectories  # noqa: F401  (localize.trajectory)
 
@@ -35,6 +36,21 @@ def _selftest_store(
     session: Session, outputs: dict[str, Any], ctx: jobs.JobContext
 ) -> dict[str, Any]:
     return outputs
+
+
+def submit_selftest(
+    session: Session,
+    queue: jobs.JobQueue,
+    payload: dict[str, Any],
+    *,
+    max_sleep_s: float,
+    created_by: str | None = None,
+) -> Any:
+    """Queue a selftest; `sleep_s` beyond this deployment's `max_sleep_s` is refused (with
+    JOBS_URL=immediate the sleep would hold the request itself)."""
+    if float(payload.get("sleep_s") or 0.0) > max_sleep_s:
+        raise InvalidInput(f"sleep_s: at most {max_sleep_s:g} s here", field="sleep_s")
+    return jobs.submit(session, queue, "selftest", payload, created_by=created_by)
 
 
 # Proves a worker is alive: answers with who ran it.

@@ -95,6 +95,8 @@ def _make_app(tmp_path: Path, url: str, **extra: Any) -> Any:
             "EVENTS_WAIT_MAX_S": 0.2,
             "AUTH_CACHE_TTL_S": 0,
             "JOBS_URL": "immediate",  # revocation tests need every request checked
+            # immediate jobs run in the request: generated selftests must not sleep long
+            "JOB_SELFTEST_MAX_SLEEP_S": 0.5,
             **extra,
         }
     )

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 from typing import Any
 
-import services.job_handlers  # noqa: F401  (the web app knows every kind)
+from flask import current_app
+
+import services.job_handlers  # the web app knows every kind
 from app.api import bp
 from app.api.schemas import JobOut, SelftestIn
 from app.auth import current_principal, token_auth
@@ -19,8 +21,12 @@ from services import jobs
 @bp.output(JobOut, status_code=202)
 def selftest(body: SelftestIn) -> dict[str, Any]:
     """Queue a job that only proves a worker runs (`flask --app wsgi worker`)."""
-    job = jobs.submit(
-        db.session, queue(), "selftest", body.model_dump(), created_by=current_principal().name
+    job = services.job_handlers.submit_selftest(
+        db.session,
+        queue(),
+        body.model_dump(),
+        max_sleep_s=float(current_app.config["JOB_SELFTEST_MAX_SLEEP_S"]),
+        created_by=current_principal().name,
     )
     return jobs.job_dict(job)
 

@@ -460,3 +460,12 @@ def test_point_cloud_progress_per_stage_is_visible_while_it_runs(app, api, repor
     assert all(status == "running" for _, _, status in reports)
     pc = api.get(f"/point-clouds/{r.get_json()['point_cloud']['id']}", role="viewer").get_json()
     assert pc["status"] == "done", pc
+
+
+def test_a_selftest_cannot_sleep_longer_than_the_deployment_allows(api, app):
+    """With JOBS_URL=immediate a selftest runs inside its request; its sleep is bounded by
+    JOB_SELFTEST_MAX_SLEEP_S (0.5 s in the tests), so generated requests cannot hold it."""
+    assert app.config["JOB_SELFTEST_MAX_SLEEP_S"] == pytest.approx(0.5)
+    r = api.post("/jobs/selftest", json={"sleep_s": 60})
+    assert r.status_code == 422 and r.get_json()["errors"][0]["field"] == "sleep_s"
+    assert api.post("/jobs/selftest", json={"sleep_s": 0.1}).status_code == 202
