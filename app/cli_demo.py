@@ -20,6 +20,7 @@ from flask import Flask, current_app
 from flask.cli import with_appcontext
 
 from app.extensions import db
+from services.metrics import pid_alive  # one liveness check for every process the server watches
 
 ROLES = ["viewer", "operator", "admin", "uploader", "scada"]
 UPLOADER_TOKEN_FILE = "demo_uploader_token"
@@ -62,21 +63,11 @@ def saved_token(path: Path, *, role: str, name: str) -> tuple[str, bool]:
     return clear, True
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def wait_for_health(url: str, timeout_s: float, *, pid: int | None = None) -> bool:
     """Poll `url`/health until it answers 200 or `timeout_s` passes, or the server's
     process `pid` (when given) is gone."""
     deadline = time.monotonic() + timeout_s
-    while pid is None or _alive(pid):
+    while pid is None or pid_alive(pid):
         try:
             with urllib.request.urlopen(url.rstrip("/") + "/health", timeout=2.0) as r:
                 if r.status == 200:
@@ -202,7 +193,7 @@ def register_demo_commands(app: Flask) -> None:
         process --pid has ended)."""
         url = url or default_url()
         if not wait_for_health(url, timeout, pid=pid):
-            gone = pid is not None and not _alive(pid)
+            gone = pid is not None and not pid_alive(pid)
             why = f"the server (pid {pid}) ended" if gone else f"not within {timeout:g} s"
             raise click.ClickException(f"{url}/health did not answer: {why}")
 

@@ -305,8 +305,8 @@ def _extend(
         return bool(done.rowcount == 1)  # type: ignore[attr-defined]
 
 
-class _Heartbeat:
-    """Extends a running job's lease every `heartbeat_s` from a daemon thread."""
+class _LeaseHolder:
+    """What the heartbeat and the progress reports share: the job's lease and the clock."""
 
     def __init__(
         self,
@@ -318,9 +318,18 @@ class _Heartbeat:
     ) -> None:
         self.args = (session_factory, job_id, owner, settings)
         self.clock = clock
+
+
+class _Heartbeat(_LeaseHolder):
+    """Extends a running job's lease every `heartbeat_s` from a daemon thread."""
+
+    def __init__(self, *args: Any) -> None:
+        super().__init__(*args)
         self.lost = False
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name=f"heartbeat:{job_id}", daemon=True)
+        self._thread = threading.Thread(
+            target=self._run, name=f"heartbeat:{self.args[1]}", daemon=True
+        )
 
     def __enter__(self) -> _Heartbeat:
         self._thread.start()
@@ -341,21 +350,13 @@ class _Heartbeat:
                 log.warning("heartbeat of job %s failed: %s", self.args[1], exc)
 
 
-class _Progress:
+class _Progress(_LeaseHolder):
     """`report(fraction, stage)`: progress committed in its own short transaction (through a
     session of its own, never the handler's), which also extends the lease. Calls closer
     than `progress_interval_s` with an unchanged stage are coalesced."""
 
-    def __init__(
-        self,
-        session_factory: sessionmaker[Session],
-        job_id: int,
-        owner: str,
-        settings: JobSettings,
-        clock: Callable[[], dt.datetime],
-    ) -> None:
-        self.args = (session_factory, job_id, owner, settings)
-        self.clock = clock
+    def __init__(self, *args: Any) -> None:
+        super().__init__(*args)
         self._last_at = -1e18
         self._last_stage: str | None = None
 
