@@ -20,7 +20,15 @@ from services.inspection import control_points
 @bp.output(ControlPointReportOut)
 @bp.doc(
     responses={
-        200: {"description": "JSON, or CSV with ?format=csv / Accept: text/csv"},
+        200: {
+            "description": "JSON, or CSV with ?format=csv / Accept: text/csv",
+            "content": {
+                "application/json": {
+                    "schema": {"$ref": "#/components/schemas/ControlPointReportOut"}
+                },
+                "text/csv": {"schema": {"type": "string"}},
+            },
+        },
         422: {
             "description": "a point whose error (model − reference) exceeds float64 (points.<i>)"
         },

@@ -112,3 +112,18 @@ def test_the_fast_path_answers_a_503_problem_during_an_outage(app_without_databa
     client = app_without_database.test_client()
     r = client.get("/api/v1/cameras/7/photos/latest", headers={"Authorization": "Bearer avr_x"})
     assert r.status_code == 503 and r.mimetype == PROBLEM
+
+
+@pytest.mark.parametrize(
+    "path, method",
+    [
+        ("/api/v1/sites/{site_id}/control-points/report", "post"),
+        ("/api/v1/sites/{site_id}/annotations/export.csv", "get"),
+        ("/api/v1/trajectories/{trajectory_id}.csv", "get"),
+    ],
+)
+def test_every_csv_answer_is_documented(client, path, method):
+    """make fuzz found the control-point report answering text/csv where the spec said
+    JSON only (issue 12, item 16)."""
+    spec = client.get("/api/v1/openapi.json").get_json()
+    assert "text/csv" in spec["paths"][path][method]["responses"]["200"]["content"]
