@@ -83,8 +83,29 @@ def _migrated_app(tmp: Path, **extra: Any) -> Any:
     )
 
 
+def _static_read_whole(app: Any) -> Any:
+    """werkzeug's development server skips closing a response when the browser resets the
+    connection while the server drains it (its `finally` reads the socket before it closes
+    the body), so a static file the browser stopped waiting for stays open and its
+    ResourceWarning fails a test at random. Static files are small: read them whole here, so
+    nothing is left open whatever the browser does. (gunicorn, the product's server, closes
+    every body.)"""
+
+    def wrapped(environ: dict[str, Any], start_response: Any) -> Any:
+        body = app(environ, start_response)
+        if not environ.get("PATH_INFO", "").startswith("/static/"):
+            return body
+        try:
+            return [b"".join(body)]
+        finally:
+            if hasattr(body, "close"):
+                body.close()
+
+    return wrapped
+
+
 def serve(app: Any) -> tuple[Any, threading.Thread, str]:
-    server = make_server("127.0.0.1", 0, app, threaded=True)
+    server = make_server("127.0.0.1", 0, _static_read_whole(app), threaded=True)
     thread = threading.Thread(target=server.serve_forever, name="ui-live-server", daemon=True)
     thread.start()
     return server, thread, f"http://127.0.0.1:{server.server_port}"
