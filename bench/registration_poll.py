@@ -173,8 +173,8 @@ def main() -> None:
         f"{lscpu()}; wrk on the "
         f"same 2-core machine, {DURATION} s per line, all lines from one run. Load averages "
         f"(1/5/15 min) at the start, after the fast-path runs and at the end: "
-        f"{' → '.join(loads)} (2 cores: above 2 the CPU is oversubscribed; the machine was "
-        "shared with other engineers' test runs).",
+        f"{' → '.join(loads)} (2 cores: above 2 the CPU is oversubscribed; wrk and gunicorn "
+        "share them, and BENCH_NOTE says what else ran). " + os.environ.get("BENCH_NOTE", ""),
         "",
         f"**Saturating, {SATURATING} connections** (the issue's measurement: 286 requests/s "
         "for the registration before this change, 1,835 for the latest photo):",
