@@ -107,17 +107,26 @@ class LatestPhotoFastPath:
         metrics.observe_request(rule, method, int(status[:3]), elapsed)
         return [b""] if method == "HEAD" else [body]
 
-    def _registration(
-        self, camera_id: int, frame: str, token: str, environ: dict[str, Any]
-    ) -> tuple[str, list[tuple[str, str]], bytes] | None:
+    def _for_viewer(self, token: str, lookup: Callable[[Any], Any]) -> Any:
+        """`lookup(session)` for a token that may view, in one short session; None (Flask
+        answers) for any other token or a missing row."""
         with self.factory() as session:
             principal = authenticate_token(session, token, self.cache)
             if principal is None or "viewer" not in principal.roles:
                 return None
             try:
-                version = registration_serving.current_version(session, camera_id, frame)
+                return lookup(session)
             except NotFound:
                 return None
+
+    def _registration(
+        self, camera_id: int, frame: str, token: str, environ: dict[str, Any]
+    ) -> tuple[str, list[tuple[str, str]], bytes] | None:
+        version = self._for_viewer(
+            token, lambda session: registration_serving.current_version(session, camera_id, frame)
+        )
+        if version is None:
+            return None
         headers = [
             ("ETag", f'"{version.etag}"'),
             ("Cache-Control", REGISTRATION_CACHE),
@@ -137,14 +146,9 @@ class LatestPhotoFastPath:
     def _answer(
         self, camera_id: int, token: str, environ: dict[str, Any]
     ) -> tuple[str, list[tuple[str, str]], bytes] | None:
-        with self.factory() as session:
-            principal = authenticate_token(session, token, self.cache)
-            if principal is None or "viewer" not in principal.roles:
-                return None
-            try:
-                blob = serving.latest_blob(session, camera_id)
-            except NotFound:
-                return None
+        blob = self._for_viewer(token, lambda session: serving.latest_blob(session, camera_id))
+        if blob is None:
+            return None
         headers = [
             ("ETag", f'"{blob.sha256}"'),
             ("Last-Modified", http_date(blob.last_modified)),
