@@ -205,6 +205,23 @@ def demo_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, 
         content_type="multipart/form-data",
     )
     assert up.status_code == 201, up.get_json()
+    # One camera with known intrinsics off the image centre, so the registration carries a
+    # lens shift and the C# projection check covers Camera.lensShift.
+    with app.app_context():
+        shifted = db.session.scalars(sa.select(Camera).order_by(Camera.id.desc())).first()
+        shifted_id, sw, sh = shifted.id, shifted.width, shifted.height
+        db.session.rollback()
+    reg = client.get(f"/api/v1/cameras/{shifted_id}/registration", headers=auth("viewer"))
+    fx = reg.get_json()["intrinsics"]["fx"]
+    intrinsics = {"fx": fx, "fy": fx, "cx": sw / 2 + 37.5, "cy": sh / 2 - 21.25}
+    patch = client.patch(
+        f"/api/v1/cameras/{shifted_id}", json={"intrinsics": intrinsics}, headers=auth("operator")
+    )
+    assert patch.status_code == 200, patch.get_json()
+    cal = client.post(f"/api/v1/cameras/{shifted_id}/calibrate", json={}, headers=auth("operator"))
+    assert cal.status_code == 201, cal.get_json()
+    shift = cal.get_json()["camera"]["lens_shift"]
+    assert abs(shift["x"] + 37.5 / sw) < 1e-9 and abs(shift["y"] + 21.25 / sh) < 1e-9, shift
     tag = client.get("/api/v1/sites/1/assets", headers=auth("viewer")).get_json()["items"][0]
     push = client.post(
         "/api/v1/scada/states",

@@ -92,13 +92,14 @@ namespace Avreg.Tests
         {
             var cameras = await c.ListAllCamerasAsync();
             var scenes = new Dictionary<int, Scene>();
-            int checkedPoints = 0, registered = 0;
+            int checkedPoints = 0, registered = 0, shifted = 0;
             double worstSlack = double.NegativeInfinity, worstReprojected = 0;
             foreach (var cam in cameras)
             {
                 if (!cam.CurrentRegistrationId.HasValue) continue;
                 registered++;
                 Registration reg = await c.GetRegistrationAsync(cam.Id);
+                if (Math.Abs(reg.Camera.LensShift.X) > 1e-6 || Math.Abs(reg.Camera.LensShift.Y) > 1e-6) shifted++;
                 Check.Equal("unity", reg.Frame, "frame");
                 Check.Equal(cam.CurrentRegistrationId.Value, reg.Id, "the current registration");
                 Scene scene;
@@ -121,7 +122,8 @@ namespace Avreg.Tests
                 }
             }
             Check.True(registered >= 2 && checkedPoints >= 8, "registered cameras " + registered + ", points " + checkedPoints);
-            Console.WriteLine("INFO projection cameras=" + registered + " points=" + checkedPoints
+            Check.True(shifted >= 1, "at least one camera with a lens shift");
+            Console.WriteLine("INFO projection cameras=" + registered + " (lens shift: " + shifted + ") points=" + checkedPoints
                 + " max(|unity-observed|-residual)=" + worstSlack.ToString("E2", CultureInfo.InvariantCulture)
                 + " max|unity-reprojected|=" + worstReprojected.ToString("E2", CultureInfo.InvariantCulture) + " px");
         }
