@@ -7,7 +7,7 @@ export AVREG_INSTANCE_PATH ?= $(CURDIR)/instance
 # The demo site's time zone when it is first loaded: its cameras see day or night by it.
 DEMO_TIMEZONE ?= UTC
 
-.PHONY: demo test venv venv-dev chromium nginx serve migrate simulate bench fuzz lint clean
+.PHONY: demo test venv venv-dev chromium nginx mono serve migrate simulate bench fuzz lint clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -68,7 +68,7 @@ serve: migrate
 	$(BIN)/gunicorn -c gunicorn.conf.py wsgi:app
 
 ## Install what the tests need and run the whole suite.
-test: venv-dev chromium nginx
+test: venv-dev chromium nginx mono
 	$(BIN)/python -m pytest -q
 
 # The browser tests drive Debian's Chromium (tests/ui); Playwright downloads no browser.
@@ -82,6 +82,13 @@ nginx:
 	@command -v nginx >/dev/null || [ -x /usr/sbin/nginx ] || { \
 	  SUDO=$$(command -v sudo >/dev/null && [ "$$(id -u)" != 0 ] && echo sudo); \
 	  $$SUDO apt-get install -y -q nginx-light || { $$SUDO apt-get update -q && $$SUDO apt-get install -y -q nginx-light; }; }
+
+# The Unity package's C# core and tests compile with Mono's mcs and run under mono
+# (tests/clients/test_unity_package.py); mono-mcs brings the runtime and System.dll.
+mono:
+	@command -v mcs >/dev/null && command -v mono >/dev/null || { \
+	  SUDO=$$(command -v sudo >/dev/null && [ "$$(id -u)" != 0 ] && echo sudo); \
+	  $$SUDO apt-get install -y -q mono-mcs || { $$SUDO apt-get update -q && $$SUDO apt-get install -y -q mono-mcs; }; }
 
 bench: venv-dev
 	command -v wrk >/dev/null || (apt-get install -y -q wrk || sudo apt-get install -y -q wrk)
