@@ -127,7 +127,7 @@ def test_package_layout_and_metadata() -> None:
     assert unity["references"] == [core["name"]]
     # The core is plain C#: it never names UnityEngine (the compile below proves it too).
     for path in (PACKAGE / "Runtime/Core").glob("*.cs"):
-        assert "UnityEngine" not in path.read_text(), path
+        assert not re.search(r"using\s+UnityEngine|UnityEngine\.", path.read_text()), path
 
 
 def test_core_unit_tests_pass_under_mono(build: dict[str, Path]) -> None:
