@@ -130,6 +130,25 @@ def test_package_layout_and_metadata() -> None:
         assert not re.search(r"using\s+UnityEngine|UnityEngine\.", path.read_text()), path
 
 
+def test_every_imported_asset_has_a_meta_file() -> None:
+    """A package installed from git is read-only: Unity ignores an asset without its .meta.
+    Folders ending in ~ (samples, docs, tests) are not imported and need none."""
+    guids: list[str] = []
+    for path in sorted(PACKAGE.rglob("*")):
+        rel = path.relative_to(PACKAGE)
+        if any(part.endswith("~") for part in rel.parts) or path.name.startswith("."):
+            continue
+        if path.suffix == ".meta":
+            assert path.with_name(path.name[: -len(".meta")]).exists(), f"orphan {rel}"
+            continue
+        meta = path.with_name(path.name + ".meta")
+        assert meta.is_file(), f"{rel} has no .meta"
+        m = re.search(r"^guid: ([0-9a-f]{32})$", meta.read_text(), flags=re.M)
+        assert m, meta
+        guids.append(m.group(1))
+    assert len(guids) == len(set(guids)) and len(guids) >= 20
+
+
 def test_core_unit_tests_pass_under_mono(build: dict[str, Path]) -> None:
     r = _mono(build["tests"], "unit")
     assert r.returncode == 0, r.stdout + r.stderr
