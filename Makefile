@@ -90,7 +90,7 @@ mono:
 	  SUDO=$$(command -v sudo >/dev/null && [ "$$(id -u)" != 0 ] && echo sudo); \
 	  $$SUDO apt-get install -y -q mono-mcs || { $$SUDO apt-get update -q && $$SUDO apt-get install -y -q mono-mcs; }; }
 
-bench: venv-dev
+bench: venv-dev mono
 	command -v wrk >/dev/null || (apt-get install -y -q wrk || sudo apt-get install -y -q wrk)
 	$(BIN)/python bench/registration.py
 	$(BIN)/python bench/api_registration.py
@@ -101,6 +101,7 @@ bench: venv-dev
 	$(BIN)/python bench/tunnel.py
 	$(BIN)/python bench/hardening.py
 	$(BIN)/python bench/jobs.py
+	$(BIN)/python bench/unity_client.py
 	LOCALIZE_BENCH_FRAMES=$${LOCALIZE_BENCH_FRAMES:-300} $(BIN)/python bench/localize.py
 
 ## schemathesis over the whole spec, every role, on a populated database (FUZZ_SECONDS=600).
