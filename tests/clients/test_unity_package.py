@@ -97,6 +97,12 @@ def test_core_unit_tests_pass_under_mono(build: dict[str, Path]) -> None:
     assert "FAIL" not in r.stdout
 
 
+def test_components_apply_what_the_readme_says_on_the_stand_in(build: dict[str, Path]) -> None:
+    r = run_mono(build["components"])
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "SUMMARY passed=2 failed=0" in r.stdout, r.stdout
+
+
 def test_components_compile_only_against_what_the_stand_in_declares(
     build: dict[str, Path], tmp_path: Path
 ) -> None:

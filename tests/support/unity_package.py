@@ -50,13 +50,15 @@ def sources(folder: str) -> list[Path]:
 
 def build(out: Path) -> dict[str, Path]:
     """The core alone (no UnityEngine reference at all), the C# test runner, the UnityEngine
-    stand-in, and the Unity components and the sample compiled against it."""
+    stand-in, the Unity components and the sample compiled against it, and the components'
+    test runner."""
     paths = {
         "core": out / "Avreg.Core.dll",
         "tests": out / "AvregCoreTests.exe",
         "stub": out / "UnityEngine.dll",
         "unity": out / "Avreg.Unity.dll",
         "sample": out / "TeleportOnAlarm.dll",
+        "components": out / "AvregComponentTests.exe",
     }
     core = sources("Runtime/Core")
     mcs(paths["core"], core, target="library")
@@ -69,6 +71,13 @@ def build(out: Path) -> dict[str, Path]:
         paths["sample"],
         sources("Samples~/TeleportOnAlarm"),
         target="library",
+        refs=(*stub_and_core, str(paths["unity"])),
+    )
+    # The components run against the stand-in (it keeps what they set); beside the dlls.
+    mcs(
+        paths["components"],
+        [*sources("Tests~/Components"), PACKAGE / "Tests~/Core/Harness.cs"],
+        target="exe",
         refs=(*stub_and_core, str(paths["unity"])),
     )
     return paths

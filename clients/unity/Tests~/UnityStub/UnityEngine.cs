@@ -1,6 +1,7 @@
 // A minimal stand-in for the few UnityEngine types the package's components use, written from
-// Unity's scripting reference (signatures only, enough behaviour to compile against; it is
-// never a Unity replacement). Compiled by tests/clients/test_unity_package.py so the
+// Unity's scripting reference: signatures, plus the plain storage Unity documents for the
+// properties a test reads back (Transform pose and scale, Camera settings, UnityEvent
+// listeners). It renders nothing and is never a Unity replacement. Compiled by tests/clients/test_unity_package.py so the
 // components are type-checked under Mono without Unity. Anything the components call that
 // is not here fails that compile: add it only as Unity documents it.
 using System;
@@ -74,7 +75,17 @@ namespace UnityEngine
 
     public class Component : Object
     {
-        public Transform transform { get { return null; } }
+        Transform _transform;
+        /// <summary>Every component of a GameObject shares its Transform; here each component
+        /// has one of its own (a Transform is its own).</summary>
+        public Transform transform
+        {
+            get
+            {
+                if (_transform == null) _transform = this as Transform ?? new Transform();
+                return _transform;
+            }
+        }
         public GameObject gameObject { get { return null; } }
         public T GetComponent<T>() { return default(T); }
     }
@@ -84,7 +95,11 @@ namespace UnityEngine
         public Vector3 position { get; set; }
         public Quaternion rotation { get; set; }
         public Vector3 localScale { get; set; }
-        public void SetPositionAndRotation(Vector3 position, Quaternion rotation) { }
+        public void SetPositionAndRotation(Vector3 position, Quaternion rotation)
+        {
+            this.position = position;
+            this.rotation = rotation;
+        }
     }
 
     public sealed class GameObject : Object
@@ -207,9 +222,10 @@ namespace UnityEngine.Events
 
     public abstract class UnityEvent<T0> : UnityEventBase
     {
-        public void AddListener(UnityAction<T0> call) { }
-        public void RemoveListener(UnityAction<T0> call) { }
-        public void Invoke(T0 arg0) { }
+        readonly System.Collections.Generic.List<UnityAction<T0>> _calls = new System.Collections.Generic.List<UnityAction<T0>>();
+        public void AddListener(UnityAction<T0> call) { _calls.Add(call); }
+        public void RemoveListener(UnityAction<T0> call) { _calls.Remove(call); }
+        public void Invoke(T0 arg0) { foreach (var c in _calls.ToArray()) c(arg0); }
     }
 
     public delegate void UnityAction();
