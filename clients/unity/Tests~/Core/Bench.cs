@@ -147,6 +147,7 @@ namespace Avreg.Tests
             await run;
             List<int> got;
             lock (received) got = received.Select(e => e.Data["registration_id"].AsInt()).ToList();
+            expected.Sort(); // registration ids grow in commit order, as event ids do
             int missed = expected.Except(got).Count();
             int duplicated = got.Count - got.Distinct().Count();
             bool inOrder = got.SequenceEqual(expected);

@@ -169,6 +169,11 @@ namespace Avreg.Tests
             Check.True(e.Status == 422 && e.HasField("comment"), "names comment: " + e.Message);
         }
 
+        static void Record(List<int> ids, int id)
+        {
+            lock (ids) ids.Add(id);
+        }
+
         static async Task Sse(string baseUrl, string operatorToken)
         {
             var transport = new DroppableTransport(new HttpWebRequestTransport());
@@ -187,7 +192,7 @@ namespace Avreg.Tests
             stream.Reconnecting += (attempt, delay, error) => causes += (error == null ? "server-closed" : "dropped") + ";";
             Func<int, Task> publishWhileAway = async n =>
             {
-                for (int i = 0; i < n; i++) expected.Add((await client.CalibrateAsync(cam.Id)).Id);
+                for (int i = 0; i < n; i++) Record(expected, (await client.CalibrateAsync(cam.Id)).Id);
             };
             stream.Delay = async (delay, cancel) =>
             {
@@ -211,13 +216,13 @@ namespace Avreg.Tests
                 }
             };
             Check.True(await connected.WaitAsync(TimeSpan.FromSeconds(10)), "first connection");
-            expected.Add((await client.CalibrateAsync(cam.Id)).Id); // live
+            Record(expected, (await client.CalibrateAsync(cam.Id)).Id); // live
             await waitFor(1);
             // The server ends the connection after max_s; three are published before the client
             // is back (in the back-off), then one more live.
             Check.True(await connected.WaitAsync(TimeSpan.FromSeconds(10)), "second connection");
             await waitFor(4);
-            expected.Add((await client.CalibrateAsync(cam.Id)).Id);
+            Record(expected, (await client.CalibrateAsync(cam.Id)).Id);
             await waitFor(5);
             transport.Drop(); // the network drops it; two are published while away
             Check.True(await connected.WaitAsync(TimeSpan.FromSeconds(10)), "third connection");
@@ -227,6 +232,9 @@ namespace Avreg.Tests
             await run;
             List<ServerEvent> got;
             lock (received) got = received.ToList();
+            // Registration ids grow in commit order, as event ids do; sorting covers a server
+            // close that lands while the first calibration is still being answered.
+            lock (expected) expected.Sort();
             Check.Equal(string.Join(",", expected), string.Join(",", got.Select(e => e.Data["registration_id"].AsInt())), "every registration event once, in order");
             for (int i = 1; i < got.Count; i++) Check.True(got[i].Id > got[i - 1].Id, "ids increase");
             Check.Equal(got[got.Count - 1].Id, stream.LastEventId.Value, "resumes from the last");
