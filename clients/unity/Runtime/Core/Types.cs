@@ -3,6 +3,7 @@
 // package does not model yet.
 using System;
 using System.Collections.Generic;
+using System.Globalization;
 
 namespace Avreg
 {
@@ -17,7 +18,8 @@ namespace Avreg
         public static Vec3d operator *(double s, Vec3d a) { return new Vec3d(s * a.X, s * a.Y, s * a.Z); }
         public double Dot(Vec3d b) { return X * b.X + Y * b.Y + Z * b.Z; }
         public double Length { get { return Math.Sqrt(Dot(this)); } }
-        public override string ToString() { return "(" + X.ToString("R") + ", " + Y.ToString("R") + ", " + Z.ToString("R") + ")"; }
+        public override string ToString() { return "(" + F(X) + ", " + F(Y) + ", " + F(Z) + ")"; }
+        internal static string F(double v) { return v.ToString("R", CultureInfo.InvariantCulture); }
     }
 
     public struct Vec2d
@@ -26,7 +28,7 @@ namespace Avreg
         public Vec2d(double x, double y) { X = x; Y = y; }
         public static Vec2d From(JsonValue v) { return new Vec2d(v["x"].AsDouble(0), v["y"].AsDouble(0)); }
         public double DistanceTo(Vec2d o) { double dx = X - o.X, dy = Y - o.Y; return Math.Sqrt(dx * dx + dy * dy); }
-        public override string ToString() { return "(" + X.ToString("R") + ", " + Y.ToString("R") + ")"; }
+        public override string ToString() { return "(" + Vec3d.F(X) + ", " + Vec3d.F(Y) + ")"; }
     }
 
     /// <summary>A unit quaternion in Unity's order {x, y, z, w}.</summary>
