@@ -142,3 +142,40 @@ def test_live_client_against_the_demo(build: dict[str, Path], demo_server: DemoS
     )
     assert alarm["acknowledged"] is True
     assert alarm["journal"][-1]["comment"] == "from the Unity client (Mono)"
+
+
+# C# type → the spec's schema it reads (Runtime/Core/Types.cs, each type's From(JsonValue v)).
+TYPE_SCHEMAS = {
+    "Intrinsics": "RegistrationOut.IntrinsicsOut",
+    "PosedCamera": "RegistrationOut.PosedCameraOut",
+    "PosedOverlay": "RegistrationOut.PosedOverlayOut",
+    "Residual": "RegistrationOut.ResidualOut",
+    "Registration": "RegistrationOut",
+    "CameraInfo": "CameraPage.CameraOut",
+    "Keypoint": "KeypointList.KeypointOut",
+    "ModelKeypoint": "SceneOut.ModelKeypointOut",
+    "Scene": "SceneOut",
+    "Alarm": "AlarmPage.AlarmOut",
+    "Teleport": "TeleportOut",
+}
+
+
+def test_csharp_types_read_only_fields_the_spec_has(client) -> None:
+    """Drift check: every member the C# types read is a property of the schema they mirror
+    (the spec is the contract, DESIGN §6)."""
+    spec = client.get("/api/v1/openapi.json").get_json()["components"]["schemas"]
+    text = (PACKAGE / "Runtime/Core/Types.cs").read_text()
+    blocks = re.split(r"\n    public (?:sealed class|struct) ", text)
+    read: dict[str, set[str]] = {}
+    for block in blocks[1:]:
+        name = re.match(r"(\w+)", block).group(1)
+        read[name] = set(re.findall(r'\bv\["(\w+)"\]', block))
+    assert set(TYPE_SCHEMAS) <= set(read), sorted(read)
+    for cs_type, schema in TYPE_SCHEMAS.items():
+        fields = read[cs_type]
+        assert fields, cs_type
+        missing = fields - set(spec[schema]["properties"])
+        assert not missing, f"{cs_type} reads {sorted(missing)}, not in {schema}"
+    # Scene.From reads its assets inline (a[...]): SceneOut.SceneAssetOut.
+    scene_assets = set(re.findall(r'\ba\["(\w+)"\]', text))
+    assert scene_assets and scene_assets <= set(spec["SceneOut.SceneAssetOut"]["properties"])
