@@ -7,7 +7,8 @@ Three ways to get (f, R, t) from matched keypoints:
 - "auto" (default): the same objective minimised jointly over f and the pose (eq. 16 without
   the pose held at the PnP least-squares optimum), started in closed form (DLT, or a plane
   homography), with P4Pf LO-RANSAC (pycolmap) when the residuals show gross outliers.
-- "fixed": K is known, so only the pose (robust PnP).
+- "fixed": K (and optionally the lens distortion) is known, so only the pose: LO-RANSAC P3P
+  with refinement and outlier re-scoring (services/geometry/calibrated.py).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 import pycolmap
 
+from services.geometry.calibrated import distortion_vector, pose_with_known_intrinsics
 from services.geometry.camera import intrinsics_from_focal_scale
 from services.geometry.errors import GeometryError
 from services.geometry.joint import (
@@ -32,7 +34,6 @@ from services.geometry.joint import (
 from services.geometry.pnp import (
     PLANAR_TOLERANCE,
     is_planar,
-    solve_pnp,
     solve_pnp_iterative,
     solve_pnp_quick,
 )
@@ -468,12 +469,16 @@ def calibrate(
     max_iterations: int = 50,
     epsilon: float = 1e-5,
     K: np.ndarray | None = None,
+    distortion: dict[str, float] | None = None,
     seed: int = 0,
 ) -> CalibrationResult:
     """Focal length scale and cam_from_world pose from n ≥ 4 keypoints.
 
     points_world (n, 3) in metres (WCS), points_image (n, 2) in px of a width × height image.
-    `K` given: known intrinsics, pose only (method "fixed"). Otherwise f = fx/height is searched
+    `K` given: known intrinsics, pose only (method "fixed"): LO-RANSAC P3P with refinement and
+    outlier re-scoring (`services.geometry.calibrated`); `distortion` ({k1, k2, p1, p2, k3},
+    OpenCV's model, missing names 0) is the lens's, and residuals are then in the photo's own
+    distorted pixels. Otherwise f = fx/height is searched
     in [f_min, f_max] by `method`: "ternary" (Algorithm 1; max_iterations, epsilon apply) or
     "auto" (joint d_pnp minimisation with outlier rejection; `seed` seeds RANSAC). "auto"
     refuses (GeometryError, field "f_min"/"f_max") when the optimum lies outside the range.
@@ -483,24 +488,24 @@ def calibrate(
     w, h = _check_image_size(width, height)
     if K is not None:
         Kf = _check_K(K)
+        dist = distortion_vector(distortion) if distortion is not None else None
         validate_correspondences(X, uv, w, h, focal_unknown=False)
-        t0 = time.perf_counter()
-        sol = solve_pnp(X, uv, Kf)
-        elapsed = (time.perf_counter() - t0) * 1e3
-        inliers = np.ones(X.shape[0], dtype=bool)
-        return _result(
-            "fixed",
-            Kf,
-            sol.R_cam_from_world,
-            sol.t_cam_from_world,
-            X,
-            uv,
-            inliers,
-            w,
-            h,
-            elapsed,
-            0,
-            (),
+        pose = pose_with_known_intrinsics(X, uv, Kf, dist, w, h, seed=seed)
+        d_pnp, ex_pct, ey_pct = _metrics(pose.residuals, pose.inliers, w, h)
+        return CalibrationResult(
+            method="fixed",
+            focal_length_scale=float(Kf[0, 0] / h),
+            K=Kf,
+            R_cam_from_world=pose.R_cam_from_world,
+            t_cam_from_world=pose.t_cam_from_world,
+            inliers=pose.inliers,
+            residuals=pose.residuals,
+            d_pnp=d_pnp,
+            ex_pct=ex_pct,
+            ey_pct=ey_pct,
+            elapsed_ms=pose.elapsed_ms,
+            iterations=pose.iterations,
+            search_trace=(),
         )
     _check_options(method, f_min, f_max, max_iterations, epsilon)
     validate_correspondences(X, uv, w, h, focal_unknown=True)
