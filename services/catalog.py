@@ -13,6 +13,7 @@ from sqlalchemy.orm import Session
 
 from models import Asset, Camera, Keypoint, ModelKeypoint, Site
 from services.errors import Conflict, InvalidInput, NotFound
+from services.geometry.calibrated import distortion_vector
 from services.geometry.errors import GeometryError
 from services.geometry.frames import AxisMapping
 from services.pagination import Page, paginate
@@ -178,6 +179,19 @@ class Intrinsics:
     cy: float
 
 
+def _stored_intrinsics(intrinsics: dict[str, Any] | None) -> dict[str, float] | None:
+    """Known intrinsics as kept: {fx, fy, cx, cy} plus the distortion coefficients given
+    (k1, k2, p1, p2, k3; an omitted one is 0), validated like the geometry uses them."""
+    if intrinsics is None:
+        return None
+    kept = {k: float(v) for k, v in intrinsics.items() if v is not None}
+    try:
+        distortion_vector(kept)
+    except GeometryError as exc:
+        raise InvalidInput(exc.message, field=exc.field) from exc
+    return kept
+
+
 def create_camera(
     session: Session,
     asset_id: int,
@@ -205,7 +219,7 @@ def create_camera(
         height=height,
         device=device,
         preset=preset,
-        intrinsics=intrinsics,
+        intrinsics=_stored_intrinsics(intrinsics),
         dav_threshold_px=50.0 if dav_threshold_px is None else dav_threshold_px,
     )
     session.add(camera)
@@ -234,6 +248,8 @@ def update_camera(session: Session, camera_id: int, changes: dict[str, Any]) -> 
                     f"keypoint {kp.name!r} would fall outside a {width}×{height} image",
                     field="width",
                 )
+    if "intrinsics" in changes:
+        changes = {**changes, "intrinsics": _stored_intrinsics(changes["intrinsics"])}
     for key, value in changes.items():
         setattr(camera, key, value)
     for kp in camera.keypoints:

@@ -14,6 +14,7 @@ from models import Camera, Registration
 from services.catalog import axis_mapping_of, get_camera
 from services.errors import InvalidInput, NotFound
 from services.events import publish
+from services.geometry.calibrated import DISTORTION_NAMES
 from services.geometry.errors import GeometryError
 from services.geometry.focal import CalibrationResult, calibrate
 from services.geometry.frames import posed_camera, posed_overlay, world_camera_from_frame
@@ -70,6 +71,14 @@ def _known_K(camera: Camera) -> np.ndarray | None:
     return np.array([[i["fx"], 0.0, i["cx"]], [0.0, i["fy"], i["cy"]], [0.0, 0.0, 1.0]])
 
 
+def _known_distortion(camera: Camera) -> dict[str, float] | None:
+    """The camera's lens distortion {k1, k2, p1, p2, k3} when any coefficient is non-zero."""
+    if not camera.intrinsics:
+        return None
+    d = {k: float(camera.intrinsics[k]) for k in DISTORTION_NAMES if k in camera.intrinsics}
+    return d if any(d.values()) else None
+
+
 def calibrate_camera(
     session: Session, camera_id: int, request: CalibrationRequest, *, created_by: str | None
 ) -> Registration:
@@ -79,6 +88,7 @@ def calibrate_camera(
         raise InvalidInput("f_min must be positive and smaller than f_max", field="f_min")
     match = _matched(camera)
     K = _known_K(camera)
+    distortion = _known_distortion(camera) if K is not None else None
     result: CalibrationResult = calibrate(
         match.points_world,
         match.points_image,
@@ -90,6 +100,7 @@ def calibrate_camera(
         max_iterations=request.max_iterations,
         epsilon=request.epsilon,
         K=K,
+        distortion=distortion,
     )
     overlay = _overlay_for(result, match, camera, request.overlay_width)
     R, t = result.R_cam_from_world, result.t_cam_from_world
@@ -127,6 +138,9 @@ def calibrate_camera(
             "cy": float(Kr[1, 2]),
             "width": camera.width,
             "height": camera.height,
+            # The lens the residuals were measured through; K above is the pinhole camera
+            # that lines up with the undistorted photo (GET /photos/<id>?undistorted=true).
+            **(distortion or {}),
         },
         R_cam_from_world=np.asarray(R, dtype=float).tolist(),
         t_cam_from_world=np.asarray(t, dtype=float).ravel().tolist(),

@@ -8,6 +8,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, RootModel, StringConstraints, field_validator
 
+from services.geometry.calibrated import DISTORTION_LIMITS
+
 # Names must hold something besides white space (they are stripped).
 Name = Annotated[
     str, StringConstraints(strip_whitespace=True, min_length=1, max_length=120, pattern=r"\S")
@@ -193,11 +195,27 @@ class ModelKeypointList(Out):
 # ---- cameras -------------------------------------------------------------------------------
 
 
+def _distortion(name: str, what: str) -> Any:
+    limit = DISTORTION_LIMITS[name]
+    return Field(
+        None,
+        ge=-limit,
+        le=limit,
+        allow_inf_nan=False,
+        description=f"OpenCV distortion {what} (on normalised coordinates); omit for 0",
+    )
+
+
 class IntrinsicsIn(In):
     fx: Annotated[float, Field(gt=0, allow_inf_nan=False)]
     fy: Annotated[float, Field(gt=0, allow_inf_nan=False)]
     cx: Finite
     cy: Finite
+    k1: float | None = _distortion("k1", "radial r² coefficient")
+    k2: float | None = _distortion("k2", "radial r⁴ coefficient")
+    p1: float | None = _distortion("p1", "tangential coefficient p1")
+    p2: float | None = _distortion("p2", "tangential coefficient p2")
+    k3: float | None = _distortion("k3", "radial r⁶ coefficient")
 
 
 PixelSize = Annotated[int, Field(ge=1, le=65535)]
@@ -312,6 +330,11 @@ class IntrinsicsOut(Out):
     cy: float
     width: int
     height: int
+    k1: float | None = Field(None, description="lens distortion (OpenCV), when the camera has it")
+    k2: float | None = None
+    p1: float | None = None
+    p2: float | None = None
+    k3: float | None = None
 
 
 class ResidualOut(Out):
