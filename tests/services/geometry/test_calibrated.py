@@ -15,6 +15,7 @@ import pycolmap
 import pytest
 
 from services.geometry.calibrated import (
+    DISTORTION_NAMES,
     colmap_camera,
     distortion_vector,
     pose_with_known_intrinsics,
@@ -67,7 +68,9 @@ def test_berlin_known_intrinsics_match_pycolmap(berlin, name, fraction):
     w, h = data["width"], data["height"]
     shot = data["shots"][name]
     X, bad = corrupt(shot["X"], fraction, seed=SHOTS.index(name))
-    r = calibrate(X, shot["uv"], w, h, K=K, distortion=dict(zip("k1 k2 p1 p2 k3".split(), dist)))
+    r = calibrate(
+        X, shot["uv"], w, h, K=K, distortion=dict(zip(DISTORTION_NAMES, dist, strict=True))
+    )
     assert r.method == "fixed"
     R_peer, t_peer = colmap_pose(X, shot["uv"], K, dist, w, h)
     C, C_peer, C_ref = (
@@ -116,7 +119,7 @@ def _distorted_scene(seed: int, n: int = 40, outliers: int = 0):
 
 def test_distortion_and_outliers_synthetic():
     s, uv, bad = _distorted_scene(3, n=40, outliers=10)
-    names = dict(zip(("k1", "k2", "p1", "p2", "k3"), DIST, strict=True))
+    names = dict(zip(DISTORTION_NAMES, DIST, strict=True))
     r = calibrate(s.points_world, uv, s.width, s.height, K=s.K, distortion=names)
     assert np.array_equal(~r.inliers, bad)
     assert rotation_angle_deg(r.R_cam_from_world, s.R_cam_from_world) < 0.1
@@ -136,8 +139,11 @@ def test_few_keypoints_use_every_point():
 
 @pytest.mark.parametrize(
     "bad, field",
-    [({"k1": float("nan")}, "intrinsics"), ({"k1": 3.0}, "intrinsics.k1"),
-     ({"p2": -0.5}, "intrinsics.p2")],
+    [
+        ({"k1": float("nan")}, "intrinsics"),
+        ({"k1": 3.0}, "intrinsics.k1"),
+        ({"p2": -0.5}, "intrinsics.p2"),
+    ],
 )
 def test_distortion_is_validated(bad, field):
     with pytest.raises(GeometryError) as err:
