@@ -75,6 +75,8 @@ class LatestPhotoFastPath:
         path = environ.get("PATH_INFO", "")
         started = time.perf_counter()
         query = environ.get("QUERY_STRING", "")
+        if "undistorted" in query:  # issue 14: Flask's route makes and keeps that image
+            return self.next(environ, start_response)
         try:
             if self.photos and not query and (match := _PATH.match(path)) is not None:
                 rule = LATEST_RULE

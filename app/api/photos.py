@@ -103,10 +103,17 @@ def upload_photo(camera_id: int, body: PhotoUploadIn) -> tuple[dict[str, Any], i
 @bp.input(ImageQuery, location="query", arg_name="query")
 @bp.doc(responses=IMAGE_RESPONSES)
 def latest_photo(camera_id: int, query: ImageQuery) -> Response:
-    """The camera's newest photo (by capture time); `?max_side=N` for a kept thumbnail."""
+    """The camera's newest photo (by capture time); `?max_side=N` for a kept thumbnail,
+    `?undistorted=true` for it without lens distortion."""
     blob = serving.latest_blob(db.session, camera_id)
-    if query.max_side:
-        blob = serving.thumbnail_blob(db.session, storage(), photo_cache(), blob, query.max_side)
+    blob = serving.image_blob(
+        db.session,
+        storage(),
+        photo_cache(),
+        blob,
+        max_side=query.max_side,
+        undistorted=query.undistorted,
+    )
     return send_blob(blob, LATEST_CACHE)
 
 
@@ -115,11 +122,18 @@ def latest_photo(camera_id: int, query: ImageQuery) -> Response:
 @bp.input(ImageQuery, location="query", arg_name="query")
 @bp.doc(responses=IMAGE_RESPONSES)
 def get_photo(photo_id: int, query: ImageQuery) -> Response:
-    """A photo's bytes (immutable); `?max_side=N` for a kept thumbnail."""
+    """A photo's bytes (immutable); `?max_side=N` for a kept thumbnail, `?undistorted=true`
+    for it without lens distortion (revalidated: it changes with the camera's lens)."""
     blob = serving.photo_blob(db.session, photo_id)
-    if query.max_side:
-        blob = serving.thumbnail_blob(db.session, storage(), photo_cache(), blob, query.max_side)
-    return send_blob(blob, IMMUTABLE_CACHE)
+    blob = serving.image_blob(
+        db.session,
+        storage(),
+        photo_cache(),
+        blob,
+        max_side=query.max_side,
+        undistorted=query.undistorted,
+    )
+    return send_blob(blob, LATEST_CACHE if query.undistorted else IMMUTABLE_CACHE)
 
 
 @bp.get("/photos/<int:photo_id>/meta")

@@ -591,6 +591,12 @@ class ImageQuery(In):
     max_side: int | None = Field(
         None, ge=16, le=8192, description="a thumbnail whose longer side is this, kept once made"
     )
+    undistorted: bool = Field(
+        False,
+        description="the photo with its camera's lens distortion removed (same K as the "
+        "registration, so a pinhole Unity / three.js camera lines it up), kept once made; "
+        "the photo itself when the camera has no distortion; not with max_side",
+    )
 
 
 class JobOut(Out):

@@ -237,3 +237,24 @@ def pose_with_known_intrinsics(
     if not np.all(np.isfinite(res[inliers])):
         raise GeometryError("no pose puts the keypoints in front of the camera", field="keypoints")
     return CalibratedPose(R, t, inliers, res, elapsed, iterations, robust)
+
+
+def undistort_image(image: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """The photo as the ideal pinhole camera with the same K would have taken it.
+
+    `cv2.initUndistortRectifyMap` with the new camera matrix equal to K (not
+    `getOptimalNewCameraMatrix`): a pixel of the result is where K·[R|t] projects a world
+    point, so a pinhole Unity / three.js camera (DESIGN §4) lines it up; parts of the view
+    that fall outside the original frame are black. OpenCV indexes pixel centres at integers
+    while our pixels have their origin at the top-left corner (centre at i + ½): K is shifted
+    by ½ px for OpenCV so that both conventions name the same point. image (h, w[, c]) of any
+    depth OpenCV remaps (8- or 16-bit); bilinear.
+    """
+    h, w = image.shape[:2]
+    K_cv = np.asarray(K, dtype=np.float64).copy()
+    K_cv[0, 2] -= 0.5
+    K_cv[1, 2] -= 0.5
+    map_x, map_y = cv2.initUndistortRectifyMap(
+        K_cv, np.asarray(dist, dtype=np.float64), None, K_cv, (w, h), cv2.CV_32FC1
+    )
+    return cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)

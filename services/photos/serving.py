@@ -11,6 +11,7 @@ from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any
 
+import cv2
 import numpy as np
 from PIL import Image
 from sqlalchemy import and_, or_, select, text
@@ -21,6 +22,7 @@ from models import Photo, Thumbnail
 from models.base import UTCDateTime
 from services.catalog import MAX_ID, get_camera
 from services.errors import InvalidInput, NotFound
+from services.geometry.calibrated import distortion_vector, has_distortion, undistort_image
 from services.photos.storage import Storage, StorageKeyNotFound, content_key
 
 
@@ -212,6 +214,93 @@ def thumbnail_blob(
         thumb.bytes,
         photo.received_at,
     )
+
+
+# ---- undistorted photos ------------------------------------------------------------------
+
+UNDISTORT_VERSION = "1"  # bump when the undistortion or its encoding changes
+_ENCODINGS = {
+    "image/jpeg": (".jpg", "jpg", [cv2.IMWRITE_JPEG_QUALITY, 95]),
+    "image/png": (".png", "png", []),
+    "image/tiff": (".tiff", "tiff", []),
+}
+
+
+def lens_of(photo: Photo) -> tuple[np.ndarray, np.ndarray, int, int] | None:
+    """(K, distortion (5,), width, height) the photo's overlay is posed with: the camera's
+    current registration's intrinsics, else the camera's known intrinsics; None without
+    distortion (the photo is already a pinhole image)."""
+    camera = photo.camera
+    reg = camera.current_registration
+    intr = reg.intrinsics if reg is not None else camera.intrinsics
+    if not intr:
+        return None
+    dist = distortion_vector(intr)
+    if not has_distortion(dist):
+        return None
+    K = np.array([[intr["fx"], 0.0, intr["cx"]], [0.0, intr["fy"], intr["cy"]], [0.0, 0.0, 1.0]])
+    return K, dist, int(intr.get("width", camera.width)), int(intr.get("height", camera.height))
+
+
+def undistorted_blob(
+    session: Session, storage: Storage, cache: BytesCache | None, blob: Blob
+) -> Blob:
+    """The photo undistorted with its camera's lens (`undistort_image`), made once and kept
+    under a key derived from the photo's hash and the lens; the photo itself when the camera
+    has no distortion. Its ETag is that derived hash, so it differs from the photo's."""
+    photo = session.get(Photo, blob.photo_id)
+    if photo is None:
+        raise NotFound(f"photo {blob.photo_id} does not exist")
+    lens = lens_of(photo)
+    if lens is None:
+        return blob
+    K, dist, width, height = lens
+    if (photo.width, photo.height) != (width, height):
+        raise InvalidInput(
+            f"the photo is {photo.width}×{photo.height} but its camera's intrinsics are for "
+            f"{width}×{height}",
+            field="query.undistorted",
+        )
+    ext, suffix, params = _ENCODINGS.get(photo.content_type, (".png", "png", []))
+    content_type = photo.content_type if photo.content_type in _ENCODINGS else "image/png"
+    lens_text = ",".join(repr(float(v)) for v in (*K[:2].ravel(), *dist))
+    digest = hashlib.sha256(
+        f"undistorted v{UNDISTORT_VERSION}|{photo.sha256}|{lens_text}".encode()
+    ).hexdigest()
+    key = content_key(digest, suffix, prefix=f"undistorted/{photo.camera_id}")
+    if storage.exists(key):
+        size = storage.size(key)
+    else:
+        source = read_bytes(storage, cache, blob.storage_key)
+        image = cv2.imdecode(np.frombuffer(source, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+        if image is None:
+            raise InvalidInput("the stored photo cannot be decoded", field="query.undistorted")
+        ok, encoded = cv2.imencode(ext, undistort_image(image, K, dist), params)
+        if not ok:
+            raise InvalidInput("the undistorted photo cannot be encoded", field="query.undistorted")
+        data = encoded.tobytes()
+        storage.put(key, data)  # atomic; a concurrent request writes the same bytes
+        size = len(data)
+    return Blob(photo.id, key, digest, content_type, size, photo.received_at)
+
+
+def image_blob(
+    session: Session,
+    storage: Storage,
+    cache: BytesCache | None,
+    blob: Blob,
+    *,
+    max_side: int | None,
+    undistorted: bool,
+) -> Blob:
+    """The photo, a kept thumbnail of it (`max_side`) or its undistorted version."""
+    if undistorted and max_side:
+        raise InvalidInput("max_side cannot be combined with undistorted", field="query.max_side")
+    if undistorted:
+        return undistorted_blob(session, storage, cache, blob)
+    if max_side:
+        return thumbnail_blob(session, storage, cache, blob, max_side)
+    return blob
 
 
 # ---- history -----------------------------------------------------------------------------
