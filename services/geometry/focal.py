@@ -13,13 +13,18 @@ Three ways to get (f, R, t) from matched keypoints:
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 
 import numpy as np
 import pycolmap
 
-from services.geometry.calibrated import distortion_vector, pose_with_known_intrinsics
+from services.geometry.calibrated import (
+    distortion_vector,
+    pose_with_known_intrinsics,
+    project_distorted,
+)
 from services.geometry.camera import intrinsics_from_focal_scale
 from services.geometry.errors import GeometryError
 from services.geometry.joint import (
@@ -37,8 +42,10 @@ from services.geometry.pnp import (
     solve_pnp_iterative,
     solve_pnp_quick,
 )
+from services.geometry.principal import IntrinsicsFit, estimate_principal_point
 
 METHODS = ("auto", "ternary")
+PRINCIPAL_POINT_MODES = ("auto", "centred")
 
 # Degeneracy thresholds (relative, so independent of units and image size).
 COLLINEAR_TOLERANCE = 1e-6  # second singular value / first, centred 3D or 2D points
@@ -76,6 +83,10 @@ class CalibrationResult:
     elapsed_ms: float  # wall time of the focal-and-pose solve alone
     iterations: int
     search_trace: tuple[tuple[float, float], ...]  # (focal_scale, d_pnp) pairs evaluated
+    # "auto" with many keypoints: the principal-point step's outcome (services/geometry/
+    # principal.py); None when it was not asked for (method "ternary", "fixed", "centred").
+    intrinsics_fit: IntrinsicsFit | None = None
+    distortion: dict[str, float] | None = None  # {"k1": …} when k1 was estimated and kept
 
 
 # --------------------------------------------------------------------------- validation
@@ -471,6 +482,8 @@ def calibrate(
     K: np.ndarray | None = None,
     distortion: dict[str, float] | None = None,
     seed: int = 0,
+    principal_point: str = "auto",
+    estimate_k1: bool = False,
 ) -> CalibrationResult:
     """Focal length scale and cam_from_world pose from n ≥ 4 keypoints.
 
@@ -482,6 +495,9 @@ def calibrate(
     in [f_min, f_max] by `method`: "ternary" (Algorithm 1; max_iterations, epsilon apply) or
     "auto" (joint d_pnp minimisation with outlier rejection; `seed` seeds RANSAC). "auto"
     refuses (GeometryError, field "f_min"/"f_max") when the optimum lies outside the range.
+    With "auto", `principal_point="auto"` also estimates the principal point (and k1 when
+    `estimate_k1`) where the keypoints carry it (services/geometry/principal.py); "centred"
+    keeps the paper's camera.
     Raises GeometryError for degenerate input (see `validate_correspondences`).
     """
     X, uv = _as_correspondences(points_world, points_image)
@@ -531,23 +547,32 @@ def calibrate(
             iterations,
             trace,
         )
+    if principal_point not in PRINCIPAL_POINT_MODES:
+        raise GeometryError(
+            f"principal_point must be one of {PRINCIPAL_POINT_MODES}", field="principal_point"
+        )
     t0 = time.perf_counter()
     fit, inliers, iterations, trace = _auto(X, uv, w, h, f_min, f_max, seed)
+    intr_fit = None
+    if principal_point == "auto":
+        intr_fit = estimate_principal_point(
+            X[inliers],
+            uv[inliers],
+            intrinsics_from_focal_scale(fit.f_px / h, w, h),
+            fit.R_cam_from_world,
+            fit.t_cam_from_world,
+            w,
+            h,
+            estimate_k1=estimate_k1,
+        )
     elapsed = (time.perf_counter() - t0) * 1e3
+    if intr_fit is not None and intr_fit.estimated:
+        return _estimated_result(
+            intr_fit, X, uv, inliers, w, h, f_min, f_max, elapsed, iterations, trace
+        )
     f_scale = fit.f_px / h
-    if f_scale < f_min:
-        raise GeometryError(
-            f"the best focal length scale ({f_scale:.4g}) lies below f_min "
-            f"({f_min}); lower f_min or check the keypoints",
-            field="f_min",
-        )
-    if f_scale > f_max:
-        raise GeometryError(
-            f"the best focal length scale ({f_scale:.4g}) lies above f_max "
-            f"({f_max}); raise f_max or check the keypoints",
-            field="f_max",
-        )
-    return _result(
+    _check_focal_range(f_scale, f_min, f_max)
+    result = _result(
         "auto",
         intrinsics_from_focal_scale(f_scale, w, h),
         fit.R_cam_from_world,
@@ -560,6 +585,48 @@ def calibrate(
         elapsed,
         iterations,
         trace,
+    )
+    return dataclasses.replace(result, intrinsics_fit=intr_fit)
+
+
+def _check_focal_range(f_scale: float, f_min: float, f_max: float) -> None:
+    if f_scale < f_min:
+        raise GeometryError(
+            f"the best focal length scale ({f_scale:.4g}) lies below f_min "
+            f"({f_min}); lower f_min or check the keypoints",
+            field="f_min",
+        )
+    if f_scale > f_max:
+        raise GeometryError(
+            f"the best focal length scale ({f_scale:.4g}) lies above f_max "
+            f"({f_max}); raise f_max or check the keypoints",
+            field="f_max",
+        )
+
+
+def _estimated_result(fit, X, uv, inliers, w, h, f_min, f_max, elapsed, iterations, trace):
+    """The result with the principal point (and k1) of `fit` (an estimated IntrinsicsFit)."""
+    K = np.array([[fit.K[0, 0], 0.0, fit.K[0, 2]], [0.0, fit.K[1, 1], fit.K[1, 2]], [0, 0, 1.0]])
+    _check_focal_range(K[0, 0] / h, f_min, f_max)
+    dist = np.array([fit.k1, 0.0, 0.0, 0.0, 0.0])
+    res = project_distorted(X, K, dist, fit.R_cam_from_world, fit.t_cam_from_world) - uv
+    d_pnp, ex_pct, ey_pct = _metrics(res, inliers, w, h)
+    return CalibrationResult(
+        method="auto",
+        focal_length_scale=float(K[0, 0] / h),
+        K=K,
+        R_cam_from_world=fit.R_cam_from_world,
+        t_cam_from_world=fit.t_cam_from_world,
+        inliers=inliers,
+        residuals=res,
+        d_pnp=d_pnp,
+        ex_pct=ex_pct,
+        ey_pct=ey_pct,
+        elapsed_ms=elapsed,
+        iterations=iterations + 1,
+        search_trace=tuple(trace) + ((float(K[0, 0] / h), d_pnp),),
+        intrinsics_fit=fit,
+        distortion={"k1": fit.k1} if fit.k1 else None,
     )
 
 
