@@ -35,6 +35,8 @@ class CalibrationRequest:
     max_iterations: int = 50
     epsilon: float = 1e-5
     overlay_width: float | None = None
+    principal_point: str = "auto"
+    estimate_k1: bool = False
 
 
 @dataclass(frozen=True)
@@ -101,7 +103,12 @@ def calibrate_camera(
         epsilon=request.epsilon,
         K=K,
         distortion=distortion,
+        principal_point=request.principal_point,
+        estimate_k1=request.estimate_k1,
     )
+    if result.distortion:  # k1 estimated with f and the principal point
+        distortion = result.distortion
+    fit = result.intrinsics_fit
     overlay = _overlay_for(result, match, camera, request.overlay_width)
     R, t = result.R_cam_from_world, result.t_cam_from_world
     names = match.names
@@ -129,6 +136,15 @@ def calibrate_camera(
             "overlay_width": request.overlay_width,
             "iterations": result.iterations,
             "unmatched_keypoints": match.unmatched,
+            "principal_point": request.principal_point,
+            "estimate_k1": request.estimate_k1,
+            "intrinsics_estimation": None
+            if fit is None
+            else {
+                "principal_point_estimated": fit.estimated,
+                "reason": fit.reason,
+                "sigma": fit.sigma,
+            },
         },
         focal_length_scale=float(result.focal_length_scale),
         intrinsics={
@@ -307,6 +323,7 @@ def present_registration(reg: Registration, frame: str) -> dict[str, Any]:
         "unmatched_keypoints": reg.params.get("unmatched_keypoints", []),
         "params": reg.params,
         "search_trace": reg.search_trace,
+        "intrinsics_estimation": reg.params.get("intrinsics_estimation"),
         "frame": frame,
         "axis_mapping": cam["axis_mapping"],
         "camera": cam,

@@ -303,6 +303,15 @@ class CalibrateIn(In):
     overlay_width: Annotated[float, Field(gt=0, le=1e5, allow_inf_nan=False)] | None = Field(
         None, description="metres; default puts the overlay at the keypoints' median depth"
     )
+    principal_point: Literal["auto", "centred"] = Field(
+        "auto",
+        description="auto (method auto, unknown intrinsics): estimate the principal point with "
+        "f where the keypoints carry it (≥ 100 inliers spread in depth, well determined, off "
+        "centre by ≥ 0.6 % of the width); centred: the paper's camera",
+    )
+    estimate_k1: bool = Field(
+        False, description="with principal_point auto: also estimate radial distortion k1"
+    )
 
 
 class Vec3(Out):
@@ -372,6 +381,16 @@ class WcsPoseOut(Out):
     camera_center: list[float]
 
 
+class IntrinsicsEstimationOut(Out):
+    principal_point_estimated: bool = Field(
+        description="true: intrinsics.cx, cy (and k1) were estimated; false: centred model"
+    )
+    reason: str
+    sigma: dict[str, float] = Field(
+        description="1-σ uncertainties from (JᵀJ)⁻¹σ̂²: f_px, and cx_px, cy_px (k1) when estimated"
+    )
+
+
 class RegistrationOut(Out):
     id: int
     camera_id: int
@@ -392,6 +411,9 @@ class RegistrationOut(Out):
     unmatched_keypoints: list[str]
     params: dict[str, Any]
     search_trace: list[list[float]]
+    intrinsics_estimation: IntrinsicsEstimationOut | None = Field(
+        None, description="method auto: the principal-point step (null when not tried)"
+    )
     frame: Frame
     axis_mapping: str
     camera: PosedCameraOut
