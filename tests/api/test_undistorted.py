@@ -13,6 +13,7 @@ from PIL import Image
 
 from services.geometry.calibrated import project_distorted
 from services.photos import serving
+from tests.services.geometry.test_principal import off_centre_scene
 from tests.support import unity
 from tests.support.api_setup import camera_with_keypoints
 from tests.support.scenes import disconnector_scene
@@ -179,3 +180,30 @@ def test_distortion_fields_are_validated(api, lens_camera):
         assert r.status_code == 422 and r.mimetype == PROBLEM
         assert any(e["field"].endswith(f"intrinsics.{field}") for e in r.get_json()["errors"])
     assert api.get(f"/cameras/{cam['id']}").get_json()["intrinsics"]["k1"] == LENS["k1"]
+
+
+def test_principal_point_and_k1_estimated_through_the_api(api):
+    X, uv, K, R, _ = off_centre_scene(5, n=300, k1=-0.08, focal_scale=0.8)
+    names = [f"P{i}" for i in range(len(X))]
+    _, _, cam = camera_with_keypoints(api, names, X, uv, 1280, 1024)
+    r = api.post(f"/cameras/{cam['id']}/calibrate", json={"estimate_k1": True})
+    assert r.status_code == 201, r.get_json()
+    reg = r.get_json()
+    est = reg["intrinsics_estimation"]
+    assert est["principal_point_estimated"] is True, est
+    assert set(est["sigma"]) == {"f_px", "cx_px", "cy_px", "k1"}
+    intr = reg["intrinsics"]
+    assert abs(intr["cx"] - K[0, 2]) < 4 * est["sigma"]["cx_px"] + 0.2
+    assert abs(intr["cy"] - K[1, 2]) < 4 * est["sigma"]["cy_px"] + 0.2
+    assert abs(intr["k1"] + 0.08) < 4 * est["sigma"]["k1"] + 1e-3
+    # Unity's physical camera takes the principal point as a lens shift (DESIGN §4).
+    shift = reg["camera"]["lens_shift"]
+    assert shift["x"] == pytest.approx(-(intr["cx"] - 640) / 1280)
+    assert shift["y"] == pytest.approx((intr["cy"] - 512) / 1024)
+    centred = api.post(
+        f"/cameras/{cam['id']}/calibrate", json={"principal_point": "centred"}
+    ).get_json()
+    assert centred["intrinsics_estimation"] is None and centred["intrinsics"]["cx"] == 640
+    bad = api.post(f"/cameras/{cam['id']}/calibrate", json={"principal_point": "left"})
+    assert bad.status_code == 422 and bad.mimetype == PROBLEM
+    assert any("principal_point" in e["field"] for e in bad.get_json()["errors"])
