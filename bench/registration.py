@@ -14,6 +14,7 @@ Times are `CalibrationResult.elapsed_ms` (the focal-and-pose solve alone), media
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -27,9 +28,14 @@ import numpy as np  # noqa: E402
 import pycolmap  # noqa: E402
 
 from bench._results import machine_description, write_section  # noqa: E402
+from services.geometry.calibrated import colmap_camera  # noqa: E402
+from services.geometry.camera import camera_center, rotation_angle_deg  # noqa: E402
 from services.geometry.focal import calibrate  # noqa: E402
+from services.geometry.pnp import solve_pnp  # noqa: E402
 from tests.services.geometry.scenes import focal_crlb_pct, synthetic_scene  # noqa: E402
 from tests.services.geometry.test_berlin import DATA, corrupt, load_berlin  # noqa: E402
+from tests.services.geometry.test_calibrated import berlin_camera  # noqa: E402
+from tests.services.geometry.test_principal import off_centre_scene  # noqa: E402
 
 # Paper 001 Table 1 (camera, keypoints) and Table 2 (f, d_PNP px, ex %, ey %, Δt_calib s).
 PAPER = {
@@ -218,11 +224,161 @@ def scale_study() -> str:
             f"and metrics {a_wall:.1f} ms), ternary {t_ms:.0f} ms.")
 
 
+TARGET_ROT_MARGIN_DEG = 0.005  # calibrated: rotation error ≤ pycolmap's + this
+
+
+def calibrated_table(repeats: int) -> tuple[str, dict]:
+    """Berlin with the reconstruction's intrinsics (f, k1, k2): the previous fixed-K path
+    (PnP on every point, pinhole), ours (LO-RANSAC P3P + refinement + re-scoring, with the
+    lens), and pycolmap's absolute pose with the same fixed camera and default options."""
+    if not (DATA / "reconstruction_example.json").is_file():
+        return f"(berlin data not found at {DATA}; skipped)", {}
+    data = load_berlin()
+    K, dist = berlin_camera()
+    lens = dict(zip(("k1", "k2", "p1", "p2", "k3"), dist, strict=True))
+    w, h = data["width"], data["height"]
+    rows = ["| photo | matches | corrupted | rot err ° before / ours / pycolmap | "
+            "centre err m before / ours / pycolmap | ours − pycolmap: rot °, centre m | "
+            "inliers ours / pycolmap | corrupted rejected (ours) | good rejected (ours) | "
+            "cpu ms ours / pycolmap |",
+            "|---|---|---|---|---|---|---|---|---|---|"]
+    stats = {"rot_margin": [], "caught": []}
+    for i, name in enumerate(sorted(data["shots"])):
+        shot = data["shots"][name]
+        C_ref = camera_center(shot["R"], shot["t"])
+        for fraction in (0.0, 0.3):
+            X, bad = corrupt(shot["X"], fraction, seed=i)
+            uv = shot["uv"]
+            before = solve_pnp(X, uv, K)  # what calibrate did with known K until issue 14
+            t0 = time.process_time()
+            for _ in range(repeats):
+                ours = calibrate(X, uv, w, h, K=K, distortion=lens)
+            ours_ms = (time.process_time() - t0) / repeats * 1e3
+            est = pycolmap.AbsolutePoseEstimationOptions()
+            est.ransac.random_seed = 0
+            t0 = time.process_time()
+            for _ in range(repeats):
+                out = pycolmap.estimate_and_refine_absolute_pose(
+                    uv, X, colmap_camera(K, dist, w, h), est,
+                    pycolmap.AbsolutePoseRefinementOptions())
+            peer_ms = (time.process_time() - t0) / repeats * 1e3
+            R_p = np.asarray(out["cam_from_world"].rotation.matrix())
+            t_p = np.asarray(out["cam_from_world"].translation)
+            rot = [rotation_angle_deg(R_, shot["R"]) for R_ in
+                   (before.R_cam_from_world, ours.R_cam_from_world, R_p)]
+            cen = [float(np.linalg.norm(camera_center(R_, t_) - C_ref)) for R_, t_ in
+                   ((before.R_cam_from_world, before.t_cam_from_world),
+                    (ours.R_cam_from_world, ours.t_cam_from_world), (R_p, t_p))]
+            stats["rot_margin"].append(rot[1] - rot[2])
+            caught = np.count_nonzero(~ours.inliers & bad)
+            if bad.any():
+                stats["caught"].append(caught / bad.sum())
+            rows.append(
+                f"| {name} | {len(X)} | {fraction:.0%} | {rot[0]:.3f} / {rot[1]:.4f} / "
+                f"{rot[2]:.4f} | {cen[0]:.3f} / {cen[1]:.4f} / {cen[2]:.4f} | "
+                f"{rot[1] - rot[2]:+.4f}, {cen[1] - cen[2]:+.4f} | {ours.inliers.sum()} / "
+                f"{int(np.count_nonzero(out['inlier_mask']))} | {caught} of {bad.sum()} | "
+                f"{np.count_nonzero(~ours.inliers & ~bad)} | {ours_ms:.1f} / {peer_ms:.1f} |")
+    return "\n".join(rows), stats
+
+
+def principal_point_table(seeds: int) -> tuple[str, dict]:
+    """Views whose principal point is off centre by 1 % of the width in x and in y (400
+    keypoints at 5–40 m, 1280×1024, f = h, 0.5 px noise): auto (principal point estimated)
+    vs auto with the centred model vs pycolmap's single-focal P4Pf, same correspondences."""
+    rows = ["| seed | f err % auto / centred / P4Pf | rot err ° auto / centred / P4Pf | "
+            "cx, cy err px (σ) | kept | cpu ms auto / centred / P4Pf |",
+            "|---|---|---|---|---|---|"]
+    stats = {"f_win": 0, "rot_win": 0, "n": 0, "f": [], "f_peer": [], "rot": [], "rot_peer": []}
+    for seed in range(seeds):
+        X, uv, K, R, _ = off_centre_scene(seed)
+        t0 = time.process_time()
+        a = calibrate(X, uv, 1280, 1024)
+        a_ms = (time.process_time() - t0) * 1e3
+        t0 = time.process_time()
+        c = calibrate(X, uv, 1280, 1024, principal_point="centred")
+        c_ms = (time.process_time() - t0) * 1e3
+        cam = pycolmap.Camera(model="SIMPLE_PINHOLE", width=1280, height=1024,
+                              params=[1024.0, 640.0, 512.0])
+        est = pycolmap.AbsolutePoseEstimationOptions()
+        est.estimate_focal_length = True
+        est.ransac.random_seed = seed
+        ref = pycolmap.AbsolutePoseRefinementOptions()
+        ref.refine_focal_length = True
+        t0 = time.process_time()
+        out = pycolmap.estimate_and_refine_absolute_pose(uv, X, cam, est, ref)
+        p_ms = (time.process_time() - t0) * 1e3
+        R_p = np.asarray(out["cam_from_world"].rotation.matrix())
+        fe = [abs(v / K[0, 0] - 1) * 100 for v in (a.K[0, 0], c.K[0, 0], cam.params[0])]
+        re_ = [rotation_angle_deg(R_, R) for R_ in (a.R_cam_from_world, c.R_cam_from_world, R_p)]
+        fit = a.intrinsics_fit
+        stats["n"] += 1
+        stats["f_win"] += fe[0] < fe[2]
+        stats["rot_win"] += re_[0] < re_[2]
+        stats["f"].append(fe[0])
+        stats["f_peer"].append(fe[2])
+        stats["rot"].append(re_[0])
+        stats["rot_peer"].append(re_[2])
+        rows.append(
+            f"| {seed} | {fe[0]:.3f} / {fe[1]:.3f} / {fe[2]:.3f} | {re_[0]:.4f} / {re_[1]:.3f} "
+            f"/ {re_[2]:.3f} | {a.K[0, 2] - K[0, 2]:+.2f} ({fit.sigma.get('cx_px', 0):.2f}), "
+            f"{a.K[1, 2] - K[1, 2]:+.2f} ({fit.sigma.get('cy_px', 0):.2f}) | "
+            f"{'yes' if fit.estimated else 'no'} | {a_ms:.1f} / {c_ms:.1f} / {p_ms:.1f} |")
+    return "\n".join(rows), stats
+
+
+def issue14_section(repeats: int, seeds: int) -> None:
+    load0 = os.getloadavg()
+    tc, sc = calibrated_table(max(2, repeats // 8))
+    tp, sp = principal_point_table(seeds)
+    load1 = os.getloadavg()
+    met = lambda ok: "**met**" if ok else "**not met**"  # noqa: E731
+    targets = ["| target | measured | verdict |", "|---|---|---|"]
+    if sc:
+        worst = max(sc["rot_margin"])
+        targets.append(
+            f"| berlin, known intrinsics: rotation error ≤ pycolmap's + {TARGET_ROT_MARGIN_DEG}° "
+            f"(clean and 30 % corrupted) | worst ours − pycolmap = {worst:+.4f}° | "
+            f"{met(worst <= TARGET_ROT_MARGIN_DEG)} |")
+        targets.append(
+            f"| berlin 30 %: ≥ 97 % of the corrupted matches rejected | min "
+            f"{min(sc['caught']):.1%} | {met(min(sc['caught']) >= 0.97)} |")
+    targets.append(
+        f"| principal point 1 % off: f error below P4Pf's | {sp['f_win']} of {sp['n']} views; "
+        f"median {np.median(sp['f']):.3f} % vs {np.median(sp['f_peer']):.3f} % | "
+        f"{met(sp['f_win'] == sp['n'])} |")
+    targets.append(
+        f"| principal point 1 % off: rotation error below P4Pf's | {sp['rot_win']} of "
+        f"{sp['n']} views; median {np.median(sp['rot']):.4f}° vs "
+        f"{np.median(sp['rot_peer']):.3f}° | {met(sp['rot_win'] == sp['n'])} |")
+    body = "\n\n".join([
+        f"Load average (1, 5, 15 min) at start {load0[0]:.1f}, {load0[1]:.1f}, {load0[2]:.1f}; "
+        f"at end {load1[0]:.1f}, {load1[1]:.1f}, {load1[2]:.1f}. Times are CPU time "
+        "(`time.process_time`), robust to the load. pycolmap "
+        f"{pycolmap.__version__}, OpenCV {cv2.__version__}.",
+        "### Targets\n\n" + "\n".join(targets),
+        "### OpenSfM berlin with the reconstruction's intrinsics (f, k1, k2)\n\n"
+        "Errors against the reconstruction's pose. *before*: the fixed-K path until issue 14 "
+        "(PnP on every correspondence, pinhole, every point an inlier); *ours*: "
+        "`calibrate(K=…, distortion=…)`; *pycolmap*: `estimate_and_refine_absolute_pose` with "
+        "the same OPENCV camera held fixed, default options (12 px threshold).\n\n" + tc,
+        "### Principal point 1 % of the width off centre (x and y), 400 keypoints\n\n" + tp,
+    ])
+    print(body)
+    write_section("Registration: calibrated cameras and principal point (issue 14 §2)", body,
+                  machine_description())
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer seeds and repeats")
+    parser.add_argument("--issue14-only", action="store_true",
+                        help="only the calibrated-camera and principal-point tables")
     args = parser.parse_args()
     repeats, seeds = (8, 10) if args.quick else (40, 40)
+    issue14_section(repeats, 10 if args.quick else 20)
+    if args.issue14_only:
+        return
 
     t1, s1 = table1(repeats)
     tb, sb = berlin_table(repeats)
