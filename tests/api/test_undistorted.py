@@ -6,11 +6,14 @@ the registration's pose."""
 from __future__ import annotations
 
 import io
+import re
 
 import numpy as np
 import pytest
 from PIL import Image
 
+from app.extensions import db
+from services.auth import create_user
 from services.geometry.calibrated import project_distorted
 from services.photos import serving
 from tests.services.geometry.test_principal import off_centre_scene
@@ -207,3 +210,16 @@ def test_principal_point_and_k1_estimated_through_the_api(api):
     bad = api.post(f"/cameras/{cam['id']}/calibrate", json={"principal_point": "left"})
     assert bad.status_code == 422 and bad.mimetype == PROBLEM
     assert any("principal_point" in e["field"] for e in bad.get_json()["errors"])
+
+
+def test_camera_page_shows_the_lens(app, client, lens_camera):
+    _, _, cam, _ = lens_camera
+    with app.app_context(), db.unit_of_work() as session:
+        create_user(session, username="op", password="correct horse battery", role="operator")
+    page = client.get("/admin/login").get_data(as_text=True)
+    token = re.search(r'name="csrf_token" type="hidden" value="([^"]+)"', page).group(1)
+    form = {"csrf_token": token, "username": "op", "password": "correct horse battery"}
+    assert client.post("/admin/login", data=form).status_code in (302, 303)
+    html = client.get(f"/admin/cameras/{cam['id']}").get_data(as_text=True)
+    assert "Lens distortion k1 = -0.25, k2 = 0.08, p1 = 0.001, p2 = -0.0008" in html
+    assert "?undistorted=true" in html
