@@ -14,7 +14,7 @@ from models import Camera, Registration
 from services.catalog import axis_mapping_of, get_camera
 from services.errors import InvalidInput, NotFound
 from services.events import publish
-from services.geometry.calibrated import DISTORTION_NAMES
+from services.geometry.calibrated import DISTORTION_NAMES, distortion_vector, undistort_pixels
 from services.geometry.errors import GeometryError
 from services.geometry.focal import CalibrationResult, calibrate
 from services.geometry.frames import posed_camera, posed_overlay, world_camera_from_frame
@@ -363,6 +363,8 @@ def registration_quality(
     names = [r["name"] for r in rows]
     model_world = np.array([model[n] for n in names], dtype=float)
     image = np.array([(r["x"], r["y"]) for r in rows], dtype=float)
+    # The overlay shows the undistorted photo (pinhole K): keypoints move with it.
+    image = undistort_pixels(image, K, distortion_vector(reg.intrinsics))
     overlay_world = overlay_points(K, R, t, _overlay_rect(reg), image)
     R_world_from_viewer, centre = world_camera_from_frame(
         frame, np.asarray(viewer.position, float), np.asarray(viewer.rotation, float), mapping

@@ -132,6 +132,18 @@ def test_distorted_camera_is_posed_robustly_and_lines_up_undistorted(api, lens_c
     moved = np.linalg.norm(uv[pick] - px, axis=1)
     assert np.max(moved) > 4.0
 
+    # d_av at the teleport pose (eqs. 19–21): the overlay is the undistorted photo, so its
+    # keypoints sit where the pinhole camera projects the model, up to the residuals.
+    viewer = {
+        "position": c["position"],
+        "rotation": c["rotation"],
+        "vertical_fov_deg": c["vertical_fov_deg"],
+        "viewport": {"width": s.width, "height": s.height},
+    }
+    q = api.post(f"/cameras/{cam['id']}/registration/quality", json={"viewer": viewer})
+    assert q.status_code == 200, q.get_json()
+    assert abs(q.get_json()["d_av"] - reg["d_pnp"]) < 0.3
+
     # Revalidation and the kept copy: a 304, and a second request does not recompute.
     etag = und.headers["ETag"]
     again = api.get(
