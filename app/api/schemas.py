@@ -310,7 +310,9 @@ class CalibrateIn(In):
         "centre by ≥ 0.6 % of the width); centred: the paper's camera",
     )
     estimate_k1: bool = Field(
-        False, description="with principal_point auto: also estimate radial distortion k1"
+        False,
+        description="with principal_point auto: also estimate radial distortion k1 (kept "
+        "with the principal point, and only then)",
     )
 
 
