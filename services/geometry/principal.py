@@ -19,7 +19,10 @@ far enough from the centre to matter (≥ `MIN_OFFSET_FRACTION` of the width and
 reference principal point is the centre, the unmodelled radial distortion (k1 ≈ 0.09,
 k2 ≈ −0.23) pulls the estimate 0.1–0.4 % of the width away with σ ≈ 1 px, and keeping it would
 tilt the rotation by 0.2°; below that offset the centred model is as good for an overlay.
-Otherwise the centred model stays, and only σ_f of that model is reported.
+Otherwise the centred model stays, and only σ_f of that model is reported. To keep that
+common case cheap, the decision is first taken on a two-step Gauss–Newton probe from the
+centred fit (numeric Jacobian, same covariance formula); OpenCV's refinement runs, and is
+judged again by the same rules, only when the probe finds an offset worth keeping.
 """
 
 from __future__ import annotations
@@ -121,6 +124,13 @@ def estimate_principal_point(
         return IntrinsicsFit(
             False, f"depth spread {spread:.3f} (std/mean) is below {MIN_DEPTH_SPREAD}"
         )
+    # A cheap probe first: two Gauss–Newton steps from the centred fit (numeric Jacobian),
+    # enough to see whether the offset is there at all; OpenCV's full refinement runs only
+    # when it is (most views with many keypoints keep the centred model).
+    probe = _gauss_newton_probe(X, uv, K_centred, R_cam_from_world, t_cam_from_world)
+    verdict = _verdict(probe[0], probe[1], width, height)
+    if verdict is not None:
+        return IntrinsicsFit(False, verdict, sigma={"f_px": probe[2]})
     free = _refine(
         X,
         uv,
@@ -135,27 +145,90 @@ def estimate_principal_point(
     if free is None:
         return IntrinsicsFit(False, "the refinement with a free principal point failed")
     K, k1, R, t, sigma = free
+    verdict = _verdict(K, sigma, width, height)
+    if verdict is not None:
+        return IntrinsicsFit(False, verdict, sigma={"f_px": probe[2]})
     offset = float(np.hypot(K[0, 2] - width / 2.0, K[1, 2] - height / 2.0))
     sig = max(sigma["cx_px"], sigma["cy_px"])
-    if sig > MAX_SIGMA_FRACTION * width:
-        why = f"principal point too uncertain (σ {sig:.2f} px)"
-    elif offset < max(MIN_OFFSET_FRACTION * width, MIN_SIGMAS * sig):
-        why = (
+    return IntrinsicsFit(
+        True,
+        f"principal point {offset:.1f} px from the centre, σ {sig:.2f} px",
+        K,
+        k1 if estimate_k1 else 0.0,
+        R,
+        t,
+        sigma,
+    )
+
+
+def _verdict(K: np.ndarray, sigma: dict[str, float], width: int, height: int) -> str | None:
+    """Why the centred model stays (None: keep the estimated principal point)."""
+    offset = float(np.hypot(K[0, 2] - width / 2.0, K[1, 2] - height / 2.0))
+    sig = max(sigma["cx_px"], sigma["cy_px"])
+    if not np.isfinite(sig) or sig > MAX_SIGMA_FRACTION * width:
+        return f"principal point too uncertain (σ {sig:.2f} px)"
+    if offset < max(MIN_OFFSET_FRACTION * width, MIN_SIGMAS * sig):
+        return (
             f"estimated principal point {offset:.1f} px from the centre (σ {sig:.2f} px): "
             f"below {MIN_OFFSET_FRACTION:.1%} of the width, the centred model is kept"
         )
-    else:
-        return IntrinsicsFit(
-            True,
-            f"principal point {offset:.1f} px from the centre, σ {sig:.2f} px",
-            K,
-            k1 if estimate_k1 else 0.0,
-            R,
-            t,
-            sigma,
-        )
-    # The centred model stays; its σ_f from the same covariance, principal point fixed.
-    fixed = _refine(
-        X, uv, K_centred, R_cam_from_world, t_cam_from_world, width, height, fix_pp=True, k1=False
+    return None
+
+
+def _pixels(X, params):
+    """Pinhole pixels (n, 2) for params (f, cx, cy, ωx, ωy, ωz, tx, ty, tz), the rotation as
+    a left perturbation exp([ω]×)·R0 applied by the caller through X_rot = X·R0ᵀ."""
+    f, cx, cy = params[:3]
+    R = cv2.Rodrigues(np.asarray(params[3:6], dtype=np.float64))[0]
+    p = X @ R.T + params[6:9]
+    return np.stack([f * p[:, 0] / p[:, 2] + cx, f * p[:, 1] / p[:, 2] + cy], axis=1)
+
+
+_STEPS = np.array([1e-4, 1e-3, 1e-3, 1e-7, 1e-7, 1e-7, 1e-6, 1e-6, 1e-6])
+
+
+def _gauss_newton_probe(X, uv, K0, R0, t0, iterations: int = 2):
+    """(K, σ {f_px, cx_px, cy_px} of the free model, σ_f of the centred model): Gauss–Newton
+    on θ = (f, cx, cy, ω, t) from the centred fit, covariance (JᵀJ)⁻¹ σ̂², σ̂² = Σr²/(2n − 9)."""
+    Xr = X @ np.asarray(R0, dtype=np.float64).T  # rotation as a perturbation of R0
+    theta = np.array([K0[0, 0], K0[0, 2], K0[1, 2], 0, 0, 0, *np.asarray(t0, float)])
+    steps = _STEPS * np.maximum(1.0, np.abs(theta))
+    dof = 2 * X.shape[0] - theta.size
+
+    def jacobian(th):
+        r0 = (_pixels(Xr, th) - uv).ravel()
+        J = np.empty((r0.size, th.size))
+        for i in range(th.size):
+            d = th.copy()
+            d[i] += steps[i]
+            J[:, i] = ((_pixels(Xr, d) - uv).ravel() - r0) / steps[i]
+        return r0, J
+
+    r, J = jacobian(theta)
+    # The centred model's σ_f: the same Jacobian without the cx, cy columns, at its optimum.
+    keep = [0, 3, 4, 5, 6, 7, 8]
+    Jc = J[:, keep]
+    try:
+        cov_c = np.linalg.inv(Jc.T @ Jc) * float(r @ r) / (dof + 2)
+        sigma_f_centred = float(np.sqrt(max(cov_c[0, 0], 0.0)))
+    except np.linalg.LinAlgError:
+        sigma_f_centred = float("nan")
+    for it in range(iterations):
+        try:
+            theta = theta - np.linalg.solve(J.T @ J, J.T @ r)
+        except np.linalg.LinAlgError:
+            return K0, {"cx_px": float("inf"), "cy_px": float("inf")}, sigma_f_centred
+        if it < iterations - 1:
+            r, J = jacobian(theta)
+    r, J = jacobian(theta)
+    try:
+        cov = np.linalg.inv(J.T @ J) * float(r @ r) / dof
+    except np.linalg.LinAlgError:
+        return K0, {"cx_px": float("inf"), "cy_px": float("inf")}, sigma_f_centred
+    sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    K = np.array([[theta[0], 0.0, theta[1]], [0.0, theta[0], theta[2]], [0.0, 0.0, 1.0]])
+    return (
+        K,
+        {"f_px": float(sd[0]), "cx_px": float(sd[1]), "cy_px": float(sd[2])},
+        (sigma_f_centred),
     )
-    return IntrinsicsFit(False, why, sigma={"f_px": fixed[4]["f_px"]} if fixed else {})
