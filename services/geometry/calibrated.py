@@ -1,12 +1,12 @@
 """Pose of a camera whose intrinsics (and lens distortion) are known (issue 14 §2).
 
 With K known only the pose (R, t) is unknown, and the minimal solver is P3P. The pose is found
-by LO-RANSAC over P3P with local optimisation and a final non-linear refinement: COLMAP's
-absolute pose estimator (Schönberger & Frahm 2016, §4.2: P3P in LO-RANSAC, then a robust
-Levenberg–Marquardt on the inliers with a Cauchy loss), called through pycolmap with the
-camera held fixed. Then the inliers are re-scored against this module's own rule, the one
-`services.geometry.focal` uses for unknown f, so that a calibrated and an uncalibrated run of
-the same keypoints call the same points outliers:
+by LO-RANSAC over P3P (Chum, Matas & Kittler 2003: each new best minimal model is re-fitted
+on its inliers) and a final non-linear refinement: COLMAP's absolute pose estimator (P3P
+inside LO-RANSAC, then Levenberg–Marquardt on the inliers with a Cauchy loss), called through
+pycolmap with the camera held fixed. Then the inliers are re-scored against this module's own
+rule, the one `services.geometry.focal` uses for unknown f, so that a calibrated and an
+uncalibrated run of the same keypoints call the same points outliers:
 
     outlier ⇔ ‖r_i‖ > max(floor, K_SIGMA · σ̂),  σ̂ = median ‖r‖ / sqrt(2 ln 2)
 
