@@ -14,6 +14,7 @@ from models import Camera, Registration
 from services.catalog import axis_mapping_of, get_camera
 from services.errors import InvalidInput, NotFound
 from services.events import publish
+from services.geometry.calibrated import DISTORTION_NAMES, distortion_vector, undistort_pixels
 from services.geometry.errors import GeometryError
 from services.geometry.focal import CalibrationResult, calibrate
 from services.geometry.frames import posed_camera, posed_overlay, world_camera_from_frame
@@ -34,6 +35,8 @@ class CalibrationRequest:
     max_iterations: int = 50
     epsilon: float = 1e-5
     overlay_width: float | None = None
+    principal_point: str = "auto"
+    estimate_k1: bool = False
 
 
 @dataclass(frozen=True)
@@ -70,6 +73,14 @@ def _known_K(camera: Camera) -> np.ndarray | None:
     return np.array([[i["fx"], 0.0, i["cx"]], [0.0, i["fy"], i["cy"]], [0.0, 0.0, 1.0]])
 
 
+def _known_distortion(camera: Camera) -> dict[str, float] | None:
+    """The camera's lens distortion {k1, k2, p1, p2, k3} when any coefficient is non-zero."""
+    if not camera.intrinsics:
+        return None
+    d = {k: float(camera.intrinsics[k]) for k in DISTORTION_NAMES if k in camera.intrinsics}
+    return d if any(d.values()) else None
+
+
 def calibrate_camera(
     session: Session, camera_id: int, request: CalibrationRequest, *, created_by: str | None
 ) -> Registration:
@@ -79,6 +90,7 @@ def calibrate_camera(
         raise InvalidInput("f_min must be positive and smaller than f_max", field="f_min")
     match = _matched(camera)
     K = _known_K(camera)
+    distortion = _known_distortion(camera) if K is not None else None
     result: CalibrationResult = calibrate(
         match.points_world,
         match.points_image,
@@ -90,7 +102,13 @@ def calibrate_camera(
         max_iterations=request.max_iterations,
         epsilon=request.epsilon,
         K=K,
+        distortion=distortion,
+        principal_point=request.principal_point,
+        estimate_k1=request.estimate_k1,
     )
+    if result.distortion:  # k1 estimated with f and the principal point
+        distortion = result.distortion
+    fit = result.intrinsics_fit
     overlay = _overlay_for(result, match, camera, request.overlay_width)
     R, t = result.R_cam_from_world, result.t_cam_from_world
     names = match.names
@@ -118,6 +136,15 @@ def calibrate_camera(
             "overlay_width": request.overlay_width,
             "iterations": result.iterations,
             "unmatched_keypoints": match.unmatched,
+            "principal_point": request.principal_point,
+            "estimate_k1": request.estimate_k1,
+            "intrinsics_estimation": None
+            if fit is None
+            else {
+                "principal_point_estimated": fit.estimated,
+                "reason": fit.reason,
+                "sigma": fit.sigma,
+            },
         },
         focal_length_scale=float(result.focal_length_scale),
         intrinsics={
@@ -127,6 +154,9 @@ def calibrate_camera(
             "cy": float(Kr[1, 2]),
             "width": camera.width,
             "height": camera.height,
+            # The lens the residuals were measured through; K above is the pinhole camera
+            # that lines up with the undistorted photo (GET /photos/<id>?undistorted=true).
+            **(distortion or {}),
         },
         R_cam_from_world=np.asarray(R, dtype=float).tolist(),
         t_cam_from_world=np.asarray(t, dtype=float).ravel().tolist(),
@@ -293,6 +323,7 @@ def present_registration(reg: Registration, frame: str) -> dict[str, Any]:
         "unmatched_keypoints": reg.params.get("unmatched_keypoints", []),
         "params": reg.params,
         "search_trace": reg.search_trace,
+        "intrinsics_estimation": reg.params.get("intrinsics_estimation"),
         "frame": frame,
         "axis_mapping": cam["axis_mapping"],
         "camera": cam,
@@ -332,6 +363,8 @@ def registration_quality(
     names = [r["name"] for r in rows]
     model_world = np.array([model[n] for n in names], dtype=float)
     image = np.array([(r["x"], r["y"]) for r in rows], dtype=float)
+    # The overlay shows the undistorted photo (pinhole K): keypoints move with it.
+    image = undistort_pixels(image, K, distortion_vector(reg.intrinsics))
     overlay_world = overlay_points(K, R, t, _overlay_rect(reg), image)
     R_world_from_viewer, centre = world_camera_from_frame(
         frame, np.asarray(viewer.position, float), np.asarray(viewer.rotation, float), mapping

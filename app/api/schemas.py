@@ -8,6 +8,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, RootModel, StringConstraints, field_validator
 
+from services.geometry.calibrated import DISTORTION_LIMITS
+
 # Names must hold something besides white space (they are stripped).
 Name = Annotated[
     str, StringConstraints(strip_whitespace=True, min_length=1, max_length=120, pattern=r"\S")
@@ -193,11 +195,27 @@ class ModelKeypointList(Out):
 # ---- cameras -------------------------------------------------------------------------------
 
 
+def _distortion(name: str, what: str) -> Any:
+    limit = DISTORTION_LIMITS[name]
+    return Field(
+        None,
+        ge=-limit,
+        le=limit,
+        allow_inf_nan=False,
+        description=f"OpenCV distortion {what} (on normalised coordinates); omit for 0",
+    )
+
+
 class IntrinsicsIn(In):
     fx: Annotated[float, Field(gt=0, allow_inf_nan=False)]
     fy: Annotated[float, Field(gt=0, allow_inf_nan=False)]
     cx: Finite
     cy: Finite
+    k1: float | None = _distortion("k1", "radial r² coefficient")
+    k2: float | None = _distortion("k2", "radial r⁴ coefficient")
+    p1: float | None = _distortion("p1", "tangential coefficient p1")
+    p2: float | None = _distortion("p2", "tangential coefficient p2")
+    k3: float | None = _distortion("k3", "radial r⁶ coefficient")
 
 
 PixelSize = Annotated[int, Field(ge=1, le=65535)]
@@ -285,6 +303,17 @@ class CalibrateIn(In):
     overlay_width: Annotated[float, Field(gt=0, le=1e5, allow_inf_nan=False)] | None = Field(
         None, description="metres; default puts the overlay at the keypoints' median depth"
     )
+    principal_point: Literal["auto", "centred"] = Field(
+        "auto",
+        description="auto (method auto, unknown intrinsics): estimate the principal point with "
+        "f where the keypoints carry it (≥ 100 inliers spread in depth, well determined, off "
+        "centre by ≥ 0.6 % of the width); centred: the paper's camera",
+    )
+    estimate_k1: bool = Field(
+        False,
+        description="with principal_point auto: also estimate radial distortion k1 (kept "
+        "with the principal point, and only then)",
+    )
 
 
 class Vec3(Out):
@@ -312,6 +341,11 @@ class IntrinsicsOut(Out):
     cy: float
     width: int
     height: int
+    k1: float | None = Field(None, description="lens distortion (OpenCV), when the camera has it")
+    k2: float | None = None
+    p1: float | None = None
+    p2: float | None = None
+    k3: float | None = None
 
 
 class ResidualOut(Out):
@@ -349,6 +383,16 @@ class WcsPoseOut(Out):
     camera_center: list[float]
 
 
+class IntrinsicsEstimationOut(Out):
+    principal_point_estimated: bool = Field(
+        description="true: intrinsics.cx, cy (and k1) were estimated; false: centred model"
+    )
+    reason: str
+    sigma: dict[str, float] = Field(
+        description="1-σ uncertainties from (JᵀJ)⁻¹σ̂²: f_px, and cx_px, cy_px (k1) when estimated"
+    )
+
+
 class RegistrationOut(Out):
     id: int
     camera_id: int
@@ -369,6 +413,9 @@ class RegistrationOut(Out):
     unmatched_keypoints: list[str]
     params: dict[str, Any]
     search_trace: list[list[float]]
+    intrinsics_estimation: IntrinsicsEstimationOut | None = Field(
+        None, description="method auto: the principal-point step (null when not tried)"
+    )
     frame: Frame
     axis_mapping: str
     camera: PosedCameraOut
@@ -567,6 +614,12 @@ class PhotoListQuery(In):
 class ImageQuery(In):
     max_side: int | None = Field(
         None, ge=16, le=8192, description="a thumbnail whose longer side is this, kept once made"
+    )
+    undistorted: bool = Field(
+        False,
+        description="the photo with its camera's lens distortion removed (same K as the "
+        "registration, so a pinhole Unity / three.js camera lines it up), kept once made; "
+        "the photo itself when the camera has no distortion; not with max_side",
     )
 
 
