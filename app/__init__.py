@@ -55,6 +55,7 @@ def create_app(test_config: dict[str, Any] | None = None) -> AvregFlask:
     _configure_storage(app)
     _configure_jobs(app)
     _configure_events(app)
+    _configure_latest_index(app)
     _configure_blueprints(app)
     _configure_security_headers(app)
     _configure_errors(app)
@@ -135,6 +136,20 @@ def _configure_storage(app: APIFlask) -> None:
     app.extensions["photo_cache"] = BytesCache(int(app.config["PHOTO_CACHE_BYTES"]))
     app.extensions["registration_cache"] = PresentationCache(
         int(app.config["REGISTRATION_CACHE_ENTRIES"])
+    )
+
+
+def _configure_latest_index(app: APIFlask) -> None:
+    """The latest photo per camera in memory, kept current by the event log (issue 19)."""
+    from app.fastpath import LATEST_CACHE
+    from services.photos.latest_index import LatestIndex
+
+    app.extensions["latest_index"] = LatestIndex(
+        db.engine(app),
+        app.extensions["events"],
+        cache_control=LATEST_CACHE,
+        local_path=app.extensions["storage"].local_path,
+        max_age_s=float(app.config["LATEST_INDEX_MAX_AGE_S"]),
     )
 
 

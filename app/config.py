@@ -67,6 +67,15 @@ def defaults(instance_path: Path) -> dict[str, Any]:
         "PHOTO_MAX_BYTES": 50 * 1024 * 1024,
         # Serve plain latest-photo requests beneath Flask (app/fastpath.py); off = always Flask.
         "LATEST_PHOTO_FAST_PATH": True,
+        # The fast path's latest photo per camera, held per process and refreshed by the
+        # event log (services/photos/latest_index.py); re-read at least this often anyway
+        # (changes that publish no event: the storage sweep).
+        "LATEST_INDEX_MAX_AGE_S": 60.0,
+        # Behind nginx: a 200 of a photo in file storage is an empty answer with
+        # `X-Accel-Redirect: <this prefix><storage key>`, and nginx sends the file from its
+        # `internal` location of that prefix (deploy/nginx/avreg-proxy.conf). None: the
+        # server sends the bytes itself (sendfile). Only for file:// storage.
+        "PHOTO_ACCEL_REDIRECT": None,
         "PHOTO_MAX_PIXELS": 64_000_000,
         # A photo's capture time (form field or EXIF) may lie this far ahead of the server's
         # clock before the upload is refused (422): a photo from the future would stay the

@@ -90,6 +90,10 @@ class Database:
 
     def dispose(self, app: Flask) -> None:
         engine, _ = self._apps.pop(id(app))
+        if (index := app.extensions.get("latest_index")) is not None:
+            index.stop()  # its thread reads the events table: done before the pool goes
+        if (notifier := app.extensions.get("events")) is not None:
+            notifier.stop()  # the index kept its follower busy; nothing listens any more
         engine.dispose()
 
 

@@ -2,13 +2,19 @@
 
 The latest-photo fast path: the hottest request of the product — every VR client asking
 for each camera's newest photo many times a second — answered beneath Flask's request
-machinery, with the same services (token check, roles, latest lookup, byte cache) and the
-same headers as the full route in app/api/photos.py.
+machinery, with the same answers and headers as the full route in app/api/photos.py. On a
+hit it reads nothing: the token comes from the per-process principal cache (services/auth,
+AUTH_CACHE_TTL_S) and the photo from the per-process latest-photo index kept current by the
+event log (services/photos/latest_index.py); the header lists are precomputed. A 200 of a
+photo in file storage goes out by sendfile (`wsgi.file_wrapper`), or, behind nginx with
+PHOTO_ACCEL_REDIRECT set, as an empty answer with `X-Accel-Redirect` for nginx to serve the
+file itself (Range included).
 
 Only the plain case is taken: `GET|HEAD /api/v1/cameras/<id>/photos/latest` with a bearer
-token that may view, no query string, no Range and no If-Modified-Since, a camera that has
-a photo. Anything else — a bad token, a missing photo, a thumbnail, a range — goes to Flask,
-which answers it (and its errors) the usual way.
+token that may view, no query string (any query parameter → Flask), no If-Modified-Since,
+no Range (unless nginx serves the bytes), a camera that has a photo. Anything else — a bad
+token, a missing photo, a thumbnail, a range — goes to Flask, which answers it (and its
+errors) the usual way.
 
 The registration fast path takes `GET|HEAD /api/v1/cameras/<id>/registration` with no query
 or `?frame=unity|gltf|wcs`, a viewer token, and answers a 304 when If-None-Match names the
@@ -25,14 +31,16 @@ import uuid
 from collections.abc import Callable, Iterable
 from typing import Any
 
-from werkzeug.http import http_date, parse_etags
+from werkzeug.http import parse_etags
 
 from app.headers import ALWAYS as SECURITY_HEADERS
 from app.logging import log_access
 from services import metrics, registration_serving
-from services.auth import authenticate_token
+from services.auth import authenticate_token, cached_principal
 from services.errors import NotFound
 from services.photos import serving
+from services.photos.latest_index import LatestEntry, LatestIndex
+from services.photos.storage import LocalStorage
 
 log = logging.getLogger(__name__)
 _PATH = re.compile(r"/api/v1/cameras/([1-9][0-9]{0,9})/photos/latest\Z")
@@ -58,6 +66,11 @@ class LatestPhotoFastPath:
         self.photo_cache = flask_app.extensions["photo_cache"]
         self.registration_cache = flask_app.extensions["registration_cache"]
         self.photos = bool(flask_app.config["LATEST_PHOTO_FAST_PATH"])
+        self.index: LatestIndex = flask_app.extensions["latest_index"]
+        # nginx serves the bytes (X-Accel-Redirect) when configured and the files are local
+        self.accel: str | None = flask_app.config.get("PHOTO_ACCEL_REDIRECT") or None
+        if not isinstance(self.storage, LocalStorage):
+            self.accel = None  # S3: the bytes are not on nginx's disk
         self.registrations = bool(flask_app.config["REGISTRATION_FAST_PATH"])
 
     def __call__(
@@ -68,19 +81,25 @@ class LatestPhotoFastPath:
         if (
             method not in ("GET", "HEAD")
             or not auth.startswith("Bearer ")
-            or "HTTP_RANGE" in environ
             or "HTTP_IF_MODIFIED_SINCE" in environ
         ):
             return self.next(environ, start_response)
         path = environ.get("PATH_INFO", "")
         started = time.perf_counter()
         query = environ.get("QUERY_STRING", "")
+        ranged = "HTTP_RANGE" in environ
         try:
-            if self.photos and not query and (match := _PATH.match(path)) is not None:
+            if (
+                self.photos
+                and not query  # any query parameter (?max_side=…) → the full route
+                and (not ranged or self.accel)  # nginx applies a Range to the file itself
+                and (match := _PATH.match(path)) is not None
+            ):
                 rule = LATEST_RULE
                 answer = self._answer(int(match.group(1)), auth[7:].strip(), environ)
             elif (
-                self.registrations
+                not ranged
+                and self.registrations
                 and query in _FRAME_QUERY
                 and (match := _REGISTRATION.match(path)) is not None
             ):
@@ -105,7 +124,12 @@ class LatestPhotoFastPath:
         elapsed = time.perf_counter() - started
         log_access(method, environ["PATH_INFO"], int(status[:3]), elapsed * 1000, request_id)
         metrics.observe_request(rule, method, int(status[:3]), elapsed)
-        return [b""] if method == "HEAD" else [body]
+        if method == "HEAD" or not body:
+            return [b""]
+        if isinstance(body, bytes):
+            return [body]
+        # an open file: gunicorn sends a wsgi.file_wrapper with sendfile(2)
+        return environ["wsgi.file_wrapper"](body, 65536)  # type: ignore[no-any-return]
 
     def _for_viewer(self, token: str, lookup: Callable[[Any], Any]) -> Any:
         """`lookup(session)` for a token that may view, in one short session; None (Flask
@@ -143,32 +167,55 @@ class LatestPhotoFastPath:
         headers += [("Content-Type", "application/json"), ("Content-Length", str(len(body)))]
         return "200 OK", headers, body
 
+    def _entry(self, camera_id: int, token: str) -> LatestEntry | None:
+        """The camera's latest photo for a token that may view: from memory on a hit (token
+        and photo both cached), else one short session."""
+        principal = cached_principal(token, self.cache)
+        if principal is not None:
+            if "viewer" not in principal.roles:
+                return None
+            entry = self.index.get(camera_id)
+            if entry is not None:
+                return entry
+        return self._for_viewer(token, lambda session: self.index.load(session, camera_id))  # type: ignore[no-any-return]
+
     def _answer(
         self, camera_id: int, token: str, environ: dict[str, Any]
-    ) -> tuple[str, list[tuple[str, str]], bytes] | None:
-        blob = self._for_viewer(token, lambda session: serving.latest_blob(session, camera_id))
-        if blob is None:
+    ) -> tuple[str, list[tuple[str, str]], Any] | None:
+        entry = self._entry(camera_id, token)
+        if entry is None:
             return None
-        headers = [
-            ("ETag", f'"{blob.sha256}"'),
-            ("Last-Modified", http_date(blob.last_modified)),
-            ("Cache-Control", LATEST_CACHE),
-            ("X-Photo-Id", str(blob.photo_id)),
-            ("Content-Location", f"/api/v1/photos/{blob.photo_id}"),
-        ]
         inm = environ.get("HTTP_IF_NONE_MATCH")
-        if inm is not None:
-            etags = parse_etags(inm)
-            if etags.contains(blob.sha256) or etags.star_tag:
-                # like werkzeug's 304s: the validators and cache fields, no Last-Modified
-                return "304 NOT MODIFIED", [h for h in headers if h[0] != "Last-Modified"], b""
+        if inm is not None and (inm == entry.etag or _etag_matches(inm, entry.blob.sha256)):
+            # like werkzeug's 304s: the validators and cache fields, no Last-Modified
+            return "304 NOT MODIFIED", list(entry.headers_304), b""
+        blob = entry.blob
+        if self.accel:
+            # nginx serves the file (ETag, Range and Last-Modified as set here: deploy/nginx)
+            headers = [
+                *entry.headers_200,
+                ("X-Accel-Redirect", self.accel + blob.storage_key),
+                ("Content-Length", "0"),
+            ]
+            return "200 OK", headers, b""
+        headers = [*entry.headers_200, ("Content-Length", str(blob.size))]
+        if environ["REQUEST_METHOD"] == "HEAD":
+            return "200 OK", headers, b""
+        if entry.path is not None and "wsgi.file_wrapper" in environ:
+            try:
+                return "200 OK", headers, open(entry.path, "rb")  # noqa: SIM115  (closed by the server)
+            except FileNotFoundError:
+                self.index.invalidate(camera_id)
+                return None  # Flask answers (the sweep may have removed it)
         try:
             data = serving.read_bytes(self.storage, self.photo_cache, blob.storage_key)
         except NotFound:
             return None
-        headers += [
-            ("Content-Type", blob.content_type),
-            ("Content-Length", str(len(data))),
-            ("Accept-Ranges", "bytes"),
-        ]
+        if len(data) != blob.size:
+            return None
         return "200 OK", headers, data
+
+
+def _etag_matches(header: str, etag: str) -> bool:
+    etags = parse_etags(header)
+    return etags.contains(etag) or etags.star_tag

@@ -106,6 +106,14 @@ class PrincipalCache:
                 del self._items[digest]
 
 
+def cached_principal(clear: str, cache: PrincipalCache) -> Principal | None:
+    """The principal of a token verified less than the cache's TTL ago, without a database
+    read; None when it is not cached (the caller then asks `authenticate_token`)."""
+    if not clear or len(clear) > 200 or cache.ttl_s <= 0:
+        return None
+    return cache.get(secret_digest(clear))
+
+
 def authenticate_token(
     session: Session, clear: str, cache: PrincipalCache | None = None
 ) -> Principal | None:
