@@ -193,7 +193,7 @@ class LatestPhotoFastPath:
         if self.accel:
             # nginx serves the file (ETag, Range and Last-Modified as set here: deploy/nginx)
             headers = [
-                *entry.headers_200,
+                *(h for h in entry.headers_200 if h[0] != "Accept-Ranges"),  # nginx adds it
                 ("X-Accel-Redirect", self.accel + blob.storage_key),
                 ("Content-Length", "0"),
             ]

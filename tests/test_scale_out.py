@@ -79,6 +79,7 @@ http {{
     }}
     server {{
         listen 127.0.0.1:{port};
+        set $avreg_photos {d}/photos;  # unused here: photos are in S3
         include {snippet};
     }}
 }}

@@ -12,6 +12,7 @@ from app.auth import current_principal, token_auth
 from app.extensions import db, jobs, photo_cache, storage
 from services.photos import ingest, serving
 from services.photos.serving import Blob
+from services.photos.storage import LocalStorage
 
 VIEW = {"roles": ["viewer"]}
 UPLOAD = {"roles": ["uploader", "operator"]}
@@ -45,8 +46,13 @@ def _not_modified(blob: Blob) -> bool:
 
 def send_blob(blob: Blob, cache_control: str) -> Response:
     """Answer with conditional-request and Range support (RFC 9110); a 304 reads no bytes."""
+    accel = current_app.config.get("PHOTO_ACCEL_REDIRECT")
     if _not_modified(blob):
         response = Response(status=304)
+    elif accel and isinstance(storage(), LocalStorage):
+        # Behind nginx: it sends the file itself, Range included (deploy/nginx, issue 19)
+        response = Response(status=200, mimetype=blob.content_type)
+        response.headers["X-Accel-Redirect"] = accel + blob.storage_key  # nginx adds Accept-Ranges
     else:
         data = serving.read_bytes(storage(), photo_cache(), blob.storage_key)
         response = Response(data, mimetype=blob.content_type)
@@ -55,7 +61,7 @@ def send_blob(blob: Blob, cache_control: str) -> Response:
     response.headers["Cache-Control"] = cache_control
     response.headers["X-Photo-Id"] = str(blob.photo_id)
     response.headers["Content-Location"] = f"/api/v1/photos/{blob.photo_id}"
-    if response.status_code == 304:
+    if response.status_code == 304 or "X-Accel-Redirect" in response.headers:
         return response
     return response.make_conditional(request, accept_ranges=True, complete_length=blob.size)
 

@@ -54,9 +54,7 @@ class LatestEntry:
     path: Path | None = None  # the file, for file storage (sendfile)
 
 
-def make_entry(
-    blob: Blob, cache_control: str, now: float, path: Path | None = None
-) -> LatestEntry:
+def make_entry(blob: Blob, cache_control: str, now: float, path: Path | None = None) -> LatestEntry:
     from werkzeug.http import http_date
 
     etag = f'"{blob.sha256}"'
