@@ -6,7 +6,9 @@ from pathlib import Path
 
 bind = os.environ.get("AVREG_BIND", "127.0.0.1:8000")
 workers = int(os.environ.get("AVREG_WORKERS", "2"))
-worker_class = "gthread"
+# gthread, chosen by measurement (bench/photos.py nginx, issue 19): sync costs about the same
+# CPU per request but holds a worker per connection (no keep-alive, no event streams).
+worker_class = os.environ.get("AVREG_WORKER_CLASS", "gthread")
 # Each open event stream (SSE) holds one thread for as long as the client listens; a VR
 # control room may keep dozens open. Idle threads cost little memory and no CPU.
 threads = int(os.environ.get("AVREG_THREADS", "64"))

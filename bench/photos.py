@@ -10,10 +10,19 @@ paper 001 Table 3 (Δt_photo ≈ 380–450 ms per image request).
 
 Needs `wrk` (Debian package). Writes the "Photos and events" section of bench/RESULTS.md.
 BENCH_DURATION (s) shortens the wrk runs.
+
+`python bench/photos.py nginx` (issue 19, ~3 min): the latest photo's cost against nginx
+serving the same bytes from the same file in the same run — server CPU per request (utime +
+stime of every process of the server over the run, ÷ requests) for a 200 and a 304,
+directly (gunicorn, sendfile) and behind nginx (X-Accel-Redirect: nginx's CPU counted too),
+saturating and paced (50 clients × 32/s). Writes the "Latest photo against nginx" section.
+BENCH_COST_S / BENCH_PACED_S (s per wrk run), BENCH_REPEATS (interleaved saturating repeats),
+BENCH_WORKER_CLASSES (gunicorn worker classes measured directly, default gthread,sync).
 """
 
 from __future__ import annotations
 
+import contextlib
 import http.client
 import io
 import json
@@ -37,7 +46,15 @@ sys.path.insert(0, str(ROOT))
 
 from bench._results import machine_description, write_section  # noqa: E402
 from tests.support.multipart import multipart  # noqa: E402
-from tests.support.servers import flask_cli, gunicorn, server_env  # noqa: E402
+from tests.support.servers import (  # noqa: E402
+    flask_cli,
+    free_port,
+    gunicorn,
+    kill_group,
+    server_env,
+    wait_for_app,
+    wait_for_port,
+)
 
 DURATION = int(os.environ.get("BENCH_DURATION", "20"))
 CONNECTIONS = 50
@@ -338,5 +355,323 @@ def main() -> None:
     write_section("Photos and events", text, machine_description())
 
 
+# ---- issue 19: the latest photo at nginx's cost -------------------------------------------
+
+COST_S = int(os.environ.get("BENCH_COST_S", "5"))
+PACED_S = int(os.environ.get("BENCH_PACED_S", "8"))
+REPEATS = int(os.environ.get("BENCH_REPEATS", "3"))
+WORKER_CLASSES = os.environ.get("BENCH_WORKER_CLASSES", "gthread,sync").split(",")
+TICK_S = 1 / os.sysconf("SC_CLK_TCK")
+
+NGINX_BENCH_CONF = """
+{user}
+worker_processes 2;
+pid {d}/nginx.pid;
+error_log {d}/error.log warn;
+events {{ worker_connections 1024; }}
+http {{
+    access_log off;
+    sendfile on;
+    tcp_nopush on;
+    keepalive_requests 100000;
+    client_body_temp_path {d}/body;
+    proxy_temp_path {d}/proxy;
+    fastcgi_temp_path {d}/fastcgi;
+    uwsgi_temp_path {d}/uwsgi;
+    scgi_temp_path {d}/scgi;
+    types {{ image/jpeg jpg; }}
+    # the reference: nginx serving the photo's file itself
+    server {{
+        listen 127.0.0.1:{static_port};
+        location /photo.jpg {{
+            alias {photo_file};
+        }}
+    }}
+    # the product behind nginx: deploy/nginx/avreg-proxy.conf as deployed
+    upstream avreg {{
+        server 127.0.0.1:{upstream};
+        keepalive 64;
+    }}
+    upstream avreg_local {{
+        server 127.0.0.1:{upstream};
+    }}
+    server {{
+        listen 127.0.0.1:{proxy_port};
+        keepalive_requests 100000;
+        set $avreg_photos {photos};
+        include {snippet};
+    }}
+}}
+"""
+
+
+def group_cpu_s(pgid: int) -> float:
+    """utime + stime (s) of every live process in process group `pgid` (a server's master
+    and workers: each is started in a session of its own)."""
+    total = 0
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            text = stat.read_text()
+        except OSError:
+            continue
+        fields = text[text.rindex(")") + 2 :].split()
+        if int(fields[2]) == pgid:  # pgrp
+            total += int(fields[11]) + int(fields[12])  # utime, stime
+    return total * TICK_S
+
+
+def wrk_counted(url: str, headers: dict[str, str], duration: int, pgids: list[int], hz=None):
+    before = [group_cpu_s(g) for g in pgids]
+    cmd = ["wrk", "-t2", f"-c{CONNECTIONS}", f"-d{duration}s", "--latency", "--timeout", "5s"]
+    env = dict(os.environ)
+    if hz is not None:
+        cmd += ["-s", str(ROOT / "bench" / "paced.lua")]
+        env["WRK_HZ"] = str(hz)
+    for k, v in headers.items():
+        cmd += ["-H", f"{k}: {v}"]
+    out = subprocess.run([*cmd, url], check=True, capture_output=True, text=True, env=env).stdout
+    after = [group_cpu_s(g) for g in pgids]
+    n = int(re.search(r"(\d+) requests in", out).group(1))
+    lat = dict(re.findall(r"^\s+(50|99)(?:\.0+)?%\s+(\S+)$", out, re.M))
+    non2xx = re.search(r"Non-2xx or 3xx responses: (\d+)", out)
+    errors = re.search(r"Socket errors: (.*)", out)
+    return {
+        "n": n,
+        "rps": float(re.search(r"Requests/sec:\s+([\d.]+)", out).group(1)),
+        "p50": _ms(lat["50"]),
+        "p99": _ms(lat["99"]),
+        "bad": int(non2xx.group(1)) if non2xx else 0,
+        "errors": errors.group(1) if errors else "",
+        "cpu_us": [(a - b) / max(n, 1) * 1e6 for a, b in zip(after, before, strict=True)],
+    }
+
+
+def big_photo(target: int = 735_000) -> bytes:
+    """A 1280×1024 JPEG of about `target` bytes (issue 19's 735 kB photo)."""
+    rng = np.random.default_rng(19)
+    y, x = np.mgrid[0:1024, 0:1280].astype(np.float32)
+    base = 120 + 60 * np.sin(x / 97) * np.cos(y / 131)
+    img = np.stack([base + 20, base, base - 25], axis=-1) + rng.normal(0, 20, (1024, 1280, 3))
+    pixels = Image.fromarray(np.clip(img, 0, 255).astype(np.uint8))
+    best = b""
+    for quality in range(80, 100):
+        out = io.BytesIO()
+        pixels.save(out, "JPEG", quality=quality)
+        if abs(out.tell() - target) < abs(len(best) - target):
+            best = out.getvalue()
+    return best
+
+
+@contextlib.contextmanager
+def started(args: list[str], env: dict[str, str], log: Path):
+    with log.open("ab") as out:
+        proc = subprocess.Popen(
+            args, cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT, start_new_session=True
+        )
+    try:
+        yield proc
+    finally:
+        kill_group(proc)
+
+
+def cost_main() -> None:
+    if not shutil.which("wrk"):
+        raise SystemExit("wrk is needed: apt-get install wrk")
+    nginx_bin = shutil.which("nginx") or "/usr/sbin/nginx"
+    if not Path(nginx_bin).exists():
+        raise SystemExit("nginx is needed: apt-get install nginx-light")
+    data = big_photo()
+    tmp = Path(tempfile.mkdtemp(prefix="avreg-bench-cost-"))
+    env = server_env(tmp)
+    token, camera = setup(env)
+    gunicorn_cmd = [sys.executable, "-m", "gunicorn", "-c", "gunicorn.conf.py", "wsgi:app"]
+    runs: dict[str, list[dict]] = {}
+    paced: dict[str, dict] = {}
+    with contextlib.ExitStack() as stack:
+        servers = {}
+        for name, extra in [
+            *(
+                (
+                    f"direct-{wc}",
+                    {"AVREG_WORKER_CLASS": wc, **({"AVREG_THREADS": "1"} if wc == "sync" else {})},
+                )
+                for wc in WORKER_CLASSES
+            ),
+            ("accel", {"AVREG_PHOTO_ACCEL_REDIRECT": "/internal-photos/", "AVREG_PROXY_HOPS": "1"}),
+        ]:
+            port = free_port()
+            proc = stack.enter_context(
+                started(
+                    gunicorn_cmd,
+                    {**env, **extra, "AVREG_BIND": f"127.0.0.1:{port}", "AVREG_WORKERS": "2"},
+                    tmp / f"{name}.log",
+                )
+            )
+            servers[name] = (port, proc.pid)
+        for port, _ in servers.values():
+            wait_for_port(port, 60)
+            wait_for_app(port)
+        first_port = servers[f"direct-{WORKER_CLASSES[0]}"][0]
+        photo = upload(first_port, token, camera, data)
+        photo_file = tmp / "photos" / "cameras"
+        photo_file = next(p for p in photo_file.rglob("*.jpg"))
+        ndir = tmp / "nginx"
+        ndir.mkdir()
+        static_port, proxy_port = free_port(), free_port()
+        (ndir / "nginx.conf").write_text(
+            NGINX_BENCH_CONF.format(
+                user="user root;" if os.geteuid() == 0 else "",
+                d=ndir,
+                static_port=static_port,
+                proxy_port=proxy_port,
+                photo_file=photo_file,
+                upstream=servers["accel"][0],
+                photos=tmp / "photos",
+                snippet=ROOT / "deploy" / "nginx" / "avreg-proxy.conf",
+            )
+        )
+        nginx = stack.enter_context(
+            started(
+                [nginx_bin, "-p", str(ndir), "-c", str(ndir / "nginx.conf"), "-g", "daemon off;"],
+                env,
+                ndir / "stdout.log",
+            )
+        )
+        wait_for_port(static_port, 10)
+        wait_for_port(proxy_port, 10)
+        # nginx's own ETag for the reference's 304s
+        conn = http.client.HTTPConnection("127.0.0.1", static_port, timeout=10)
+        conn.request("GET", "/photo.jpg")
+        r = conn.getresponse()
+        assert r.read() == data, "nginx does not serve the photo's bytes"
+        nginx_etag = r.getheader("ETag")
+        conn.close()
+        auth = {"Authorization": f"Bearer {token}"}
+        etag = f'"{photo["sha256"]}"'
+        latest = f"/api/v1/cameras/{camera}/photos/latest"
+        targets = {
+            "nginx": (f"http://127.0.0.1:{static_port}/photo.jpg", {}, nginx_etag, [nginx.pid]),
+            **{
+                f"direct-{wc}": (
+                    f"http://127.0.0.1:{servers[f'direct-{wc}'][0]}{latest}",
+                    auth,
+                    etag,
+                    [servers[f"direct-{wc}"][1]],
+                )
+                for wc in WORKER_CLASSES
+            },
+            "behind nginx": (
+                f"http://127.0.0.1:{proxy_port}{latest}",
+                auth,
+                etag,
+                [nginx.pid, servers["accel"][1]],
+            ),
+        }
+        # every target answers the same bytes before anything is timed
+        for name, (url, headers, _, _) in targets.items():
+            got = subprocess.run(
+                ["curl", "-sf", *sum((["-H", f"{k}: {v}"] for k, v in headers.items()), []), url],
+                capture_output=True,
+                check=True,
+            ).stdout
+            assert got == data, f"{name} does not answer the photo's bytes"
+        print(f"photo {len(data) / 1000:.0f} kB; saturating runs of {COST_S} s × {REPEATS}…")
+        loads = []
+        for rep in range(REPEATS):
+            for name, (url, headers, tag, pgids) in targets.items():
+                for kind in ("200", "304"):
+                    h = headers if kind == "200" else {**headers, "If-None-Match": tag}
+                    res = wrk_counted(url, h, COST_S, pgids)
+                    loads.append(os.getloadavg()[0])
+                    runs.setdefault(f"{name}/{kind}", []).append(res)
+                    print(f"  {rep} {name} {kind}: {res['rps']:.0f}/s, cpu µs {res['cpu_us']}")
+        print(f"paced runs of {PACED_S} s…")
+        for name, (url, headers, tag, pgids) in targets.items():
+            if name.startswith("direct-") and name != f"direct-{WORKER_CLASSES[0]}":
+                continue
+            for kind in ("200", "304"):
+                h = headers if kind == "200" else {**headers, "If-None-Match": tag}
+                paced[f"{name}/{kind}"] = wrk_counted(url, h, PACED_S, pgids, hz=PACED_HZ)
+                loads.append(os.getloadavg()[0])
+    shutil.rmtree(tmp, ignore_errors=True)
+    write_cost_section(runs, paced, len(data), loads)
+
+
+def write_cost_section(runs, paced, size: int, loads: list[float]) -> None:
+    med = statistics.median
+
+    def cpu(key: str, part: int | None = None) -> float:
+        return med(sum(r["cpu_us"]) if part is None else r["cpu_us"][part] for r in runs[key])
+
+    ok = lambda c: "met" if c else "**not met**"  # noqa: E731
+    first = f"direct-{WORKER_CLASSES[0]}"
+    lines = [
+        f"Photo: 1280×1024 JPEG, {size / 1000:.0f} kB, one file served by all. Servers: gunicorn "
+        f"(2 workers; gthread = 64 threads), SQLite, file storage; nginx 2 workers, sendfile on. "
+        f"wrk -t2 -c{CONNECTIONS} on the same 2-core machine. CPU per request = (utime + stime "
+        "of every process of the server over the run) ÷ requests answered, median of "
+        f"{REPEATS} interleaved {COST_S}-s saturating runs. Behind nginx = nginx + gunicorn "
+        "(X-Accel-Redirect; nginx sends the file). Load average (1 min) during the runs: "
+        f"{min(loads):.1f}–{max(loads):.1f} (the machine was shared: CPU per request is robust "
+        "to that, latency is not).",
+        "",
+        "| serving | CPU µs / 200 | × nginx | CPU µs / 304 | × nginx | saturating req/s (200 / 304) |",
+        "|---|---|---|---|---|---|",
+    ]
+    n2, n3 = cpu("nginx/200"), cpu("nginx/304")
+    for name in ["nginx", *(f"direct-{wc}" for wc in WORKER_CLASSES), "behind nginx"]:
+        c2, c3 = cpu(f"{name}/200"), cpu(f"{name}/304")
+        rps2 = med(r["rps"] for r in runs[f"{name}/200"])
+        rps3 = med(r["rps"] for r in runs[f"{name}/304"])
+        label = {
+            "nginx": "nginx, static file (reference)",
+            "behind nginx": "server behind nginx (nginx + gunicorn gthread)",
+        }.get(name, f"server direct, gunicorn {name.removeprefix('direct-')}")
+        extra = ""
+        if name == "behind nginx":
+            extra = f" (nginx {cpu(f'{name}/200', 0):.0f} + gunicorn {cpu(f'{name}/200', 1):.0f}; 304: {cpu(f'{name}/304', 0):.0f} + {cpu(f'{name}/304', 1):.0f})"
+        lines.append(
+            f"| {label} | {c2:.0f}{extra} | ×{c2 / n2:.2f} | {c3:.0f} | ×{c3 / n3:.2f} | {rps2:.0f} / {rps3:.0f} |"
+        )
+    lines += [
+        "",
+        f"**Paced: {CONNECTIONS} clients × {PACED_HZ}/s = {CONNECTIONS * PACED_HZ:,} requests/s offered** "
+        f"({PACED_S} s each, bench/paced.lua):",
+        "",
+        "| serving | request | served req/s | median ms | p99 ms | non-2xx/3xx | socket errors |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for key, r in paced.items():
+        name, kind = key.split("/")
+        lines.append(
+            f"| {name} | {kind} | {r['rps']:.0f} | {r['p50']:.2f} | {r['p99']:.2f} | {r['bad']} | {r['errors'] or '—'} |"
+        )
+    offered = CONNECTIONS * PACED_HZ
+    full = lambda r: r["rps"] >= 0.97 * offered and r["bad"] == 0 and not r["errors"]  # noqa: E731
+    d2, d3 = paced[f"{first}/200"], paced[f"{first}/304"]
+    b2, b3 = paced["behind nginx/200"], paced["behind nginx/304"]
+    c2d, c3d = cpu(f"{first}/200"), cpu(f"{first}/304")
+    c2b, c3b = cpu("behind nginx/200"), cpu("behind nginx/304")
+    lines += [
+        "",
+        '("served in full": ≥ 97 % of the offered rate — wrk\'s paced clients start staggered '
+        "— and no errors.)",
+        "",
+        "| target | direct | behind nginx |",
+        "|---|---|---|",
+        f"| server CPU per 200 ≤ 3 × nginx's | ×{c2d / n2:.2f} ({c2d:.0f} µs vs {n2:.0f}): {ok(c2d <= 3 * n2)} | ×{c2b / n2:.2f} ({c2b:.0f} µs, nginx's share included): {ok(c2b <= 3 * n2)} |",
+        f"| server CPU per 304 ≤ 150 µs | {c3d:.0f} µs (×{c3d / n3:.1f} nginx's): {ok(c3d <= 150)} | {c3b:.0f} µs (×{c3b / n3:.1f}): {ok(c3b <= 150)} |",
+        f"| paced 1,600/s served in full | {d2['rps']:.0f} (200), {d3['rps']:.0f} (304): {ok(full(d2) and full(d3))} | {b2['rps']:.0f}, {b3['rps']:.0f}: {ok(full(b2) and full(b3))} |",
+        f"| paced p99 ≤ 20 ms (200) | {d2['p99']:.2f} ms: {ok(d2['p99'] <= 20)} | {b2['p99']:.2f} ms: {ok(b2['p99'] <= 20)} |",
+        f"| paced p99 ≤ 10 ms (304) | {d3['p99']:.2f} ms: {ok(d3['p99'] <= 10)} | {b3['p99']:.2f} ms: {ok(b3['p99'] <= 10)} |",
+    ]
+    text = "\n".join(lines)
+    print(text)
+    write_section("Latest photo against nginx (issue 19)", text, machine_description())
+
+
 if __name__ == "__main__":
-    main()
+    if sys.argv[1:] == ["nginx"]:
+        cost_main()
+    else:
+        main()
