@@ -76,6 +76,9 @@ def defaults(instance_path: Path) -> dict[str, Any]:
         # `internal` location of that prefix (deploy/nginx/avreg-proxy.conf). None: the
         # server sends the bytes itself (sendfile). Only for file:// storage.
         "PHOTO_ACCEL_REDIRECT": None,
+        # S3 storage: `?redirect=true` on a photo route answers 302 to a presigned GET URL
+        # valid this many seconds (clients that may reach S3 fetch the bytes there).
+        "PHOTO_PRESIGN_TTL_S": 60,
         "PHOTO_MAX_PIXELS": 64_000_000,
         # A photo's capture time (form field or EXIF) may lie this far ahead of the server's
         # clock before the upload is refused (422): a photo from the future would stay the

@@ -515,6 +515,20 @@ def cost_main() -> None:
         photo = upload(first_port, token, camera, data)
         photo_file = tmp / "photos" / "cameras"
         photo_file = next(p for p in photo_file.rglob("*.jpg"))
+        floor_port = free_port()
+        floor = stack.enter_context(
+            started(
+                [*gunicorn_cmd[:-1], "bench._floor_app:app"],
+                {
+                    **env,
+                    "BENCH_FLOOR_FILE": str(photo_file),
+                    "AVREG_BIND": f"127.0.0.1:{floor_port}",
+                    "AVREG_WORKERS": "2",
+                },
+                tmp / "floor.log",
+            )
+        )
+        wait_for_port(floor_port, 60)
         ndir = tmp / "nginx"
         ndir.mkdir()
         static_port, proxy_port = free_port(), free_port()
@@ -560,6 +574,12 @@ def cost_main() -> None:
                 )
                 for wc in WORKER_CLASSES
             },
+            "gunicorn floor": (
+                f"http://127.0.0.1:{floor_port}/",
+                {},
+                '"floor"',
+                [floor.pid],
+            ),
             "behind nginx": (
                 f"http://127.0.0.1:{proxy_port}{latest}",
                 auth,
@@ -587,7 +607,9 @@ def cost_main() -> None:
                     print(f"  {rep} {name} {kind}: {res['rps']:.0f}/s, cpu µs {res['cpu_us']}")
         print(f"paced runs of {PACED_S} s…")
         for name, (url, headers, tag, pgids) in targets.items():
-            if name.startswith("direct-") and name != f"direct-{WORKER_CLASSES[0]}":
+            if name == "gunicorn floor" or (
+                name.startswith("direct-") and name != f"direct-{WORKER_CLASSES[0]}"
+            ):
                 continue
             for kind in ("200", "304"):
                 h = headers if kind == "200" else {**headers, "If-None-Match": tag}
@@ -619,12 +641,15 @@ def write_cost_section(runs, paced, size: int, loads: list[float]) -> None:
         "|---|---|---|---|---|---|",
     ]
     n2, n3 = cpu("nginx/200"), cpu("nginx/304")
-    for name in ["nginx", *(f"direct-{wc}" for wc in WORKER_CLASSES), "behind nginx"]:
+    names = ["nginx", "gunicorn floor", *(f"direct-{wc}" for wc in WORKER_CLASSES)]
+    for name in [*names, "behind nginx"]:
         c2, c3 = cpu(f"{name}/200"), cpu(f"{name}/304")
         rps2 = med(r["rps"] for r in runs[f"{name}/200"])
         rps3 = med(r["rps"] for r in runs[f"{name}/304"])
         label = {
             "nginx": "nginx, static file (reference)",
+            "gunicorn floor": "gunicorn gthread floor: a WSGI app answering a constant 304 / "
+            "sendfile of the file (bench/_floor_app.py)",
             "behind nginx": "server behind nginx (nginx + gunicorn gthread)",
         }.get(name, f"server direct, gunicorn {name.removeprefix('direct-')}")
         extra = ""
@@ -633,6 +658,15 @@ def write_cost_section(runs, paced, size: int, loads: list[float]) -> None:
         lines.append(
             f"| {label} | {c2:.0f}{extra} | ×{c2 / n2:.2f} | {c3:.0f} | ×{c3 / n3:.2f} | {rps2:.0f} / {rps3:.0f} |"
         )
+    f2, f3 = cpu("gunicorn floor/200"), cpu("gunicorn floor/304")
+    first_ = f"direct-{WORKER_CLASSES[0]}"
+    lines += [
+        "",
+        f"gunicorn's own floor in this run is ×{f2 / n2:.2f} nginx's CPU for a 200 and "
+        f"{f3:.0f} µs for a 304; the server (gthread) costs {cpu(f'{first_}/200') - f2:.0f} µs "
+        f"(200) and {cpu(f'{first_}/304') - f3:.0f} µs (304) above it: the rest is gunicorn's "
+        "HTTP parsing, writing and thread hand-offs, which no application code can remove.",
+    ]
     lines += [
         "",
         f"**Paced: {CONNECTIONS} clients × {PACED_HZ}/s = {CONNECTIONS * PACED_HZ:,} requests/s offered** "

@@ -12,7 +12,7 @@ from app.auth import current_principal, token_auth
 from app.extensions import db, jobs, photo_cache, storage
 from services.photos import ingest, serving
 from services.photos.serving import Blob
-from services.photos.storage import LocalStorage
+from services.photos.storage import LocalStorage, S3Storage
 
 VIEW = {"roles": ["viewer"]}
 UPLOAD = {"roles": ["uploader", "operator"]}
@@ -27,6 +27,11 @@ _HEADERS = {
 IMAGE_RESPONSES = {
     200: {"description": "the image bytes", "content": _IMAGE_CONTENT, "headers": _HEADERS},
     206: {"description": "the requested byte range", "content": _IMAGE_CONTENT},
+    302: {
+        "description": "`?redirect=true` with S3 storage: the bytes are at the presigned URL "
+        "in Location (valid PHOTO_PRESIGN_TTL_S seconds)",
+        "headers": _HEADERS,
+    },
     304: {"description": "not modified (If-None-Match / If-Modified-Since)"},
     416: {"description": "range not satisfiable"},
 }
@@ -44,12 +49,21 @@ def _not_modified(blob: Blob) -> bool:
     return ims is not None and blob.last_modified.replace(microsecond=0) <= ims
 
 
-def send_blob(blob: Blob, cache_control: str) -> Response:
-    """Answer with conditional-request and Range support (RFC 9110); a 304 reads no bytes."""
+def send_blob(blob: Blob, cache_control: str, *, redirect: bool = False) -> Response:
+    """Answer with conditional-request and Range support (RFC 9110); a 304 reads no bytes.
+    `redirect` (S3 storage): a 302 to a short-lived presigned URL instead of the bytes."""
     accel = current_app.config.get("PHOTO_ACCEL_REDIRECT")
+    store = storage()
     if _not_modified(blob):
         response = Response(status=304)
-    elif accel and isinstance(storage(), LocalStorage):
+    elif redirect and isinstance(store, S3Storage):
+        ttl = int(current_app.config["PHOTO_PRESIGN_TTL_S"])
+        response = Response(status=302)
+        response.headers["Location"] = store.presigned_url(
+            blob.storage_key, ttl, blob.content_type
+        )
+        cache_control = f"private, max-age={max(0, ttl - 5)}"  # not beyond the URL's life
+    elif accel and isinstance(store, LocalStorage):
         # Behind nginx: it sends the file itself, Range included (deploy/nginx, issue 19)
         response = Response(status=200, mimetype=blob.content_type)
         response.headers["X-Accel-Redirect"] = accel + blob.storage_key  # nginx adds Accept-Ranges
@@ -61,7 +75,7 @@ def send_blob(blob: Blob, cache_control: str) -> Response:
     response.headers["Cache-Control"] = cache_control
     response.headers["X-Photo-Id"] = str(blob.photo_id)
     response.headers["Content-Location"] = f"/api/v1/photos/{blob.photo_id}"
-    if response.status_code == 304 or "X-Accel-Redirect" in response.headers:
+    if response.status_code in (302, 304) or "X-Accel-Redirect" in response.headers:
         return response
     return response.make_conditional(request, accept_ranges=True, complete_length=blob.size)
 
@@ -113,7 +127,7 @@ def latest_photo(camera_id: int, query: ImageQuery) -> Response:
     blob = serving.latest_blob(db.session, camera_id)
     if query.max_side:
         blob = serving.thumbnail_blob(db.session, storage(), photo_cache(), blob, query.max_side)
-    return send_blob(blob, LATEST_CACHE)
+    return send_blob(blob, LATEST_CACHE, redirect=query.redirect)
 
 
 @bp.get("/photos/<int:photo_id>")
@@ -125,7 +139,7 @@ def get_photo(photo_id: int, query: ImageQuery) -> Response:
     blob = serving.photo_blob(db.session, photo_id)
     if query.max_side:
         blob = serving.thumbnail_blob(db.session, storage(), photo_cache(), blob, query.max_side)
-    return send_blob(blob, IMMUTABLE_CACHE)
+    return send_blob(blob, IMMUTABLE_CACHE, redirect=query.redirect)
 
 
 @bp.get("/photos/<int:photo_id>/meta")

@@ -568,6 +568,12 @@ class ImageQuery(In):
     max_side: int | None = Field(
         None, ge=16, le=8192, description="a thumbnail whose longer side is this, kept once made"
     )
+    redirect: bool = Field(
+        False,
+        description="with S3 storage: answer 302 to a presigned URL of the bytes, valid "
+        "PHOTO_PRESIGN_TTL_S seconds (the client fetches them from S3); ignored for file "
+        "storage. A matching If-None-Match still answers 304.",
+    )
 
 
 class JobOut(Out):

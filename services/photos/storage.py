@@ -621,6 +621,20 @@ class S3Storage:
         key = _check_key(key)
         return f"{self.prefix}/{key}" if self.prefix else key
 
+    def presigned_url(self, key: str, expires_s: int, content_type: str | None = None) -> str:
+        """A GET URL for `key` that works without credentials for `expires_s` seconds
+        (SigV4 query signature; no request is made)."""
+        params: dict[str, Any] = {"Bucket": self.bucket, "Key": self._full(key)}
+        if content_type:
+            params["ResponseContentType"] = content_type
+        try:
+            url: str = self.client.generate_presigned_url(
+                "get_object", Params=params, ExpiresIn=int(expires_s)
+            )
+        except Exception as exc:
+            raise StorageError(f"cannot presign {key}: {exc}") from exc
+        return url
+
     def _call(self, op: str, key: str, **kwargs: Any) -> Any:
         from botocore.exceptions import BotoCoreError, ClientError
 

@@ -95,3 +95,44 @@ def test_photos_on_s3(s3_app, monkeypatch):
     assert "removed 1 file(s) without a photo row" in out and not storage.exists(orphan)
     with s3_app.app_context():
         assert db.session.scalar(sa.select(sa.func.count()).select_from(Photo)) == 1
+
+
+def test_redirect_to_a_presigned_url(s3_app):
+    """`?redirect=true` on S3: a 302 to a presigned URL that serves the bytes without
+    credentials (fetched from moto with a plain HTTP client), the server's validators on the
+    redirect, 304 still for a matching If-None-Match; bad values are 422 naming the field."""
+    import requests
+
+    client = s3_app.test_client()
+    cam = s3_app.config["TEST_CAMERA"]
+    auth = {"Authorization": f"Bearer {s3_app.config['TEST_TOKEN']}"}
+    data = images.jpeg(seed=71)
+    r = client.post(
+        f"/api/v1/cameras/{cam}/photos",
+        data={"file": (io.BytesIO(data), "a.jpg")},
+        content_type="multipart/form-data",
+        headers=auth,
+    )
+    assert r.status_code == 201
+    photo = r.get_json()
+    for path in (f"/api/v1/cameras/{cam}/photos/latest", f"/api/v1/photos/{photo['id']}"):
+        r = client.get(f"{path}?redirect=true", headers=auth)
+        assert r.status_code == 302, r.data
+        assert r.headers["ETag"] == f'"{photo["sha256"]}"'
+        assert r.headers["X-Photo-Id"] == str(photo["id"])
+        assert r.headers["Cache-Control"] == "private, max-age=55"
+        location = r.headers["Location"]
+        assert "Signature=" in location  # SigV2 or SigV4, as the client is configured
+        got = requests.get(location, timeout=10)  # no credentials: the signature is enough
+        assert got.status_code == 200 and got.content == data
+        assert got.headers["Content-Type"] == "image/jpeg"
+        # (moto accepts any signature: that S3 refuses a tampered or expired one is S3's part)
+        r = client.get(
+            f"{path}?redirect=true", headers={**auth, "If-None-Match": f'"{photo["sha256"]}"'}
+        )
+        assert r.status_code == 304 and "Location" not in r.headers
+    r = client.get(f"/api/v1/cameras/{cam}/photos/latest?redirect=maybe", headers=auth)
+    assert r.status_code == 422
+    assert any("redirect" in e["field"] for e in r.get_json()["errors"])
+    r = client.get(f"/api/v1/cameras/{cam}/photos/latest?redirect=true")
+    assert r.status_code == 401 and "Location" not in r.headers
