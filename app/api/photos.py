@@ -59,9 +59,7 @@ def send_blob(blob: Blob, cache_control: str, *, redirect: bool = False) -> Resp
     elif redirect and isinstance(store, S3Storage):
         ttl = int(current_app.config["PHOTO_PRESIGN_TTL_S"])
         response = Response(status=302)
-        response.headers["Location"] = store.presigned_url(
-            blob.storage_key, ttl, blob.content_type
-        )
+        response.headers["Location"] = store.presigned_url(blob.storage_key, ttl, blob.content_type)
         cache_control = f"private, max-age={max(0, ttl - 5)}"  # not beyond the URL's life
     elif accel and isinstance(store, LocalStorage):
         # Behind nginx: it sends the file itself, Range included (deploy/nginx, issue 19)
