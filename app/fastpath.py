@@ -24,7 +24,9 @@ on the first Flask answer). Everything else goes to Flask.
 
 from __future__ import annotations
 
+import itertools
 import logging
+import os
 import re
 import time
 import uuid
@@ -67,6 +69,7 @@ class LatestPhotoFastPath:
         self.registration_cache = flask_app.extensions["registration_cache"]
         self.photos = bool(flask_app.config["LATEST_PHOTO_FAST_PATH"])
         self.index: LatestIndex = flask_app.extensions["latest_index"]
+        self._series: dict[tuple[str, str, int], tuple[Any, Any]] = {}
         # nginx serves the bytes (X-Accel-Redirect) when configured and the files are local
         self.accel: str | None = flask_app.config.get("PHOTO_ACCEL_REDIRECT") or None
         if not isinstance(self.storage, LocalStorage):
@@ -117,19 +120,33 @@ class LatestPhotoFastPath:
         if answer is None:
             return self.next(environ, start_response)
         status, headers, body = answer
-        request_id = (environ.get("HTTP_X_REQUEST_ID") or uuid.uuid4().hex[:16])[:64]
+        request_id = (environ.get("HTTP_X_REQUEST_ID") or _request_id())[:64]
         headers.append(("X-Request-ID", request_id))
         headers += SECURITY_HEADERS.items()  # as app/headers.py adds to every Flask answer
         start_response(status, headers)
         elapsed = time.perf_counter() - started
         log_access(method, environ["PATH_INFO"], int(status[:3]), elapsed * 1000, request_id)
-        metrics.observe_request(rule, method, int(status[:3]), elapsed)
+        self._observe(rule, method, int(status[:3]), elapsed)
         if method == "HEAD" or not body:
             return [b""]
         if isinstance(body, bytes):
             return [body]
         # an open file: gunicorn sends a wsgi.file_wrapper with sendfile(2)
         return environ["wsgi.file_wrapper"](body, 65536)  # type: ignore[no-any-return]
+
+    def _observe(self, rule: str, method: str, status: int, seconds: float) -> None:
+        """metrics.observe_request, with the labelled series looked up once per process."""
+        key = (rule, method, status)
+        series = self._series.get(key)
+        if series is None:
+            m = metrics.instruments()
+            series = (
+                m.requests.labels(rule, method, str(status)),
+                m.request_seconds.labels(rule, method),
+            )
+            self._series[key] = series
+        series[0].inc()
+        series[1].observe(seconds)
 
     def _for_viewer(self, token: str, lookup: Callable[[Any], Any]) -> Any:
         """`lookup(session)` for a token that may view, in one short session; None (Flask
@@ -214,6 +231,24 @@ class LatestPhotoFastPath:
         if len(data) != blob.size:
             return None
         return "200 OK", headers, data
+
+
+_ID_PREFIX = uuid.uuid4().hex[:8]
+_ID_COUNTER = itertools.count()
+
+
+def _request_id() -> str:
+    """16 hex digits like the Flask side's, without a getrandom() per request: random per
+    process (re-drawn in a forked child), then a counter."""
+    return f"{_ID_PREFIX}{next(_ID_COUNTER) & 0xFFFFFFFF:08x}"
+
+
+def _new_prefix() -> None:
+    global _ID_PREFIX
+    _ID_PREFIX = uuid.uuid4().hex[:8]
+
+
+os.register_at_fork(after_in_child=_new_prefix)
 
 
 def _etag_matches(header: str, etag: str) -> bool:

@@ -24,6 +24,7 @@ import logging
 import os
 import threading
 import time
+import weakref
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -103,7 +104,18 @@ class LatestIndex:
         self._position: int | None = None  # events applied up to this id (None: not started)
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
-        self._pid = os.getpid()
+        # A forked worker (gunicorn --preload) starts afresh: no parent thread, no entries.
+        # Done at fork time, so that no request pays a getpid() to check.
+        ref = weakref.ref(self)
+        os.register_at_fork(after_in_child=lambda: (index := ref()) is not None and index._forked())
+
+    def _forked(self) -> None:
+        self._lock = threading.Lock()
+        self._thread = None
+        self._position = None
+        self._entries = {}
+        self._stop = threading.Event()
+        self._notifier._after_fork()  # so that reading its `_latest` below is this process's
 
     # ---- the request side ----------------------------------------------------------------
 
@@ -111,7 +123,8 @@ class LatestIndex:
         """True when every event this process knows of has been applied."""
         self._ensure_following()
         position = self._position
-        return position is not None and self._notifier.latest <= position
+        # `_latest`, not `latest`: the property checks getpid() on every call (see _forked)
+        return position is not None and self._notifier._latest <= position
 
     def get(self, camera_id: int) -> LatestEntry | None:
         """The cached entry, or None (not cached, expired, or the index is behind)."""
@@ -156,15 +169,9 @@ class LatestIndex:
 
     def _ensure_following(self) -> None:
         self._last_use = self._clock()
-        thread = self._thread
-        if thread is not None and self._pid == os.getpid() and thread.is_alive():
+        if self._thread is not None:
             return
         with self._lock:
-            if self._pid != os.getpid():  # a forked worker: the parent's thread is not ours
-                self._thread = None
-                self._position = None
-                self._entries.clear()
-                self._pid = os.getpid()
             if self._thread is None or not self._thread.is_alive():
                 self._position = None  # a restarted follower starts afresh
                 self._stop = threading.Event()
