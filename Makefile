@@ -83,11 +83,12 @@ nginx:
 	  SUDO=$$(command -v sudo >/dev/null && [ "$$(id -u)" != 0 ] && echo sudo); \
 	  $$SUDO apt-get install -y -q nginx-light || { $$SUDO apt-get update -q && $$SUDO apt-get install -y -q nginx-light; }; }
 
-bench: venv-dev
+bench: venv-dev nginx
 	command -v wrk >/dev/null || (apt-get install -y -q wrk || sudo apt-get install -y -q wrk)
 	$(BIN)/python bench/registration.py
 	$(BIN)/python bench/api_registration.py
 	$(BIN)/python bench/photos.py
+	$(BIN)/python bench/photos.py nginx
 	$(BIN)/python bench/registration_poll.py
 	$(BIN)/python bench/inference.py
 	$(BIN)/python bench/alarms.py

@@ -421,25 +421,34 @@ def group_cpu_s(pgid: int) -> float:
 
 
 def wrk_counted(url: str, headers: dict[str, str], duration: int, pgids: list[int], hz=None):
-    before = [group_cpu_s(g) for g in pgids]
-    cmd = ["wrk", "-t2", f"-c{CONNECTIONS}", f"-d{duration}s", "--latency", "--timeout", "5s"]
-    env = dict(os.environ)
-    if hz is not None:
-        cmd += ["-s", str(ROOT / "bench" / "paced.lua")]
-        env["WRK_HZ"] = str(hz)
-    for k, v in headers.items():
-        cmd += ["-H", f"{k}: {v}"]
-    out = subprocess.run([*cmd, url], check=True, capture_output=True, text=True, env=env).stdout
-    after = [group_cpu_s(g) for g in pgids]
+    """One wrk run with the CPU that `pgids` spent during it; retried once if wrk printed
+    no latency distribution (seen on a loaded machine)."""
+    for _attempt in range(2):
+        before = [group_cpu_s(g) for g in pgids]
+        cmd = ["wrk", "-t2", f"-c{CONNECTIONS}", f"-d{duration}s", "--latency", "--timeout", "5s"]
+        env = dict(os.environ)
+        if hz is not None:
+            cmd += ["-s", str(ROOT / "bench" / "paced.lua")]
+            env["WRK_HZ"] = str(hz)
+        for k, v in headers.items():
+            cmd += ["-H", f"{k}: {v}"]
+        out = subprocess.run(
+            [*cmd, url], check=True, capture_output=True, text=True, env=env
+        ).stdout
+        after = [group_cpu_s(g) for g in pgids]
+        lat = dict(re.findall(r"^\s+(50|99)(?:\.0+)?%\s+([\d.]+(?:us|ms|s))\s*$", out, re.M))
+        if "99" in lat and "50" in lat:
+            break
+        print(f"wrk printed no latency distribution, once more:\n{out}", flush=True)
     n = int(re.search(r"(\d+) requests in", out).group(1))
-    lat = dict(re.findall(r"^\s+(50|99)(?:\.0+)?%\s+(\S+)$", out, re.M))
     non2xx = re.search(r"Non-2xx or 3xx responses: (\d+)", out)
     errors = re.search(r"Socket errors: (.*)", out)
+    nan = float("nan")
     return {
         "n": n,
         "rps": float(re.search(r"Requests/sec:\s+([\d.]+)", out).group(1)),
-        "p50": _ms(lat["50"]),
-        "p99": _ms(lat["99"]),
+        "p50": _ms(lat["50"]) if "50" in lat else nan,
+        "p99": _ms(lat["99"]) if "99" in lat else nan,
         "bad": int(non2xx.group(1)) if non2xx else 0,
         "errors": errors.group(1) if errors else "",
         "cpu_us": [(a - b) / max(n, 1) * 1e6 for a, b in zip(after, before, strict=True)],
