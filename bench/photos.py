@@ -357,8 +357,8 @@ def main() -> None:
 
 # ---- issue 19: the latest photo at nginx's cost -------------------------------------------
 
-COST_S = int(os.environ.get("BENCH_COST_S", "5"))
-PACED_S = int(os.environ.get("BENCH_PACED_S", "8"))
+COST_S = int(os.environ.get("BENCH_COST_S", "3"))
+PACED_S = int(os.environ.get("BENCH_PACED_S", "6"))
 REPEATS = int(os.environ.get("BENCH_REPEATS", "3"))
 WORKER_CLASSES = os.environ.get("BENCH_WORKER_CLASSES", "gthread,sync").split(",")
 TICK_S = 1 / os.sysconf("SC_CLK_TCK")
@@ -506,6 +506,7 @@ def cost_main() -> None:
                 )
                 for wc in WORKER_CLASSES
             ),
+            ("flask", {"AVREG_LATEST_PHOTO_FAST_PATH": "false"}),
             ("accel", {"AVREG_PHOTO_ACCEL_REDIRECT": "/internal-photos/", "AVREG_PROXY_HOPS": "1"}),
         ]:
             port = free_port()
@@ -583,6 +584,12 @@ def cost_main() -> None:
                 )
                 for wc in WORKER_CLASSES
             },
+            "flask route": (
+                f"http://127.0.0.1:{servers['flask'][0]}{latest}",
+                auth,
+                etag,
+                [servers["flask"][1]],
+            ),
             "gunicorn floor": (
                 f"http://127.0.0.1:{floor_port}/",
                 {},
@@ -616,7 +623,7 @@ def cost_main() -> None:
                     print(f"  {rep} {name} {kind}: {res['rps']:.0f}/s, cpu µs {res['cpu_us']}")
         print(f"paced runs of {PACED_S} s…")
         for name, (url, headers, tag, pgids) in targets.items():
-            if name == "gunicorn floor" or (
+            if name in ("gunicorn floor", "flask route") or (
                 name.startswith("direct-") and name != f"direct-{WORKER_CLASSES[0]}"
             ):
                 continue
@@ -650,7 +657,7 @@ def write_cost_section(runs, paced, size: int, loads: list[float]) -> None:
         "|---|---|---|---|---|---|",
     ]
     n2, n3 = cpu("nginx/200"), cpu("nginx/304")
-    names = ["nginx", "gunicorn floor", *(f"direct-{wc}" for wc in WORKER_CLASSES)]
+    names = ["nginx", "gunicorn floor", "flask route", *(f"direct-{wc}" for wc in WORKER_CLASSES)]
     for name in [*names, "behind nginx"]:
         c2, c3 = cpu(f"{name}/200"), cpu(f"{name}/304")
         rps2 = med(r["rps"] for r in runs[f"{name}/200"])
@@ -660,6 +667,8 @@ def write_cost_section(runs, paced, size: int, loads: list[float]) -> None:
             "gunicorn floor": "gunicorn gthread floor: a WSGI app answering a constant 304 / "
             "sendfile of the file (bench/_floor_app.py)",
             "behind nginx": "server behind nginx (nginx + gunicorn gthread)",
+            "flask route": "server direct, the full Flask route (LATEST_PHOTO_FAST_PATH=false: "
+            "what answered before the fast path), gthread",
         }.get(name, f"server direct, gunicorn {name.removeprefix('direct-')}")
         extra = ""
         if name == "behind nginx":
@@ -673,8 +682,10 @@ def write_cost_section(runs, paced, size: int, loads: list[float]) -> None:
         "",
         f"gunicorn's own floor in this run is ×{f2 / n2:.2f} nginx's CPU for a 200 and "
         f"{f3:.0f} µs for a 304; the server (gthread) costs {cpu(f'{first_}/200') - f2:.0f} µs "
-        f"(200) and {cpu(f'{first_}/304') - f3:.0f} µs (304) above it: the rest is gunicorn's "
-        "HTTP parsing, writing and thread hand-offs, which no application code can remove.",
+        f"(200) and {cpu(f'{first_}/304') - f3:.0f} µs (304) above it (the token and index "
+        "lookups, headers, metrics, the access log check). The floor itself is gunicorn's HTTP "
+        "parsing, writing and thread hand-offs, which no application code can remove: with it "
+        "above the targets, they cannot be met by the server's code under stock gunicorn workers.",
     ]
     lines += [
         "",
