@@ -6,8 +6,9 @@ from pathlib import Path
 
 bind = os.environ.get("AVREG_BIND", "127.0.0.1:8000")
 workers = int(os.environ.get("AVREG_WORKERS", "2"))
-# gthread, chosen by measurement (bench/photos.py nginx, issue 19): sync costs about the same
-# CPU per request but holds a worker per connection (no keep-alive, no event streams).
+# gthread, chosen by measurement (bench/photos.py nginx, issue 19): sync measured no better
+# per request (cheaper on one request kind, dearer on the other, run to run) and holds a
+# worker per connection: no keep-alive, and an event stream would take a whole worker.
 worker_class = os.environ.get("AVREG_WORKER_CLASS", "gthread")
 # Each open event stream (SSE) holds one thread for as long as the client listens; a VR
 # control room may keep dozens open. Idle threads cost little memory and no CPU.
