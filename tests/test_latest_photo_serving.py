@@ -68,6 +68,8 @@ def _setup(env: dict[str, str]) -> tuple[int, str, int, str]:
 
 @contextlib.contextmanager
 def _gunicorn(env: dict[str, str], log: Path) -> Iterator[int]:
+    """A gunicorn (one worker) on a free port; the caller waits for it (`_ready`), so that
+    several start at once."""
     port = free_port()
     with log.open("ab") as out:
         proc = subprocess.Popen(
@@ -79,11 +81,14 @@ def _gunicorn(env: dict[str, str], log: Path) -> Iterator[int]:
             start_new_session=True,
         )
     try:
-        wait_for_port(port, 60)
-        wait_for_app(port)
         yield port
     finally:
         kill_group(proc)
+
+
+def _ready(port: int) -> None:
+    wait_for_port(port, 60)
+    wait_for_app(port)
 
 
 def _bearer(token: str) -> dict[str, str]:
@@ -138,6 +143,8 @@ def deployment(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Deployment]
             _gunicorn({**env, "AVREG_PHOTO_ACCEL_REDIRECT": "/internal-photos/"}, tmp / "a.log")
         )
         port_b = stack.enter_context(_gunicorn({**env, "AVREG_PROXY_HOPS": "0"}, tmp / "b.log"))
+        _ready(port_a)
+        _ready(port_b)
         nginx = ""
         if NGINX is not None:
             port = stack.enter_context(nginx_in_front(tmp / "nginx", port_a, tmp / "photos"))
