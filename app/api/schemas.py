@@ -621,6 +621,12 @@ class ImageQuery(In):
         "registration, so a pinhole Unity / three.js camera lines it up), kept once made; "
         "the photo itself when the camera has no distortion; not with max_side",
     )
+    redirect: bool = Field(
+        False,
+        description="with S3 storage: answer 302 to a presigned URL of the bytes, valid "
+        "PHOTO_PRESIGN_TTL_S seconds (the client fetches them from S3); ignored for file "
+        "storage. A matching If-None-Match still answers 304.",
+    )
 
 
 class JobOut(Out):
