@@ -624,3 +624,65 @@ def job_dict(job: Job) -> dict[str, Any]:
         "finished_at": job.finished_at,
         "url": f"/api/v1/jobs/{job.id}",
     }
+
+
+# ----------------------------------------------------------------------------- the jobs page
+
+JOB_STATUSES = ("queued", "running", "done", "failed")
+
+
+def list_jobs(
+    session: Session,
+    *,
+    limit: int,
+    cursor: str | None,
+    kind: str | None = None,
+    status: str | None = None,
+) -> Any:
+    """Jobs, newest first (keyset pages), optionally of one kind and/or status."""
+    from services.pagination import paginate
+
+    stmt = select(Job)
+    if kind:
+        stmt = stmt.where(Job.kind == kind)
+    if status:
+        stmt = stmt.where(Job.status == status)
+    return paginate(session, stmt, Job.id, limit=limit, cursor=cursor, descending=True)
+
+
+def retry_job(session: Session, queue: JobQueue, job_id: int, *, by: str | None = None) -> Job:
+    """Queue a failed job again with a fresh set of attempts (its payload unchanged); it is
+    put on the queue once the transaction commits. Only a failed job can be retried: a queued
+    or running one is still on its way, a done one has its result (409)."""
+    from services.errors import Conflict
+
+    job = get_job(session, job_id)
+    if job.status != "failed":
+        raise Conflict(f"job {job.id} is {job.status}; only a failed job can be retried")
+    if job.kind not in _HANDLERS:
+        raise Conflict(f"no handler for job kind {job.kind!r} in this version")
+    done = session.execute(
+        update(Job)
+        .where(Job.id == job.id, Job.status == "failed")
+        .values(
+            status="queued",
+            error=None,
+            progress=0.0,
+            stage=f"retry requested by {by}" if by else "retry requested",
+            attempts=0,
+            max_attempts=queue.settings.max_attempts,
+            started_at=None,
+            finished_at=None,
+            lease_owner=None,
+            lease_expires_at=None,
+            heartbeat_at=None,
+        )
+        .execution_options(synchronize_session=False)
+    )
+    if done.rowcount != 1:  # type: ignore[attr-defined]
+        raise Conflict(f"job {job.id} changed meanwhile; look again")
+    session.refresh(job)
+    job_id = job.id
+    uow.after_commit(session, lambda: queue.enqueue(job_id))
+    log.info("job %s (%s) queued again by %s", job_id, job.kind, by)
+    return job

@@ -134,6 +134,7 @@ from app.api import (  # noqa: E402,F401  (routes register on bp)
     sites,
     tokens,
     users,
+    views,
 )
 
 # Not in the list above: `annotations` is also the __future__ feature imported at the top, so

@@ -35,7 +35,8 @@ def load_demo(
 
     With `storage`, each camera also gets generated photos of its disconnector (closed, open,
     half way, closed; colour cameras a night shot too dark to judge), queued for state
-    inference on `queue`, and the site gets the synthetic tunnel of paper 000 (issue 7).
+    inference on `queue`, and the synthetic tunnel of paper 000 (issue 7) is loaded on a
+    site of its own, "Demo tunnel" (issue 15).
     `timezone` is the site's (the feed's day and night follow it); `now` the load's clock."""
     try:
         zoneinfo.ZoneInfo(timezone)
@@ -59,6 +60,10 @@ def load_demo(
                 session, storage, existing.id, when, limits=photo_limits, queue=queue
             )
             report.append(f"  {len(fresh)} fresh photos, queued for state inference")
+            if tunnel:  # a demo loaded before the tunnel had a site of its own gets one
+                from services.demo.tunnel import load_tunnel_site
+
+                report += load_tunnel_site(session, storage, timezone=timezone)
         return report
     site = catalog.create_site(
         session,
@@ -108,11 +113,10 @@ def load_demo(
     if storage is not None:
         report += _load_photos(session, scene, seed, storage, queue, cameras, photo_limits, now=now)
         report += _load_model_and_annotation(session, scene, storage, site.id, cameras)
-        if tunnel:
-            from services.inspection.synthetic import load_tunnel_demo
+    if storage is not None and tunnel:
+        from services.demo.tunnel import load_tunnel_site
 
-            cloud = load_tunnel_demo(session, storage, site.id)
-            report.append(f"  point cloud {cloud.id}: synthetic 300 m tunnel ({cloud.status})")
+        report += load_tunnel_site(session, storage, timezone=timezone)
     return report
 
 

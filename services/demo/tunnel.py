@@ -1,0 +1,42 @@
+"""The demo's tunnel site (issue 15 §3): the synthetic dam outflow tunnel of paper 000 on a
+site of its own (kind `tunnel`), so the tunnel inspection pages have a cloud to show and the
+substation's pages are not mixed with it."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from models import PointCloud, Site
+from services import catalog
+
+DEMO_TUNNEL_NAME = "Demo tunnel"
+
+
+def load_tunnel_site(
+    session: Session, storage: Any, *, timezone: str = "UTC", n_points: int = 300_000
+) -> list[str]:
+    """Create the tunnel site with its processed cloud, once; report lines."""
+    from services.inspection.synthetic import load_tunnel_demo
+
+    site = session.scalar(select(Site).where(Site.name == DEMO_TUNNEL_NAME))
+    if site is not None and session.scalar(
+        select(PointCloud.id).where(PointCloud.site_id == site.id).limit(1)
+    ):
+        return [f"demo site {DEMO_TUNNEL_NAME!r} already loaded (site {site.id})"]
+    if site is None:
+        site = catalog.create_site(
+            session,
+            name=DEMO_TUNNEL_NAME,
+            kind="tunnel",
+            description="Synthetic 300 m dam outflow tunnel (paper 000): a 25 mm spall and a "
+            "35 mm bulge on a gently curved 7 m lining",
+            timezone=timezone,
+        )
+    cloud = load_tunnel_demo(session, storage, site.id, n_points=n_points)
+    return [
+        f"site {site.id} {DEMO_TUNNEL_NAME!r}:",
+        f"  point cloud {cloud.id}: synthetic 300 m tunnel ({cloud.status})",
+    ]
