@@ -27,7 +27,10 @@ class PreviewQuery(In):
 class PreviewOut(Out):
     point_cloud_id: int
     n_points: int = Field(description="points in the upload")
-    n_lining: int = Field(description="points within max_deviation_mm of the fitted surface")
+    n_lining: int = Field(
+        description="points within max_deviation_mm of the fitted surface (and at least "
+        "min_confidence, when the cloud was processed with one)"
+    )
     n_returned: int
     step: int = Field(description="every step-th lining point is returned")
     origin: list[float] = Field(description="WCS metres; positions are relative to it")

@@ -40,7 +40,8 @@ def _done(session: Session, point_cloud_id: int) -> Any:
 def preview(
     session: Session, storage: Any, point_cloud_id: int, *, max_points: int
 ) -> dict[str, Any]:
-    """Every k-th lining point (|deviation| ≤ the cloud's max_deviation_mm), at most
+    """Every k-th lining point (|deviation| ≤ the cloud's max_deviation_mm, confidence ≥
+    its min_confidence when it has one), at most
     `max_points`, positions relative to `origin` (WCS metres) to keep them float32-exact in
     the browser. Deterministic: the same cloud and limit give the same sample."""
     if not 1 <= max_points <= MAX_PREVIEW_POINTS:
@@ -56,8 +57,13 @@ def preview(
     if missing:
         raise NotFound(f"point cloud {pc.id}'s export has no {missing[0]}: process it again")
     dev = np.asarray(las["deviation_mm"], dtype=np.float64)
-    limit = float((pc.params or {}).get("max_deviation_mm") or 150.0)
-    lining = np.flatnonzero(np.isfinite(dev) & (np.abs(dev) <= limit))
+    params = pc.params or {}
+    limit = float(params.get("max_deviation_mm") or 150.0)
+    keep = np.isfinite(dev) & (np.abs(dev) <= limit)
+    if params.get("min_confidence") is not None and "confidence" in names:
+        # the points the fit used (paper 000's confidence threshold), as the job chose them
+        keep &= np.asarray(las["confidence"], dtype=np.float64) >= float(params["min_confidence"])
+    lining = np.flatnonzero(keep)
     step = max(1, math.ceil(len(lining) / max_points))
     idx = lining[::step][:max_points]
     xyz = np.stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)], axis=1)[idx]

@@ -111,7 +111,7 @@ function setupSlider(cloud) {
 slider.addEventListener("input", () => {
   state.tolerance = Number(slider.value);
   sliderOut.textContent = num(state.tolerance, 1);
-  buildGrid();
+  paintGrid();
   drawMap();
   showDefects();
   recolour3d();
@@ -158,31 +158,49 @@ function buildGrid() {
   const p = state.preview;
   const f = state.cloud.fit;
   const L = Math.max(f.length_m, 1e-6);
-  // cells of ~2 preview points: the map's resolution follows the sample
+  // cells of ~6 sample points (as the server's grid, unroll.auto_cell), each its median
   const area = L * 2 * Math.PI * f.radius;
-  const cell = Math.max(Math.sqrt(area / Math.max(p.n_returned / 2, 1)), state.cloud.unrolled ? state.cloud.unrolled.cell_m : 0.01);
+  const cell = Math.max(Math.sqrt(area / Math.max(p.n_returned / 6, 1)), state.cloud.unrolled ? state.cloud.unrolled.cell_m : 0.01);
   const nx = Math.max(1, Math.round(L / cell));
   const ny = Math.max(1, Math.round((2 * Math.PI * f.radius) / cell));
-  const sum = new Float64Array(nx * ny); const cnt = new Uint32Array(nx * ny);
+  const cells = new Array(nx * ny);
   for (let i = 0; i < p.n_returned; i++) {
     const x = Math.min(nx - 1, Math.max(0, Math.floor((p.chainage_m[i] / L) * nx)));
     const y = Math.min(ny - 1, Math.max(0, Math.floor((p.angle_deg[i] / 360) * ny)));
-    sum[y * nx + x] += p.deviation_mm[i]; cnt[y * nx + x] += 1;
+    (cells[y * nx + x] ||= []).push(p.deviation_mm[i]);
   }
+  const median = new Float64Array(nx * ny).fill(NaN);
+  for (let k = 0; k < nx * ny; k++) {
+    const v = cells[k];
+    if (!v) continue;
+    v.sort((a, b) => a - b);
+    const m = v.length >> 1;
+    median[k] = v.length % 2 ? v[m] : (v[m - 1] + v[m]) / 2;
+  }
+  state.median = median;
+  state.grid = { nx, ny, L };
+  paintGrid();
+}
+
+// Colour the cells on the current scale (±tolerance), the colour bar with them.
+function paintGrid() {
+  if (!state.grid) return;
+  const { nx, ny, L } = state.grid;
+  const median = state.median;
   const off = document.createElement("canvas");
   off.width = nx; off.height = ny;
   const octx = off.getContext("2d");
   const img = octx.createImageData(nx, ny);
   for (let k = 0; k < nx * ny; k++) {
-    let c = [60, 60, 60];
-    if (cnt[k]) c = diverging(sum[k] / cnt[k], state.tolerance);
-    else { // an empty cell of the sample takes a neighbour's colour
+    let value = median[k];
+    if (Number.isNaN(value)) { // an empty cell of the sample takes a neighbour's value
       const y = Math.floor(k / nx); const x = k % nx;
       for (const [dx, dy] of [[1, 0], [-1, 0], [0, 1], [0, -1]]) {
         const xx = x + dx; const yy = (y + dy + ny) % ny;
-        if (xx >= 0 && xx < nx && cnt[yy * nx + xx]) { c = diverging(sum[yy * nx + xx] / cnt[yy * nx + xx], state.tolerance); break; }
+        if (xx >= 0 && xx < nx && !Number.isNaN(median[yy * nx + xx])) { value = median[yy * nx + xx]; break; }
       }
     }
+    const c = Number.isNaN(value) ? [60, 60, 60] : diverging(value, state.tolerance);
     img.data.set([c[0], c[1], c[2], 255], k * 4);
   }
   octx.putImageData(img, 0, 0);
@@ -240,7 +258,7 @@ function drawMap() {
   }
   ctx.restore();
   // axes
-  const fg = getComputedStyle(document.body).color;
+  const fg = getComputedStyle(canvas).getPropertyValue("--map-fg").trim() || "#c9d1d9";
   ctx.fillStyle = fg; ctx.strokeStyle = fg; ctx.font = "11px system-ui, sans-serif";
   for (const deg of [0, 90, 180, 270, 360]) {
     const [, y] = toPx(0, deg);

@@ -317,9 +317,35 @@ def test_jobs_page_live_and_retry(server, page_as):
     assert page.console_errors == []
 
 
+def _walk_zip(n: int) -> bytes:
+    """A corridor walk of `n` frames drifting by 0.5°…3° and 2…12 cm (the README's shot)."""
+    import io
+    import json
+    import zipfile
+
+    from tests.support import localization as L
+
+    buf = io.BytesIO()
+    frames = []
+    with zipfile.ZipFile(buf, "w") as z:
+        for i in range(n):
+            fr = L.corridor_frame(drift_deg=0.5 + 2.5 * i / max(n - 1, 1),
+                                  shift_m=0.02 + 0.1 * i / max(n - 1, 1), seed=10 + i)  # fmt: skip
+            names = {k: f"f{i}/{k}.{e}" for k, e in (("image", "png"), ("render", "png"),
+                                                     ("xyz", "npy"))}  # fmt: skip
+            z.writestr(names["image"], L.png(fr.photo))
+            z.writestr(names["render"], L.png(fr.render))
+            z.writestr(names["xyz"], L.npy(fr.xyz))
+            frames.append({"name": f"f{i}", **names,
+                           "cam_from_world": L.pose_json(fr.R_drift, fr.t_drift),
+                           "true_cam_from_world": L.pose_json(fr.R_true, fr.t_true)})  # fmt: skip
+        z.writestr("manifest.json", json.dumps({"K": fr.K.tolist(), "frames": frames,
+                                                "params": {"detector": "akaze"}}))  # fmt: skip
+    return buf.getvalue()
+
+
 @pytest.mark.skipif(os.environ.get("AVREG_SCREENSHOTS") != "1", reason="AVREG_SCREENSHOTS=1")
 def test_screenshots(server, page_as):
-    from tests.api.test_trajectories import _zip
 
     page = page_as("operator")
     page.set_viewport_size({"width": 1400, "height": 1500})
@@ -330,7 +356,7 @@ def test_screenshots(server, page_as):
     page.screenshot(path=str(SCREENSHOTS / "tunnel-cloud.png"), full_page=True)
     page.goto(server.url + "/admin/drift")
     page.set_input_files("#trajectory-file", files=[
-        {"name": "walk.zip", "mimeType": "application/zip", "buffer": _zip(2)}])  # fmt: skip
+        {"name": "walk.zip", "mimeType": "application/zip", "buffer": _walk_zip(6)}])  # fmt: skip
     page.fill("#trajectory-name", "corridor walk (screenshot)")
     page.click("#trajectory-upload-submit")
     row = page.locator("#trajectories-table tbody tr", has_text="screenshot")
@@ -338,4 +364,7 @@ def test_screenshots(server, page_as):
     row.locator("a.trajectory-link").click()
     page.wait_for_selector("#trajectory-root[data-frame='0']", state="attached")
     page.wait_for_function("() => document.querySelector('#cdf-plot').naturalWidth > 300")
+    page.click("#frame-next")
+    page.click("#frame-next")
+    page.wait_for_selector("#trajectory-root[data-frame='2']", state="attached")
     page.screenshot(path=str(SCREENSHOTS / "drift-correction.png"), full_page=True)
