@@ -67,7 +67,51 @@ async function showResults(cloud) {
   resetView();
   drawMap();
   showDefects();
+  await loadPins();
   build3d();
+}
+
+// ---- the site's annotations on this lining, as pins on the map ------------------------------
+function crownAndRight(d) { // tunnel.crown_and_right: the crown is the direction closest to +z
+  const up = Math.abs(d[2]) < 0.999 ? [0, 0, 1] : [0, 1, 0];
+  const k = up[0] * d[0] + up[1] * d[1] + up[2] * d[2];
+  let c = [up[0] - k * d[0], up[1] - k * d[1], up[2] - k * d[2]];
+  const n = Math.hypot(...c); c = c.map((v) => v / n);
+  return [c, [d[1] * c[2] - d[2] * c[1], d[2] * c[0] - d[0] * c[2], d[0] * c[1] - d[1] * c[0]]];
+}
+
+// (chainage, angle) of a world point within 0.5 m of the fitted surface, else null.
+function unrolledOf(world) {
+  const dot = (a, b) => a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+  for (const s of state.cloud.fit.segments) {
+    const d = s.axis_direction; const a = s.axis_point;
+    const q = [world[0] - a[0], world[1] - a[1], world[2] - a[2]];
+    const along = dot(q, d);
+    const ch = s.chainage_start_m + along;
+    if (ch < s.chainage_start_m - 0.01 || ch > s.chainage_end_m + 0.01) continue;
+    const w = [q[0] - along * d[0], q[1] - along * d[1], q[2] - along * d[2]];
+    if (Math.abs(Math.hypot(...w) - s.radius) > 0.5) return null;
+    const [crown, right] = crownAndRight(d);
+    const ang = (Math.atan2(dot(w, right), dot(w, crown)) * 180) / Math.PI;
+    return [ch, (ang + 360) % 360];
+  }
+  return null;
+}
+
+async function loadPins() {
+  let cursor = null;
+  const pins = [];
+  for (let i = 0; i < 10; i++) {
+    const page = await api("GET", `sites/${siteId}/annotations?frame=wcs&limit=500${cursor ? `&cursor=${cursor}` : ""}`);
+    for (const a of page.items) {
+      const at = unrolledOf([a.world.x, a.world.y, a.world.z]);
+      if (at) pins.push({ chainage_m: at[0], angle_deg: at[1], id: a.id, label: a.label });
+    }
+    cursor = page.next_cursor;
+    if (!cursor) break;
+  }
+  state.marks = pins;
+  drawMap();
 }
 
 function fact(dl, name, value) { dl.append(el("dt", { text: name }), el("dd", { text: value })); }
@@ -305,11 +349,16 @@ function defectAt(ch, ang) {
   return hits.length ? hits[0] : null;
 }
 
+// A pointer's position in canvas pixels (the canvas may be drawn scaled).
+function canvasXY(e) {
+  const r = canvas.getBoundingClientRect();
+  return [((e.clientX - r.left) * canvas.width) / r.width, ((e.clientY - r.top) * canvas.height) / r.height];
+}
+
 canvas.addEventListener("wheel", (e) => {
   e.preventDefault();
   const k = e.deltaY < 0 ? 1.25 : 1 / 1.25;
-  const r = canvas.getBoundingClientRect();
-  const px = e.clientX - r.left; const py = e.clientY - r.top;
+  const [px, py] = canvasXY(e);
   const v = state.view;
   v.ox = px - (px - v.ox) * k; v.sx *= k;
   if (!e.shiftKey) { v.oy = py - (py - v.oy) * k; v.sy *= k; }
@@ -322,8 +371,7 @@ canvas.addEventListener("pointerdown", (e) => {
   canvas.setPointerCapture(e.pointerId);
 });
 canvas.addEventListener("pointermove", (e) => {
-  const r = canvas.getBoundingClientRect();
-  const [ch, ang] = toData(e.clientX - r.left, e.clientY - r.top);
+  const [ch, ang] = toData(...canvasXY(e));
   if (state.grid && ch >= 0 && ch <= state.grid.L && ang >= 0 && ang <= 360) {
     document.getElementById("map-hover").textContent = `chainage ${num(ch, 2)} m · angle ${num(ang, 1)}°`;
   }
@@ -335,9 +383,14 @@ canvas.addEventListener("pointermove", (e) => {
 canvas.addEventListener("pointerup", (e) => {
   const d = drag; drag = null;
   if (!d || d.moved) return;
-  const r = canvas.getBoundingClientRect();
-  const [ch, ang] = toData(e.clientX - r.left, e.clientY - r.top);
+  const [cx, cy] = canvasXY(e);
+  const [ch, ang] = toData(cx, cy);
   if (!state.grid || ch < 0 || ch > state.grid.L || ang < 0 || ang > 360) return;
+  const pin = state.marks.find((m) => {
+    const [x, y] = toPx(m.chainage_m, m.angle_deg);
+    return Math.hypot(x - cx, y - cy) <= 6;
+  });
+  if (pin) { window.location.assign(link(root.dataset.annotationPage, pin.id)); return; }
   const hit = defectAt(ch, ang);
   if (hit) { select(hit.index, true); return; }
   if (canEdit) mark(ch, ang);
@@ -358,7 +411,7 @@ async function mark(ch, ang) {
       position: { x: sp.world[0], y: sp.world[1], z: sp.world[2] },
       note: `unrolled map of point cloud ${cloudId}: chainage ${sp.chainage_m.toFixed(3)} m, angle ${sp.angle_deg.toFixed(2)}° (segment ${sp.segment})`,
     });
-    state.marks.push({ chainage_m: sp.chainage_m, angle_deg: sp.angle_deg, id: a.id, world: a.world });
+    state.marks.push({ chainage_m: sp.chainage_m, angle_deg: sp.angle_deg, id: a.id, label: a.label });
     drawMap();
     out.replaceChildren("Marked ", el("a", { href: link(root.dataset.annotationPage, a.id), class: "mark-link", text: `annotation ${a.id} “${a.label}”` }),
       ` at chainage ${num(sp.chainage_m, 2)} m, angle ${num(sp.angle_deg, 1)}° (world ${sp.world.map((v) => num(v, 3)).join(", ")})`);

@@ -28,7 +28,7 @@ if (listRoot) {
     const busy = page.items.filter((t) => t.status === "queued" || t.status === "running").length;
     status.textContent = `${page.items.length} trajectory(ies)` + (busy ? `, ${busy} in progress` : "");
     listRoot.dataset.ready = "true";
-    return busy > 0;
+    return busy > 0 ? 1000 : 5000; // new uploads by others show up too, more slowly
   };
   let poller = poll(refresh, 1000);
   const form = document.getElementById("trajectory-upload");

@@ -55,13 +55,15 @@ export function progressCell(job, status) {
   );
 }
 
-// Call fn every `ms` while it resolves true; stops on false (or a page hidden for good).
+// Call fn every `ms` while it resolves true, or after the number of ms it resolves to;
+// stops when it resolves false.
 export function poll(fn, ms) {
   let timer = null;
   const tick = async () => {
     let again = true;
     try { again = await fn(); } catch (err) { again = true; console.warn(err); }
-    timer = again ? setTimeout(tick, ms) : null;
+    const delay = typeof again === "number" ? again : ms;
+    timer = again === false ? null : setTimeout(tick, delay);
   };
   tick();
   return { stop: () => clearTimeout(timer), kick: () => { clearTimeout(timer); tick(); } };

@@ -36,7 +36,7 @@ async function refresh() {
   const busy = page.items.filter((c) => c.status === "queued" || c.status === "processing").length;
   status.textContent = `${page.items.length} point cloud(s)` + (busy ? `, ${busy} being processed` : "");
   root.dataset.ready = "true";
-  return busy > 0;
+  return busy > 0 ? 1000 : 5000; // new uploads by others show up too, more slowly
 }
 
 let poller = poll(refresh, 1000);

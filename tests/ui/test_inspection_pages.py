@@ -208,6 +208,14 @@ def test_cloud_page_slider_defects_map_and_annotation(server, page_as):
     assert abs(angle - 100.0) < 2 * px_deg + 0.05
     mark.click()
     page.wait_for_url(f"{server.url}/admin/annotations/{annotation_id}")
+    # back on the map, the site's pins on this lining are drawn; a click on one opens it
+    page.go_back()
+    page.wait_for_selector("#cloud-root[data-ready=true]", state="attached")
+    pins = page.evaluate("() => window.avregCloud.marks")
+    pin = next(p for p in pins if p["id"] == annotation_id)
+    assert abs(pin["chainage_m"] - (w @ d)) < 0.01 and abs(pin["angle_deg"] - angle) < 0.1
+    page.mouse.click(*_map_point(page, pin["chainage_m"], pin["angle_deg"]))
+    page.wait_for_url(f"{server.url}/admin/annotations/{annotation_id}")
 
     # the control-point report
     page.go_back()
