@@ -48,9 +48,12 @@ def list_point_clouds(site_id: int, query: PageQuery) -> dict[str, Any]:
 @bp.input(PreviewQuery, location="query", arg_name="query")
 @bp.output(PreviewOut)
 @bp.doc(responses={404: "the cloud does not exist or is not processed yet"})
-def point_cloud_preview(point_cloud_id: int, query: PreviewQuery) -> dict[str, Any]:
+def point_cloud_preview(
+    point_cloud_id: int, query: PreviewQuery
+) -> tuple[dict[str, Any], int, dict[str, str]]:
     """A decimated sample of the lining points with deviation, chainage and angle."""
-    return preview.preview(db.session, storage(), point_cloud_id, max_points=query.max_points)
+    out = preview.preview(db.session, storage(), point_cloud_id, max_points=query.max_points)
+    return out, 200, {"Cache-Control": "private, max-age=60"}  # as unrolled.png
 
 
 @bp.get("/point-clouds/<int:point_cloud_id>/surface-point")

@@ -58,6 +58,10 @@ def test_site_point_clouds_preview_and_surface_point(api, cloud):
     assert 0 < n <= 3000 and pv["n_lining"] <= pc["n_points"]
     assert len(pv["positions"]) == 3 * n and len(pv["deviation_mm"]) == n
     assert len(pv["colors"]) == 3 * n
+    assert (
+        "max-age"
+        in api.get(f"/point-clouds/{pc['id']}/preview", role="viewer").headers["Cache-Control"]
+    )
     assert max(abs(d) for d in pv["deviation_mm"]) <= pc["params"]["max_deviation_mm"] + 1e-6
     # the preview's coordinates agree with the fit: a point at (chainage, angle) + deviation
     fit = pc["fit"]

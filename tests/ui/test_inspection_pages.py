@@ -64,6 +64,15 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Any:
         db.dispose(app)
 
 
+@pytest.fixture(autouse=True)
+def _patient_expect() -> Any:
+    """A loaded CI machine can take more than expect's 5 s to answer a poll; 15 s here, as
+    the pages' own action timeout (conftest), and back to the default after."""
+    expect.set_options(timeout=15_000)
+    yield
+    expect.set_options(timeout=5_000)
+
+
 @pytest.fixture
 def page_as(server: Any, new_page: Any) -> Any:
     def make(username: str = "operator") -> Any:
