@@ -148,6 +148,7 @@ def _set_range(page: Any, selector: str, value: float) -> None:
 
 def _map_point(page: Any, chainage: float, angle: float) -> tuple[float, float]:
     """Page coordinates of (chainage, angle) on the map, from the page's own view transform."""
+    page.locator("#map-canvas").scroll_into_view_if_needed()  # mouse clicks need it on screen
     box = page.locator("#map-canvas").bounding_box()
     v = page.evaluate("() => window.avregCloud.view")
     scale = box["width"] / page.eval_on_selector("#map-canvas", "el => el.width")
