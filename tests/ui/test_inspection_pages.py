@@ -3,7 +3,7 @@ links), one cloud's page (the tolerance slider changes the defect list, the defe
 the map select each other, a click on the unrolled map creates an annotation on the fitted
 surface, the control-point report), drift correction (upload, plots, frame stepper with the
 corrected render) and the jobs page (live progress, retry). One live server for the module;
-the data come from the API's own services."""
+the data come from the API's own services. No page may ask another host for anything."""
 
 from __future__ import annotations
 
@@ -75,12 +75,19 @@ def _patient_expect() -> Any:
 
 @pytest.fixture
 def page_as(server: Any, new_page: Any) -> Any:
+    """Signed-in pages; after the test, none of them asked another host for anything."""
+    elsewhere: list[str] = []
+
     def make(username: str = "operator") -> Any:
         page = new_page()
+        page.on(
+            "request", lambda r: None if r.url.startswith(server.url) else elsewhere.append(r.url)
+        )
         sign_in(page, server.url, username)
         return page
 
-    return make
+    yield make
+    assert elsewhere == []
 
 
 def _running_job(session: Any, kind: str, progress: float, stage: str) -> Job:
