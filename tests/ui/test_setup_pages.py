@@ -58,7 +58,9 @@ def test_an_operator_sets_up_a_site_asset_keypoints_and_camera(live_server, sign
     page.fill("#camera-form input[name=width]", "640")
     page.fill("#camera-form input[name=height]", "512")
     page.click("#camera-form button[type=submit]")
-    page.wait_for_load_state("networkidle")
+    # A saved camera sends the operator on to its page (to place keypoints); waiting for
+    # that, not for network idle, is what makes the row certain to be committed.
+    page.wait_for_url(re.compile(r".*/admin/cameras/[0-9]+$"))
 
     with live_server.work() as session:
         site = session.scalar(select(Site).where(Site.name == "North yard"))
