@@ -459,6 +459,7 @@ class TokenList(Out):
 
 class ApiLinks(Out):
     openapi: str
+    openapi_30: str = Field(description="the same spec as OpenAPI 3.0.3, for older generators")
     docs: str
     health: str
     sites: str

@@ -9,6 +9,7 @@ import pytest
 
 LINKS = {
     "openapi": "/api/v1/openapi.json",
+    "openapi_30": "/api/v1/openapi-3.0.json",
     "docs": "/api/v1/docs",
     "health": "/api/v1/health",
     "sites": "/api/v1/sites",
@@ -33,7 +34,7 @@ def test_the_api_root_lists_links_without_a_token(client, path):
 def test_every_index_link_exists_and_the_collections_want_a_token(client, tokens):
     links = client.get("/api/v1").get_json()["links"]
     auth = {"Authorization": f"Bearer {tokens['viewer']}"}
-    for name in ("openapi", "docs", "health"):
+    for name in ("openapi", "openapi_30", "docs", "health"):
         with client.get(links[name]) as response:
             assert response.status_code == 200, name
     for name in ("sites", "cameras", "alarms", "scada_report", "events"):
