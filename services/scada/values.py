@@ -5,7 +5,10 @@ four values: 0 = intermediate (00), 1 = off / open (01), 2 = on / closed (10), 3
 Quality maps onto OPC UA's three severities `good | uncertain | bad`:
 
 - OPC UA StatusCode: top two bits 00 good, 01 uncertain, 10/11 bad;
-- IEC 60870-5-104 quality descriptor: IV (0x80) → bad; NT (0x40), SB (0x20), BL (0x10) → uncertain;
+- IEC 60870-5-104 quality descriptor (IEC 60870-5-101 §7.2.6.3/§7.2.6.4): IV (0x80) invalid and
+  BL (0x10) blocked → bad (a blocked value is frozen at what it was before blocking, so it
+  does not say where the switch is now: it suppresses like OPC UA bad); NT (0x40) not
+  topical, SB (0x20) substituted, OV (0x01) overflow → uncertain;
 - IEC 61850 `q.validity`: good / questionable → uncertain / invalid → bad.
 
 A double point of 11 ("bad state") always has bad quality, whatever the quality says.
@@ -25,7 +28,7 @@ QUALITY_WORDS = {
     "invalid": "bad",
 }
 # IEC 60870-5-104 quality descriptor bits.
-IEC104_IV, IEC104_NT, IEC104_SB, IEC104_BL = 0x80, 0x40, 0x20, 0x10
+IEC104_IV, IEC104_NT, IEC104_SB, IEC104_BL, IEC104_OV = 0x80, 0x40, 0x20, 0x10, 0x01
 
 
 class ValueError_(ValueError):
@@ -52,9 +55,9 @@ def quality_from_opcua_status(code: int) -> str:
 
 
 def quality_from_iec104(qds: int) -> str:
-    if qds & IEC104_IV:
+    if qds & (IEC104_IV | IEC104_BL):
         return "bad"
-    if qds & (IEC104_NT | IEC104_SB | IEC104_BL):
+    if qds & (IEC104_NT | IEC104_SB | IEC104_OV):
         return "uncertain"
     return "good"
 

@@ -41,6 +41,10 @@ def test_quality_mapping():
     assert quality_from_iec104(0x00) == "good"
     assert quality_from_iec104(0x80) == "bad"  # IV
     assert quality_from_iec104(0x40) == "uncertain"  # NT
+    assert quality_from_iec104(0x20) == "uncertain"  # SB
+    assert quality_from_iec104(0x01) == "uncertain"  # OV
+    assert quality_from_iec104(0x10) == "bad"  # BL: frozen at its value before blocking
+    assert quality_from_iec104(0x90) == "bad"  # IV | BL
     assert normalise_quality("questionable") == "uncertain"
     assert normalise_quality("invalid") == "bad"
     assert normalise_quality(0x80, kind="iec104") == "bad"
