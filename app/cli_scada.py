@@ -82,15 +82,24 @@ def register_scada_commands(app: Flask) -> None:
         "--interval-ms", type=float, help="publishing interval (SCADA_OPCUA_PUBLISHING_MS)"
     )
     @click.option("--poll-url", help="also poll this middleware URL (SCADA_POLL_URL)")
+    @click.option(
+        "--iec104/--no-iec104",
+        default=True,
+        help="connect to the enabled IEC 104 links of the database (read at start)",
+    )
+    @click.option("--site-id", "site_ids", type=int, multiple=True, help="only these sites' links")
     @click.option("--tick/--no-tick", default=True, help="run the periodic alarm evaluation")
     def scada_gateway(
         endpoint: str | None,
         nodes: tuple[str, ...],
         interval_ms: float | None,
         poll_url: str | None,
+        iec104: bool,
+        site_ids: tuple[int, ...],
         tick: bool,
     ) -> None:
-        """Run the SCADA gateway: OPC UA subscriptions (and a poller), in this process."""
+        """Run the SCADA gateway: OPC UA subscriptions, IEC 104 links (and a poller), in this
+        process."""
         from services.scada.gateway import run_gateway
         from services.scada.sources import Backoff, OpcUaSource
 
@@ -119,11 +128,33 @@ def register_scada_commands(app: Flask) -> None:
             )
         if poll_url or c["SCADA_POLL_URL"]:
             sources.append(poll_source(poll_url, None, None))
+        n_links = 0
+        if iec104:
+            from services.scada.iec104 import Iec104Source
+            from services.scada.links import enabled_links
+
+            with app.app_context(), db.unit_of_work() as session:
+                configured = enabled_links(session, list(site_ids) or None)
+            for host, port, points in configured:
+                sources.append(
+                    Iec104Source(
+                        host=host,
+                        port=port,
+                        points=points,
+                        connect_timeout_s=float(c["SCADA_IEC104_CONNECT_TIMEOUT_S"]),
+                        backoff=Backoff(
+                            float(c["SCADA_BACKOFF_MIN_S"]), float(c["SCADA_BACKOFF_MAX_S"])
+                        ),
+                    )
+                )
+            n_links = len(configured)
         if not sources and not tick:
-            raise click.UsageError("nothing to do: no OPC UA endpoint, no poll URL, --no-tick")
+            raise click.UsageError(
+                "nothing to do: no OPC UA endpoint, no IEC 104 link, no poll URL, --no-tick"
+            )
         click.echo(
             f"scada-gateway: {len(node_map) if endpoint else 0} OPC UA nodes at {endpoint}, "
-            f"poll {poll_url or c['SCADA_POLL_URL']}, tick {tick}",
+            f"{n_links} IEC 104 links, poll {poll_url or c['SCADA_POLL_URL']}, tick {tick}",
             err=True,
         )
         asyncio.run(

@@ -123,6 +123,9 @@ def defaults(instance_path: Path) -> dict[str, Any]:
         "SCADA_POLL_INTERVAL_S": 2.0,
         "SCADA_POLL_ITEMS_PATH": "",
         "SCADA_POLL_MAPPING": {},
+        # IEC 60870-5-104 links (per site, in the database: /api/v1/sites/<id>/scada/iec104-links),
+        # run by the gateway: seconds to wait for an open link before backing off and retrying.
+        "SCADA_IEC104_CONNECT_TIMEOUT_S": 5.0,
         # Alarms (services/alarms): on-delay (switch travel time) before a mismatch alarms,
         # stuck-in-intermediate delay, photo age that makes an image stale, shelving maximum,
         # operators sharing the alarm load (ISA-18.2 rates), periodic evaluation interval.

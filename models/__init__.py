@@ -30,7 +30,14 @@ from models.job import JOB_STATES, Job, Lease
 from models.localization import DeviceAlignment, Trajectory, TrajectoryFrame
 from models.photo import Event, Photo, Thumbnail
 from models.ratelimit import RateLimitCounter
-from models.scada import SCADA_QUALITIES, SCADA_STATES, ScadaPoint, ScadaRejection, ScadaSample
+from models.scada import (
+    SCADA_QUALITIES,
+    SCADA_STATES,
+    ScadaIec104Link,
+    ScadaPoint,
+    ScadaRejection,
+    ScadaSample,
+)
 from models.site import SITE_KINDS, Asset, ModelKeypoint, Site
 
 __all__ = [
@@ -49,6 +56,7 @@ __all__ = [
     "AlarmEvent",
     "SCADA_QUALITIES",
     "SCADA_STATES",
+    "ScadaIec104Link",
     "ScadaPoint",
     "ScadaRejection",
     "ScadaSample",

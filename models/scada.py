@@ -8,14 +8,23 @@ from __future__ import annotations
 import datetime as dt
 from typing import Any
 
-from sqlalchemy import CheckConstraint, ForeignKey, Index, Integer, String, Text
+from sqlalchemy import (
+    Boolean,
+    CheckConstraint,
+    ForeignKey,
+    Index,
+    Integer,
+    String,
+    Text,
+    UniqueConstraint,
+)
 from sqlalchemy.orm import Mapped, mapped_column
 
-from models.base import Base, UTCDateTime, intpk
+from models.base import Base, UTCDateTime, created_at_col, intpk, utcnow
 
 SCADA_STATES = ("open", "closed", "intermediate", "bad")
 SCADA_QUALITIES = ("good", "uncertain", "bad")
-SCADA_SOURCES = ("push", "poll", "opcua", "simulator")
+SCADA_SOURCES = ("push", "poll", "opcua", "iec104", "simulator")
 
 
 class ScadaPoint(Base):
@@ -85,10 +94,36 @@ class ScadaRejection(Base):
     payload: Mapped[dict[str, Any] | None]
 
 
+class ScadaIec104Link(Base):
+    """A site's IEC 60870-5-104 link to an RTU or gateway (services/scada/iec104.py): where
+    to connect and which double points, by common address and IOA, are which asset tags.
+    `points` is `[{common_address, ioa, tag, type}]`, validated by services/scada/links.py."""
+
+    __tablename__ = "scada_iec104_links"
+    __table_args__ = (
+        UniqueConstraint("host", "port"),
+        CheckConstraint("port BETWEEN 1 AND 65535", name="port"),
+    )
+
+    id: Mapped[intpk]
+    site_id: Mapped[int] = mapped_column(
+        ForeignKey("sites.id", ondelete="CASCADE"), nullable=False, index=True
+    )
+    host: Mapped[str] = mapped_column(String(253), nullable=False)
+    port: Mapped[int] = mapped_column(Integer, nullable=False)
+    points: Mapped[list[Any]] = mapped_column(nullable=False)
+    enabled: Mapped[bool] = mapped_column(Boolean, nullable=False, default=True)
+    created_at: Mapped[created_at_col]
+    updated_at: Mapped[dt.datetime] = mapped_column(
+        UTCDateTime, nullable=False, default=utcnow, onupdate=utcnow
+    )
+
+
 __all__ = [
     "SCADA_QUALITIES",
     "SCADA_SOURCES",
     "SCADA_STATES",
+    "ScadaIec104Link",
     "ScadaPoint",
     "ScadaRejection",
     "ScadaSample",

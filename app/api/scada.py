@@ -9,6 +9,9 @@ from flask import Response, current_app, request
 
 from app.api import bp, presenters
 from app.api.scada_schemas import (
+    Iec104LinkIn,
+    Iec104LinkList,
+    Iec104LinkOut,
     RejectionPage,
     RejectionQuery,
     ReportOut,
@@ -19,7 +22,7 @@ from app.api.scada_schemas import (
 from app.auth import current_principal, token_auth
 from app.errors import problem
 from app.extensions import db
-from services.scada import ingest, report
+from services.scada import ingest, links, report
 from services.scada.ingest import Problem, ScadaLimits
 
 PUSH_ENDPOINT = "api.push_scada_states"
@@ -112,3 +115,62 @@ def scada_rejections(query: RejectionQuery) -> dict[str, Any]:
         db.session, limit=query.limit, cursor=query.cursor, since=query.since
     )
     return presenters.page(page, ingest.rejection_dict)
+
+
+# ---- IEC 60870-5-104 links: the gateway (`flask scada-gateway`) connects to enabled ones --
+
+_LINK_ERRORS = {
+    404: "no such site or link",
+    409: "another link already connects to this host and port",
+    422: "a bad field: the range of a CA or IOA, a tag no asset of the site has, a point "
+    "mapped twice",
+}
+
+
+@bp.get("/sites/<int:site_id>/scada/iec104-links")
+@bp.auth_required(token_auth, roles=["operator"])
+@bp.output(Iec104LinkList)
+@bp.doc(responses={404: "no such site"})
+def list_iec104_links(site_id: int) -> dict[str, Any]:
+    """The site's IEC 104 links (RTU host and port, double points by CA and IOA → tag)."""
+    return {"items": [links.link_dict(k) for k in links.site_links(db.session, site_id)]}
+
+
+@bp.post("/sites/<int:site_id>/scada/iec104-links")
+@bp.auth_required(token_auth, roles=["admin"])
+@bp.input(Iec104LinkIn, location="json", arg_name="body")
+@bp.output(Iec104LinkOut, status_code=201)
+@bp.doc(responses=_LINK_ERRORS)
+def create_iec104_link(site_id: int, body: Iec104LinkIn) -> dict[str, Any]:
+    """Add an IEC 104 link to a site; the gateway reads links when it starts."""
+    data = body.model_dump()
+    return links.link_dict(links.create_link(db.session, site_id, **data))
+
+
+@bp.get("/scada/iec104-links/<int:link_id>")
+@bp.auth_required(token_auth, roles=["operator"])
+@bp.output(Iec104LinkOut)
+@bp.doc(responses={404: "no such link"})
+def get_iec104_link(link_id: int) -> dict[str, Any]:
+    """One IEC 104 link."""
+    return links.link_dict(links.get_link(db.session, link_id))
+
+
+@bp.put("/scada/iec104-links/<int:link_id>")
+@bp.auth_required(token_auth, roles=["admin"])
+@bp.input(Iec104LinkIn, location="json", arg_name="body")
+@bp.output(Iec104LinkOut)
+@bp.doc(responses=_LINK_ERRORS)
+def replace_iec104_link(link_id: int, body: Iec104LinkIn) -> dict[str, Any]:
+    """Replace an IEC 104 link's host, port, points and enabled flag."""
+    return links.link_dict(links.replace_link(db.session, link_id, **body.model_dump()))
+
+
+@bp.delete("/scada/iec104-links/<int:link_id>")
+@bp.auth_required(token_auth, roles=["admin"])
+@bp.output({}, status_code=204)
+@bp.doc(responses={404: "no such link"})
+def delete_iec104_link(link_id: int) -> tuple[str, int]:
+    """Remove an IEC 104 link."""
+    links.delete_link(db.session, link_id)
+    return "", 204

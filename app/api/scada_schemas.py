@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import datetime as dt
+import ipaddress
+import re
 from typing import Any, Literal
 
 from pydantic import AwareDatetime, ConfigDict, Field, RootModel, ValidationInfo, field_validator
@@ -259,3 +261,62 @@ class MetricsOut(Out):
     stale_alarm_ids: list[int]
     top_contributors: list[ContributorOut]
     targets: dict[str, float]
+
+
+# ---- IEC 60870-5-104 links (issue 18 §2) -----------------------------------------------
+
+_HOST_LABEL = re.compile(r"^(?!-)[A-Za-z0-9-]{1,63}(?<!-)$")
+
+
+class Iec104PointIn(In):
+    """One double point of the RTU: (common address, IOA) → an asset's scada_tag."""
+
+    common_address: int = Field(..., ge=1, le=65534, description="ASDU common address (CA)")
+    ioa: int = Field(..., ge=0, le=16777215, description="information object address")
+    tag: str = Field(..., min_length=1, max_length=120, description="an asset's scada_tag")
+    type: Literal["M_DP_NA_1", "M_DP_TB_1"] = Field(
+        "M_DP_TB_1",
+        description="the RTU's type for this point: M_DP_TB_1 (with a CP56Time2a time tag, "
+        "the source time) or M_DP_NA_1 (no time tag)",
+    )
+
+
+class Iec104LinkIn(In):
+    host: str = Field(..., min_length=1, max_length=253, description="RTU address or name")
+    port: int = Field(2404, ge=1, le=65535, description="IEC 104 TCP port (2404)")
+    points: list[Iec104PointIn] = Field(..., min_length=1, max_length=10000)
+    enabled: bool = Field(True, description="the gateway connects to enabled links")
+
+    @field_validator("host")
+    @classmethod
+    def _host(cls, v: str) -> str:
+        try:
+            return str(ipaddress.ip_address(v))
+        except ValueError:
+            pass
+        labels = v.rstrip(".").split(".")
+        if not all(_HOST_LABEL.match(label) for label in labels):
+            raise ValueError("host must be an IP address or a DNS name")
+        return v.lower()
+
+
+class Iec104PointOut(Out):
+    common_address: int
+    ioa: int
+    tag: str
+    type: str
+
+
+class Iec104LinkOut(Out):
+    id: int
+    site_id: int
+    host: str
+    port: int
+    points: list[Iec104PointOut]
+    enabled: bool
+    created_at: dt.datetime
+    updated_at: dt.datetime
+
+
+class Iec104LinkList(Out):
+    items: list[Iec104LinkOut]

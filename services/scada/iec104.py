@@ -227,7 +227,9 @@ class Iec104Source:
             if ok:
                 self.interrogations += 1
             else:
-                log.warning("IEC 104 %s:%d: interrogation of CA %d failed", self.host, self.port, ca)
+                log.warning(
+                    "IEC 104 %s:%d: interrogation of CA %d failed", self.host, self.port, ca
+                )
 
     async def _pump(
         self,
@@ -249,4 +251,3 @@ class Iec104Source:
                 await sink(self.name, batch)
             elif connection.state != open_state:
                 raise ConnectionError(f"link state {connection.state.name}")
-
