@@ -91,6 +91,7 @@ bench: venv-dev
 	$(BIN)/python bench/registration_poll.py
 	$(BIN)/python bench/inference.py
 	$(BIN)/python bench/alarms.py
+	$(BIN)/python bench/alarms.py iec104
 	$(BIN)/python bench/tunnel.py
 	$(BIN)/python bench/hardening.py
 	$(BIN)/python bench/jobs.py

@@ -16,6 +16,13 @@
    inference job calls `services.alarms.on_inferred_state` itself.
 
 Writes the "SCADA and alarms" section of bench/RESULTS.md. BENCH_N sets the samples.
+
+`python bench/alarms.py iec104` measures instead, in one run against one gunicorn and one
+SSE subscriber, change → `alarm.raised` for the same disconnector over OPC UA (as in 1.) and
+over IEC 60870-5-104: a c104 RTU process (tests/support/iec104_rtu.py) transmits a
+spontaneous M_DP_TB_1, `flask scada-gateway` reads the site's link from the database. t0 is
+the RTU's CLOCK_MONOTONIC right after `transmit`. The two gateways run one after the other
+(the same asset, the same on-delay 0); writes the "SCADA: IEC 104 beside OPC UA" section.
 """
 
 from __future__ import annotations
@@ -37,7 +44,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from bench._results import machine_description, write_section  # noqa: E402
-from tests.support import opcua_server  # noqa: E402
+from tests.support import iec104_rtu, opcua_server  # noqa: E402
 from tests.support.inference_rows import store_inference  # noqa: E402
 from tests.support.multipart import multipart  # noqa: E402
 from tests.support.servers import free_port, gunicorn, kill_group, server_env  # noqa: E402
@@ -324,5 +331,177 @@ def photo_path(s: dict, opc: OpcUa, sub: Subscriber, http_port: int, b_tag: str)
     return out
 
 
+class Rtu:
+    CA = 47
+
+    def __init__(self, port: int, ioas: dict[int, int]) -> None:
+        self.proc = iec104_rtu.start(port, self.CA, ioas)
+
+    def set(self, ioa: int, value: int) -> int:
+        return int(iec104_rtu.command(self.proc, f"set {ioa} {value}").split()[1])
+
+    def stop(self) -> None:
+        iec104_rtu.stop(self.proc)
+
+
+def _add_link(url: str, port: int, tags: dict[int, str]) -> dict[str, int]:
+    """The site's IEC 104 link: IOA 100, 101, … → every tag; returns {tag: ioa}."""
+    import sqlalchemy as sa
+
+    from models import Asset, ScadaIec104Link
+
+    engine = sa.create_engine(url)
+    ioas = {tag: 100 + i for i, tag in enumerate(tags.values())}
+    try:
+        with sa.orm.Session(engine) as session, session.begin():
+            site_id = session.scalar(sa.select(Asset.site_id).where(Asset.scada_tag.in_(ioas)))
+            now = dt.datetime.now(dt.UTC)
+            session.add(
+                ScadaIec104Link(
+                    site_id=site_id,
+                    host="127.0.0.1",
+                    port=port,
+                    points=[
+                        {"common_address": Rtu.CA, "ioa": ioa, "tag": tag, "type": "M_DP_TB_1"}
+                        for tag, ioa in ioas.items()
+                    ],
+                    enabled=True,
+                    created_at=now,
+                    updated_at=now,
+                )
+            )
+    finally:
+        engine.dispose()
+    return ioas
+
+
+def _gateway(env: dict[str, str], log: Path, *args: str) -> subprocess.Popen[bytes]:
+    with log.open("ab") as out:
+        return subprocess.Popen(
+            [sys.executable, "-m", "flask", "--app", "wsgi", "scada-gateway", *args],
+            cwd=ROOT,
+            env=env,
+            stdout=out,
+            stderr=out,
+            start_new_session=True,
+        )
+
+
+def _wait_for_sample(url: str, tag: str, source: str, timeout_s: float = 60.0) -> None:
+    """Until the gateway has written `tag` from `source` (it is up and subscribed)."""
+    import sqlalchemy as sa
+
+    from models import ScadaPoint
+
+    engine = sa.create_engine(url)
+    deadline = time.monotonic() + timeout_s
+    try:
+        while time.monotonic() < deadline:
+            with engine.connect() as conn:
+                got = conn.execute(
+                    sa.select(ScadaPoint.source).where(ScadaPoint.tag == tag)
+                ).scalar()
+            if got == source:
+                return
+            time.sleep(0.1)
+    finally:
+        engine.dispose()
+    raise TimeoutError(f"the gateway wrote no {source} sample of {tag}")
+
+
+def _flips(sub: Subscriber, asset: int, flip: Any) -> tuple[list[float], list[float]]:
+    raised, cleared = [], []
+    for i in range(N):
+        t0 = flip(1)  # open: contradicts the photo
+        raised.append((sub.wait_for("alarm.raised", t0, asset) - t0) / 1e6)
+        time.sleep(0.05 + 0.1 * (i % 3))
+        t0 = flip(2)  # closed again: clears
+        cleared.append((sub.wait_for("alarm.cleared", t0, asset) - t0) / 1e6)
+        time.sleep(0.05)
+    return raised, cleared
+
+
+def iec104_beside_opcua() -> None:
+    load_before = os.getloadavg()
+    cpu0 = time.process_time()
+    with tempfile.TemporaryDirectory() as tmp:
+        instance = Path(tmp) / "instance"
+        instance.mkdir()
+        s = seed(instance)
+        tags = s["tags"]
+        a_tag = tags[s["a_asset"]]
+        opc_port, rtu_port = free_port(), free_port()
+        ioas = _add_link(s["url"], rtu_port, tags)
+        env = server_env(
+            instance,
+            AVREG_ALARM_ON_DELAY_S="0",
+            AVREG_ALARM_TICK_S=str(GATEWAY_TICK_S),
+            AVREG_SCADA_OPCUA_PUBLISHING_MS=str(PUBLISHING_MS),
+            AVREG_EVENTS_POLL_INTERVAL_S="0.02",
+        )
+        results: dict[str, tuple[list[float], list[float]]] = {}
+        with gunicorn(env, workers=2) as http_port:
+            sub = Subscriber(http_port, s["viewer"])
+            sub.start()
+            sub.ready.wait(10)
+            opc = OpcUa(opc_port, {t: 2 for t in tags.values()})
+            log = Path(tmp) / "gateway.log"
+            gateway = _gateway(
+                env,
+                log,
+                "--no-iec104",
+                "--endpoint",
+                f"opc.tcp://127.0.0.1:{opc_port}/avreg/",
+                *[a for t in tags.values() for a in ("--node", f"ns=2;s={t}={t}")],
+            )
+            try:
+                _wait_for_sample(s["url"], a_tag, "opcua")  # up and subscribed
+                time.sleep(0.5)
+                results["OPC UA"] = _flips(sub, s["a_asset"], lambda v: opc.set(a_tag, v))
+            finally:
+                kill_group(gateway)  # type: ignore[arg-type]
+                opc.stop()
+            rtu = Rtu(rtu_port, {ioa: 2 for ioa in ioas.values()})
+            gateway = _gateway(env, log)  # the link from the database; no OPC UA endpoint
+            try:
+                _wait_for_sample(s["url"], a_tag, "iec104")  # the general interrogation
+                time.sleep(0.5)
+                results["IEC 104"] = _flips(sub, s["a_asset"], lambda v: rtu.set(ioas[a_tag], v))
+            finally:
+                kill_group(gateway)  # type: ignore[arg-type]
+                rtu.stop()
+                if os.environ.get("BENCH_VERBOSE"):
+                    print(log.read_text()[-3000:])
+    load_after = os.getloadavg()
+    rows = []
+    for name, (raised, cleared) in results.items():
+        verdict = "met" if pct(raised, 99) <= 200 else "NOT met"
+        rows.append(
+            f"| {name} change → `alarm.raised` on SSE | {stats(raised)} | p99 ≤ 200 ms ({verdict}) |"
+        )
+        rows.append(f"| {name} change → `alarm.cleared` on SSE | {stats(cleared)} | — |")
+    body = [
+        f"One run, one gunicorn (2 gthread workers), one SSE subscriber, SQLite (WAL), event "
+        f"follower polling every 20 ms, gateway alarm tick {GATEWAY_TICK_S * 1000:.0f} ms, "
+        "**mismatch on-delay 0** (the demo's is 10 s). OPC UA: asyncua server process, 50 ms "
+        "publishing interval. IEC 104: c104 RTU process on loopback, spontaneous M_DP_TB_1 "
+        "(CP56Time2a), c104 client and server threads at their minimum 50 ms tick. The same "
+        "disconnector, the same photo (closed), flipped open/closed "
+        f"{N} times per protocol, one protocol after the other. Load average "
+        f"{load_before[0]:.2f} before, {load_after[0]:.2f} after (1 min; the machine is shared); "
+        f"bench process CPU {time.process_time() - cpu0:.1f} s.",
+        "",
+        "| path | n | p50 ms | p95 ms | p99 ms | max ms | target |",
+        "|---|---|---|---|---|---|---|",
+        *rows,
+    ]
+    text = "\n".join(body)
+    print(text)
+    write_section("SCADA: IEC 104 beside OPC UA", text, machine_description())
+
+
 if __name__ == "__main__":
-    main()
+    if sys.argv[1:] == ["iec104"]:
+        iec104_beside_opcua()
+    else:
+        main()
