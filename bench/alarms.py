@@ -421,6 +421,68 @@ def _flips(sub: Subscriber, asset: int, flip: Any) -> tuple[list[float], list[fl
     return raised, cleared
 
 
+def c104_alone(n: int) -> list[float]:
+    """The library's own share: a c104 server and client in this process, spontaneous
+    M_DP_TB_1 `transmit` → the client point's `on_receive` (both threads at 50 ms, c104's
+    minimum tick)."""
+    import c104
+
+    port = free_port()
+    server = c104.Server(ip="127.0.0.1", port=port, tick_rate_ms=50)
+    point = server.add_station(common_address=Rtu.CA).add_point(
+        io_address=1, type=c104.Type.M_DP_TB_1
+    )
+    client = c104.Client(tick_rate_ms=50, command_timeout_ms=2000)
+    connection = client.add_connection(ip="127.0.0.1", port=port, init=c104.Init.NONE)
+    got = threading.Event()
+    at = [0]
+
+    def on_receive(
+        point: c104.Point, previous_info: c104.Information, message: c104.IncomingMessage
+    ) -> c104.ResponseState:
+        at[0] = time.monotonic_ns()
+        got.set()
+        return c104.ResponseState.SUCCESS
+
+    on_receive.__annotations__ = {
+        "point": c104.Point,
+        "previous_info": c104.Information,
+        "message": c104.IncomingMessage,
+        "return": c104.ResponseState,
+    }
+    remote = connection.add_station(common_address=Rtu.CA).add_point(
+        io_address=1, type=c104.Type.M_DP_TB_1
+    )
+    remote.on_receive(callable=on_receive)
+    server.start()
+    client.start()
+    connection.connect()
+    deadline = time.monotonic() + 10
+    while connection.state != c104.ConnectionState.OPEN and time.monotonic() < deadline:
+        if connection.state == c104.ConnectionState.OPEN_MUTED:
+            connection.unmute()
+        time.sleep(0.01)
+    out = []
+    try:
+        for i in range(n):
+            got.clear()
+            point.info = c104.DoubleInfo(
+                state=c104.Double.ON if i % 2 else c104.Double.OFF,
+                quality=c104.Quality(),
+                recorded_at=dt.datetime.now(dt.UTC),
+            )
+            t0 = time.monotonic_ns()
+            point.transmit(cause=c104.Cot.SPONTANEOUS)
+            if not got.wait(5):
+                raise TimeoutError("c104 delivered nothing")
+            out.append((at[0] - t0) / 1e6)
+            time.sleep(0.03 + 0.017 * (i % 5))
+    finally:
+        client.stop()
+        server.stop()
+    return out
+
+
 def iec104_beside_opcua() -> None:
     load_before = os.getloadavg()
     cpu0 = time.process_time()
@@ -472,6 +534,7 @@ def iec104_beside_opcua() -> None:
                 rtu.stop()
                 if os.environ.get("BENCH_VERBOSE"):
                     print(log.read_text()[-3000:])
+    floor = c104_alone(N)
     load_after = os.getloadavg()
     rows = []
     for name, (raised, cleared) in results.items():
@@ -480,6 +543,9 @@ def iec104_beside_opcua() -> None:
             f"| {name} change → `alarm.raised` on SSE | {stats(raised)} | p99 ≤ 200 ms ({verdict}) |"
         )
         rows.append(f"| {name} change → `alarm.cleared` on SSE | {stats(cleared)} | — |")
+    rows.append(
+        f"| c104 alone: RTU `transmit` → client callback, one process | {stats(floor)} | — |"
+    )
     body = [
         f"One run, one gunicorn (2 gthread workers), one SSE subscriber, SQLite (WAL), event "
         f"follower polling every 20 ms, gateway alarm tick {GATEWAY_TICK_S * 1000:.0f} ms, "
@@ -494,6 +560,11 @@ def iec104_beside_opcua() -> None:
         "| path | n | p50 ms | p95 ms | p99 ms | max ms | target |",
         "|---|---|---|---|---|---|---|",
         *rows,
+        "",
+        "The last row is the library's own share of the IEC 104 path, measured in the same "
+        "run: a c104 server and client in one process, nothing else; their threads tick at "
+        "50 ms at least (c104 refuses less), and the IEC 104 rows above include this share. "
+        'The p99 ≤ 200 ms target is the OPC UA path\'s ("SCADA and alarms"), applied to both.',
     ]
     text = "\n".join(body)
     print(text)
