@@ -282,7 +282,9 @@ class Iec104PointIn(In):
 
 
 class Iec104LinkIn(In):
-    host: str = Field(..., min_length=1, max_length=253, description="RTU address or name")
+    host: str = Field(
+        ..., min_length=1, max_length=253, description="the RTU's IPv4 address or DNS name"
+    )
     port: int = Field(2404, ge=1, le=65535, description="IEC 104 TCP port (2404)")
     points: list[Iec104PointIn] = Field(..., min_length=1, max_length=10000)
     enabled: bool = Field(True, description="the gateway connects to enabled links")
@@ -291,12 +293,16 @@ class Iec104LinkIn(In):
     @classmethod
     def _host(cls, v: str) -> str:
         try:
-            return str(ipaddress.ip_address(v))
+            address = ipaddress.ip_address(v)
         except ValueError:
-            pass
+            address = None
+        if address is not None:
+            if address.version != 4:  # the gateway resolves and connects over IPv4
+                raise ValueError("host must be an IPv4 address or a DNS name")
+            return str(address)
         labels = v.rstrip(".").split(".")
         if not all(_HOST_LABEL.match(label) for label in labels):
-            raise ValueError("host must be an IP address or a DNS name")
+            raise ValueError("host must be an IPv4 address or a DNS name")
         return v.lower()
 
 

@@ -26,6 +26,7 @@ import asyncio
 import contextlib
 import datetime as dt
 import logging
+import socket
 import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
@@ -103,7 +104,7 @@ class Iec104Source:
                 if await self.sleep(stop, delay):
                     return
 
-    def _client(self, queue: asyncio.Queue[dict[str, Any]]) -> tuple[Any, Any]:
+    def _client(self, queue: asyncio.Queue[dict[str, Any]], ip: str) -> tuple[Any, Any]:
         """A fresh c104 client per attempt: its own reconnect timer never runs, ours does."""
         import c104
 
@@ -112,9 +113,9 @@ class Iec104Source:
             tick_rate_ms=max(50, int(self.tick_ms)),
             command_timeout_ms=int(self.command_timeout_s * 1000),
         )
-        connection = client.add_connection(ip=self.host, port=self.port, init=c104.Init.NONE)
+        connection = client.add_connection(ip=ip, port=self.port, init=c104.Init.NONE)
         if connection is None:
-            raise ValueError(f"c104 refused the address {self.host}:{self.port}")
+            raise ValueError(f"c104 refused the address {ip}:{self.port}")
         tags = {(p.common_address, p.ioa): p.tag for p in self.points}
 
         def on_receive(
@@ -173,7 +174,11 @@ class Iec104Source:
         import c104
 
         queue: asyncio.Queue[dict[str, Any]] = asyncio.Queue()
-        client, connection = self._client(queue)
+        # A DNS name is resolved on every attempt (an RTU may move); lib60870 wants an address.
+        infos = await asyncio.to_thread(
+            socket.getaddrinfo, self.host, self.port, socket.AF_INET, socket.SOCK_STREAM
+        )
+        client, connection = self._client(queue, infos[0][4][0])
         client.start()
         try:
             connection.connect()

@@ -84,6 +84,8 @@ BAD_FIELDS = [
     ({"port": 65536}, "port"),
     ({"host": "bad host!"}, "host"),
     ({"host": ""}, "host"),
+    ({"host": "::1"}, "host"),
+    ({"host": "a..b"}, "host"),
     ({"points": []}, "points"),
     ({"points": [{"common_address": 0, "ioa": 1, "tag": "Q1"}]}, "points.0.common_address"),
     ({"points": [{"common_address": 65535, "ioa": 1, "tag": "Q1"}]}, "points.0.common_address"),
