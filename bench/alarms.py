@@ -362,7 +362,7 @@ def _add_link(url: str, port: int, tags: dict[int, str]) -> dict[str, int]:
                     host="127.0.0.1",
                     port=port,
                     points=[
-                        {"common_address": Rtu.CA, "ioa": ioa, "tag": tag, "type": "M_DP_TB_1"}
+                        {"common_address": Rtu.CA, "ioa": ioa, "tag": tag}
                         for tag, ioa in ioas.items()
                     ],
                     enabled=True,

@@ -97,7 +97,7 @@ class ScadaRejection(Base):
 class ScadaIec104Link(Base):
     """A site's IEC 60870-5-104 link to an RTU or gateway (services/scada/iec104.py): where
     to connect and which double points, by common address and IOA, are which asset tags.
-    `points` is `[{common_address, ioa, tag, type}]`, validated by services/scada/links.py."""
+    `points` is `[{common_address, ioa, tag}]`, validated by services/scada/links.py."""
 
     __tablename__ = "scada_iec104_links"
     __table_args__ = (

@@ -1,7 +1,8 @@
 """The SCADA gateway against a real IEC 60870-5-104 RTU process on loopback (a c104 server,
 tests/support/iec104_rtu.py), the link configured per site in the database (issue 18 §2):
 
-- the general interrogation at start fills every mapped point (M_DP_TB_1 and M_DP_NA_1);
+- the general interrogation at start fills every mapped point, whatever its type (an RTU
+  answering it with M_DP_NA_1 and reporting changes as M_DP_TB_1 at the same address too);
 - a switch operation (spontaneous M_DP_TB_1 with its CP56Time2a tag) raises the mismatch
   alarm against the photo, end to end, and closing again clears it;
 - IV (invalid) and BL (blocked) quality suppress the alarm like OPC UA bad quality;
@@ -55,8 +56,8 @@ def seed_database(instance: Path, port: int) -> str:
                 host="127.0.0.1",
                 port=port,
                 points=[
-                    {"common_address": CA, "ioa": 100, "tag": "Q1", "type": "M_DP_TB_1"},
-                    {"common_address": CA, "ioa": 101, "tag": "Q2", "type": "M_DP_NA_1"},
+                    {"common_address": CA, "ioa": 100, "tag": "Q1"},
+                    {"common_address": CA, "ioa": 101, "tag": "Q2"},
                 ],
                 enabled=True,
                 created_at=now,
@@ -165,7 +166,7 @@ def test_iec104_link_interrogates_alarms_suppresses_and_survives_an_rtu_restart(
         AVREG_ALARM_ON_DELAY_S="0",
     )
     log = (tmp_path / "gateway.log").open("w")
-    rtu = iec104_rtu.start(port, CA, {100: "2:M_DP_TB_1", 101: "1:M_DP_NA_1"})
+    rtu = iec104_rtu.start(port, CA, {100: "2:MIXED", 101: "1:M_DP_NA_1", 102: "2:M_DP_TB_1"})
     gateway = None
     try:
         gateway = subprocess.Popen(
@@ -176,7 +177,8 @@ def test_iec104_link_interrogates_alarms_suppresses_and_survives_an_rtu_restart(
             stderr=log,
             start_new_session=True,
         )
-        # The general interrogation fills both points, whichever their type.
+        # The general interrogation fills both points (IOA 100 answers it as M_DP_NA_1 and
+        # reports changes as M_DP_TB_1, like many RTUs; 102 is not mapped).
         wait_for(lambda: samples(url, "Q1") and samples(url, "Q2"), what="interrogation")
         assert samples(url, "Q1")[-1][:3] == ("closed", "good", "iec104")
         assert samples(url, "Q2")[-1][:3] == ("open", "good", "iec104")
@@ -223,7 +225,7 @@ def test_iec104_link_interrogates_alarms_suppresses_and_survives_an_rtu_restart(
         iec104_rtu.stop(rtu)
         time.sleep(1.5)
         assert gateway.poll() is None, "the gateway died with the RTU"
-        rtu = iec104_rtu.start(port, CA, {100: "1:M_DP_TB_1", 101: "0:M_DP_NA_1"})
+        rtu = iec104_rtu.start(port, CA, {100: "1:MIXED", 101: "0:M_DP_NA_1", 102: "1:M_DP_TB_1"})
         wait_for(
             lambda: samples(url, "Q2")[-1][0] == "intermediate",
             timeout_s=30,
@@ -243,3 +245,4 @@ def test_iec104_link_interrogates_alarms_suppresses_and_survives_an_rtu_restart(
     text = (tmp_path / "gateway.log").read_text()
     assert "1 IEC 104 links" in text, text[-2000:]
     assert "reconnecting" in text, text[-2000:]
+    assert "IOA 102 is not a mapped double point" in text, text[-2000:]

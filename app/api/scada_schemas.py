@@ -269,16 +269,12 @@ _HOST_LABEL = re.compile(r"^(?!-)[A-Za-z0-9-]{1,63}(?<!-)$")
 
 
 class Iec104PointIn(In):
-    """One double point of the RTU: (common address, IOA) → an asset's scada_tag."""
+    """One double point of the RTU: (common address, IOA) → an asset's scada_tag. It may
+    arrive as M_DP_NA_1 or M_DP_TB_1 (with a CP56Time2a time tag, the source time)."""
 
     common_address: int = Field(..., ge=1, le=65534, description="ASDU common address (CA)")
     ioa: int = Field(..., ge=0, le=16777215, description="information object address")
     tag: str = Field(..., min_length=1, max_length=120, description="an asset's scada_tag")
-    type: Literal["M_DP_NA_1", "M_DP_TB_1"] = Field(
-        "M_DP_TB_1",
-        description="the RTU's type for this point: M_DP_TB_1 (with a CP56Time2a time tag, "
-        "the source time) or M_DP_NA_1 (no time tag)",
-    )
 
 
 class Iec104LinkIn(In):
@@ -310,7 +306,6 @@ class Iec104PointOut(Out):
     common_address: int
     ioa: int
     tag: str
-    type: str
 
 
 class Iec104LinkOut(Out):

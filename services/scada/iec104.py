@@ -16,8 +16,12 @@ Per link (host, port, the double points it maps):
   exponential back-off with jitter (services/scada/sources.Backoff); the sleep is injected.
 
 c104 keeps one type per information object address and discards a message of another type
-at a known address (iec104-python issue #60), so each mapped point names its type; a message
-at an address the link does not map is logged once and dropped.
+at a known address (iec104-python issue #60), while RTUs commonly answer an interrogation
+with M_DP_NA_1 and report changes as M_DP_TB_1 at the same address. So no point is declared
+up front: c104 asks `on_new_point` about each message at an address without one, a mapped
+address gets a point of the message's type, and that point is removed again once its message
+is taken, so the next message may be of either type. A message at an address the link does
+not map (or not a double point) is logged once and dropped.
 """
 
 from __future__ import annotations
@@ -36,7 +40,6 @@ from services.scada.sources import Backoff, Sink, _iso, _sleep_or_stop
 
 log = logging.getLogger(__name__)
 
-POINT_TYPES = ("M_DP_NA_1", "M_DP_TB_1")
 SOURCE_NAME = "iec104"
 
 
@@ -45,7 +48,6 @@ class Iec104Point:
     common_address: int
     ioa: int
     tag: str
-    type: str = "M_DP_TB_1"
 
 
 def reading_from_info(tag: str, state: Any, quality: Any, recorded_at: Any) -> dict[str, Any]:
@@ -117,16 +119,49 @@ class Iec104Source:
         if connection is None:
             raise ValueError(f"c104 refused the address {ip}:{self.port}")
         tags = {(p.common_address, p.ioa): p.tag for p in self.points}
+        double_points = {c104.Type.M_DP_NA_1, c104.Type.M_DP_TB_1}
+        stations = {
+            ca: connection.add_station(common_address=ca)
+            for ca in sorted({p.common_address for p in self.points})
+        }
+
+        def forget(ca: int, ioa: int) -> None:
+            # Let the next message at this address create its point again, whatever its type.
+            with contextlib.suppress(Exception):
+                stations[ca].remove_point(ioa)
 
         def on_receive(
             point: c104.Point, previous_info: c104.Information, message: c104.IncomingMessage
         ) -> c104.ResponseState:
-            tag = tags.get((message.common_address, message.io_address))
+            key = (message.common_address, message.io_address)
+            tag = tags.get(key)
             if tag is not None:
                 info = message.info
                 item = reading_from_info(tag, info.state, info.quality, info.recorded_at)
                 loop.call_soon_threadsafe(queue.put_nowait, item)
+                loop.call_soon_threadsafe(forget, *key)
             return c104.ResponseState.SUCCESS
+
+        def on_new_point(
+            client: c104.Client, station: c104.Station, io_address: int, point_type: c104.Type
+        ) -> None:
+            """c104 asks here what to do with a message at an address it has no point for:
+            a mapped double point gets one of the message's type, which takes the message."""
+            key = (station.common_address, io_address)
+            if key in tags and point_type in double_points:
+                point = station.add_point(io_address=io_address, type=point_type)
+                if point is not None:
+                    point.on_receive(callable=on_receive)
+                return
+            if key not in self._unknown:
+                self._unknown.add(key)
+                log.warning(
+                    "IEC 104 %s:%d: %s at CA %d IOA %d is not a mapped double point: ignored",
+                    self.host,
+                    self.port,
+                    point_type,
+                    *key,
+                )
 
         # c104 compares a callback's annotations with its own types, not with the strings
         # that `from __future__ import annotations` leaves.
@@ -136,30 +171,6 @@ class Iec104Source:
             "message": c104.IncomingMessage,
             "return": c104.ResponseState,
         }
-        stations: dict[int, Any] = {}
-        for p in self.points:
-            station = stations.get(p.common_address)
-            if station is None:
-                station = stations[p.common_address] = connection.add_station(
-                    common_address=p.common_address
-                )
-            point = station.add_point(io_address=p.ioa, type=getattr(c104.Type, p.type))
-            point.on_receive(callable=on_receive)
-
-        def on_new_point(
-            client: c104.Client, station: c104.Station, io_address: int, point_type: c104.Type
-        ) -> None:
-            key = (station.common_address, io_address)
-            if key not in self._unknown:
-                self._unknown.add(key)
-                log.warning(
-                    "IEC 104 %s:%d: %s at CA %d IOA %d is not mapped: ignored",
-                    self.host,
-                    self.port,
-                    point_type,
-                    *key,
-                )
-
         on_new_point.__annotations__ = {
             "client": c104.Client,
             "station": c104.Station,

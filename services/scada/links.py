@@ -14,7 +14,7 @@ from models import Asset, ScadaIec104Link
 from models.base import utcnow
 from services.catalog import get_site
 from services.errors import Conflict, InvalidInput, NotFound
-from services.scada.iec104 import POINT_TYPES, Iec104Point
+from services.scada.iec104 import Iec104Point
 
 
 def _check_points(session: Session, site_id: int, points: list[dict[str, Any]]) -> None:
@@ -28,8 +28,6 @@ def _check_points(session: Session, site_id: int, points: list[dict[str, Any]]) 
     addresses: dict[tuple[int, int], int] = {}
     seen_tags: dict[str, int] = {}
     for i, p in enumerate(points):
-        if p["type"] not in POINT_TYPES:
-            raise InvalidInput(f"type must be one of {POINT_TYPES}", field=f"points[{i}].type")
         key = (p["common_address"], p["ioa"])
         if key in addresses:
             raise InvalidInput(
@@ -137,8 +135,7 @@ def enabled_links(
     out = []
     for link in session.scalars(stmt.order_by(ScadaIec104Link.id)):
         points = [
-            Iec104Point(int(p["common_address"]), int(p["ioa"]), str(p["tag"]), str(p["type"]))
-            for p in link.points
+            Iec104Point(int(p["common_address"]), int(p["ioa"]), str(p["tag"])) for p in link.points
         ]
         out.append((link.host, link.port, points))
     return out

@@ -26,7 +26,7 @@ def link_body(**over):
         "port": 2404,
         "points": [
             {"common_address": 47, "ioa": 100, "tag": "Q1"},
-            {"common_address": 47, "ioa": 101, "tag": "Q2", "type": "M_DP_NA_1"},
+            {"common_address": 47, "ioa": 101, "tag": "Q2"},
         ],
     }
     body.update(over)
@@ -44,8 +44,7 @@ def test_create_read_replace_delete(api, site, app):
     assert r.status_code == 201, r.get_json()
     link = r.get_json()
     assert link["site_id"] == site["id"] and link["enabled"] is True
-    assert link["points"][0] == {"common_address": 47, "ioa": 100, "tag": "Q1", "type": "M_DP_TB_1"}
-    assert link["points"][1]["type"] == "M_DP_NA_1"
+    assert link["points"] == link_body()["points"]
     listed = api.get(path, role="operator").get_json()["items"]
     assert [x["id"] for x in listed] == [link["id"]]
     one = api.get(f"/scada/iec104-links/{link['id']}", role="operator")
@@ -68,9 +67,9 @@ def test_create_read_replace_delete(api, site, app):
         api.put(f"/scada/iec104-links/{link['id']}", json=link_body())
         ((host, port, points),) = enabled_links(db.session)
         assert (host, port) == ("127.0.0.1", 2404)
-        assert [(p.common_address, p.ioa, p.tag, p.type) for p in points] == [
-            (47, 100, "Q1", "M_DP_TB_1"),
-            (47, 101, "Q2", "M_DP_NA_1"),
+        assert [(p.common_address, p.ioa, p.tag) for p in points] == [
+            (47, 100, "Q1"),
+            (47, 101, "Q2"),
         ]
         assert enabled_links(db.session, [site["id"] + 1]) == []
 
@@ -91,10 +90,6 @@ BAD_FIELDS = [
     ({"points": [{"common_address": 65535, "ioa": 1, "tag": "Q1"}]}, "points.0.common_address"),
     ({"points": [{"common_address": 1, "ioa": 16777216, "tag": "Q1"}]}, "points.0.ioa"),
     ({"points": [{"common_address": 1, "ioa": -1, "tag": "Q1"}]}, "points.0.ioa"),
-    (
-        {"points": [{"common_address": 1, "ioa": 1, "tag": "Q1", "type": "M_SP_NA_1"}]},
-        "points.0.type",
-    ),
     ({"points": [{"common_address": 1, "ioa": 1, "tag": "Q1", "extra": 1}]}, "points.0.extra"),
     ({"enabled": "maybe"}, "enabled"),
     ({"colour": "red"}, "colour"),

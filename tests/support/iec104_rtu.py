@@ -3,7 +3,8 @@ the benchmark, run as its own process:
 
     python -m tests.support.iec104_rtu PORT CA IOA=VALUE[:TYPE] ...
 
-serves double points (VALUE 0..3; TYPE M_DP_TB_1, the default, or M_DP_NA_1) of common
+serves double points (VALUE 0..3; TYPE M_DP_TB_1, the default, M_DP_NA_1, or MIXED: answers
+interrogations as M_DP_NA_1 and reports changes as M_DP_TB_1, as many RTUs do) of common
 address CA at 127.0.0.1:PORT, answers general interrogations, prints `ready` once it
 listens, then reads commands from stdin, one per line (each answered `ok <monotonic ns>`
 right after the spontaneous transmission, COT 3):
@@ -30,17 +31,28 @@ def main(port: int, ca: int, specs: list[str]) -> None:
     station = server.add_station(common_address=ca)
     points: dict[int, object] = {}
     qualities: dict[int, object] = {}
+    mixed: set[int] = set()
+
+    def place(ioa: int, type_name: str, info: object) -> object:
+        # c104 keeps one type per address: a MIXED point is swapped between the two types.
+        station.remove_point(ioa)
+        point = station.add_point(io_address=ioa, type=getattr(c104.Type, type_name))
+        point.info = info
+        points[ioa] = point
+        return point
+
     for spec in specs:
         ioa_text, _, rest = spec.partition("=")
         value_text, _, type_name = rest.partition(":")
         ioa = int(ioa_text)
-        point = station.add_point(io_address=ioa, type=getattr(c104.Type, type_name or "M_DP_TB_1"))
-        point.info = c104.DoubleInfo(
+        if type_name == "MIXED":
+            mixed.add(ioa)
+        info = c104.DoubleInfo(
             state=c104.Double(int(value_text)),
             quality=c104.Quality(),
             recorded_at=dt.datetime.now(dt.UTC),
         )
-        points[ioa] = point
+        place(ioa, "M_DP_NA_1" if ioa in mixed else type_name or "M_DP_TB_1", info)
         qualities[ioa] = c104.Quality()
     server.start()
     deadline = time.monotonic() + 10
@@ -67,9 +79,15 @@ def main(port: int, ca: int, specs: list[str]) -> None:
                     for flag in parts[2].split(","):
                         quality = quality | getattr(c104.Quality, FLAGS[flag])
                 qualities[ioa] = quality
-            point.info = c104.DoubleInfo(  # type: ignore[attr-defined]
-                state=state, quality=qualities[ioa], recorded_at=at
-            )
+            info = c104.DoubleInfo(state=state, quality=qualities[ioa], recorded_at=at)
+            if ioa in mixed:
+                place(ioa, "M_DP_TB_1", info).transmit(cause=c104.Cot.SPONTANEOUS)  # type: ignore[attr-defined]
+                answer = f"ok {time.monotonic_ns()}"
+                time.sleep(0.2)  # the server thread sends on its tick; then back to NA
+                place(ioa, "M_DP_NA_1", c104.DoubleInfo(state=state, quality=qualities[ioa]))
+                print(answer, flush=True)
+                continue
+            point.info = info  # type: ignore[attr-defined]
             point.transmit(cause=c104.Cot.SPONTANEOUS)  # type: ignore[attr-defined]
             print(f"ok {time.monotonic_ns()}", flush=True)
     finally:
