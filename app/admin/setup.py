@@ -183,11 +183,14 @@ def _render_site(
     assets = list(
         db.session.scalars(select(Asset).where(Asset.site_id == site.id).order_by(Asset.name))
     )
+    from services.scada.links import site_links
+
     html = render_template(
         "admin/site.html",
         nav="sites",
         site=site,
         assets=assets,
+        iec104_links=site_links(db.session, site.id),
         errors=errors or {},
         values=values or {},
     )

@@ -154,3 +154,24 @@ def test_missing_things_and_roles(api, site):
     assert api.get(path, role="viewer").status_code == 403
     assert api.get(path, role=None).status_code == 401
     assert api.post(path, data="{", content_type="application/json").status_code == 400
+
+
+def test_the_site_page_lists_the_links(app, api, site):
+    import re
+
+    from app.extensions import db
+    from services.auth import create_user
+
+    api.post(f"/sites/{site['id']}/scada/iec104-links", json=link_body(enabled=False))
+    with app.app_context(), db.unit_of_work() as session:
+        create_user(session, username="ana", password="correct horse battery", role="viewer")
+    client = app.test_client()
+    client.environ_base["HTTP_USER_AGENT"] = "Mozilla/5.0 (X11; Linux x86_64) Chrome/131.0"
+    page = client.get("/admin/login").get_data(as_text=True)
+    csrf = re.search(r'<meta name="csrf-token" content="([^"]+)"', page).group(1)
+    form = {"csrf_token": csrf, "username": "ana", "password": "correct horse battery"}
+    assert client.post("/admin/login", data=form).status_code == 302
+    html = client.get(f"/admin/sites/{site['id']}").get_data(as_text=True)
+    table = html[html.index('id="iec104-links"') :]
+    assert "127.0.0.1:2404" in table and "<td>no</td>" in table
+    assert "47 / 100 → Q1" in table and "47 / 101 → Q2" in table
