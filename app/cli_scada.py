@@ -1,5 +1,5 @@
 """Commands of the SCADA feeds and alarms: `flask scada-gateway`, `flask scada poll`,
-`flask scada simulate`, `flask alarms tick`. Registered by app/cli.py."""
+`flask scada simulate`, `flask scada rtu-sim`, `flask alarms tick`. Registered by app/cli.py."""
 
 from __future__ import annotations
 
@@ -207,6 +207,30 @@ def register_scada_commands(app: Flask) -> None:
             click.echo(f"{len(items)} readings")
             return
         asyncio.run(run_gateway([source], write, tick_fn, tick_s=float(app.config["ALARM_TICK_S"])))
+
+    @scada_group.command("rtu-sim")
+    @click.option("--host", default="127.0.0.1", show_default=True, help="address to listen on")
+    @click.option("--port", type=click.IntRange(1, 65535), default=2404, show_default=True)
+    @click.option("--ca", type=click.IntRange(1, 65534), default=1, show_default=True)
+    @click.argument("points", nargs=-1, required=True)
+    def scada_rtu_sim(host: str, port: int, ca: int, points: tuple[str, ...]) -> None:
+        """A simulated IEC 60870-5-104 RTU to try the gateway with: POINTS are IOA=VALUE[:TYPE]
+        (VALUE a double point 0..3; TYPE M_DP_TB_1, M_DP_NA_1 or MIXED). Prints `ready`, then
+        reads `set IOA VALUE`, `quality IOA good|iv,nt,sb,bl`, `time IOA VALUE SECONDS` lines
+        from stdin and transmits each change spontaneously."""
+        from services.scada.iec104_rtu import main
+
+        for spec in points:
+            ioa, sep, rest = spec.partition("=")
+            value, _, kind = rest.partition(":")
+            if (
+                not sep
+                or not ioa.isdigit()
+                or value not in ("0", "1", "2", "3")
+                or kind not in ("", "M_DP_TB_1", "M_DP_NA_1", "MIXED")
+            ):
+                raise click.BadParameter(f"{spec!r} is not IOA=VALUE[:TYPE]", param_hint="POINTS")
+        main(port, ca, list(points), host=host)
 
     @scada_group.command("simulate")
     @click.option("--site-id", type=int, help="only this site's assets")
