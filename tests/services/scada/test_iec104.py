@@ -70,3 +70,11 @@ def test_no_rtu_backs_off_exponentially_with_the_injected_sleep():
         ceiling = min(3.0, 0.5 * 2**attempt)
         assert 0.5 - 1e-9 <= delay <= ceiling + 1e-9, (attempt, delay)
     assert source.backoff.attempt == 4  # never reset: no link ever opened
+
+
+def test_the_rtu_simulator_command_refuses_bad_points(runner):
+    for bad in ("100=7", "x=1", "100", "100=1:M_SP_NA_1"):
+        result = runner.invoke(args=["scada", "rtu-sim", "--port", "1", bad])
+        assert result.exit_code == 2 and "IOA=VALUE" in result.output, (bad, result.output)
+    result = runner.invoke(args=["scada", "rtu-sim", "--ca", "0", "100=1"])
+    assert result.exit_code == 2 and "--ca" in result.output
