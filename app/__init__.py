@@ -168,6 +168,19 @@ def _configure_blueprints(app: APIFlask) -> None:
 
         return redirect(url_for("admin.dashboard"))
 
+    @app.get("/favicon.ico")
+    @app.doc(hide=True)
+    def favicon() -> Any:
+        """Browsers ask for /favicon.ico on every page; the SVG icon, cached a day."""
+        from flask import send_from_directory
+
+        response = send_from_directory(
+            app.static_folder or "static", "admin/favicon.svg", mimetype="image/svg+xml"
+        )
+        response.cache_control.max_age = 86400
+        response.cache_control.public = True
+        return response
+
     @app.get("/health")
     @app.doc(hide=True)
     def root_health() -> tuple[dict[str, str], int]:

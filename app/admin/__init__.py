@@ -72,6 +72,48 @@ def init_app(app: Flask) -> None:
     limiter.init_app(app)
     app.register_blueprint(bp)
     app.jinja_env.globals["asset_version"] = app.config.get("ASSET_VERSION", "1")
+    app.jinja_env.filters["localtime"] = localtime
+    app.jinja_env.globals["time_tag"] = time_tag
+
+
+TIME_FORMAT = "%Y-%m-%d %H:%M:%S %Z"
+
+
+def localtime(value: Any, tz: str | None = None) -> str:
+    """One format for every time the UI shows (issue 15 §3): `2026-12-17 00:49:31 CET`, in
+    the site's time zone (UTC when none); static/admin/admin.js `avreg.formatTime` writes
+    the same in the browser."""
+    import datetime as dt
+    from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
+
+    if value is None:
+        return "—"
+    if isinstance(value, str):
+        value = dt.datetime.fromisoformat(value)
+    if value.tzinfo is None:
+        value = value.replace(tzinfo=dt.UTC)
+    try:
+        zone: dt.tzinfo = ZoneInfo(tz or "UTC")
+    except (ZoneInfoNotFoundError, ValueError):
+        zone = dt.UTC
+    return value.astimezone(zone).strftime(TIME_FORMAT)
+
+
+def time_tag(value: Any, tz: str | None = None) -> Any:
+    """`<time>` with the site-local text and the UTC ISO time on hover (`title`)."""
+    import datetime as dt
+
+    from markupsafe import Markup, escape
+
+    if value is None:
+        return Markup("—")
+    if isinstance(value, str):
+        value = dt.datetime.fromisoformat(value)
+    if value.tzinfo is None:
+        value = value.replace(tzinfo=dt.UTC)
+    iso = value.astimezone(dt.UTC).isoformat().replace("+00:00", "Z")
+    text = escape(localtime(value, tz))
+    return Markup(f'<time datetime="{escape(iso)}" title="{escape(iso)}">{text}</time>')
 
 
 import app.admin.annotations as _annotations  # noqa: E402,F401  (`from` would find __future__'s)

@@ -29,6 +29,56 @@
     avreg._toastTimer = setTimeout(() => (el.hidden = true), 8000);
   };
 
+  // One time format everywhere (issue 15 §3): "2026-12-17 00:49:31 CET" in the site's zone
+  // (`tz`, else the page's <body data-tz>, else UTC); the Jinja filter `localtime` writes the
+  // same on the server. avreg.timeText(el, iso, tz) also puts the UTC ISO time in `title`.
+  avreg.pageTz = () => (document.body && document.body.dataset.tz) || "UTC";
+  const formatters = new Map();
+  function formatter(tz) {
+    if (!formatters.has(tz)) {
+      let f;
+      try {
+        f = new Intl.DateTimeFormat("en-GB", {
+          timeZone: tz, year: "numeric", month: "2-digit", day: "2-digit", hour: "2-digit",
+          minute: "2-digit", second: "2-digit", hourCycle: "h23", timeZoneName: "short",
+        });
+      } catch (_) {
+        f = tz === "UTC" ? null : formatter("UTC");
+      }
+      formatters.set(tz, f);
+    }
+    return formatters.get(tz);
+  }
+  avreg.formatTime = function (iso, tz) {
+    if (!iso) return "—";
+    const d = iso instanceof Date ? iso : new Date(iso);
+    if (Number.isNaN(d.getTime())) return String(iso);
+    const f = formatter(tz || avreg.pageTz());
+    if (!f) return d.toISOString().slice(0, 19).replace("T", " ") + " UTC";
+    const p = {};
+    for (const part of f.formatToParts(d)) p[part.type] = part.value;
+    return `${p.year}-${p.month}-${p.day} ${p.hour}:${p.minute}:${p.second} ${p.timeZoneName}`;
+  };
+  avreg.utcIso = function (iso) {
+    const d = iso instanceof Date ? iso : new Date(iso);
+    return Number.isNaN(d.getTime()) ? "" : d.toISOString().replace(".000Z", "Z");
+  };
+  avreg.timeText = function (el, iso, tz) {
+    el.textContent = avreg.formatTime(iso, tz);
+    if (iso) el.title = avreg.utcIso(iso);
+    else el.removeAttribute("title");
+    return el;
+  };
+  // "42 s", "5 min", "3 h", "2 d": how old a photo or a reading is.
+  avreg.age = function (seconds) {
+    if (seconds === null || seconds === undefined || !Number.isFinite(seconds)) return "—";
+    const s = Math.max(0, seconds);
+    if (s < 90) return `${Math.round(s)} s`;
+    if (s < 5400) return `${Math.round(s / 60)} min`;
+    if (s < 172800) return `${Math.round(s / 3600)} h`;
+    return `${Math.round(s / 86400)} d`;
+  };
+
   avreg.problemText = function (body) {
     try {
       const p = JSON.parse(body);

@@ -21,18 +21,8 @@
     return node ? JSON.parse(node.textContent) : { sites: {}, assets: {} };
   }
 
-  const pad = (n) => String(n).padStart(2, "0");
-  function fmtTime(iso) {
-    if (!iso) return "—";
-    const d = new Date(iso);
-    if (Number.isNaN(d.getTime())) return iso;
-    return `${d.getFullYear()}-${pad(d.getMonth() + 1)}-${pad(d.getDate())} ` +
-      `${pad(d.getHours())}:${pad(d.getMinutes())}:${pad(d.getSeconds())}`;
-  }
-  function timeCell(td, iso) {
-    td.textContent = fmtTime(iso);
-    if (iso) td.title = iso;
-  }
+  const fmtTime = (iso) => avreg.formatTime(iso);
+  const timeCell = (td, iso) => avreg.timeText(td, iso);
 
   function badge(text, kind) {
     const span = document.createElement("span");

@@ -11,11 +11,8 @@ const SVG_NS = "http://www.w3.org/2000/svg";
 const el = (id) => document.getElementById(id);
 const PAGE_SIZE = 500;
 
-const when = (iso) => {
-  if (!iso) return "—";
-  const d = new Date(iso);
-  return Number.isNaN(d.getTime()) ? iso : d.toLocaleString(undefined, { dateStyle: "medium", timeStyle: "short" });
-};
+// The one time format of the UI (static/admin/admin.js), in the page's site zone.
+const when = (iso) => window.avreg.formatTime(iso);
 const fmt = (v, digits = 3) => (v === null || v === undefined || !Number.isFinite(v) ? "—" : v.toFixed(digits));
 const xyz = (p, digits = 3) => (p ? `${fmt(p.x, digits)}, ${fmt(p.y, digits)}, ${fmt(p.z, digits)}` : "—");
 const statusText = (s) => String(s).replace("_", " ");

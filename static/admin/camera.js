@@ -63,10 +63,8 @@ function svgEl(tag, attrs, parent) {
 
 const round3 = (v) => Math.round(v * 1000) / 1000;
 const fmt = (v, digits) => (v === null || v === undefined || !Number.isFinite(v) ? "—" : v.toFixed(digits));
-const when = (iso) => {
-  const d = new Date(iso);
-  return Number.isNaN(d.getTime()) ? iso : d.toLocaleString(undefined, { dateStyle: "medium", timeStyle: "medium" });
-};
+// The one time format of the UI (static/admin/admin.js), in the page's site zone.
+const when = (iso) => window.avreg.formatTime(iso);
 const samePoints = (a, b) =>
   a.length === b.length &&
   a.every((p, i) => p.name === b[i].name && Math.abs(p.x - b[i].x) < 1e-6 && Math.abs(p.y - b[i].y) < 1e-6);
