@@ -120,5 +120,6 @@ import app.admin.annotations as _annotations  # noqa: E402,F401  (`from` would f
 from app.admin import alarms as _alarms  # noqa: E402,F401
 from app.admin import auth as _auth  # noqa: E402,F401  (views register on bp)
 from app.admin import camera as _camera  # noqa: E402,F401
+from app.admin import overview as _overview  # noqa: E402,F401
 from app.admin import scene as _scene  # noqa: E402,F401
 from app.admin import setup as _setup  # noqa: E402,F401

@@ -112,8 +112,16 @@ def dashboard() -> str:
     sites = list(db.session.scalars(select(Site).order_by(Site.name)))
     cameras = list(db.session.scalars(select(Camera).order_by(Camera.id)))
     registered = sum(1 for c in cameras if c.current_registration_id is not None)
+    from app.admin.alarms import _scene_url_pattern
+
     return render_template(
-        "admin/dashboard.html", nav="home", sites=sites, cameras=cameras, registered=registered
+        "admin/dashboard.html",
+        nav="home",
+        sites=sites,
+        cameras=cameras,
+        registered=registered,
+        now=utcnow(),
+        scene_url=_scene_url_pattern(),
     )
 
 

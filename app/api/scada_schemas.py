@@ -251,6 +251,10 @@ class MetricsOut(Out):
     alarms: int
     per_10min_per_operator_avg: float
     per_10min_per_operator_peak: float
+    per_10min_per_operator_series: list[float] = Field(
+        description="alarms per 10 minutes per operator in each 10-minute window of the "
+        "period, oldest first"
+    )
     rating: str
     flood_windows: int
     flood_time_pct: float

@@ -83,6 +83,8 @@ def alarm_metrics(
         "alarms": len(alarms),
         "per_10min_per_operator_avg": average,
         "per_10min_per_operator_peak": max(per_op) if per_op else 0.0,
+        # The same rate window by window, oldest first (the overview's trend chart).
+        "per_10min_per_operator_series": per_op,
         "rating": rating,
         "flood_windows": flood_windows,
         "flood_time_pct": 100.0 * flood_windows / n_windows,

@@ -139,6 +139,8 @@
     let loading = 0;
     let buffered = new Set(); // alarm ids whose events came while a page was loading
     let generation = 0;
+    const focusId = Number((window.location.hash.match(/^#alarm-(\d+)$/) || [])[1] || 0);
+    let focused = false;
     let shelfTimer = null;
 
     // -- filters
@@ -226,6 +228,7 @@
       tr.dataset.alarmId = a.id;
       tr.dataset.state = a.state;
       tr.className = `alarm prio-${a.priority} ${a.active ? "active" : "cleared"}` +
+        (a.id === focusId ? " focus" : "") +
         (a.acknowledged ? " acked" : " unacked") + (isShelved(a) ? " shelved" : "") +
         (a.suppressed ? " suppressed" : "");
       const prio = slot(tr, "priority");
@@ -407,6 +410,13 @@
         }
         nextCursor = page.next_cursor;
         more.hidden = !nextCursor;
+        // Arrived from the overview's link (#alarm-<id>): that alarm, opened, in view.
+        if (focusId && !focused && rows.has(focusId)) {
+          focused = true;
+          const entry = rows.get(focusId);
+          if (!entry.detail) toggle(entry);
+          entry.tr.scrollIntoView({ block: "center" });
+        }
       } catch (e) {
         if (mine !== generation) return;
         if (e.problem && e.problem.errors) showErrors(form, e);
