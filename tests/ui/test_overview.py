@@ -22,7 +22,7 @@ from playwright.sync_api import expect
 from sqlalchemy import select
 
 from app.extensions import db
-from models import Camera, Photo
+from models import Asset, Camera, Photo
 from tests.support.inference_rows import store_inference
 from tests.ui.test_alarms import no_on_delay, push, switch
 
@@ -285,16 +285,32 @@ def test_favicon_and_no_foreign_requests(live_server, signed_in):
 
 @pytest.mark.skipif(os.environ.get("AVREG_SCREENSHOTS") != "1", reason="AVREG_SCREENSHOTS=1")
 def test_screenshot_of_the_overview(live_server, new_page):
+    """The demo substation (paper 001's T1–T3, C1–C5) in Paris time, one switch's SCADA
+    reading contradicting its photo (an alarm), in both themes at 1920×1080."""
+    from services.demo.load import load_demo
     from tests.ui.conftest import sign_in
 
-    q1, _ = wall_data(live_server)
+    no_on_delay(live_server)
     with live_server.work() as session:
-        push(session, "Q1", "open")
+        load_demo(
+            session,
+            storage=live_server.app.extensions["storage"],
+            queue=live_server.app.extensions["jobs"],  # immediate: the photos are inferred
+            tunnel=False,
+            timezone="Europe/Paris",
+        )
+        tags = sorted(session.scalars(select(Asset.scada_tag).where(Asset.scada_tag.is_not(None))))
+        for tag in tags:
+            push(session, tag, "closed")
+        push(session, tags[0], "open")
     for scheme in ("light", "dark"):
         page = new_page(color_scheme=scheme, viewport={"width": 1920, "height": 1080})
         sign_in(page, live_server.url, "operator")
         open_overview(page, live_server)
-        page.wait_for_timeout(500)
+        page.wait_for_function(
+            "() => [...document.querySelectorAll('#ov-wall img')].every((i) => i.complete)"
+        )
         SCREENSHOTS.mkdir(parents=True, exist_ok=True)
         name = "overview.png" if scheme == "light" else "overview-dark.png"
         page.screenshot(path=str(SCREENSHOTS / name))
+    assert page.console_errors == []
