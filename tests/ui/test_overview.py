@@ -40,7 +40,10 @@ CONTRAST_JS = r"""
     return { r: p[0], g: p[1], b: p[2], a: p.length > 3 ? p[3] : 1 };
   };
   const lum = (c) => {
-    const f = (v) => { v /= 255; return v <= 0.03928 ? v / 12.92 : Math.pow((v + 0.055) / 1.055, 2.4); };
+    const f = (v) => {
+      v /= 255;
+      return v <= 0.03928 ? v / 12.92 : Math.pow((v + 0.055) / 1.055, 2.4);
+    };
     return 0.2126 * f(c.r) + 0.7152 * f(c.g) + 0.0722 * f(c.b);
   };
   const blend = (top, bottom) => ({
@@ -70,7 +73,8 @@ CONTRAST_JS = r"""
     if (el.closest("svg, script, style, template, option, datalist")) continue;
     const rect = el.getBoundingClientRect();
     const style = getComputedStyle(el);
-    if (!rect.width || !rect.height || style.visibility === "hidden" || el.closest("[hidden]")) continue;
+    if (!rect.width || !rect.height || style.visibility === "hidden") continue;
+    if (el.closest("[hidden]")) continue;
     if (parseFloat(style.opacity) === 0) continue;
     const fg = parse(style.color);
     const bg = background(el);
@@ -177,13 +181,15 @@ def test_the_wall_follows_photos_scada_and_alarms_live(live_server, signed_in):
 
     # A photo uploaded through the API lands on the wall by itself.
     with live_server.app.app_context():
-        width, height = db.session.get(Camera, q1.camera_id).width, db.session.get(Camera, q1.camera_id).height
+        camera = db.session.get(Camera, q1.camera_id)
+        width, height = camera.width, camera.height
     new_id = page.evaluate(UPLOAD_JS, {"camera": q1.camera_id, "b64": png_b64(1, width, height)})
     expect(card1).to_have_attribute("data-photo-id", str(new_id))
     img = card1.locator("img")
     expect(img).to_have_attribute("src", f"/api/v1/photos/{new_id}?max_side=320")
     expect(card1.locator(".ov-age")).to_have_text(re.compile(r"^\d+ s old$"))
-    page.wait_for_function("(img) => img.complete && img.naturalWidth > 0", arg=img.element_handle())
+    loaded = "(img) => img.complete && img.naturalWidth > 0"
+    page.wait_for_function(loaded, arg=img.element_handle())
 
     # SCADA disagrees (pushed through the API): mismatch on the board, an alarm beside it,
     # counted in the summary; all without a reload.
@@ -194,7 +200,9 @@ def test_the_wall_follows_photos_scada_and_alarms_live(live_server, signed_in):
     expect(row.locator(".ov-agree")).to_have_text("MISMATCH")
     expect(row.locator(".ov-alarm .badge.prio")).to_have_text("high")
     expect(row.locator(".ov-alarm")).to_contain_text("position mismatch")
-    high = page.locator("#ov-alarm-table tr[data-priority=high] td[data-state=active_unacknowledged]")
+    high = page.locator(
+        "#ov-alarm-table tr[data-priority=high] td[data-state=active_unacknowledged]"
+    )
     expect(high).to_have_text("1")
     expect(page.locator("#ov-spark-rate polyline")).to_have_count(1)
     assert page.evaluate("window.__sameDocument") is True
@@ -214,7 +222,9 @@ def test_the_wall_follows_photos_scada_and_alarms_live(live_server, signed_in):
     alarm_id = int(href.rsplit("#alarm-", 1)[1])
     alarm_link.click()
     page.wait_for_url(re.compile(r"/admin/alarms\?"))
-    expect(page.locator(f"tr.alarm[data-alarm-id='{alarm_id}']")).to_have_class(re.compile(r"\bfocus\b"))
+    expect(page.locator(f"tr.alarm[data-alarm-id='{alarm_id}']")).to_have_class(
+        re.compile(r"\bfocus\b")
+    )
     page.go_back()
     expect(page.locator("body")).to_have_attribute("data-overview", "ready")
     row.locator("a[data-go=scene]").click()
