@@ -17,7 +17,7 @@ from sqlalchemy import select
 from app.admin import bp
 from app.admin.setup import NAV, NavItem
 from app.extensions import db
-from models import ALARM_CONDITIONS, Asset, Site
+from models import ALARM_CONDITIONS, Asset, Camera, Site
 from services.alarms.operations import STATE_FILTERS
 from services.alarms.settings import settings_for
 
@@ -38,11 +38,13 @@ def _labels() -> dict[str, Any]:
     created after it loaded)."""
     sites = list(db.session.scalars(select(Site).order_by(Site.name)))
     assets = db.session.execute(select(Asset.id, Asset.name, Asset.site_id)).all()
+    cameras = db.session.execute(select(Camera.id, Camera.name, Camera.asset_id)).all()
     return {
         "sites": sites,
         "labels": {
             "sites": {str(s.id): s.name for s in sites},
             "assets": {str(a.id): {"name": a.name, "site_id": a.site_id} for a in assets},
+            "cameras": {str(c.id): {"name": c.name, "asset_id": c.asset_id} for c in cameras},
         },
     }
 
@@ -108,4 +110,5 @@ def events() -> str:
         "admin/events.html",
         nav="events",
         types=request.args.get("types", ""),
+        **_labels(),
     )

@@ -703,18 +703,47 @@
   const PAGE = 50;
   const WINDOW = 1000; // ids per read while paging back through a filtered log
 
+  // One readable line per event type, with names instead of ids (issue 15 §3); the raw
+  // JSON stays one click away under it.
   function summary(type, d) {
+    const L = labels();
+    const assetOf = (id) => (L.assets && L.assets[id] ? L.assets[id].name : id != null ? `asset ${id}` : "");
+    const siteOf = (id) => (L.sites && L.sites[id] ? L.sites[id] : id != null ? `site ${id}` : "");
+    const cameraOf = (id) => {
+      const c = L.cameras && L.cameras[id];
+      return c ? `${c.name} (${assetOf(c.asset_id)})` : id != null ? `camera ${id}` : "";
+    };
+    const pct = (v) => (v == null ? "" : `, confidence ${Math.round(v * 100)} %`);
     if (type.startsWith("alarm.")) {
-      return `${d.action || type.slice(6)} · alarm ${d.id} · ${d.priority || ""} · ${d.message || ""}`;
+      const action = d.action || type.slice(6);
+      const what = [d.priority, assetOf(d.asset_id), (d.condition || "").replace(/_/g, " ")].filter(Boolean).join(" · ");
+      return `Alarm #${d.id} ${action}: ${what}${d.message ? " — " + d.message : ""}`;
     }
-    if (type === "scada.state") return `${d.tag}: ${d.state} (quality ${d.quality}, ${d.source})`;
+    if (type === "scada.state") {
+      return `${assetOf(d.asset_id)} (${d.tag}): SCADA ${d.state}` +
+        `${d.quality && d.quality !== "good" ? `, quality ${d.quality}` : ""}, from ${d.source}`;
+    }
     if (type === "state.inferred") {
-      const angle = d.angle_deg == null ? "" : `, ${Number(d.angle_deg).toFixed(1)}°`;
-      return `asset ${d.asset_id}: ${d.state || "unusable"}${angle}` +
-        (d.confidence == null ? "" : `, confidence ${Math.round(d.confidence * 100)} %`);
+      const seen = d.usable === false || !d.state ? `unusable${d.reason ? " (" + d.reason + ")" : ""}` : d.state;
+      const angle = d.angle_deg == null || d.usable === false ? "" : `, ${Number(d.angle_deg).toFixed(1)}°`;
+      return `${assetOf(d.asset_id)} seen ${seen} by ${cameraOf(d.camera_id)}${angle}${d.usable === false ? "" : pct(d.confidence)}`;
     }
-    if (type === "photo.created") return `camera ${d.camera_id}: photo ${d.id || d.photo_id}`;
-    const text = JSON.stringify(d);
+    if (type === "photo.created") {
+      return `${cameraOf(d.camera_id)}: new photo #${d.photo_id || d.id}` +
+        (d.captured_at ? `, captured ${fmtTime(d.captured_at)}` : "");
+    }
+    if (type === "registration.updated") {
+      const dp = d.d_pnp == null ? "" : `, d_pnp ${Number(d.d_pnp).toFixed(2)} px`;
+      const f = d.focal_length_scale == null ? "" : `, f = ${Number(d.focal_length_scale).toFixed(3)}`;
+      return `${cameraOf(d.camera_id)}: registered (${d.method || "?"})${dp}${f}`;
+    }
+    if (type.startsWith("annotation.")) {
+      const action = type.slice(11);
+      const where = [siteOf(d.site_id), d.camera_id != null ? cameraOf(d.camera_id) : ""].filter(Boolean).join(", ");
+      const extra = d.changes ? ` — changed ${Object.keys(d.changes).join(", ")}` : "";
+      return `Annotation ${action}: "${d.label || d.annotation_id}" (${[d.severity, d.status].filter(Boolean).join(", ")}) on ${where}${extra}`;
+    }
+    const text = Object.entries(d).map(([k, v]) => `${k.replace(/_/g, " ")} ${typeof v === "object" ? JSON.stringify(v) : v}`).join(", ");
     return text.length > 160 ? text.slice(0, 157) + "…" : text;
   }
 

@@ -96,6 +96,10 @@ def test_the_event_log_pages_back_filters_by_type_and_appends_live(live_server, 
     expect(page.locator("#events-more")).to_be_hidden()
     first = page.locator("#events-table tbody tr").last
     expect(first).to_have_attribute("data-type", "registration.updated")
+    # Names and a readable line, not ids and raw JSON (issue 15 §3).
+    expect(first.locator("summary")).to_contain_text(
+        re.compile(r"^C1 \(Disconnector Q1\): registered \(\w+\), d_pnp \d+\.\d\d px, f = ")
+    )
 
     # Only alarms: the one raised by the contradicting SCADA reading, found behind 60 photos.
     page.fill("input[name=types]", "alarm.*")
@@ -103,7 +107,7 @@ def test_the_event_log_pages_back_filters_by_type_and_appends_live(live_server, 
     expect(page.locator("#events-table tbody tr")).to_have_count(1)
     row = page.locator("#events-table tbody tr").first
     expect(row).to_have_attribute("data-type", "alarm.raised")
-    expect(row).to_contain_text("raised · alarm 1 · high · Disconnector Q1")
+    expect(row).to_contain_text("Alarm #1 raised: high · Disconnector Q1 · position mismatch")
     assert "types=alarm.*" in page.url.replace("%2A", "*")
 
     # Live: a new photo event is not an alarm; clearing the alarm is, and comes at the top.
