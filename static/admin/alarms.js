@@ -496,7 +496,8 @@
 
     // -- the alarm dialog of paper 001 §5.3: Acknowledge (its OK), Dismiss, Teleport
     const dialogs = document.getElementById("alarm-dialogs");
-    const MAX_DIALOGS = 4;
+    const MAX_DIALOGS = 2; // shown at once; the rest are counted in one line
+    const MAX_KEPT = 50;
 
     function showDialog(alarm) {
       if (alarm.acknowledged || alarm.suppressed || isShelved(alarm)) return;
@@ -511,21 +512,60 @@
       slot(box, "condition").textContent = alarm.condition.replace(/_/g, " ");
       slot(box, "message").textContent = alarm.message;
       dialogs.prepend(box);
-      const extra = [...dialogs.querySelectorAll(".alarm-dialog")].slice(MAX_DIALOGS);
-      extra.forEach((d) => d.remove()); // the console lists them all anyway
+      const all = [...dialogs.querySelectorAll(".alarm-dialog")];
+      all.slice(MAX_KEPT).forEach((d) => d.remove()); // the console lists them all anyway
+      groupDialogs();
     }
 
     function dismissDialog(id, always) {
       const box = dialogs.querySelector(`[data-alarm-id="${id}"]`);
       if (box && always) box.remove();
+      groupDialogs();
+    }
+
+    // Toasts are grouped (issue 15 §3): the newest MAX_DIALOGS shown, the others counted by
+    // priority in one line; the console leaves room for them so the table stays visible.
+    function groupDialogs() {
+      const all = [...dialogs.querySelectorAll(".alarm-dialog")];
+      all.forEach((d, i) => (d.hidden = i >= MAX_DIALOGS));
+      const rest = all.slice(MAX_DIALOGS);
+      let line = dialogs.querySelector(".alarm-dialog-more");
+      if (!rest.length) {
+        if (line) line.remove();
+      } else {
+        if (!line) {
+          line = document.createElement("div");
+          line.className = "alarm-dialog-more card";
+          const text = document.createElement("span");
+          const all = document.createElement("button");
+          all.type = "button";
+          all.dataset.action = "dialog-dismiss-all";
+          all.textContent = "Dismiss all";
+          line.append(text, " ", all);
+          dialogs.append(line);
+        }
+        const counts = {};
+        for (const d of rest) counts[d._alarm.priority] = (counts[d._alarm.priority] || 0) + 1;
+        const by = ["critical", "high", "medium", "low"].filter((p) => counts[p]).map((p) => `${counts[p]} ${p}`);
+        line.firstChild.textContent = `+${rest.length} more alarm${rest.length === 1 ? "" : "s"} waiting (${by.join(", ")}) — in the table`;
+      }
+      root.classList.toggle("with-dialogs", all.length > 0);
     }
 
     dialogs.addEventListener("click", (e) => {
       const button = e.target.closest("button[data-action]");
       if (!button) return;
+      if (button.dataset.action === "dialog-dismiss-all") {
+        dialogs.replaceChildren();
+        groupDialogs();
+        return;
+      }
       const box = button.closest(".alarm-dialog");
       const alarm = box._alarm;
-      if (button.dataset.action === "dialog-dismiss") box.remove();
+      if (button.dataset.action === "dialog-dismiss") {
+        box.remove();
+        groupDialogs();
+      }
       else if (button.dataset.action === "dialog-teleport") teleport(alarm);
       else if (button.dataset.action === "dialog-ack") {
         const entry = rows.get(alarm.id) || { alarm, tr: box, detail: null };

@@ -369,3 +369,33 @@ def test_screenshot_of_the_console(live_server, signed_in):
     expect(detail(page, int(first_id or 0)).locator("tr[data-action=acknowledged]")).to_be_visible()
     SCREENSHOTS.mkdir(parents=True, exist_ok=True)
     page.screenshot(path=str(SCREENSHOTS / "alarms.png"))
+
+
+def test_alarm_toasts_are_grouped_and_keep_the_table_visible(live_server, signed_in):
+    """Issue 15 §3: four alarms at once show the two newest as dialogs and one line for the
+    rest, and the table is not under them."""
+    no_on_delay(live_server)
+    with live_server.work() as session:
+        for i in range(4):
+            switch(session, site="Substation A", tag=f"G{i}", registered=False, scada=None)
+    page = signed_in("operator")
+    open_console(page, live_server)
+    with live_server.work() as session:
+        for i in range(4):
+            push(session, f"G{i}", "bad")
+    expect(page.locator("tr.alarm")).to_have_count(4)
+    expect(page.locator(".alarm-dialog:visible")).to_have_count(2)
+    more = page.locator(".alarm-dialog-more")
+    expect(more).to_contain_text("+2 more alarms waiting")
+    table = page.locator("#alarms-table").bounding_box()
+    dialogs = page.locator("#alarm-dialogs").bounding_box()
+    assert table["x"] + table["width"] <= dialogs["x"] + 1.0, (table, dialogs)
+    # Dismissing one shows the next; "Dismiss all" clears them, the alarms stay.
+    page.locator(".alarm-dialog:visible [data-action=dialog-dismiss]").first.click()
+    expect(page.locator(".alarm-dialog:visible")).to_have_count(2)
+    expect(more).to_contain_text("+1 more alarm waiting")
+    more.locator("[data-action=dialog-dismiss-all]").click()
+    expect(page.locator(".alarm-dialog")).to_have_count(0)
+    expect(page.locator(".alarm-dialog-more")).to_have_count(0)
+    expect(page.locator("tr.alarm")).to_have_count(4)
+    assert page.console_errors == []
