@@ -181,17 +181,49 @@ def _matched(camera: Camera) -> Correspondences:
 
 
 def focal_scan(
-    session: Session, camera_id: int, *, f_min: float, f_max: float, n: int
+    session: Session,
+    camera_id: int,
+    *,
+    f_min: float,
+    f_max: float,
+    n: int,
+    registration_id: int | None = None,
 ) -> dict[str, Any]:
     """d_pnp at n focal scales over [f_min, f_max] from the camera's saved keypoints (paper
     001 Fig. 14): the objective Algorithm 1 searches. Known intrinsics are not used: the curve
-    is the paper's ideal camera (principal point at the centre) at each f."""
+    is the paper's ideal camera (principal point at the centre) at each f.
+
+    With `registration_id`, over the keypoints that registration kept (its rejected outliers
+    left out), so the curve's minimum is comparable with the registration's own d_pnp."""
     try:
         check_scan_range(f_min, f_max, n)
     except GeometryError as exc:  # the fields are query parameters here
         raise InvalidInput(exc.message, field=f"query.{exc.field}") from exc
     camera = get_camera(session, camera_id)
     match = _matched(camera)
+    excluded: list[str] = []
+    if registration_id is not None:
+        reg = session.get(Registration, registration_id)
+        if reg is None or reg.camera_id != camera.id:
+            raise InvalidInput(
+                f"registration {registration_id} is not one of camera {camera.id}'s",
+                field="query.registration_id",
+            )
+        rejected = set(reg.rejected_keypoints or [])
+        keep = [i for i, name in enumerate(match.names) if name not in rejected]
+        excluded = [name for name in match.names if name in rejected]
+        if len(keep) < 4:
+            raise InvalidInput(
+                f"registration {registration_id} kept {len(keep)} of the saved keypoints; "
+                "at least 4 are needed",
+                field="keypoints",
+            )
+        match = Correspondences(
+            names=[match.names[i] for i in keep],
+            points_world=match.points_world[keep],
+            points_image=match.points_image[keep],
+            unmatched=match.unmatched,
+        )
     scan = scan_focal_scales(
         match.points_world,
         match.points_image,
@@ -213,6 +245,8 @@ def focal_scan(
         "f_max": scan.f_max,
         "n": len(points),
         "n_keypoints": len(match.names),
+        "registration_id": registration_id,
+        "excluded_keypoints": excluded,
         "height": camera.height,
         "points": points,
         "best": points[best],

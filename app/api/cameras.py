@@ -122,13 +122,19 @@ def calibrate(camera_id: int, query: FrameQuery, body: CalibrateIn) -> dict[str,
 @bp.doc(
     description="d_pnp (paper 001 eq. 15) with the pose re-solved by PnP ITERATIVE at `n` "
     "focal scales evenly spaced over [f_min, f_max]: the objective the ternary search "
-    "(Algorithm 1) minimises, as in the paper's Fig. 14. Uses the camera's saved keypoints; "
+    "(Algorithm 1) minimises, as in the paper's Fig. 14. Uses the camera's saved keypoints, or "
+    "with `registration_id` those that registration kept (its outliers left out); "
     "422 (field `keypoints`) when fewer than 4 match model keypoints."
 )
 def focal_scan(camera_id: int, query: FocalScanQuery) -> dict[str, Any]:
     """d_pnp against the focal length scale over a range (paper 001 Fig. 14)."""
     return registration.focal_scan(
-        db.session, camera_id, f_min=query.f_min, f_max=query.f_max, n=query.n
+        db.session,
+        camera_id,
+        f_min=query.f_min,
+        f_max=query.f_max,
+        n=query.n,
+        registration_id=query.registration_id,
     )
 
 

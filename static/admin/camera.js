@@ -651,6 +651,9 @@ async function plot(range, reg) {
   let scan;
   try {
     const q = new URLSearchParams({ f_min: range.f_min, f_max: range.f_max, n: PLOT_POINTS });
+    // Over what the registration kept (issue 15 §3): with its outliers in, the curve's
+    // minimum is not the registration's d_pnp; the checkbox puts them back.
+    if (reg && !el("plot-all-keypoints").checked) q.set("registration_id", reg.id);
     scan = await avreg.api("GET", `cameras/${cam.id}/focal-scan?${q}`);
   } catch (error) {
     chart.hidden = true;
@@ -661,7 +664,12 @@ async function plot(range, reg) {
     throw error;
   }
   drawPlot(scan, reg);
-  status.textContent = `${scan.n} focal scales over [${scan.f_min}, ${scan.f_max}], ${scan.n_keypoints} keypoints; lowest d_pnp ${fmt(scan.best.d_pnp, 2)} px at f = ${scan.best.focal_length_scale.toFixed(3)}`;
+  const which = scan.registration_id
+    ? `the ${scan.n_keypoints} keypoints registration #${scan.registration_id} kept` +
+      (scan.excluded_keypoints.length ? ` (${scan.excluded_keypoints.join(", ")} rejected, left out)` : "")
+    : `all ${scan.n_keypoints} saved keypoints`;
+  status.textContent = `${scan.n} focal scales over [${scan.f_min}, ${scan.f_max}], ${which}; lowest d_pnp ${fmt(scan.best.d_pnp, 2)} px at f = ${scan.best.focal_length_scale.toFixed(3)}`;
+  status.dataset.registrationId = scan.registration_id ? String(scan.registration_id) : "";
   return scan;
 }
 
@@ -997,6 +1005,7 @@ async function start() {
   el("photo-slider").addEventListener("input", (e) => showPhoto(Number(e.target.value)));
   el("photo-latest").addEventListener("click", () => showPhoto(state.photos.length - 1));
   el("plot-button").addEventListener("click", () => plot(formRange(), state.registration).catch(() => {}));
+  el("plot-all-keypoints").addEventListener("change", () => plot(formRange(), state.registration).catch(() => {}));
   el("registrations").addEventListener("click", (e) => {
     const tr = e.target.closest("tr[data-registration-id]");
     if (!tr) return;

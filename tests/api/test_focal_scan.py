@@ -101,3 +101,51 @@ def test_documented_in_the_openapi(api):
     assert "Fig. 14" in op["summary"]
     assert {p["name"] for p in op["parameters"]} >= {"camera_id", "f_min", "f_max", "n"}
     assert "200" in op["responses"] and "422" in op["responses"]
+
+
+def test_scan_over_the_keypoints_a_registration_kept(api):
+    """Issue 15 §3: with an outlier among the saved keypoints the all-keypoint curve's
+    minimum is far above the registration's d_pnp; over the kept ones it matches it."""
+    import numpy as np
+
+    scene = disconnector_scene(seed=13, n=16)
+    obs = scene.points_image.copy()
+    bad = [2, 9]
+    obs[bad] = np.random.default_rng(1).uniform([0, 0], [scene.width, scene.height], size=(2, 2))
+    kps = [
+        {"name": n, "x": float(q[0]), "y": float(q[1])}
+        for n, q in zip(scene.names, obs, strict=True)
+    ]
+    _, _, cam = build(api, scene, keypoints=kps)
+    reg = api.post(f"/cameras/{cam['id']}/calibrate", json={}).get_json()
+    assert sorted(reg["rejected_keypoints"]) == sorted(scene.names[i] for i in bad)
+    url = f"/cameras/{cam['id']}/focal-scan?f_min=0.4&f_max=4&n=91"
+    every = api.get(url, role="viewer").get_json()
+    assert every["registration_id"] is None and every["excluded_keypoints"] == []
+    assert every["n_keypoints"] == 16
+    kept = api.get(f"{url}&registration_id={reg['id']}", role="viewer").get_json()
+    assert kept["registration_id"] == reg["id"] and kept["n_keypoints"] == 14
+    assert sorted(kept["excluded_keypoints"]) == sorted(reg["rejected_keypoints"])
+    assert every["best"]["d_pnp"] > 5 * reg["d_pnp"]
+    assert kept["best"]["d_pnp"] == pytest.approx(reg["d_pnp"], rel=0.5, abs=0.5)
+    assert abs(kept["best"]["focal_length_scale"] - reg["focal_length_scale"]) <= 0.05
+
+    # Another camera's registration, or none at all, is refused naming the field.
+    from tests.support.api_setup import camera_with_keypoints
+
+    s2 = disconnector_scene(seed=4, n=8)
+    _, _, other = camera_with_keypoints(
+        api,
+        s2.names,
+        s2.points_world,
+        s2.points_image,
+        s2.width,
+        s2.height,
+        site={"name": "Other site", "kind": "substation"},
+    )
+    r = api.get(f"/cameras/{other['id']}/focal-scan?registration_id={reg['id']}", role="viewer")
+    assert r.status_code == 422 and r.mimetype == PROBLEM
+    assert _fields(r) == {"query.registration_id"}
+    for bad_id in ("0", "abc", "999999"):
+        r = api.get(f"/cameras/{cam['id']}/focal-scan?registration_id={bad_id}", role="viewer")
+        assert r.status_code == 422 and "query.registration_id" in _fields(r), r.get_json()
