@@ -42,6 +42,7 @@ const state = {
   saved: [], // the same, as last read from or written to the server
   selected: null, // name of the selected keypoint
   pending: null, // {x, y}: a click waiting for its name
+  cursor: null, // {x, y}: the keyboard's crosshair (arrow keys move it, Enter places a point)
   registration: null, // the registration shown (API shape)
   registrations: [],
   photos: [], // oldest first (the slider runs left = oldest to right = newest)
@@ -115,13 +116,66 @@ function drawKeypoints() {
       const t = svgEl("text", { x: 9 * k, y: -9 * k, "font-size": 13 * k, "stroke-width": 3 * k }, g);
       t.textContent = p.name;
     }
+    const title = svgEl("title", {}, g);
+    title.textContent = p.name;
   }
+  if (showNames) declutterLabels(k);
   clear(layers.pending);
   if (state.pending) {
     svgEl("circle", {
       class: "pending", cx: state.pending.x, cy: state.pending.y, r: 7 * k, "stroke-width": 2 * k,
       "stroke-dasharray": `${3 * k} ${2 * k}`,
     }, layers.pending);
+  }
+  if (state.cursor && !state.pending) {
+    const { x, y } = state.cursor;
+    const c = 14 * k;
+    svgEl("path", {
+      class: "kb-cursor", d: `M${x - c} ${y} H${x - 3 * k} M${x + 3 * k} ${y} H${x + c} M${x} ${y - c} V${y - 3 * k} M${x} ${y + 3 * k} V${y + c}`,
+      "stroke-width": 2 * k,
+    }, layers.pending);
+  }
+}
+
+// Labels that would overlap another label or a keypoint's ring (issue 15 §3: "CC6" over
+// "BB6") move to the first free spot of eight around their point, with a leader line when
+// moved away; a label with no free spot is hidden (the point's <title> still names it).
+// The selected point's label is placed first, so it always shows.
+const LABEL_SPOTS = [[1, -1], [1, 1], [-1, -1], [-1, 1], [1, 0], [-1, 0], [0, -1.6], [0, 1.6]];
+function declutterLabels(k) {
+  const groups = [...layers.keypoints.querySelectorAll("g.kp")];
+  groups.sort((a, b) => (b.dataset.name === state.selected) - (a.dataset.name === state.selected));
+  const taken = groups.map((g) => {
+    const x = Number(g.dataset.x), y = Number(g.dataset.y), r = 7 * k;
+    return { x0: x - r, y0: y - r, x1: x + r, y1: y + r };
+  });
+  const hits = (b) => taken.some((t) => b.x0 < t.x1 && b.x1 > t.x0 && b.y0 < t.y1 && b.y1 > t.y0);
+  for (const g of groups) {
+    const text = g.querySelector("text");
+    if (!text) continue;
+    const px = Number(g.dataset.x), py = Number(g.dataset.y);
+    const w = text.getComputedTextLength ? text.getComputedTextLength() : g.dataset.name.length * 8 * k;
+    const h = 13 * k;
+    let placed = null;
+    for (const [sx, sy] of LABEL_SPOTS) {
+      const ax = sx > 0 ? 9 * k : sx < 0 ? -9 * k - w : -w / 2;
+      const ay = sy < 0 ? -9 * k * Math.abs(sy) : sy > 0 ? 9 * k * Math.abs(sy) + h * 0.8 : h * 0.35;
+      const box = { x0: px + ax - 1 * k, y0: py + ay - h * 0.85, x1: px + ax + w + 1 * k, y1: py + ay + h * 0.2 };
+      if (box.x0 < 0 || box.x1 > cam.width || box.y0 < 0 || box.y1 > cam.height) continue;
+      if (!hits(box)) {
+        placed = { ax, ay, box, moved: !(sx === 1 && sy === -1) };
+        break;
+      }
+    }
+    if (!placed) {
+      text.remove();
+      g.classList.add("label-hidden");
+      continue;
+    }
+    text.setAttribute("x", placed.ax);
+    text.setAttribute("y", placed.ay);
+    taken.push(placed.box);
+    if (placed.moved) g.classList.add("label-moved");
   }
 }
 
@@ -365,6 +419,48 @@ function installEditing() {
   svg.addEventListener("pointercancel", () => {
     press = null;
     render();
+  });
+
+  // The keyboard (issue 15 §3), with the photo focused: arrows move the crosshair, or the
+  // selected point; Shift ×10, Alt one pixel; Enter or Space places a point at the
+  // crosshair (the name picker opens); [ and ] select the previous / next point; Escape
+  // lets go of the selection and the crosshair.
+  svg.addEventListener("keydown", (e) => {
+    if (state.markMode || state.pending) return;
+    const arrows = { ArrowLeft: [-1, 0], ArrowRight: [1, 0], ArrowUp: [0, -1], ArrowDown: [0, 1] };
+    const step = e.altKey ? 1 : Math.max(cam.width, cam.height) * (e.shiftKey ? 0.05 : 0.005);
+    if (arrows[e.key]) {
+      e.preventDefault();
+      const [dx, dy] = arrows[e.key];
+      const clampX = (v) => round3(Math.min(Math.max(v, 0), cam.width));
+      const clampY = (v) => round3(Math.min(Math.max(v, 0), cam.height));
+      const p = state.selected && state.points.find((q) => q.name === state.selected);
+      if (p) {
+        p.x = clampX(p.x + dx * step);
+        p.y = clampY(p.y + dy * step);
+        render();
+      } else {
+        const c = state.cursor || { x: cam.width / 2, y: cam.height / 2 };
+        state.cursor = { x: clampX(c.x + dx * step), y: clampY(c.y + dy * step) };
+        svg.dataset.cursor = `${state.cursor.x},${state.cursor.y}`;
+        drawKeypoints();
+      }
+    } else if ((e.key === "Enter" || e.key === " ") && !state.selected) {
+      e.preventDefault();
+      openPicker(state.cursor || { x: cam.width / 2, y: cam.height / 2 });
+    } else if (e.key === "[" || e.key === "]") {
+      e.preventDefault();
+      if (!state.points.length) return;
+      const i = state.points.findIndex((q) => q.name === state.selected);
+      const n = state.points.length;
+      const next = e.key === "]" ? (i + 1) % n : (i <= 0 ? n - 1 : i - 1);
+      select(state.points[next].name);
+    } else if (e.key === "Escape") {
+      state.cursor = null;
+      delete svg.dataset.cursor;
+      if (state.selected) select(null);
+      else drawKeypoints();
+    }
   });
 
   el("kp-add").addEventListener("click", addPending);

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import pytest
 from PIL import Image, ImageDraw
+from playwright.sync_api import expect
 
 WIDTH, HEIGHT = 1024, 768
 TRUE_F = 1.6  # focal length scale: fx = fy = 1.6 · 768 px
@@ -473,3 +474,65 @@ def test_screenshot(live_server, signed_in):
         ".getBoundingClientRect().top - 20)"
     )
     page.screenshot(path=str(out.with_name("camera-calibration.png")))
+
+
+def test_keypoints_placed_and_moved_with_the_keyboard(live_server, signed_in):
+    """Issue 15 §3: focus the photo, arrows move the crosshair, Enter opens the picker and
+    places the point there; ] selects it and arrows nudge it; saved through the API."""
+    scene = build_scene(live_server, photos=1)
+    page = signed_in("operator")
+    open_camera(page, live_server, scene.camera_id)
+    page.focus("#camera-svg")
+    for _ in range(3):
+        page.keyboard.press("Alt+ArrowRight")
+    page.keyboard.press("Alt+ArrowUp")
+    expect(page.locator("#camera-svg")).to_have_attribute(
+        "data-cursor", f"{WIDTH / 2 + 3:g},{HEIGHT / 2 - 1:g}"
+    )
+    expect(page.locator("#camera-svg .kb-cursor")).to_have_count(1)
+    page.keyboard.press("Enter")
+    page.wait_for_selector("#kp-picker:not([hidden])")
+    page.select_option("#kp-name", NAMES[0])
+    page.press("#kp-name", "Enter")
+    g = page.locator(f"#layer-keypoints g.kp[data-name='{NAMES[0]}']")
+    expect(g).to_have_attribute("data-x", f"{WIDTH / 2 + 3:g}")
+    expect(g).to_have_attribute("data-y", f"{HEIGHT / 2 - 1:g}")
+    # Back on the photo: select it with ] and nudge it 10 × 0.5 % of the long side down.
+    page.keyboard.press("]")
+    expect(g).to_have_class(re.compile(r"\bselected\b"))
+    page.keyboard.press("Shift+ArrowDown")
+    expect(g).to_have_attribute("data-y", f"{HEIGHT / 2 - 1 + 0.05 * WIDTH:g}")
+    page.click("#kp-save")
+    expect(page.locator("#kp-status")).to_contain_text("saved 1 keypoints")
+    stored = api(page, "GET", f"cameras/{scene.camera_id}/keypoints")["body"]["items"]
+    (point,) = [p for p in stored if p["name"] == NAMES[0]]
+    assert abs(point["x"] - (WIDTH / 2 + 3)) < 1e-6
+    assert abs(point["y"] - (HEIGHT / 2 - 1 + 0.05 * WIDTH)) < 1e-6
+    assert page.console_errors == []
+
+
+def test_keypoint_labels_do_not_overlap(live_server, signed_in):
+    """Issue 15 §3 ("CC6" over "BB6"): labels of crowded points move apart or hide."""
+    crowd = [(n, 500.0 + 6 * i, 400.0 + 3 * (i % 2)) for i, n in enumerate(NAMES[:6])]
+    scene = build_scene(live_server, photos=1, keypoints=crowd)
+    page = signed_in("viewer")
+    open_camera(page, live_server, scene.camera_id)
+    boxes = page.evaluate(
+        """() => [...document.querySelectorAll('#layer-keypoints g.kp')].map((g) => {
+            const t = g.querySelector('text');
+            const r = t && t.getBoundingClientRect();
+            return { name: g.dataset.name, hidden: g.classList.contains('label-hidden'),
+                     box: r ? [r.left, r.top, r.right, r.bottom] : null };
+        })"""
+    )
+    assert len(boxes) == 6
+    shown = [b for b in boxes if b["box"]]
+    assert len(shown) >= 3, boxes  # most labels find a spot
+    assert all(b["hidden"] for b in boxes if not b["box"])
+    for i, a in enumerate(shown):
+        for b in shown[i + 1 :]:
+            (ax0, ay0, ax1, ay1), (bx0, by0, bx1, by1) = a["box"], b["box"]
+            overlap_x = min(ax1, bx1) - max(ax0, bx0)
+            overlap_y = min(ay1, by1) - max(ay0, by0)
+            assert overlap_x <= 1.0 or overlap_y <= 1.0, (a, b)
+    assert page.console_errors == []
