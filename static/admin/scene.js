@@ -181,7 +181,44 @@ const state = {
   bounds: new THREE.Box3(),
   serverQuality: null, // the last answer of /registration/quality for the selected camera
   serverError: null,
+  model: null, // the site model's glTF scene, when there is one
+  modelLook: "solid", // "solid" | "outline": outline while viewing from a camera
 };
+
+// Seen from a camera the model is drawn as its edges over a faint fill, so the photo shows
+// through (issue 15 §3); in the free view it is solid again. The edges are made once.
+function setModelLook(look) {
+  const model = state.model;
+  if (!model || state.modelLook === look) return;
+  state.modelLook = look;
+  const outline = look === "outline";
+  model.traverse((o) => {
+    if (!o.isMesh) return;
+    const materials = Array.isArray(o.material) ? o.material : [o.material];
+    for (const m of materials) {
+      if (m.userData.solid === undefined) {
+        m.userData.solid = { transparent: m.transparent, opacity: m.opacity, depthWrite: m.depthWrite };
+      }
+      const solid = m.userData.solid;
+      m.transparent = outline ? true : solid.transparent;
+      m.opacity = outline ? 0.12 : solid.opacity;
+      m.depthWrite = outline ? false : solid.depthWrite;
+      m.needsUpdate = true;
+    }
+    if (outline && !o.userData.edges) {
+      const edges = new THREE.LineSegments(
+        new THREE.EdgesGeometry(o.geometry, 25),
+        new THREE.LineBasicMaterial({ color: 0x9be9ff, transparent: true, opacity: 0.7, depthWrite: false })
+      );
+      edges.name = "model-outline";
+      edges.renderOrder = 15;
+      o.add(edges);
+      o.userData.edges = edges;
+    }
+    if (o.userData.edges) o.userData.edges.visible = outline;
+  });
+  root.dataset.modelLook = look;
+}
 
 function makeControls(up) {
   // OrbitControls reads object.up once, when constructed: a new pose with another "up" (a
@@ -234,6 +271,13 @@ function textSprite(text, color) {
   return sprite;
 }
 
+function markLabel(sprite, rank) {
+  sprite.userData.label = true;
+  sprite.userData.rank = rank;
+  sprite.userData.center = sprite.center.clone();
+  return sprite;
+}
+
 const iconTexture = canvasTexture((ctx, w) => {
   ctx.fillStyle = "rgba(16, 22, 30, 0.85)";
   ctx.beginPath();
@@ -252,7 +296,7 @@ const iconTexture = canvasTexture((ctx, w) => {
 
 const ringTexture = canvasTexture((ctx, w) => {
   ctx.strokeStyle = "#fff";
-  ctx.lineWidth = w * 0.12;
+  ctx.lineWidth = w * 0.09; // thin: the rings mark points without hiding the scene (issue 15 §3)
   ctx.beginPath();
   ctx.arc(w / 2, w / 2, w * 0.4, 0, 2 * Math.PI);
   ctx.stroke();
@@ -274,6 +318,7 @@ function buildKeypoints(bundle) {
     if (points.length) {
       const centre = new THREE.Box3().setFromPoints(points).getCenter(new THREE.Vector3());
       const label = textSprite(asset.name, "#e6edf3");
+      markLabel(label, 0);
       label.position.copy(centre);
       label.name = `asset-label-${asset.id}`;
       world.add(label);
@@ -286,10 +331,11 @@ function buildKeypoints(bundle) {
     new THREE.PointsMaterial({
       color: COLORS.keypoint,
       map: ringTexture,
-      size: 22,
+      size: 14,
       sizeAttenuation: false,
       transparent: true,
-      alphaTest: 0.5,
+      opacity: 0.8,
+      alphaTest: 0.3,
       depthTest: false,
       depthWrite: false,
     })
@@ -330,6 +376,7 @@ function buildCamera(bundle, cam) {
   entry.frustum = lines;
   entry.group.add(lines);
   const label = textSprite(cam.name, "#ffd8a8");
+  markLabel(label, 1);
   label.position.copy(apex);
   entry.group.add(label);
   entry.apex = apex;
@@ -407,6 +454,7 @@ async function loadModel() {
   });
   world.add(gltf.scene); // already in the glTF frame (y up), metres
   occluder.hasModel = true;
+  state.model = gltf.scene;
   state.bounds.union(new THREE.Box3().setFromObject(gltf.scene));
   return gltf.scene;
 }
@@ -717,8 +765,52 @@ function updateHud() {
   hud.classList.toggle("over", dav !== null && dav > threshold);
 }
 
+// Labels (asset names, camera names, pins) are screen-sized sprites: near an edge one flips
+// to the side that keeps it on screen, and one that would cover a label already placed is
+// hidden for this frame (asset labels first, then cameras, then pins) — issue 15 §3.
+function declutterLabels() {
+  const size = viewportSize();
+  const vw = size.x, vh = size.y;
+  if (!vw || !vh) return;
+  const perUnit = vh / (2 * Math.tan(THREE.MathUtils.degToRad(view.fov) / 2)); // px per sprite unit
+  const placed = [];
+  const labels = [];
+  scene.traverse((o) => {
+    if (o.isSprite && o.userData.label) labels.push(o);
+  });
+  labels.sort((a, b) => a.userData.rank - b.userData.rank);
+  const p = new THREE.Vector3();
+  let hidden = 0;
+  for (const sprite of labels) {
+    sprite.material.visible = true;
+    if (!sprite.parent || !isShown(sprite)) continue;
+    sprite.getWorldPosition(p).project(view);
+    if (p.z > 1 || p.z < -1) continue;
+    const x = (p.x + 1) / 2 * vw, y = (1 - p.y) / 2 * vh;
+    const w = sprite.scale.x * perUnit, h = sprite.scale.y * perUnit;
+    const base = sprite.userData.center;
+    sprite.center.set(x + w * (1 - base.x) > vw - 2 ? 1 : base.x, y - h * (1 - base.y) < 2 ? 1.3 : base.y);
+    const left = x - w * sprite.center.x, top = y - h * (1 - sprite.center.y);
+    const box = [left, top, left + w, top + h];
+    if (placed.some((b) => box[0] < b[2] && box[2] > b[0] && box[1] < b[3] && box[3] > b[1])) {
+      sprite.material.visible = false;
+      hidden += 1;
+      continue;
+    }
+    placed.push(box);
+  }
+  root.dataset.labelsHidden = String(hidden);
+}
+
+function isShown(o) {
+  for (let n = o; n; n = n.parent) if (!n.visible) return false;
+  return true;
+}
+
 function renderNow() {
   updateVisibility();
+  setModelLook(state.mode === "camera" ? "outline" : "solid");
+  declutterLabels();
   renderOccluders();
   renderer.render(scene, view);
   updateHud();
@@ -826,6 +918,7 @@ async function loadPins() {
     occludable(label.material); // hidden (or faded) with its pin
     label.position.copy(sprite.position);
     label.center.set(-0.08, -0.45);
+    markLabel(label, 2);
     label.renderOrder = 41;
     pinsGroup.add(sprite, label);
     pins.set(a.id, { data: a, sprite, label });

@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 import pytest
 from PIL import Image
+from playwright.sync_api import expect
 from scipy import ndimage
 
 from tests.support.scenes import look_at
@@ -346,11 +347,17 @@ def test_the_site_model_is_drawn_in_the_registration_frame(live_server, signed_i
         page, f"{live_server.url}/admin/sites/{built.site_id}/scene?camera={built.camera_id}"
     )
     assert page.evaluate("() => !!avregScene.scene.getObjectByName('site-model')")
+    # Seen from the camera the model is its outline over a faint fill, so the photo shows
+    # through (issue 15 §3): the box's edges, centred where the registration projects it.
+    expect(page.locator("#scene-root")).to_have_attribute("data-model-look", "outline")
     img = canvas_pixels(page)
     r, g, b = img[..., 0], img[..., 1], img[..., 2]
-    found = blobs((r > 50) & (g < 25) & (b < 25), min_pixels=30)  # lit or not, red
-    assert len(found) == 1
-    assert np.linalg.norm(found[0] - pixel * st["canvas"]["width"] / WIDTH) < 2.0
+    assert len(blobs((r > 50) & (g < 25) & (b < 25), min_pixels=30)) == 0  # no solid red box
+    edges = (r > 90) & (r < 200) & (g > 170) & (b > 170)
+    ys, xs = np.nonzero(edges)
+    assert len(xs) > 30
+    centre = np.array([xs.mean() + 0.5, ys.mean() + 0.5])
+    assert np.linalg.norm(centre - pixel * st["canvas"]["width"] / WIDTH) < 3.0
 
     # A new calibration (registration.updated on the event stream) is picked up in place: the
     # view stays with the camera, on the new registration and its wider overlay.
@@ -371,6 +378,9 @@ def test_the_site_model_is_drawn_in_the_registration_frame(live_server, signed_i
     assert st["selected"] == built.camera_id and st["mode"] == "camera" and st["dav"] < 0.5
     width = page.evaluate(f"() => avregScene.cameras.get({built.camera_id}).overlay.scale.x")
     assert width == pytest.approx(20.0)
+    width = page.evaluate(f"() => avregScene.cameras.get({built.camera_id}).overlay.scale.x")
+    assert width == pytest.approx(20.0)
+    assert page.console_errors == []
     assert page.console_errors == []
 
 
