@@ -60,7 +60,7 @@ def test_every_admin_page_loads_with_no_csp_violation(live_server, new_page, sig
         for rule in live_server.app.url_map.iter_rules()
         if rule.endpoint.startswith("admin.")
         and "GET" in (rule.methods or ())
-        and rule.endpoint not in ("admin.alarm_count", "admin.login")
+        and rule.endpoint not in ("admin.alarm_count", "admin.overview_data", "admin.login")
     )
     assert len(pages) >= 12, pages
 
