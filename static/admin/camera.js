@@ -5,11 +5,12 @@
 // Coordinates: the photo SVG's viewBox is the image in pixels (0 0 width height), origin at
 // the top-left pixel's corner, x right, y down (DESIGN §4), so a pointer position maps to
 // image pixels by the SVG's own screen transform, exactly, at any display scale.
+import { clear, el, svgEl } from "./camera/dom.js";
+import { declutterLabels } from "./camera/labels.js";
+import { plot } from "./camera/plot.js";
 
-const SVG_NS = "http://www.w3.org/2000/svg";
 const DEFAULT_F_MIN = 0.4;
 const DEFAULT_F_MAX = 4.0;
-const PLOT_POINTS = 120;
 const DRAG_THRESHOLD_PX = 3; // screen px a press must travel to count as a drag
 const NICE_FACTORS = [1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000];
 
@@ -25,7 +26,6 @@ const canEdit = root.dataset.canEdit === "true";
 const siteId = Number(root.dataset.siteId);
 const annotationUrl = (id) => (root.dataset.annotationUrl ? root.dataset.annotationUrl.replace("999999999", id) : null);
 
-const el = (id) => document.getElementById(id);
 const svg = el("camera-svg");
 // Through the DOM, not a style attribute: the Content-Security-Policy allows no inline style.
 svg.style.aspectRatio = `${svg.viewBox.baseVal.width} / ${svg.viewBox.baseVal.height}`;
@@ -55,15 +55,7 @@ const state = {
 
 // ---------------------------------------------------------------------------- helpers
 
-function svgEl(tag, attrs, parent) {
-  const node = document.createElementNS(SVG_NS, tag);
-  for (const [k, v] of Object.entries(attrs || {})) node.setAttribute(k, v);
-  if (parent) parent.appendChild(node);
-  return node;
-}
-
 const round3 = (v) => Math.round(v * 1000) / 1000;
-const fmt = (v, digits) => (v === null || v === undefined || !Number.isFinite(v) ? "—" : v.toFixed(digits));
 // The one time format of the UI (static/admin/admin.js), in the page's site zone.
 const when = (iso) => window.avreg.formatTime(iso);
 const samePoints = (a, b) =>
@@ -83,10 +75,6 @@ function toImage(event) {
   const m = svg.getScreenCTM().inverse();
   const p = new DOMPoint(event.clientX, event.clientY).matrixTransform(m);
   return { x: Math.min(Math.max(p.x, 0), cam.width), y: Math.min(Math.max(p.y, 0), cam.height) };
-}
-
-function clear(node) {
-  while (node.firstChild) node.removeChild(node.firstChild);
 }
 
 // ---------------------------------------------------------------------------- drawing
@@ -119,7 +107,7 @@ function drawKeypoints() {
     const title = svgEl("title", {}, g);
     title.textContent = p.name;
   }
-  if (showNames) declutterLabels(k);
+  if (showNames) declutterLabels(layers.keypoints, k, state.selected, cam);
   clear(layers.pending);
   if (state.pending) {
     svgEl("circle", {
@@ -134,48 +122,6 @@ function drawKeypoints() {
       class: "kb-cursor", d: `M${x - c} ${y} H${x - 3 * k} M${x + 3 * k} ${y} H${x + c} M${x} ${y - c} V${y - 3 * k} M${x} ${y + 3 * k} V${y + c}`,
       "stroke-width": 2 * k,
     }, layers.pending);
-  }
-}
-
-// Labels that would overlap another label or a keypoint's ring (issue 15 §3: "CC6" over
-// "BB6") move to the first free spot of eight around their point, with a leader line when
-// moved away; a label with no free spot is hidden (the point's <title> still names it).
-// The selected point's label is placed first, so it always shows.
-const LABEL_SPOTS = [[1, -1], [1, 1], [-1, -1], [-1, 1], [1, 0], [-1, 0], [0, -1.6], [0, 1.6]];
-function declutterLabels(k) {
-  const groups = [...layers.keypoints.querySelectorAll("g.kp")];
-  groups.sort((a, b) => (b.dataset.name === state.selected) - (a.dataset.name === state.selected));
-  const taken = groups.map((g) => {
-    const x = Number(g.dataset.x), y = Number(g.dataset.y), r = 7 * k;
-    return { x0: x - r, y0: y - r, x1: x + r, y1: y + r };
-  });
-  const hits = (b) => taken.some((t) => b.x0 < t.x1 && b.x1 > t.x0 && b.y0 < t.y1 && b.y1 > t.y0);
-  for (const g of groups) {
-    const text = g.querySelector("text");
-    if (!text) continue;
-    const px = Number(g.dataset.x), py = Number(g.dataset.y);
-    const w = text.getComputedTextLength ? text.getComputedTextLength() : g.dataset.name.length * 8 * k;
-    const h = 13 * k;
-    let placed = null;
-    for (const [sx, sy] of LABEL_SPOTS) {
-      const ax = sx > 0 ? 9 * k : sx < 0 ? -9 * k - w : -w / 2;
-      const ay = sy < 0 ? -9 * k * Math.abs(sy) : sy > 0 ? 9 * k * Math.abs(sy) + h * 0.8 : h * 0.35;
-      const box = { x0: px + ax - 1 * k, y0: py + ay - h * 0.85, x1: px + ax + w + 1 * k, y1: py + ay + h * 0.2 };
-      if (box.x0 < 0 || box.x1 > cam.width || box.y0 < 0 || box.y1 > cam.height) continue;
-      if (!hits(box)) {
-        placed = { ax, ay, box, moved: !(sx === 1 && sy === -1) };
-        break;
-      }
-    }
-    if (!placed) {
-      text.remove();
-      g.classList.add("label-hidden");
-      continue;
-    }
-    text.setAttribute("x", placed.ax);
-    text.setAttribute("y", placed.ay);
-    taken.push(placed.box);
-    if (placed.moved) g.classList.add("label-moved");
   }
 }
 
@@ -687,7 +633,7 @@ function showRegistration(reg) {
   }
   render();
   const range = { f_min: reg.params.f_min ?? DEFAULT_F_MIN, f_max: reg.params.f_max ?? DEFAULT_F_MAX };
-  plot(range, reg).catch(() => {});
+  plot(cam, range, reg).catch(() => {});
 }
 
 async function loadRegistrations() {
@@ -725,126 +671,6 @@ async function loadRegistrations() {
     tbody.innerHTML = '<tr class="empty"><td colspan="10" class="muted">No calibration yet.</td></tr>';
   }
   return page.items;
-}
-
-// ---------------------------------------------------------------------------- the d_pnp(f) plot
-
-function niceTicks(lo, hi, count) {
-  const span = hi - lo;
-  if (!(span > 0)) return [lo];
-  const raw = span / count;
-  const mag = 10 ** Math.floor(Math.log10(raw));
-  const step = [1, 2, 2.5, 5, 10].map((m) => m * mag).find((s) => s >= raw) || 10 * mag;
-  const out = [];
-  for (let v = Math.ceil(lo / step) * step; v <= hi + step * 1e-9; v += step) out.push(Number(v.toPrecision(12)));
-  return out;
-}
-
-async function plot(range, reg) {
-  const status = el("plot-status");
-  const chart = el("focal-plot");
-  status.textContent = "computing…";
-  let scan;
-  try {
-    const q = new URLSearchParams({ f_min: range.f_min, f_max: range.f_max, n: PLOT_POINTS });
-    // Over what the registration kept (issue 15 §3): with its outliers in, the curve's
-    // minimum is not the registration's d_pnp; the checkbox puts them back.
-    if (reg && !el("plot-all-keypoints").checked) q.set("registration_id", reg.id);
-    scan = await avreg.api("GET", `cameras/${cam.id}/focal-scan?${q}`);
-  } catch (error) {
-    chart.hidden = true;
-    status.textContent = "";
-    const p = Object.assign(document.createElement("span"), { className: "error", textContent: error.message });
-    p.dataset.field = ((error.problem && error.problem.errors) || [{ field: "form" }])[0].field;
-    status.appendChild(p);
-    throw error;
-  }
-  drawPlot(scan, reg);
-  const which = scan.registration_id
-    ? `the ${scan.n_keypoints} keypoints registration #${scan.registration_id} kept` +
-      (scan.excluded_keypoints.length ? ` (${scan.excluded_keypoints.join(", ")} rejected, left out)` : "")
-    : `all ${scan.n_keypoints} saved keypoints`;
-  status.textContent = `${scan.n} focal scales over [${scan.f_min}, ${scan.f_max}], ${which}; lowest d_pnp ${fmt(scan.best.d_pnp, 2)} px at f = ${scan.best.focal_length_scale.toFixed(3)}`;
-  status.dataset.registrationId = scan.registration_id ? String(scan.registration_id) : "";
-  return scan;
-}
-
-function drawPlot(scan, reg) {
-  const chart = el("focal-plot");
-  clear(chart);
-  chart.hidden = false;
-  const W = 640, H = 280, L = 58, R = 16, T = 14, B = 40;
-  const pts = scan.points.filter((p) => p.d_pnp !== null && Number.isFinite(p.d_pnp));
-  const ds = pts.map((p) => p.d_pnp);
-  const dMin = Math.min(...ds), dMax = Math.max(...ds);
-  // Fig. 14's values span orders of magnitude: a log axis when they do, so the valley shows.
-  const log = dMax / Math.max(dMin, 1e-9) > 30 && dMin > 0;
-  const yOf = log
-    ? (() => {
-      const a = Math.log10(Math.max(dMin, 1e-3)), b = Math.log10(dMax);
-      return (d) => T + (H - T - B) * (1 - (Math.log10(Math.max(d, 1e-3)) - a) / (b - a || 1));
-    })()
-    : (d) => T + (H - T - B) * (1 - d / (dMax || 1));
-  const xOf = (f) => L + (W - L - R) * ((f - scan.f_min) / (scan.f_max - scan.f_min));
-  chart.dataset.scale = log ? "log" : "linear";
-  chart.dataset.fMin = String(scan.f_min);
-  chart.dataset.fMax = String(scan.f_max);
-
-  const axes = svgEl("g", { class: "axes" }, chart);
-  svgEl("line", { x1: L, y1: H - B, x2: W - R, y2: H - B }, axes);
-  svgEl("line", { x1: L, y1: T, x2: L, y2: H - B }, axes);
-  for (const f of niceTicks(scan.f_min, scan.f_max, 8)) {
-    const x = xOf(f);
-    svgEl("line", { x1: x, y1: H - B, x2: x, y2: H - B + 4 }, axes);
-    svgEl("line", { x1: x, y1: T, x2: x, y2: H - B, class: "grid" }, axes);
-    const t = svgEl("text", { x, y: H - B + 16, "text-anchor": "middle" }, axes);
-    t.textContent = String(f);
-  }
-  const yTicks = log
-    ? (() => {
-      const out = [];
-      for (let e = Math.floor(Math.log10(Math.max(dMin, 1e-3))); e <= Math.ceil(Math.log10(dMax)); e++) {
-        for (const m of [1, 2, 5]) {
-          const v = m * 10 ** e;
-          if (v >= dMin * 0.999 && v <= dMax * 1.001) out.push(v);
-        }
-      }
-      return out;
-    })()
-    : niceTicks(0, dMax, 5);
-  for (const d of yTicks) {
-    const y = yOf(d);
-    svgEl("line", { x1: L - 4, y1: y, x2: L, y2: y }, axes);
-    svgEl("line", { x1: L, y1: y, x2: W - R, y2: y, class: "grid" }, axes);
-    const t = svgEl("text", { x: L - 7, y: y + 4, "text-anchor": "end" }, axes);
-    t.textContent = d >= 100 ? d.toFixed(0) : String(Number(d.toPrecision(3)));
-  }
-  const xl = svgEl("text", { x: (L + W - R) / 2, y: H - 6, "text-anchor": "middle", class: "label" }, axes);
-  xl.textContent = "focal length scale f = fx / image height";
-  const yl = svgEl("text", { x: 14, y: (T + H - B) / 2, "text-anchor": "middle", class: "label", transform: `rotate(-90 14 ${(T + H - B) / 2})` }, axes);
-  yl.textContent = log ? "d_pnp (px, log scale)" : "d_pnp (px)";
-
-  const d = pts.map((p, i) => `${i ? "L" : "M"}${xOf(p.focal_length_scale).toFixed(2)} ${yOf(p.d_pnp).toFixed(2)}`).join(" ");
-  svgEl("path", { id: "focal-curve", d, class: "curve", "data-points": String(pts.length) }, chart);
-
-  // The evaluations the calibration made (Algorithm 1's f2, f3 pairs; auto's iterates).
-  if (reg && reg.search_trace) {
-    const trace = svgEl("g", { class: "trace" }, chart);
-    for (const [f, dp] of reg.search_trace) {
-      if (f < scan.f_min || f > scan.f_max || !Number.isFinite(dp)) continue;
-      svgEl("circle", { cx: xOf(f), cy: yOf(Math.min(Math.max(dp, dMin), dMax)), r: 2.5 }, trace);
-    }
-  }
-  if (reg) {
-    const f = reg.focal_length_scale;
-    const g = svgEl("g", { id: "focal-chosen", class: "chosen", "data-f": String(f) }, chart);
-    const inside = f >= scan.f_min && f <= scan.f_max;
-    const x = xOf(Math.min(Math.max(f, scan.f_min), scan.f_max));
-    g.dataset.x = String(x);
-    svgEl("line", { x1: x, y1: T, x2: x, y2: H - B }, g);
-    const label = svgEl("text", { x: x + (x > W - 140 ? -6 : 6), y: T + 12, "text-anchor": x > W - 140 ? "end" : "start" }, g);
-    label.textContent = `f = ${f.toFixed(3)}, d_pnp = ${reg.d_pnp.toFixed(2)} px${inside ? "" : " (outside the plotted range)"}`;
-  }
 }
 
 // ---------------------------------------------------------------------------- anomaly marks
@@ -1100,8 +926,8 @@ async function start() {
   el("show-hidden-marks").addEventListener("change", drawMarks);
   el("photo-slider").addEventListener("input", (e) => showPhoto(Number(e.target.value)));
   el("photo-latest").addEventListener("click", () => showPhoto(state.photos.length - 1));
-  el("plot-button").addEventListener("click", () => plot(formRange(), state.registration).catch(() => {}));
-  el("plot-all-keypoints").addEventListener("change", () => plot(formRange(), state.registration).catch(() => {}));
+  el("plot-button").addEventListener("click", () => plot(cam, formRange(), state.registration).catch(() => {}));
+  el("plot-all-keypoints").addEventListener("change", () => plot(cam, formRange(), state.registration).catch(() => {}));
   el("registrations").addEventListener("click", (e) => {
     const tr = e.target.closest("tr[data-registration-id]");
     if (!tr) return;
