@@ -30,6 +30,7 @@ const COLORS = {
   frustum: 0xffa028,
   frustumSelected: 0x33c3ff,
   background: 0x141a22,
+  outline: 0x00ffc8, // the site model's edges when seen from a camera
 };
 const QUALITY_INTERVAL_MS = 200; // the server's d_av while the view moves, at most this often
 const PHOTO_MAX_SIDE = 1024;
@@ -208,7 +209,7 @@ function setModelLook(look) {
     if (outline && !o.userData.edges) {
       const edges = new THREE.LineSegments(
         new THREE.EdgesGeometry(o.geometry, 25),
-        new THREE.LineBasicMaterial({ color: 0x9be9ff, transparent: true, opacity: 0.7, depthWrite: false })
+        new THREE.LineBasicMaterial({ color: COLORS.outline, depthWrite: false })
       );
       edges.name = "model-outline";
       edges.renderOrder = 15;
@@ -296,7 +297,7 @@ const iconTexture = canvasTexture((ctx, w) => {
 
 const ringTexture = canvasTexture((ctx, w) => {
   ctx.strokeStyle = "#fff";
-  ctx.lineWidth = w * 0.09; // thin: the rings mark points without hiding the scene (issue 15 §3)
+  ctx.lineWidth = w * 0.14; // smaller rings mark points without hiding the scene (issue 15 §3)
   ctx.beginPath();
   ctx.arc(w / 2, w / 2, w * 0.4, 0, 2 * Math.PI);
   ctx.stroke();
@@ -331,10 +332,10 @@ function buildKeypoints(bundle) {
     new THREE.PointsMaterial({
       color: COLORS.keypoint,
       map: ringTexture,
-      size: 14,
+      size: 16,
       sizeAttenuation: false,
       transparent: true,
-      opacity: 0.8,
+      opacity: 0.9,
       alphaTest: 0.3,
       depthTest: false,
       depthWrite: false,

@@ -353,7 +353,7 @@ def test_the_site_model_is_drawn_in_the_registration_frame(live_server, signed_i
     img = canvas_pixels(page)
     r, g, b = img[..., 0], img[..., 1], img[..., 2]
     assert len(blobs((r > 50) & (g < 25) & (b < 25), min_pixels=30)) == 0  # no solid red box
-    edges = (r > 90) & (r < 200) & (g > 170) & (b > 170)
+    edges = (r < 60) & (g > 200) & (b > 150) & (b < 240)  # the outline's aquamarine
     ys, xs = np.nonzero(edges)
     assert len(xs) > 30
     centre = np.array([xs.mean() + 0.5, ys.mean() + 0.5])
