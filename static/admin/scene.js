@@ -209,7 +209,7 @@ function setModelLook(look) {
     if (outline && !o.userData.edges) {
       const edges = new THREE.LineSegments(
         new THREE.EdgesGeometry(o.geometry, 25),
-        new THREE.LineBasicMaterial({ color: COLORS.outline, depthWrite: false })
+        new THREE.LineBasicMaterial({ color: COLORS.outline }) // writes depth: the photo stays behind it
       );
       edges.name = "model-outline";
       edges.renderOrder = 15;
