@@ -305,7 +305,6 @@ def test_screenshot_of_the_overview(live_server, new_page):
         load_demo(
             session,
             storage=live_server.app.extensions["storage"],
-            queue=live_server.app.extensions["jobs"],  # immediate: the photos are inferred
             tunnel=False,
             timezone="Europe/Paris",
         )
