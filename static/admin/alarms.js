@@ -21,18 +21,8 @@
     return node ? JSON.parse(node.textContent) : { sites: {}, assets: {} };
   }
 
-  const pad = (n) => String(n).padStart(2, "0");
-  function fmtTime(iso) {
-    if (!iso) return "—";
-    const d = new Date(iso);
-    if (Number.isNaN(d.getTime())) return iso;
-    return `${d.getFullYear()}-${pad(d.getMonth() + 1)}-${pad(d.getDate())} ` +
-      `${pad(d.getHours())}:${pad(d.getMinutes())}:${pad(d.getSeconds())}`;
-  }
-  function timeCell(td, iso) {
-    td.textContent = fmtTime(iso);
-    if (iso) td.title = iso;
-  }
+  const fmtTime = (iso) => avreg.formatTime(iso);
+  const timeCell = (td, iso) => avreg.timeText(td, iso);
 
   function badge(text, kind) {
     const span = document.createElement("span");
@@ -149,6 +139,8 @@
     let loading = 0;
     let buffered = new Set(); // alarm ids whose events came while a page was loading
     let generation = 0;
+    const focusId = Number((window.location.hash.match(/^#alarm-(\d+)$/) || [])[1] || 0);
+    let focused = false;
     let shelfTimer = null;
 
     // -- filters
@@ -236,6 +228,7 @@
       tr.dataset.alarmId = a.id;
       tr.dataset.state = a.state;
       tr.className = `alarm prio-${a.priority} ${a.active ? "active" : "cleared"}` +
+        (a.id === focusId ? " focus" : "") +
         (a.acknowledged ? " acked" : " unacked") + (isShelved(a) ? " shelved" : "") +
         (a.suppressed ? " suppressed" : "");
       const prio = slot(tr, "priority");
@@ -417,6 +410,13 @@
         }
         nextCursor = page.next_cursor;
         more.hidden = !nextCursor;
+        // Arrived from the overview's link (#alarm-<id>): that alarm, opened, in view.
+        if (focusId && !focused && rows.has(focusId)) {
+          focused = true;
+          const entry = rows.get(focusId);
+          if (!entry.detail) toggle(entry);
+          entry.tr.scrollIntoView({ block: "center" });
+        }
       } catch (e) {
         if (mine !== generation) return;
         if (e.problem && e.problem.errors) showErrors(form, e);
@@ -496,7 +496,8 @@
 
     // -- the alarm dialog of paper 001 §5.3: Acknowledge (its OK), Dismiss, Teleport
     const dialogs = document.getElementById("alarm-dialogs");
-    const MAX_DIALOGS = 4;
+    const MAX_DIALOGS = 2; // shown at once; the rest are counted in one line
+    const MAX_KEPT = 50;
 
     function showDialog(alarm) {
       if (alarm.acknowledged || alarm.suppressed || isShelved(alarm)) return;
@@ -511,21 +512,60 @@
       slot(box, "condition").textContent = alarm.condition.replace(/_/g, " ");
       slot(box, "message").textContent = alarm.message;
       dialogs.prepend(box);
-      const extra = [...dialogs.querySelectorAll(".alarm-dialog")].slice(MAX_DIALOGS);
-      extra.forEach((d) => d.remove()); // the console lists them all anyway
+      const all = [...dialogs.querySelectorAll(".alarm-dialog")];
+      all.slice(MAX_KEPT).forEach((d) => d.remove()); // the console lists them all anyway
+      groupDialogs();
     }
 
     function dismissDialog(id, always) {
       const box = dialogs.querySelector(`[data-alarm-id="${id}"]`);
       if (box && always) box.remove();
+      groupDialogs();
+    }
+
+    // Toasts are grouped (issue 15 §3): the newest MAX_DIALOGS shown, the others counted by
+    // priority in one line; the console leaves room for them so the table stays visible.
+    function groupDialogs() {
+      const all = [...dialogs.querySelectorAll(".alarm-dialog")];
+      all.forEach((d, i) => (d.hidden = i >= MAX_DIALOGS));
+      const rest = all.slice(MAX_DIALOGS);
+      let line = dialogs.querySelector(".alarm-dialog-more");
+      if (!rest.length) {
+        if (line) line.remove();
+      } else {
+        if (!line) {
+          line = document.createElement("div");
+          line.className = "alarm-dialog-more card";
+          const text = document.createElement("span");
+          const all = document.createElement("button");
+          all.type = "button";
+          all.dataset.action = "dialog-dismiss-all";
+          all.textContent = "Dismiss all";
+          line.append(text, " ", all);
+          dialogs.append(line);
+        }
+        const counts = {};
+        for (const d of rest) counts[d._alarm.priority] = (counts[d._alarm.priority] || 0) + 1;
+        const by = ["critical", "high", "medium", "low"].filter((p) => counts[p]).map((p) => `${counts[p]} ${p}`);
+        line.firstChild.textContent = `+${rest.length} more alarm${rest.length === 1 ? "" : "s"} waiting (${by.join(", ")}) — in the table`;
+      }
+      root.classList.toggle("with-dialogs", all.length > 0);
     }
 
     dialogs.addEventListener("click", (e) => {
       const button = e.target.closest("button[data-action]");
       if (!button) return;
+      if (button.dataset.action === "dialog-dismiss-all") {
+        dialogs.replaceChildren();
+        groupDialogs();
+        return;
+      }
       const box = button.closest(".alarm-dialog");
       const alarm = box._alarm;
-      if (button.dataset.action === "dialog-dismiss") box.remove();
+      if (button.dataset.action === "dialog-dismiss") {
+        box.remove();
+        groupDialogs();
+      }
       else if (button.dataset.action === "dialog-teleport") teleport(alarm);
       else if (button.dataset.action === "dialog-ack") {
         const entry = rows.get(alarm.id) || { alarm, tr: box, detail: null };
@@ -703,18 +743,47 @@
   const PAGE = 50;
   const WINDOW = 1000; // ids per read while paging back through a filtered log
 
+  // One readable line per event type, with names instead of ids (issue 15 §3); the raw
+  // JSON stays one click away under it.
   function summary(type, d) {
+    const L = labels();
+    const assetOf = (id) => (L.assets && L.assets[id] ? L.assets[id].name : id != null ? `asset ${id}` : "");
+    const siteOf = (id) => (L.sites && L.sites[id] ? L.sites[id] : id != null ? `site ${id}` : "");
+    const cameraOf = (id) => {
+      const c = L.cameras && L.cameras[id];
+      return c ? `${c.name} (${assetOf(c.asset_id)})` : id != null ? `camera ${id}` : "";
+    };
+    const pct = (v) => (v == null ? "" : `, confidence ${Math.round(v * 100)} %`);
     if (type.startsWith("alarm.")) {
-      return `${d.action || type.slice(6)} · alarm ${d.id} · ${d.priority || ""} · ${d.message || ""}`;
+      const action = d.action || type.slice(6);
+      const what = [d.priority, assetOf(d.asset_id), (d.condition || "").replace(/_/g, " ")].filter(Boolean).join(" · ");
+      return `Alarm #${d.id} ${action}: ${what}${d.message ? " — " + d.message : ""}`;
     }
-    if (type === "scada.state") return `${d.tag}: ${d.state} (quality ${d.quality}, ${d.source})`;
+    if (type === "scada.state") {
+      return `${assetOf(d.asset_id)} (${d.tag}): SCADA ${d.state}` +
+        `${d.quality && d.quality !== "good" ? `, quality ${d.quality}` : ""}, from ${d.source}`;
+    }
     if (type === "state.inferred") {
-      const angle = d.angle_deg == null ? "" : `, ${Number(d.angle_deg).toFixed(1)}°`;
-      return `asset ${d.asset_id}: ${d.state || "unusable"}${angle}` +
-        (d.confidence == null ? "" : `, confidence ${Math.round(d.confidence * 100)} %`);
+      const seen = d.usable === false || !d.state ? `unusable${d.reason ? " (" + d.reason + ")" : ""}` : d.state;
+      const angle = d.angle_deg == null || d.usable === false ? "" : `, ${Number(d.angle_deg).toFixed(1)}°`;
+      return `${assetOf(d.asset_id)} seen ${seen} by ${cameraOf(d.camera_id)}${angle}${d.usable === false ? "" : pct(d.confidence)}`;
     }
-    if (type === "photo.created") return `camera ${d.camera_id}: photo ${d.id || d.photo_id}`;
-    const text = JSON.stringify(d);
+    if (type === "photo.created") {
+      return `${cameraOf(d.camera_id)}: new photo #${d.photo_id || d.id}` +
+        (d.captured_at ? `, captured ${fmtTime(d.captured_at)}` : "");
+    }
+    if (type === "registration.updated") {
+      const dp = d.d_pnp == null ? "" : `, d_pnp ${Number(d.d_pnp).toFixed(2)} px`;
+      const f = d.focal_length_scale == null ? "" : `, f = ${Number(d.focal_length_scale).toFixed(3)}`;
+      return `${cameraOf(d.camera_id)}: registered (${d.method || "?"})${dp}${f}`;
+    }
+    if (type.startsWith("annotation.")) {
+      const action = type.slice(11);
+      const where = [siteOf(d.site_id), d.camera_id != null ? cameraOf(d.camera_id) : ""].filter(Boolean).join(", ");
+      const extra = d.changes ? ` — changed ${Object.keys(d.changes).join(", ")}` : "";
+      return `Annotation ${action}: "${d.label || d.annotation_id}" (${[d.severity, d.status].filter(Boolean).join(", ")}) on ${where}${extra}`;
+    }
+    const text = Object.entries(d).map(([k, v]) => `${k.replace(/_/g, " ")} ${typeof v === "object" ? JSON.stringify(v) : v}`).join(", ");
     return text.length > 160 ? text.slice(0, 157) + "…" : text;
   }
 

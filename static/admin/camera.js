@@ -5,11 +5,12 @@
 // Coordinates: the photo SVG's viewBox is the image in pixels (0 0 width height), origin at
 // the top-left pixel's corner, x right, y down (DESIGN §4), so a pointer position maps to
 // image pixels by the SVG's own screen transform, exactly, at any display scale.
+import { clear, el, svgEl } from "./camera/dom.js";
+import { declutterLabels } from "./camera/labels.js";
+import { plot } from "./camera/plot.js";
 
-const SVG_NS = "http://www.w3.org/2000/svg";
 const DEFAULT_F_MIN = 0.4;
 const DEFAULT_F_MAX = 4.0;
-const PLOT_POINTS = 120;
 const DRAG_THRESHOLD_PX = 3; // screen px a press must travel to count as a drag
 const NICE_FACTORS = [1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000];
 
@@ -25,7 +26,6 @@ const canEdit = root.dataset.canEdit === "true";
 const siteId = Number(root.dataset.siteId);
 const annotationUrl = (id) => (root.dataset.annotationUrl ? root.dataset.annotationUrl.replace("999999999", id) : null);
 
-const el = (id) => document.getElementById(id);
 const svg = el("camera-svg");
 // Through the DOM, not a style attribute: the Content-Security-Policy allows no inline style.
 svg.style.aspectRatio = `${svg.viewBox.baseVal.width} / ${svg.viewBox.baseVal.height}`;
@@ -42,6 +42,7 @@ const state = {
   saved: [], // the same, as last read from or written to the server
   selected: null, // name of the selected keypoint
   pending: null, // {x, y}: a click waiting for its name
+  cursor: null, // {x, y}: the keyboard's crosshair (arrow keys move it, Enter places a point)
   registration: null, // the registration shown (API shape)
   registrations: [],
   photos: [], // oldest first (the slider runs left = oldest to right = newest)
@@ -54,19 +55,9 @@ const state = {
 
 // ---------------------------------------------------------------------------- helpers
 
-function svgEl(tag, attrs, parent) {
-  const node = document.createElementNS(SVG_NS, tag);
-  for (const [k, v] of Object.entries(attrs || {})) node.setAttribute(k, v);
-  if (parent) parent.appendChild(node);
-  return node;
-}
-
 const round3 = (v) => Math.round(v * 1000) / 1000;
-const fmt = (v, digits) => (v === null || v === undefined || !Number.isFinite(v) ? "—" : v.toFixed(digits));
-const when = (iso) => {
-  const d = new Date(iso);
-  return Number.isNaN(d.getTime()) ? iso : d.toLocaleString(undefined, { dateStyle: "medium", timeStyle: "medium" });
-};
+// The one time format of the UI (static/admin/admin.js), in the page's site zone.
+const when = (iso) => window.avreg.formatTime(iso);
 const samePoints = (a, b) =>
   a.length === b.length &&
   a.every((p, i) => p.name === b[i].name && Math.abs(p.x - b[i].x) < 1e-6 && Math.abs(p.y - b[i].y) < 1e-6);
@@ -84,10 +75,6 @@ function toImage(event) {
   const m = svg.getScreenCTM().inverse();
   const p = new DOMPoint(event.clientX, event.clientY).matrixTransform(m);
   return { x: Math.min(Math.max(p.x, 0), cam.width), y: Math.min(Math.max(p.y, 0), cam.height) };
-}
-
-function clear(node) {
-  while (node.firstChild) node.removeChild(node.firstChild);
 }
 
 // ---------------------------------------------------------------------------- drawing
@@ -117,12 +104,23 @@ function drawKeypoints() {
       const t = svgEl("text", { x: 9 * k, y: -9 * k, "font-size": 13 * k, "stroke-width": 3 * k }, g);
       t.textContent = p.name;
     }
+    const title = svgEl("title", {}, g);
+    title.textContent = p.name;
   }
+  if (showNames) declutterLabels(layers.keypoints, k, state.selected, cam);
   clear(layers.pending);
   if (state.pending) {
     svgEl("circle", {
       class: "pending", cx: state.pending.x, cy: state.pending.y, r: 7 * k, "stroke-width": 2 * k,
       "stroke-dasharray": `${3 * k} ${2 * k}`,
+    }, layers.pending);
+  }
+  if (state.cursor && !state.pending) {
+    const { x, y } = state.cursor;
+    const c = 14 * k;
+    svgEl("path", {
+      class: "kb-cursor", d: `M${x - c} ${y} H${x - 3 * k} M${x + 3 * k} ${y} H${x + c} M${x} ${y - c} V${y - 3 * k} M${x} ${y + 3 * k} V${y + c}`,
+      "stroke-width": 2 * k,
     }, layers.pending);
   }
 }
@@ -369,6 +367,48 @@ function installEditing() {
     render();
   });
 
+  // The keyboard (issue 15 §3), with the photo focused: arrows move the crosshair, or the
+  // selected point; Shift ×10, Alt one pixel; Enter or Space places a point at the
+  // crosshair (the name picker opens); [ and ] select the previous / next point; Escape
+  // lets go of the selection and the crosshair.
+  svg.addEventListener("keydown", (e) => {
+    if (state.markMode || state.pending) return;
+    const arrows = { ArrowLeft: [-1, 0], ArrowRight: [1, 0], ArrowUp: [0, -1], ArrowDown: [0, 1] };
+    const step = e.altKey ? 1 : Math.max(cam.width, cam.height) * (e.shiftKey ? 0.05 : 0.005);
+    if (arrows[e.key]) {
+      e.preventDefault();
+      const [dx, dy] = arrows[e.key];
+      const clampX = (v) => round3(Math.min(Math.max(v, 0), cam.width));
+      const clampY = (v) => round3(Math.min(Math.max(v, 0), cam.height));
+      const p = state.selected && state.points.find((q) => q.name === state.selected);
+      if (p) {
+        p.x = clampX(p.x + dx * step);
+        p.y = clampY(p.y + dy * step);
+        render();
+      } else {
+        const c = state.cursor || { x: cam.width / 2, y: cam.height / 2 };
+        state.cursor = { x: clampX(c.x + dx * step), y: clampY(c.y + dy * step) };
+        svg.dataset.cursor = `${state.cursor.x},${state.cursor.y}`;
+        drawKeypoints();
+      }
+    } else if ((e.key === "Enter" || e.key === " ") && !state.selected) {
+      e.preventDefault();
+      openPicker(state.cursor || { x: cam.width / 2, y: cam.height / 2 });
+    } else if (e.key === "[" || e.key === "]") {
+      e.preventDefault();
+      if (!state.points.length) return;
+      const i = state.points.findIndex((q) => q.name === state.selected);
+      const n = state.points.length;
+      const next = e.key === "]" ? (i + 1) % n : (i <= 0 ? n - 1 : i - 1);
+      select(state.points[next].name);
+    } else if (e.key === "Escape") {
+      state.cursor = null;
+      delete svg.dataset.cursor;
+      if (state.selected) select(null);
+      else drawKeypoints();
+    }
+  });
+
   el("kp-add").addEventListener("click", addPending);
   el("kp-cancel").addEventListener("click", closePicker);
   el("kp-name").addEventListener("keydown", (e) => {
@@ -593,7 +633,7 @@ function showRegistration(reg) {
   }
   render();
   const range = { f_min: reg.params.f_min ?? DEFAULT_F_MIN, f_max: reg.params.f_max ?? DEFAULT_F_MAX };
-  plot(range, reg).catch(() => {});
+  plot(cam, range, reg).catch(() => {});
 }
 
 async function loadRegistrations() {
@@ -631,118 +671,6 @@ async function loadRegistrations() {
     tbody.innerHTML = '<tr class="empty"><td colspan="10" class="muted">No calibration yet.</td></tr>';
   }
   return page.items;
-}
-
-// ---------------------------------------------------------------------------- the d_pnp(f) plot
-
-function niceTicks(lo, hi, count) {
-  const span = hi - lo;
-  if (!(span > 0)) return [lo];
-  const raw = span / count;
-  const mag = 10 ** Math.floor(Math.log10(raw));
-  const step = [1, 2, 2.5, 5, 10].map((m) => m * mag).find((s) => s >= raw) || 10 * mag;
-  const out = [];
-  for (let v = Math.ceil(lo / step) * step; v <= hi + step * 1e-9; v += step) out.push(Number(v.toPrecision(12)));
-  return out;
-}
-
-async function plot(range, reg) {
-  const status = el("plot-status");
-  const chart = el("focal-plot");
-  status.textContent = "computing…";
-  let scan;
-  try {
-    const q = new URLSearchParams({ f_min: range.f_min, f_max: range.f_max, n: PLOT_POINTS });
-    scan = await avreg.api("GET", `cameras/${cam.id}/focal-scan?${q}`);
-  } catch (error) {
-    chart.hidden = true;
-    status.textContent = "";
-    const p = Object.assign(document.createElement("span"), { className: "error", textContent: error.message });
-    p.dataset.field = ((error.problem && error.problem.errors) || [{ field: "form" }])[0].field;
-    status.appendChild(p);
-    throw error;
-  }
-  drawPlot(scan, reg);
-  status.textContent = `${scan.n} focal scales over [${scan.f_min}, ${scan.f_max}], ${scan.n_keypoints} keypoints; lowest d_pnp ${fmt(scan.best.d_pnp, 2)} px at f = ${scan.best.focal_length_scale.toFixed(3)}`;
-  return scan;
-}
-
-function drawPlot(scan, reg) {
-  const chart = el("focal-plot");
-  clear(chart);
-  chart.hidden = false;
-  const W = 640, H = 280, L = 58, R = 16, T = 14, B = 40;
-  const pts = scan.points.filter((p) => p.d_pnp !== null && Number.isFinite(p.d_pnp));
-  const ds = pts.map((p) => p.d_pnp);
-  const dMin = Math.min(...ds), dMax = Math.max(...ds);
-  // Fig. 14's values span orders of magnitude: a log axis when they do, so the valley shows.
-  const log = dMax / Math.max(dMin, 1e-9) > 30 && dMin > 0;
-  const yOf = log
-    ? (() => {
-      const a = Math.log10(Math.max(dMin, 1e-3)), b = Math.log10(dMax);
-      return (d) => T + (H - T - B) * (1 - (Math.log10(Math.max(d, 1e-3)) - a) / (b - a || 1));
-    })()
-    : (d) => T + (H - T - B) * (1 - d / (dMax || 1));
-  const xOf = (f) => L + (W - L - R) * ((f - scan.f_min) / (scan.f_max - scan.f_min));
-  chart.dataset.scale = log ? "log" : "linear";
-  chart.dataset.fMin = String(scan.f_min);
-  chart.dataset.fMax = String(scan.f_max);
-
-  const axes = svgEl("g", { class: "axes" }, chart);
-  svgEl("line", { x1: L, y1: H - B, x2: W - R, y2: H - B }, axes);
-  svgEl("line", { x1: L, y1: T, x2: L, y2: H - B }, axes);
-  for (const f of niceTicks(scan.f_min, scan.f_max, 8)) {
-    const x = xOf(f);
-    svgEl("line", { x1: x, y1: H - B, x2: x, y2: H - B + 4 }, axes);
-    svgEl("line", { x1: x, y1: T, x2: x, y2: H - B, class: "grid" }, axes);
-    const t = svgEl("text", { x, y: H - B + 16, "text-anchor": "middle" }, axes);
-    t.textContent = String(f);
-  }
-  const yTicks = log
-    ? (() => {
-      const out = [];
-      for (let e = Math.floor(Math.log10(Math.max(dMin, 1e-3))); e <= Math.ceil(Math.log10(dMax)); e++) {
-        for (const m of [1, 2, 5]) {
-          const v = m * 10 ** e;
-          if (v >= dMin * 0.999 && v <= dMax * 1.001) out.push(v);
-        }
-      }
-      return out;
-    })()
-    : niceTicks(0, dMax, 5);
-  for (const d of yTicks) {
-    const y = yOf(d);
-    svgEl("line", { x1: L - 4, y1: y, x2: L, y2: y }, axes);
-    svgEl("line", { x1: L, y1: y, x2: W - R, y2: y, class: "grid" }, axes);
-    const t = svgEl("text", { x: L - 7, y: y + 4, "text-anchor": "end" }, axes);
-    t.textContent = d >= 100 ? d.toFixed(0) : String(Number(d.toPrecision(3)));
-  }
-  const xl = svgEl("text", { x: (L + W - R) / 2, y: H - 6, "text-anchor": "middle", class: "label" }, axes);
-  xl.textContent = "focal length scale f = fx / image height";
-  const yl = svgEl("text", { x: 14, y: (T + H - B) / 2, "text-anchor": "middle", class: "label", transform: `rotate(-90 14 ${(T + H - B) / 2})` }, axes);
-  yl.textContent = log ? "d_pnp (px, log scale)" : "d_pnp (px)";
-
-  const d = pts.map((p, i) => `${i ? "L" : "M"}${xOf(p.focal_length_scale).toFixed(2)} ${yOf(p.d_pnp).toFixed(2)}`).join(" ");
-  svgEl("path", { id: "focal-curve", d, class: "curve", "data-points": String(pts.length) }, chart);
-
-  // The evaluations the calibration made (Algorithm 1's f2, f3 pairs; auto's iterates).
-  if (reg && reg.search_trace) {
-    const trace = svgEl("g", { class: "trace" }, chart);
-    for (const [f, dp] of reg.search_trace) {
-      if (f < scan.f_min || f > scan.f_max || !Number.isFinite(dp)) continue;
-      svgEl("circle", { cx: xOf(f), cy: yOf(Math.min(Math.max(dp, dMin), dMax)), r: 2.5 }, trace);
-    }
-  }
-  if (reg) {
-    const f = reg.focal_length_scale;
-    const g = svgEl("g", { id: "focal-chosen", class: "chosen", "data-f": String(f) }, chart);
-    const inside = f >= scan.f_min && f <= scan.f_max;
-    const x = xOf(Math.min(Math.max(f, scan.f_min), scan.f_max));
-    g.dataset.x = String(x);
-    svgEl("line", { x1: x, y1: T, x2: x, y2: H - B }, g);
-    const label = svgEl("text", { x: x + (x > W - 140 ? -6 : 6), y: T + 12, "text-anchor": x > W - 140 ? "end" : "start" }, g);
-    label.textContent = `f = ${f.toFixed(3)}, d_pnp = ${reg.d_pnp.toFixed(2)} px${inside ? "" : " (outside the plotted range)"}`;
-  }
 }
 
 // ---------------------------------------------------------------------------- anomaly marks
@@ -998,7 +926,8 @@ async function start() {
   el("show-hidden-marks").addEventListener("change", drawMarks);
   el("photo-slider").addEventListener("input", (e) => showPhoto(Number(e.target.value)));
   el("photo-latest").addEventListener("click", () => showPhoto(state.photos.length - 1));
-  el("plot-button").addEventListener("click", () => plot(formRange(), state.registration).catch(() => {}));
+  el("plot-button").addEventListener("click", () => plot(cam, formRange(), state.registration).catch(() => {}));
+  el("plot-all-keypoints").addEventListener("change", () => plot(cam, formRange(), state.registration).catch(() => {}));
   el("registrations").addEventListener("click", (e) => {
     const tr = e.target.closest("tr[data-registration-id]");
     if (!tr) return;
