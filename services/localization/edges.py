@@ -1,0 +1,343 @@
+"""Model-based edge alignment (`detector="edges"`): drift correction across the photo ↔ render
+gap of an untextured model.
+
+A grey render of a textureless mesh shares almost nothing with a photo but *where the
+geometry's edges are*: silhouettes (depth discontinuities) and creases (normal
+discontinuities). Those are read off the XYZ map, not the render's shading, lifted to 3D, and
+aligned to the photo's edges by an oriented distance transform (chamfer matching with edge
+orientation, point-to-line ICP), coarse to fine, from several hypotheses:
+
+1. model edges: Canny on the XYZ map's camera-frame normals and log-depth (the render's grey
+   values are not used), each sampled pixel lifted to the world point of its nearer side, with
+   its image normal direction (structure tensor of the geometry image);
+2. photo edges: Canny of the blurred grey photo at three blurs (σ = 4, 2, 1.2 px), split into
+   `BINS` orientation bins mod 180°; per bin the distance transform of the photo edges of that
+   bin and its two neighbours, with the nearest edge pixel (`cv2.distanceTransformWithLabels`);
+3. hypotheses: the image shifts (±`SHIFT_RANGE` px) with the lowest truncated oriented chamfer
+   cost at the coarsest blur, each turned into a camera rotation;
+4. each hypothesis: point-to-line ICP at each blur (the nearest same-orientation photo edge of
+   every projected model point, Tukey-weighted Gauss–Newton on the distance across the model
+   edge, `dense.fit_pose` — paper 002 §4.7's reprojection error, eq. of §4.9, restricted to
+   the edge normal since an edge point fixes nothing along its edge);
+5. the best hypothesis by inlier share at the finest level; refused when the share is low,
+   the fit's rotation is uncertain (`dense.rotation_std_deg` of the Gauss–Newton Hessian:
+   edges all parallel), or another hypothesis ends at a different pose almost as well.
+
+The result carries the photo and model edge points at the answer (`debug`), so a UI can draw
+the overlay before and after.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from services.geometry.camera import project_points
+from services.localization import dense
+
+BINS = 8  # orientation bins over 180°; a model point looks in its bin and both neighbours
+LEVELS = ((4.0, 20.0), (2.0, 8.0), (1.2, 4.0))  # (photo blur σ px, ICP truncation px)
+SHIFT_RANGE = 64  # px: image shifts searched for hypotheses (the drift: 1–3 % and 0.5–2°)
+SHIFT_STEP = 4
+HYPOTHESES = 4
+ICP_ITERATIONS = 4  # per level
+INLIER_PX = 2.0
+MAX_POINTS = 1500
+STEP = 4  # px: one model edge point per STEP×STEP cell
+# Canny thresholds on the Sobel of the geometry image (normals × 100, log-depth × 400)
+CREASE_LOW, CREASE_HIGH = 60, 140
+DEPTH_LOW, DEPTH_HIGH = 60, 120
+
+
+@dataclass(frozen=True)
+class ModelEdges:
+    xy: np.ndarray  # (n, 2) px at the drifted pose
+    points_world: np.ndarray  # (n, 3)
+    normal: np.ndarray  # (n, 2) unit image normal of the edge (mod sign)
+    silhouette: np.ndarray  # (n,) bool: depth discontinuity (else a crease)
+
+
+@dataclass(frozen=True)
+class PhotoEdges:
+    """One blur level: per orientation bin, distance to the nearest photo edge of that
+    orientation (±1 bin) and that edge pixel's centre."""
+
+    dist: np.ndarray  # (BINS, H, W) float32
+    nearest: np.ndarray  # (BINS, H, W, 2) float32 px
+    mask: np.ndarray  # (H, W) uint8 edge map
+
+
+def _nan_blur(img: np.ndarray, valid: np.ndarray, sigma: float) -> np.ndarray:
+    w = cv2.GaussianBlur(valid.astype(np.float32), (0, 0), sigma)
+    out = np.empty_like(img, dtype=np.float32)
+    for c in range(img.shape[2]):
+        out[..., c] = cv2.GaussianBlur(np.where(valid, img[..., c], 0).astype(np.float32),
+                                       (0, 0), sigma)  # fmt: skip
+    return out / np.maximum(w, 1e-6)[..., None]
+
+
+def model_edges(xyz: np.ndarray, R: np.ndarray, t: np.ndarray, *, max_points: int = MAX_POINTS,
+                step: int = STEP) -> ModelEdges:  # fmt: skip
+    """Silhouette and crease edge points of the XYZ map seen from (R, t) (module docstring 1)."""
+    h, w = xyz.shape[:2]
+    valid = np.all(np.isfinite(xyz), axis=2)
+    empty = ModelEdges(np.zeros((0, 2)), np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0, bool))
+    if valid.sum() < 16:
+        return empty
+    cam = np.where(valid[..., None], np.nan_to_num(xyz).astype(np.float64) @ R.T + t, 0.0)
+    depth = np.where(valid, cam[..., 2], np.nan)
+    far = np.nanmax(depth) * 1.5
+    logd = np.log(np.where(valid, np.maximum(depth, 1e-9), far))
+    # normals from the smoothed camera-frame XYZ (the mesh is noisy at the pixel scale)
+    sm = _nan_blur(cam.astype(np.float32), valid, 1.5)
+    du = np.gradient(sm, axis=1)
+    dv = np.gradient(sm, axis=0)
+    n = np.cross(du, dv)
+    n /= np.maximum(np.linalg.norm(n, axis=2, keepdims=True), 1e-12)
+    n = np.where(valid[..., None], n, 0.0)
+    geo = np.concatenate([n * 100.0, (logd * 400.0)[..., None]], axis=2).astype(np.float32)
+    geo = cv2.GaussianBlur(geo, (0, 0), 1.0)
+    gx = np.stack([cv2.Sobel(geo[..., c], cv2.CV_32F, 1, 0) for c in range(4)], 2)
+    gy = np.stack([cv2.Sobel(geo[..., c], cv2.CV_32F, 0, 1) for c in range(4)], 2)
+    # crease edges: Canny (hysteresis, non-maximum suppression) on the normal map;
+    # silhouettes: on log-depth, a jump of more than a few % of the depth
+    nx, ny = _dominant(gx[..., :3], gy[..., :3])
+    e_n = cv2.Canny(nx, ny, CREASE_LOW, CREASE_HIGH, L2gradient=True)
+    e_d = cv2.Canny(_i16(gx[..., 3]), _i16(gy[..., 3]), DEPTH_LOW, DEPTH_HIGH, L2gradient=True)
+    edges = (e_n > 0) | (e_d > 0)
+    ys, xs = np.nonzero(edges)
+    border = 3
+    keep = (xs >= border) & (ys >= border) & (xs < w - border) & (ys < h - border)
+    ys, xs = ys[keep], xs[keep]
+    if len(xs) == 0:
+        return empty
+    sil = e_d[ys, xs] > 0
+    # structure tensor of the geometry image's gradient → the edge's normal direction
+    sxx = (gx * gx).sum(2)
+    syy = (gy * gy).sum(2)
+    sxy = (gx * gy).sum(2)
+    box = (5, 5)
+    sxx, syy, sxy = (cv2.boxFilter(a, -1, box) for a in (sxx, syy, sxy))
+    mag = sxx + syy
+    # one point per cell, the strongest
+    cell = (ys // step) * (w // step + 1) + xs // step
+    order = np.lexsort((-mag[ys, xs], cell))
+    first = np.ones(len(order), bool)
+    first[1:] = cell[order][1:] != cell[order][:-1]
+    pick = order[first]
+    if len(pick) > max_points:
+        pick = pick[np.linspace(0, len(pick) - 1, max_points).astype(int)]
+    ys, xs, sil = ys[pick], xs[pick], sil[pick]
+    theta = 0.5 * np.arctan2(2 * sxy[ys, xs], sxx[ys, xs] - syy[ys, xs])
+    normal = np.stack([np.cos(theta), np.sin(theta)], 1)
+    # lift: the nearest valid pixel of the 3×3 block (the occluding side of a silhouette)
+    d = np.where(valid, depth, np.inf)
+    best = np.full(len(xs), np.inf)
+    bx, by = xs.copy(), ys.copy()
+    for oy in (-1, 0, 1):
+        for ox in (-1, 0, 1):
+            dd = d[ys + oy, xs + ox]
+            better = dd < best
+            best = np.where(better, dd, best)
+            bx, by = np.where(better, xs + ox, bx), np.where(better, ys + oy, by)
+    ok = np.isfinite(best)
+    X = xyz[by[ok], bx[ok]].astype(np.float64)
+    xy = np.stack([xs[ok], ys[ok]], 1).astype(np.float64) + 0.5
+    return ModelEdges(xy, X, normal[ok], sil[ok])
+
+
+def _i16(g: np.ndarray) -> np.ndarray:
+    """A gradient image as int16 for cv2.Canny's gradient input."""
+    return np.clip(g, -32000, 32000).astype(np.int16)
+
+
+def _dominant(gx: np.ndarray, gy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per pixel the gradient of the channel where it is largest (multi-channel Canny)."""
+    k = np.argmax(gx * gx + gy * gy, axis=2)[..., None]
+    return (_i16(np.take_along_axis(gx, k, 2)[..., 0]),
+            _i16(np.take_along_axis(gy, k, 2)[..., 0]))  # fmt: skip
+
+
+def photo_edges(grey: np.ndarray, sigma: float) -> PhotoEdges:
+    """The photo's edges at blur `sigma` as oriented distance transforms (module docstring 2)."""
+    g = cv2.GaussianBlur(grey.astype(np.float32), (0, 0), sigma)
+    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0)
+    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1)
+    mag = cv2.magnitude(gx, gy)
+    hi = float(np.percentile(mag, 90))
+    edges = cv2.Canny(_i16(gx), _i16(gy), 0.4 * hi, hi, L2gradient=True)
+    ang = np.mod(np.arctan2(gy, gx), math.pi)
+    b = np.floor(ang / math.pi * BINS).astype(int) % BINS
+    h, w = grey.shape[:2]
+    dist = np.empty((BINS, h, w), np.float32)
+    nearest = np.empty((BINS, h, w, 2), np.float32)
+    on = edges > 0
+    for k in range(BINS):
+        sel = on & ((b == k) | (b == (k + 1) % BINS) | (b == (k - 1) % BINS))
+        src = np.where(sel, 0, 255).astype(np.uint8)
+        if not sel.any():
+            dist[k] = 1e6
+            nearest[k] = np.nan
+            continue
+        d, labels = cv2.distanceTransformWithLabels(src, cv2.DIST_L2, 5, cv2.DIST_LABEL_PIXEL)
+        zy, zx = np.nonzero(sel)
+        lut = np.zeros((labels.max() + 1, 2), np.float32)
+        lut[labels[zy, zx]] = np.stack([zx, zy], 1) + 0.5
+        dist[k] = d
+        nearest[k] = lut[labels]
+    return PhotoEdges(dist, nearest, edges)
+
+
+def _bins(normal: np.ndarray) -> np.ndarray:
+    ang = np.mod(np.arctan2(normal[:, 1], normal[:, 0]), math.pi)
+    return np.floor(ang / math.pi * BINS).astype(int) % BINS
+
+
+def _lookup(pe: PhotoEdges, uv: np.ndarray, bins: np.ndarray):  # noqa: ANN202
+    """(distance (n,), nearest photo edge pixel (n, 2)) for projected points `uv`; inf / NaN
+    outside the image."""
+    h, w = pe.dist.shape[1:]
+    j = np.floor(uv[:, 0]).astype(np.int64, copy=False) if len(uv) else np.zeros(0, int)
+    i = np.floor(uv[:, 1]).astype(np.int64, copy=False) if len(uv) else np.zeros(0, int)
+    finite = np.all(np.isfinite(uv), axis=1)
+    inside = finite & (j >= 0) & (i >= 0) & (j < w) & (i < h)
+    jj, ii = np.where(inside, j, 0), np.where(inside, i, 0)
+    d = np.where(inside, pe.dist[bins, ii, jj], np.inf)
+    q = np.where(inside[:, None], pe.nearest[bins, ii, jj], np.nan)
+    return d, q
+
+
+def _axes(normal: np.ndarray) -> np.ndarray:
+    """(n, 2, 2) columns: tangent, normal (dense.fit_pose's weighted axes)."""
+    tangent = np.stack([-normal[:, 1], normal[:, 0]], 1)
+    return np.stack([tangent, normal], axis=2)
+
+
+@dataclass(frozen=True)
+class Alignment:
+    R: np.ndarray
+    t: np.ndarray
+    inlier_share: float  # of the model points inside the image, within INLIER_PX
+    inliers: int
+    residuals: np.ndarray  # (n,) across-edge distance at the answer of every model point
+    hessian: np.ndarray
+    rmse_px: float  # over the inliers
+
+
+def icp(me: ModelEdges, levels: list[PhotoEdges], K: np.ndarray, R: np.ndarray, t: np.ndarray,
+        truncations: tuple[float, ...], iterations: int = ICP_ITERATIONS) -> Alignment:  # fmt: skip
+    """Point-to-line ICP against each level in turn (module docstring 4)."""
+    bins = _bins(me.normal)
+    weights = np.tile([0.0, 1.0], (len(me.xy), 1))
+    axes = _axes(me.normal)
+    H = np.zeros((6, 6))
+    for pe, trunc in zip(levels, truncations, strict=True):
+        for _ in range(iterations):
+            uv = project_points(me.points_world, K, R, t)
+            d, q = _lookup(pe, uv, bins)
+            ok = d <= trunc
+            if ok.sum() < 12:
+                break
+            fit = dense.fit_pose(me.points_world[ok], q[ok], weights[ok], axes[ok], K, R, t,
+                                 scales=(trunc / 2.5,), kernel="tukey",
+                                 iterations_per_scale=1)  # fmt: skip
+            if not (np.all(np.isfinite(fit.R_cam_from_world))
+                    and np.all(np.isfinite(fit.t_cam_from_world))):  # fmt: skip
+                break
+            R, t, H = fit.R_cam_from_world, fit.t_cam_from_world, fit.hessian
+    return score(me, levels[-1], K, R, t, H)
+
+
+def score(me: ModelEdges, pe: PhotoEdges, K: np.ndarray, R: np.ndarray, t: np.ndarray,
+          H: np.ndarray | None = None) -> Alignment:  # fmt: skip
+    uv = project_points(me.points_world, K, R, t)
+    d, q = _lookup(pe, uv, _bins(me.normal))
+    across = np.abs(np.sum((q - uv) * me.normal, axis=1))
+    across = np.where(np.isfinite(d), across, np.inf)
+    inside = np.isfinite(d)
+    inl = across <= INLIER_PX
+    n_in = max(int(inside.sum()), 1)
+    rmse = float(np.sqrt(np.mean(across[inl] ** 2))) if inl.any() else float("nan")
+    if H is None:
+        H = np.zeros((6, 6))
+    return Alignment(R, t, float(inl.sum() / n_in), int(inl.sum()), across, H, rmse)
+
+
+def shift_hypotheses(me: ModelEdges, pe: PhotoEdges, K: np.ndarray, R: np.ndarray,
+                     t: np.ndarray, count: int = HYPOTHESES,
+                     search: float = SHIFT_RANGE) -> list[np.ndarray]:  # fmt: skip
+    """The `count` image shifts (2,) px of the model edges with the lowest truncated oriented
+    chamfer cost on `pe`, at least 3 steps apart, best first (module docstring 3)."""
+    uv = project_points(me.points_world, K, R, t)
+    bins = _bins(me.normal)
+    sel = np.arange(len(uv))
+    if len(sel) > 500:
+        sel = sel[np.linspace(0, len(sel) - 1, 500).astype(int)]
+    uv, bins = uv[sel], bins[sel]
+    r = int(search // SHIFT_STEP)
+    offs = np.arange(-r, r + 1) * SHIFT_STEP
+    cost = np.empty((len(offs), len(offs)))
+    trunc = 10.0
+    for a, dy in enumerate(offs):
+        for b, dx in enumerate(offs):
+            d, _ = _lookup(pe, uv + (dx, dy), bins)
+            cost[a, b] = np.mean(np.minimum(d, trunc))
+    out = []
+    c = cost.copy()
+    for _ in range(count):
+        a, b = np.unravel_index(np.argmin(c), c.shape)
+        if not np.isfinite(c[a, b]):
+            break
+        out.append(np.array([offs[b], offs[a]], float))
+        c[max(a - 3, 0) : a + 4, max(b - 3, 0) : b + 4] = np.inf
+    return out
+
+
+def rotate_for_shift(K: np.ndarray, R: np.ndarray, t: np.ndarray, shift: np.ndarray):  # noqa: ANN201
+    """The camera turned about its centre so the image moves by `shift` (dx, dy) px at its
+    principal point: ω = (−dy/fy, dx/fx, 0) in camera axes."""
+    w = np.array([-shift[1] / K[1, 1], shift[0] / K[0, 0], 0.0])
+    dR = cv2.Rodrigues(w)[0]
+    return dR @ R, dR @ t
+
+
+def pose_distance_px(me: ModelEdges, K: np.ndarray, a: Alignment, b: Alignment) -> float:
+    """RMS image distance (px) between the model edge points under two poses."""
+    ua = project_points(me.points_world, K, a.R, a.t)
+    ub = project_points(me.points_world, K, b.R, b.t)
+    d = np.sum((ua - ub) ** 2, axis=1)
+    d = d[np.isfinite(d)]
+    return float(np.sqrt(np.mean(d))) if len(d) else float("inf")
+
+
+@dataclass(frozen=True)
+class Answer:
+    best: Alignment | None
+    runner_up: Alignment | None  # the best hypothesis ending elsewhere (> 2 px away)
+    edges: ModelEdges
+    photo: PhotoEdges | None
+    hypotheses: int
+
+
+def align(grey_photo: np.ndarray, xyz: np.ndarray, K: np.ndarray, R: np.ndarray,
+          t: np.ndarray) -> Answer:  # fmt: skip
+    """Steps 1–5 of the module docstring (no refusal: that is the caller's)."""
+    me = model_edges(xyz, R, t)
+    if len(me.xy) < 12:
+        return Answer(None, None, me, None, 0)
+    levels = [photo_edges(grey_photo, s) for s, _ in LEVELS]
+    truncs = tuple(tr for _, tr in LEVELS)
+    shifts = shift_hypotheses(me, levels[0], K, R, t)
+    if not any(np.hypot(*s) < SHIFT_STEP for s in shifts):
+        shifts.append(np.zeros(2))
+    results = []
+    for s in shifts:
+        R0, t0 = rotate_for_shift(K, R, t, s)
+        results.append(icp(me, levels, K, R0, t0, truncs))
+    results.sort(key=lambda a: -a.inlier_share)
+    best = results[0]
+    runner = next((a for a in results[1:] if pose_distance_px(me, K, a, best) > INLIER_PX), None)
+    return Answer(best, runner, me, levels[-1], len(results))
