@@ -38,8 +38,10 @@ import numpy as np
 from services.geometry.camera import project_points
 from services.localization import dense
 
-BINS = 8  # orientation bins over 180°; a model point looks in its bin and both neighbours
-LEVELS = ((4.0, 20.0), (2.0, 8.0), (1.2, 4.0))  # (photo blur σ px, ICP truncation px)
+BINS = 12  # orientation bins over 180°; a model point looks in its bin and both neighbours
+# (reduction, photo blur σ px at that size, ICP truncation full-resolution px), coarse to fine
+LEVELS = ((2, 1.5, 16.0), (1, 2.0, 8.0), (1, 1.2, 4.0), (1, 1.2, 2.5))
+REFINE_STEP = 3.0  # px: image shifts tried around the best pose while they raise its share
 SHIFT_RANGE = 64  # px: image shifts searched for hypotheses (the drift: 1–3 % and 0.5–2°)
 SHIFT_STEP = 4
 HYPOTHESES = 4
@@ -50,6 +52,8 @@ STEP = 4  # px: one model edge point per STEP×STEP cell
 # Canny thresholds on the Sobel of the geometry image (normals × 100, log-depth × 400)
 CREASE_LOW, CREASE_HIGH = 60, 140
 DEPTH_LOW, DEPTH_HIGH = 60, 120
+NORMAL_BLUR, GEO_BLUR = 1.0, 0.6  # px: the XYZ map before normals, the geometry image
+PHOTO_PERCENTILE, PHOTO_LOW = 80.0, 0.4  # photo Canny: high = this percentile of |∇|
 
 
 @dataclass(frozen=True)
@@ -62,12 +66,14 @@ class ModelEdges:
 
 @dataclass(frozen=True)
 class PhotoEdges:
-    """One blur level: per orientation bin, distance to the nearest photo edge of that
-    orientation (±1 bin) and that edge pixel's centre."""
+    """One level: per orientation bin, the nearest photo edge pixel of that orientation (±1
+    bin) to every pixel, as an index into `points`; `scale` is this level's pixel size in
+    full-resolution pixels."""
 
-    dist: np.ndarray  # (BINS, H, W) float32
-    nearest: np.ndarray  # (BINS, H, W, 2) float32 px
-    mask: np.ndarray  # (H, W) uint8 edge map
+    labels: np.ndarray  # (BINS, h, w) int32 index into points (0: none)
+    points: np.ndarray  # (m, 2) float32 edge pixel centres, full-resolution px; row 0 NaN
+    mask: np.ndarray  # (h, w) uint8 edge map
+    scale: int
 
 
 def _nan_blur(img: np.ndarray, valid: np.ndarray, sigma: float) -> np.ndarray:
@@ -92,14 +98,14 @@ def model_edges(xyz: np.ndarray, R: np.ndarray, t: np.ndarray, *, max_points: in
     far = np.nanmax(depth) * 1.5
     logd = np.log(np.where(valid, np.maximum(depth, 1e-9), far))
     # normals from the smoothed camera-frame XYZ (the mesh is noisy at the pixel scale)
-    sm = _nan_blur(cam.astype(np.float32), valid, 1.5)
+    sm = _nan_blur(cam.astype(np.float32), valid, NORMAL_BLUR)
     du = np.gradient(sm, axis=1)
     dv = np.gradient(sm, axis=0)
     n = np.cross(du, dv)
     n /= np.maximum(np.linalg.norm(n, axis=2, keepdims=True), 1e-12)
     n = np.where(valid[..., None], n, 0.0)
     geo = np.concatenate([n * 100.0, (logd * 400.0)[..., None]], axis=2).astype(np.float32)
-    geo = cv2.GaussianBlur(geo, (0, 0), 1.0)
+    geo = cv2.GaussianBlur(geo, (0, 0), GEO_BLUR)
     gx = np.stack([cv2.Sobel(geo[..., c], cv2.CV_32F, 1, 0) for c in range(4)], 2)
     gy = np.stack([cv2.Sobel(geo[..., c], cv2.CV_32F, 0, 1) for c in range(4)], 2)
     # crease edges: Canny (hysteresis, non-maximum suppression) on the normal map;
@@ -161,34 +167,38 @@ def _dominant(gx: np.ndarray, gy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             _i16(np.take_along_axis(gy, k, 2)[..., 0]))  # fmt: skip
 
 
-def photo_edges(grey: np.ndarray, sigma: float) -> PhotoEdges:
-    """The photo's edges at blur `sigma` as oriented distance transforms (module docstring 2)."""
+def photo_edges(grey: np.ndarray, sigma: float, scale: int = 1) -> PhotoEdges:
+    """The photo's edges at blur `sigma` (px of this level) on the image reduced `scale`×, as
+    oriented nearest-edge maps (module docstring 2)."""
+    if scale > 1:
+        h0, w0 = grey.shape[:2]
+        grey = cv2.resize(grey, (w0 // scale, h0 // scale), interpolation=cv2.INTER_AREA)
     g = cv2.GaussianBlur(grey.astype(np.float32), (0, 0), sigma)
     gx = cv2.Sobel(g, cv2.CV_32F, 1, 0)
     gy = cv2.Sobel(g, cv2.CV_32F, 0, 1)
     mag = cv2.magnitude(gx, gy)
-    hi = float(np.percentile(mag, 90))
-    edges = cv2.Canny(_i16(gx), _i16(gy), 0.4 * hi, hi, L2gradient=True)
-    ang = np.mod(np.arctan2(gy, gx), math.pi)
+    hi = float(np.percentile(mag, PHOTO_PERCENTILE))
+    edges = cv2.Canny(_i16(gx), _i16(gy), PHOTO_LOW * hi, hi, L2gradient=True)
+    ey, ex = np.nonzero(edges)
+    ang = np.mod(np.arctan2(gy[ey, ex], gx[ey, ex]), math.pi)
     b = np.floor(ang / math.pi * BINS).astype(int) % BINS
     h, w = grey.shape[:2]
-    dist = np.empty((BINS, h, w), np.float32)
-    nearest = np.empty((BINS, h, w, 2), np.float32)
-    on = edges > 0
+    labels = np.zeros((BINS, h, w), np.int32)
+    pts = [np.full((1, 2), np.nan, np.float32)]
+    offset = 1
     for k in range(BINS):
-        sel = on & ((b == k) | (b == (k + 1) % BINS) | (b == (k - 1) % BINS))
-        src = np.where(sel, 0, 255).astype(np.uint8)
+        sel = (b == k) | (b == (k + 1) % BINS) | (b == (k - 1) % BINS)
         if not sel.any():
-            dist[k] = 1e6
-            nearest[k] = np.nan
             continue
-        d, labels = cv2.distanceTransformWithLabels(src, cv2.DIST_L2, 5, cv2.DIST_LABEL_PIXEL)
-        zy, zx = np.nonzero(sel)
-        lut = np.zeros((labels.max() + 1, 2), np.float32)
-        lut[labels[zy, zx]] = np.stack([zx, zy], 1) + 0.5
-        dist[k] = d
-        nearest[k] = lut[labels]
-    return PhotoEdges(dist, nearest, edges)
+        src = np.full((h, w), 255, np.uint8)
+        src[ey[sel], ex[sel]] = 0
+        _, lab = cv2.distanceTransformWithLabels(src, cv2.DIST_L2, 5, cv2.DIST_LABEL_PIXEL)
+        lut = np.zeros((int(lab.max()) + 1, 2), np.float32)
+        lut[lab[ey[sel], ex[sel]]] = np.stack([ex[sel], ey[sel]], 1) + 0.5
+        labels[k] = lab + (offset - 1)  # label l ≥ 1 of this bin → row offset + l − 1
+        pts.append(lut[1:] * scale)
+        offset += len(lut) - 1
+    return PhotoEdges(labels, np.concatenate(pts), edges, scale)
 
 
 def _bins(normal: np.ndarray) -> np.ndarray:
@@ -197,17 +207,18 @@ def _bins(normal: np.ndarray) -> np.ndarray:
 
 
 def _lookup(pe: PhotoEdges, uv: np.ndarray, bins: np.ndarray):  # noqa: ANN202
-    """(distance (n,), nearest photo edge pixel (n, 2)) for projected points `uv`; inf / NaN
-    outside the image."""
-    h, w = pe.dist.shape[1:]
-    j = np.floor(uv[:, 0]).astype(np.int64, copy=False) if len(uv) else np.zeros(0, int)
-    i = np.floor(uv[:, 1]).astype(np.int64, copy=False) if len(uv) else np.zeros(0, int)
-    finite = np.all(np.isfinite(uv), axis=1)
+    """(distance (n,), nearest same-orientation photo edge pixel (n, 2)), both in
+    full-resolution px, for projected points `uv` (n, 2); inf / NaN outside the image."""
+    h, w = pe.labels.shape[1:]
+    f = uv / pe.scale
+    finite = np.all(np.isfinite(f), axis=1)
+    f = np.where(finite[:, None], f, -1.0)
+    j, i = np.floor(f[:, 0]).astype(np.int64), np.floor(f[:, 1]).astype(np.int64)
     inside = finite & (j >= 0) & (i >= 0) & (j < w) & (i < h)
-    jj, ii = np.where(inside, j, 0), np.where(inside, i, 0)
-    d = np.where(inside, pe.dist[bins, ii, jj], np.inf)
-    q = np.where(inside[:, None], pe.nearest[bins, ii, jj], np.nan)
-    return d, q
+    lab = pe.labels[bins, np.where(inside, i, 0), np.where(inside, j, 0)]
+    q = pe.points[np.where(inside, lab, 0)]
+    d = np.linalg.norm(q - uv, axis=1)
+    return np.where(np.isfinite(d), d, np.inf), q
 
 
 def _axes(normal: np.ndarray) -> np.ndarray:
@@ -274,17 +285,16 @@ def shift_hypotheses(me: ModelEdges, pe: PhotoEdges, K: np.ndarray, R: np.ndarra
     uv = project_points(me.points_world, K, R, t)
     bins = _bins(me.normal)
     sel = np.arange(len(uv))
-    if len(sel) > 500:
-        sel = sel[np.linspace(0, len(sel) - 1, 500).astype(int)]
+    if len(sel) > 400:
+        sel = sel[np.linspace(0, len(sel) - 1, 400).astype(int)]
     uv, bins = uv[sel], bins[sel]
     r = int(search // SHIFT_STEP)
     offs = np.arange(-r, r + 1) * SHIFT_STEP
-    cost = np.empty((len(offs), len(offs)))
-    trunc = 10.0
-    for a, dy in enumerate(offs):
-        for b, dx in enumerate(offs):
-            d, _ = _lookup(pe, uv + (dx, dy), bins)
-            cost[a, b] = np.mean(np.minimum(d, trunc))
+    dx, dy = np.meshgrid(offs, offs)
+    shifts = np.stack([dx.ravel(), dy.ravel()], 1).astype(float)
+    moved = (uv[None, :, :] + shifts[:, None, :]).reshape(-1, 2)
+    d, _ = _lookup(pe, moved, np.tile(bins, len(shifts)))
+    cost = np.minimum(d, 10.0).reshape(len(shifts), -1).mean(1).reshape(dx.shape)
     out = []
     c = cost.copy()
     for _ in range(count):
@@ -318,8 +328,9 @@ class Answer:
     best: Alignment | None
     runner_up: Alignment | None  # the best hypothesis ending elsewhere (> 2 px away)
     edges: ModelEdges
-    photo: PhotoEdges | None
+    photo: PhotoEdges | None  # the finest level
     hypotheses: int
+    photo_edges: int = 0  # edge pixels of the photo at the finest level
 
 
 def align(grey_photo: np.ndarray, xyz: np.ndarray, K: np.ndarray, R: np.ndarray,
@@ -328,8 +339,12 @@ def align(grey_photo: np.ndarray, xyz: np.ndarray, K: np.ndarray, R: np.ndarray,
     me = model_edges(xyz, R, t)
     if len(me.xy) < 12:
         return Answer(None, None, me, None, 0)
-    levels = [photo_edges(grey_photo, s) for s, _ in LEVELS]
-    truncs = tuple(tr for _, tr in LEVELS)
+    cache: dict[tuple[int, float], PhotoEdges] = {}
+    for scale, sigma, _ in LEVELS:
+        if (scale, sigma) not in cache:
+            cache[(scale, sigma)] = photo_edges(grey_photo, sigma, scale)
+    levels = [cache[(sc, sg)] for sc, sg, _ in LEVELS]
+    truncs = tuple(tr for _, _, tr in LEVELS)
     shifts = shift_hypotheses(me, levels[0], K, R, t)
     if not any(np.hypot(*s) < SHIFT_STEP for s in shifts):
         shifts.append(np.zeros(2))
@@ -339,5 +354,43 @@ def align(grey_photo: np.ndarray, xyz: np.ndarray, K: np.ndarray, R: np.ndarray,
         results.append(icp(me, levels, K, R0, t0, truncs))
     results.sort(key=lambda a: -a.inlier_share)
     best = results[0]
-    runner = next((a for a in results[1:] if pose_distance_px(me, K, a, best) > INLIER_PX), None)
-    return Answer(best, runner, me, levels[-1], len(results))
+    # local restarts: the fine levels again from the best pose turned by a few px each way,
+    # kept while the share grows (nearest-edge ICP stalls a few px short on texture)
+    fine, fine_t = levels[1:], truncs[1:]
+    for _ in range(3):
+        improved = False
+        for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+            R0, t0 = rotate_for_shift(K, best.R, best.t, REFINE_STEP * np.array([dx, dy]))
+            a = icp(me, fine, K, R0, t0, fine_t)
+            if a.inlier_share > best.inlier_share + 1e-3:
+                best, improved = a, True
+        if not improved:
+            break
+    runner = next((a for a in results if pose_distance_px(me, K, a, best) > 3 * INLIER_PX), None)
+    n_photo = int(np.count_nonzero(levels[-1].mask))
+    return Answer(best, runner, me, levels[-1], len(results), n_photo)
+
+
+def overlay(ans: Answer, K: np.ndarray, R: np.ndarray, t: np.ndarray) -> dict[str, list]:
+    """The edge overlay before and after correction, JSON-ready (px, origin at the top-left
+    corner): every model edge point projected at the drifted pose (`model_before`) and at
+    the answer (`model_after`), the photo edge point it is matched with at the answer
+    (`photo_match`, null where none lies within the inlier distance), and whether it is a
+    silhouette (else a crease)."""
+    me = ans.edges
+    if ans.best is None or ans.photo is None:
+        return {"model_before": [], "model_after": [], "photo_match": [], "silhouette": []}
+
+    def pts(a: np.ndarray) -> list:
+        return [[round(float(x), 2), round(float(y), 2)] if np.isfinite(x) and np.isfinite(y)
+                else None for x, y in a]  # fmt: skip
+
+    after = project_points(me.points_world, K, ans.best.R, ans.best.t)
+    _, q = _lookup(ans.photo, after, _bins(me.normal))
+    q = np.where((ans.best.residuals <= INLIER_PX)[:, None], q, np.nan)
+    return {
+        "model_before": pts(project_points(me.points_world, K, R, t)),
+        "model_after": pts(after),
+        "photo_match": pts(q),
+        "silhouette": [bool(b) for b in me.silhouette],
+    }

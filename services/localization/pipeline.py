@@ -3,7 +3,11 @@
 photo + model render at the drifted pose + the render's XYZ map + K + the drifted pose →
 domain adapter → then one of two matchers:
 
-* `detector="template"` (the default, services/localization/dense.py): render edge points
+* `detector="edges"` (the default, services/localization/edges.py): model-based edge
+  alignment — silhouette and crease edges of the XYZ map aligned to the photo's edges by
+  oriented distance transforms, coarse to fine, several hypotheses (works on real photos
+  against untextured renders: bench/localize.py's Sceaux section);
+* `detector="template"` (services/localization/dense.py): render edge points
   lifted through the XYZ map, found in the photo by normalised cross-correlation in windows
   around their predicted positions, coarse to fine, with a robust weighted pose fit;
 * a descriptor detector (KAZE as the paper, SIFT, ORB, AKAZE): features → ratio/mutual
@@ -27,12 +31,16 @@ from services.errors import InvalidInput, PayloadTooLarge
 from services.geometry.camera import camera_center, project_points
 from services.geometry.frames import AxisMapping, posed_camera
 from services.localization import adapters, dense, lifting, matching, pose
+from services.localization import edges as edges_mod
 
-# Defaults chosen by measurement on the 300-frame synthetic benchmark (bench/localize.py).
-DEFAULT_DETECTOR = "template"
-DEFAULT_ADAPTER = "none"  # of the template matcher: it builds its own gradient images
+# Defaults chosen by measurement: bench/localize.py, real Sceaux photos against grey renders
+# of their untextured mesh (edges; template localised none) and the synthetic 300-frame walk.
+DEFAULT_DETECTOR = "edges"
+DEFAULT_ADAPTER = "none"  # of edges and template: they build their own gradient images
 DESCRIPTOR_ADAPTER = "gradient"  # of the descriptor detectors (the best of them for KAZE)
-DEFAULT_ESTIMATOR = "p3p"  # of the descriptor detectors; the template matcher fits its own
+DEFAULT_ESTIMATOR = "p3p"  # of the descriptor detectors; edges and template fit their own
+# edges' refusal thresholds, calibrated on the Sceaux photos with seeded drifts (bench)
+EDGE_MIN_SHARE, EDGE_MIN_MARGIN, EDGE_MAX_ROTATION_STD_DEG = 0.45, 0.02, 0.25
 
 
 @dataclass(frozen=True)
@@ -65,11 +73,18 @@ class Params:
     # …nor is one where fewer than this share of the fine matches agree with the fitted pose
     # (a pose locked on to the wrong one of repeated bays leaves a quarter or more astray)
     min_inlier_share: float = 0.75
+    # edges: refuse when fewer than this share of the model edge points in view lie within
+    # 2 px of a photo edge of their orientation at the answer…
+    min_edge_share: float = EDGE_MIN_SHARE
+    # …or when a hypothesis ending elsewhere (> 6 px away) scores within this of the best
+    min_share_margin: float = EDGE_MIN_MARGIN
+    # edges: the answer carries the model edge points before/after and their photo matches
+    debug_edges: bool = False
 
     def adapter_name(self) -> str:
         if self.adapter is not None:
             return self.adapter
-        return DEFAULT_ADAPTER if self.detector == "template" else DESCRIPTOR_ADAPTER
+        return DEFAULT_ADAPTER if self.detector in ("edges", "template") else DESCRIPTOR_ADAPTER
 
 
 @dataclass
@@ -88,6 +103,9 @@ class Result:
     timings_ms: dict[str, float] = field(default_factory=dict)
     rotation_std_deg: float | None = None  # template matcher: the fit's rotation uncertainty
     alignment_score: float | None = None  # template matcher: dense.alignment_score at the pose
+    edge_share: float | None = None  # edges: share of model edge points on a photo edge
+    edge_margin: float | None = None  # edges: best share − the runner-up hypothesis' share
+    edges: dict[str, Any] | None = None  # edges with debug_edges: the overlay's points
 
 
 # ----------------------------------------------------------------------------- validation
@@ -225,6 +243,9 @@ def localize(
         p.adapter_name(), photo, render, onnx_model=p.onnx_model, onnx_range=p.onnx_range
     )
     t1 = lap("adapter", t0)
+    if p.detector == "edges":
+        return _localize_edges(g_photo, xyz, K, R_cam_from_world, t_cam_from_world, p, t0, t1,
+                               lap, timings)  # fmt: skip
     if p.detector == "template":
         return _localize_template(
             g_photo, g_render, xyz, K, R_cam_from_world, t_cam_from_world, p, t0, t1, lap, timings
@@ -439,6 +460,57 @@ def _localize_template(
     )  # fmt: skip
 
 
+def _localize_edges(
+    g_photo: np.ndarray, xyz: np.ndarray, K: np.ndarray, R_drift: np.ndarray,
+    t_drift: np.ndarray, p: Params, t0: float, t1: float, lap: Any, timings: dict[str, float],
+) -> Result:  # fmt: skip
+    """`detector="edges"` (services/localization/edges.py), with its refusals: too few model
+    edges, a low share of them on photo edges (`min_edge_share`), an uncertain rotation
+    (`max_rotation_std_deg`: the edges are all parallel), or a hypothesis ending elsewhere
+    nearly as good (`min_share_margin`: the scene does not tell the poses apart)."""
+    R0, tv0 = np.asarray(R_drift, float), np.asarray(t_drift, float)
+    ans = edges_mod.align(g_photo, xyz, K, R0, tv0)
+    t1 = lap("edges", t1)
+    n = len(ans.edges.xy)
+    counts = {"keypoints_render": n, "lifted": n, "keypoints_photo": ans.photo_edges}
+    best = ans.best
+    if best is None:
+        return Result("insufficient_matches", R0, tv0, None, None, 0, 0, elapsed_ms=(
+            time.perf_counter() - t0) * 1000.0, timings_ms=timings, **counts)  # fmt: skip
+    inl = np.flatnonzero(best.residuals <= edges_mod.INLIER_PX)
+    before = edges_mod.score(ans.edges, ans.photo, K, R0, tv0)
+    # RMSE before (paper 002 §4.9) over the answer's inliers: their distance across the edge
+    # to the photo edge point each is matched with at the drifted pose
+    rb = before.residuals[inl]
+    rb = rb[np.isfinite(rb)]
+    rmse_b = float(np.sqrt(np.mean(np.minimum(rb, 1e3) ** 2))) if len(rb) else None
+    std = dense.rotation_std_deg(best.hessian)
+    margin = best.inlier_share - ans.runner_up.inlier_share if ans.runner_up else 1.0
+    overlay = edges_mod.overlay(ans, K, R0, tv0) if p.debug_edges else None
+    finite = bool(np.all(np.isfinite(best.R)) and np.all(np.isfinite(best.t)))
+    refused = edges_refused(finite, len(inl), best.inlier_share, std, margin, p)
+    status = "insufficient_matches" if refused else "ok"
+    R, t = (R0, tv0) if refused else (best.R, best.t)
+    return Result(
+        status, R, t, rmse_b, None if refused else best.rmse_px, int(len(inl)), int(
+            np.isfinite(best.residuals).sum()), elapsed_ms=(time.perf_counter() - t0) * 1000.0,
+        timings_ms=timings, rotation_std_deg=std if np.isfinite(std) else None,
+        edge_share=best.inlier_share, edge_margin=margin, edges=overlay, **counts,
+    )  # fmt: skip
+
+
+def edges_refused(finite: bool, inliers: int, share: float, rotation_std_deg: float,
+                  margin: float, p: Params) -> bool:  # fmt: skip
+    """`detector="edges"`'s refusal of an answer (the bench applies it to recorded answers)."""
+    return (
+        not finite
+        or inliers < p.min_inliers
+        or not share >= p.min_edge_share
+        or not rotation_std_deg <= p.max_rotation_std_deg
+        or margin < p.min_share_margin
+    )
+
+
 def _shift_priors(
     photo: np.ndarray, render: np.ndarray, cap: float
 ) -> list[tuple[np.ndarray, float]]:
@@ -501,6 +573,9 @@ def result_dict(result: Result, K: np.ndarray, width: int, height: int) -> dict[
         "timings_ms": result.timings_ms,
         "rotation_std_deg": _num(result.rotation_std_deg),
         "alignment_score": _num(result.alignment_score),
+        "edge_share": _num(result.edge_share),
+        "edge_margin": _num(result.edge_margin),
+        **({"edges": result.edges} if result.edges is not None else {}),
     }
 
 
