@@ -11,6 +11,14 @@ The default configuration runs on every frame; a reduced grid (template variants
 detectors with the gradient adapter) on an
 evenly spaced subset. Env: LOCALIZE_BENCH_FRAMES (300), LOCALIZE_BENCH_GRID_FRAMES (24),
 LOCALIZE_BENCH_WORKERS (2). Writes the "Localization" section of bench/RESULTS.md.
+
+Real photos (issue 14): the four Sceaux castle photos (../shared/data/sceaux-mesh, read in
+place) × LOCALIZE_REAL_DRIFTS seeded drifts each (0.5–2°, 1–3 % of the distance), against grey
+Lambertian renders + XYZ maps of the untextured mesh at the drifted pose
+(tests/support/sceaux.py), scored by the true reprojection RMSE of the mesh vertices the true
+pose sees; the previous default (template) and KAZE + gradient on LOCALIZE_REAL_BASELINE of
+those frames. Writes the "Localization on real photos (issue 14)" section.
+LOCALIZE_BENCH_PART: all (default), real or synthetic.
 """
 
 from __future__ import annotations
@@ -20,6 +28,7 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -32,6 +41,10 @@ FRAMES = int(os.environ.get("LOCALIZE_BENCH_FRAMES", "300"))
 GRID_FRAMES = int(os.environ.get("LOCALIZE_BENCH_GRID_FRAMES", "24"))
 WORKERS = int(os.environ.get("LOCALIZE_BENCH_WORKERS", "2"))
 SEED = 0
+REAL_DRIFTS = int(os.environ.get("LOCALIZE_REAL_DRIFTS", "12"))
+REAL_BASELINE = int(os.environ.get("LOCALIZE_REAL_BASELINE", "12"))
+PART = os.environ.get("LOCALIZE_BENCH_PART", "all")
+REAL_SEED = 1014
 
 _SCENE = None
 # Earlier defaults' full runs (bench/RESULTS.md, same data and scoring; not re-run): the rows
@@ -280,5 +293,172 @@ it is the distance across the edge.
     write_section("Localization", body, machine_description())
 
 
+# ----------------------------------------------------------------------------- real photos
+
+_REAL = None
+
+
+def _real_frame(index: int):  # noqa: ANN202
+    """Frame `index`: photo index % 4, drift number index // 4, seeded by both."""
+    sys.path.insert(0, str(ROOT))
+    from tests.support import sceaux
+
+    global _REAL
+    if _REAL is None:
+        _REAL = sceaux.scene()
+    view = _REAL.views[index % 4]
+    rng = np.random.default_rng([REAL_SEED, index])
+    return _REAL, view, _REAL.drift(view, rng)
+
+
+# refusals off: the answer every frame gets, so the bench can apply any thresholds to it
+_OPEN = {"min_edge_share": 0.0, "min_share_margin": -1.0, "max_rotation_std_deg": 180.0,
+         "min_inlier_share": 0.0}  # fmt: skip
+
+
+def _real_run(job: tuple[int, dict]) -> dict:
+    import cv2
+
+    from services.localization import pipeline as pl
+
+    cv2.setNumThreads(1)
+    index, kw = job
+    sc, view, d = _real_frame(index)
+    edges = kw.get("detector", pl.DEFAULT_DETECTOR) == "edges"
+    params = pl.Params(**{**kw, **(_OPEN if edges else {})})
+    c0 = time.process_time()
+    r = pl.localize(view.photo, d.render, d.xyz, view.K, d.R, d.t, params)
+    cpu = time.process_time() - c0
+    out = {"index": index, "photo": view.name, "cpu_s": cpu, "before": d.rmse_before_px,
+           "status": r.status, "share": r.edge_share, "margin": r.edge_margin,
+           "std": r.rotation_std_deg, "inliers": r.inliers}  # fmt: skip
+    out["after"] = sc.true_rmse_px(view, r.R_cam_from_world, r.t_cam_from_world)
+    if edges:  # the default's own verdict on the same answer
+        finite = bool(np.all(np.isfinite(r.R_cam_from_world)))
+        std = r.rotation_std_deg if r.rotation_std_deg is not None else float("inf")
+        refused = r.status != "ok" or pl.edges_refused(
+            finite, r.inliers, r.edge_share or 0.0, std,
+            r.edge_margin if r.edge_margin is not None else -1.0, pl.Params(**kw))  # fmt: skip
+        out["ok"] = not refused
+    else:
+        out["ok"] = r.status == "ok"
+    return out
+
+
+def _real_stats(rows: list[dict], accept: Any = None) -> dict:  # noqa: ANN401
+    ok = [r for r in rows if (accept(r) if accept else r["ok"])]
+    good = [r for r in ok if r["after"] <= 2.0]
+    wrong = [r for r in ok if r["after"] > 5.0 or r["after"] > r["before"]]
+    return {"n": len(rows), "ok": len(ok), "good": len(good), "wrong": len(wrong),
+            "after": float(np.median([r["after"] for r in ok])) if ok else float("nan"),
+            "before": float(np.median([r["before"] for r in rows])),
+            "cpu": float(np.median([r["cpu_s"] for r in rows])),
+            "p90_cpu": float(np.percentile([r["cpu_s"] for r in rows], 90))}  # fmt: skip
+
+
+def _real_row(name: str, s: dict) -> str:
+    n = s["n"]
+    return (f"| {name} | {n} | {s['ok']} ({100 * s['ok'] / n:.0f} %) | {s['good']} "
+            f"({100 * s['good'] / n:.0f} %) | {s['wrong']} ({100 * s['wrong'] / n:.1f} %) | "
+            f"{s['before']:.1f} | {s['after']:.2f} | {s['cpu']:.2f} (p90 {s['p90_cpu']:.2f}) |")  # fmt: skip
+
+
+def real_section() -> None:
+    from services.localization import pipeline as pl
+    from tests.support import sceaux
+
+    if not sceaux.available():
+        print("real-photo section skipped: ../shared/data/sceaux-mesh is absent")
+        return
+    n = 4 * REAL_DRIFTS
+    frames = list(range(n))
+    base = frames[: min(REAL_BASELINE, n)]
+    loads = [os.getloadavg()[0]]
+    t0 = time.perf_counter()
+    with mp.get_context("fork").Pool(WORKERS) as pool:
+        rows = pool.map(_real_run, [(i, {}) for i in frames], chunksize=1)
+        loads.append(os.getloadavg()[0])
+        tpl = pool.map(_real_run, [(i, {"detector": "template"}) for i in base], chunksize=1)
+        loads.append(os.getloadavg()[0])
+        kaze = pool.map(_real_run, [(i, {"detector": "kaze", "adapter": "gradient"})
+                                    for i in base], chunksize=1)  # fmt: skip
+        loads.append(os.getloadavg()[0])
+    wall = time.perf_counter() - t0
+    p = pl.Params()
+    s_def = _real_stats(rows)
+    lines = [
+        _real_row(f"**default (edges), all {n} frames**", s_def),
+        _real_row(f"edges, refusals off, all {n} frames", _real_stats(rows, lambda r: True)),
+        _real_row(f"edges, first {len(base)} frames", _real_stats(rows[: len(base)])),
+        _real_row(f"template (previous default), first {len(base)} frames", _real_stats(tpl)),
+        _real_row(f"kaze + gradient (paper 002 without CycleGAN), first {len(base)} frames",
+                  _real_stats(kaze)),  # fmt: skip
+    ]
+    # the refusal thresholds' effect on the same answers
+    calib = ["| min_edge_share | min_share_margin | accepted | within 2 px | accepted wrongly |",
+             "|---|---|---|---|---|"]  # fmt: skip
+    for share in (0.0, 0.40, 0.45, 0.48, 0.50, 0.52):
+        for margin in (-1.0, 0.0, 0.02, 0.04):
+            kw = {"min_edge_share": share, "min_share_margin": margin}
+            q = pl.Params(**kw)
+            st = _real_stats(rows, lambda r, q=q: pl.edges_refused(
+                True, r["inliers"], r["share"] or 0.0,
+                r["std"] if r["std"] is not None else float("inf"),
+                r["margin"] if r["margin"] is not None else -1.0, q) is False)  # fmt: skip
+            calib.append(f"| {share:.2f} | {margin:.2f} | {st['ok']}/{n} | {st['good']} | "
+                         f"{st['wrong']} |")  # fmt: skip
+    per_photo = []
+    for name in sorted({r["photo"] for r in rows}):
+        sub = [r for r in rows if r["photo"] == name]
+        st = _real_stats(sub)
+        per_photo.append(f"{name}: {st['good']}/{st['n']} within 2 px, {st['wrong']} wrong, "
+                         f"median after {st['after']:.2f} px")  # fmt: skip
+
+    def met(ok: bool) -> str:
+        return "met" if ok else "NOT met"
+
+    head = ("| configuration | frames | accepted | within 2 px true RMSE (of all frames) | "
+            "accepted wrongly (> 5 px or worse than before; of all) | true RMSE before "
+            "(px, median) | true RMSE after (px, median of accepted) | CPU s / frame "
+            "(median, 1 core) |\n|---|---|---|---|---|---|---|---|")  # fmt: skip
+    share_good = s_def["good"] / n
+    share_wrong = s_def["wrong"] / n
+    body = f"""Issue 14 §1. Real photos of Sceaux castle (../shared/data/sceaux-mesh: four 708×532
+photos, calibrated poses, untextured 175 k-face mesh) × {REAL_DRIFTS} seeded drifts each
+(rotation 0.5–2° about a random axis, camera centre moved 1–3 % of the distance to the scene in a
+random direction; seed {REAL_SEED}), against a grey Lambertian render + XYZ map of the mesh at the
+drifted pose (`tests/support/sceaux.py`, Embree ray casting). Scored by the TRUE reprojection RMSE
+(px) of up to 6,000 mesh vertices the true pose sees. "Accepted" is the pipeline's own verdict;
+"accepted wrongly" an accepted answer > 5 px off or worse than the drift. CPU time is the
+localising process's `time.process_time` (cv2.setNumThreads(1)), render not counted.
+The default's verdicts are applied by `pipeline.edges_refused` to the answers of one run with
+refusals off (the refusal does not change the answer), so both rows come from the same poses.
+`bench/localize.py` (LOCALIZE_BENCH_PART=real), wall time {wall / 60:.1f} min.
+
+Paper 002 on its own data: 72 % of frames localised at 1–2 px RMSE (on its inliers; no truth).
+
+{head}
+""" + "\n".join(lines) + f"""
+
+Targets (default, all {n} frames): ≥ 72 % within 2 px — {met(share_good >= 0.72)} \
+({100 * share_good:.0f} %); ≤ 2 % accepted wrongly — {met(share_wrong <= 0.02)} \
+({100 * share_wrong:.1f} %); median true RMSE after ≤ 1.5 px — {met(s_def["after"] <= 1.5)} \
+({s_def["after"]:.2f} px); ≤ 1 s per frame on one core — {met(s_def["cpu"] <= 1.0)} \
+({s_def["cpu"]:.2f} s median, p90 {s_def["p90_cpu"]:.2f} s).
+
+Per photo (default): {"; ".join(per_photo)}.
+
+Refusal thresholds on the same answers (max_rotation_std_deg = {p.max_rotation_std_deg}° \
+throughout; the default is min_edge_share = {p.min_edge_share}, min_share_margin = \
+{p.min_share_margin}):
+
+""" + "\n".join(calib) + "\n\n" + load_note(loads)
+    print(body)
+    write_section("Localization on real photos (issue 14)", body, machine_description())
+
+
 if __name__ == "__main__":
-    main()
+    if PART in ("all", "real"):
+        real_section()
+    if PART in ("all", "synthetic"):
+        main()
