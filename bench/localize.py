@@ -45,6 +45,7 @@ REAL_DRIFTS = int(os.environ.get("LOCALIZE_REAL_DRIFTS", "12"))
 REAL_BASELINE = int(os.environ.get("LOCALIZE_REAL_BASELINE", "12"))
 PART = os.environ.get("LOCALIZE_BENCH_PART", "all")
 REAL_SEED = 1014
+REAL_SYNTH = int(os.environ.get("LOCALIZE_REAL_SYNTH", "48"))
 
 _SCENE = None
 # Earlier defaults' full runs (bench/RESULTS.md, same data and scoring; not re-run): the rows
@@ -383,8 +384,18 @@ def real_section() -> None:
         kaze = pool.map(_real_run, [(i, {"detector": "kaze", "adapter": "gradient"})
                                     for i in base], chunksize=1)  # fmt: skip
         loads.append(os.getloadavg()[0])
+        sub = list(np.linspace(0, FRAMES - 1, min(REAL_SYNTH, FRAMES)).astype(int))
+        syn = [(kw, evaluate(pool, sub, {"detector": kw}))
+               for kw in (pl.DEFAULT_DETECTOR, "template", "edges")]  # fmt: skip
+        loads.append(os.getloadavg()[0])
     wall = time.perf_counter() - t0
     p = pl.Params()
+    syn_head = ("| configuration | localised | of those > 1° off | RMSE before (px, median) | "
+                "RMSE after (px, median) | rotation error (°, median) | centre error (cm, "
+                "median) | inliers (median) | ms / frame (median, 1 core) |\n"
+                "|---|---|---|---|---|---|---|---|---|")  # fmt: skip
+    syn_lines = "\n".join(row(f"detector={kw} ({len(sub)} of the {FRAMES} synthetic frames)", st)
+                          for kw, st in syn)  # fmt: skip
     s_def = _real_stats(rows)
     lines = [
         _real_row(f"**default (edges), all {n} frames**", s_def),
@@ -447,6 +458,12 @@ Targets (default, all {n} frames): ≥ 72 % within 2 px — {met(share_good >= 0
 ({s_def["cpu"]:.2f} s median, p90 {s_def["p90_cpu"]:.2f} s).
 
 Per photo (default): {"; ".join(per_photo)}.
+
+The synthetic walk (section "Localization"; scored as there, > 1° off = wrong), on {len(sub)} \
+evenly spaced frames of its {FRAMES}, in this run:
+
+{syn_head}
+{syn_lines}
 
 Refusal thresholds on the same answers (max_rotation_std_deg = {p.max_rotation_std_deg}° \
 throughout; the default is min_edge_share = {p.min_edge_share}, min_share_margin = \

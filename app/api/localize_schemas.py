@@ -38,7 +38,7 @@ class MatchingOptions(In):
     adapter: AdapterName | None = Field(
         None,
         description="none, grey, clahe, flatten, gradient, edges, onnx (LOCALIZE_ONNX_MODEL); "
-        "default none for template, gradient for the descriptor detectors",
+        "default none for edges and template, gradient for the descriptor detectors",
     )
     estimator: Estimator | None = Field(
         None,
@@ -54,8 +54,23 @@ class MatchingOptions(In):
     )
     max_rotation_std_deg: Annotated[float, Field(gt=0, le=180, allow_inf_nan=False)] | None = Field(
         None,
-        description="template: refuse a fit whose rotation uncertainty for 1 px of "
+        description="edges and template: refuse a fit whose rotation uncertainty for 1 px of "
         "matching noise exceeds this (default 0.25°): the visible edges do not fix the pose",
+    )
+    min_edge_share: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] | None = Field(
+        None,
+        description="edges: refuse when fewer than this share of the model edge points in view "
+        "lie within 2 px of a photo edge of their orientation at the answer (default 0.45)",
+    )
+    min_share_margin: Annotated[float, Field(ge=-1, le=1, allow_inf_nan=False)] | None = Field(
+        None,
+        description="edges: refuse when a hypothesis ending more than 6 px away scores within "
+        "this share of the best (default 0.04): the scene does not tell the poses apart",
+    )
+    debug_edges: bool | None = Field(
+        None,
+        description="edges: add `edges` to the answer, the edge overlay before and after "
+        "correction (default false)",
     )
     min_inlier_share: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] | None = Field(
         None,
@@ -102,8 +117,24 @@ class UnityPoseOut(Out):
     axis_mapping: str
 
 
+class EdgeOverlayOut(Out):
+    """The model edge points (px, origin at the top-left corner) drawn over the photo: where
+    the drifted pose puts each, where the answer puts it, the photo edge point it is matched
+    with at the answer (null: none within 2 px) and whether it is a silhouette (else a
+    crease). The same index across the four lists is the same point; null where a point
+    leaves the image plane."""
+
+    model_before: list[list[float] | None]
+    model_after: list[list[float] | None]
+    photo_match: list[list[float] | None]
+    silhouette: list[bool]
+
+
 class LocalizeOut(Out):
     status: Literal["ok", "insufficient_matches"]
+    method: str | None = Field(
+        None, description="the matcher that answered (auto: template or edges)"
+    )
     cam_from_world: PoseOut
     unity: UnityPoseOut
     rmse_before_px: float | None
@@ -122,6 +153,17 @@ class LocalizeOut(Out):
         None,
         description="template: mean NCC (0–1) of the render's edge patches with the photo's "
         "where the answered pose puts them",
+    )
+    edge_share: float | None = Field(
+        None,
+        description="edges: share (0–1) of the model edge points in view within 2 px of a "
+        "photo edge of their orientation at the best pose found",
+    )
+    edge_margin: float | None = Field(
+        None, description="edges: that share minus the best hypothesis ending elsewhere's"
+    )
+    edges: EdgeOverlayOut | None = Field(
+        None, description="edges with debug_edges: the edge overlay before and after correction"
     )
 
 

@@ -18,7 +18,7 @@ from services.errors import InvalidInput
 
 # descriptor detectors; "template" is guided template matching (services/localization/dense.py)
 DESCRIPTOR_DETECTORS = ("kaze", "akaze", "sift", "orb")
-DETECTORS = ("edges", "template", *DESCRIPTOR_DETECTORS)
+DETECTORS = ("auto", "edges", "template", *DESCRIPTOR_DETECTORS)
 BINARY = {"akaze", "orb"}
 
 

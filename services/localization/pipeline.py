@@ -3,7 +3,10 @@
 photo + model render at the drifted pose + the render's XYZ map + K + the drifted pose →
 domain adapter → then one of two matchers:
 
-* `detector="edges"` (the default, services/localization/edges.py): model-based edge
+* `detector="auto"` (the default): "template" first; when it refuses the frame, "edges".
+  The template matcher is the more precise where the render looks like the photo (the
+  synthetic benchmark) and refuses real photos against untextured renders, where edges work;
+* `detector="edges"` (services/localization/edges.py): model-based edge
   alignment — silhouette and crease edges of the XYZ map aligned to the photo's edges by
   oriented distance transforms, coarse to fine, several hypotheses (works on real photos
   against untextured renders: bench/localize.py's Sceaux section);
@@ -35,12 +38,12 @@ from services.localization import edges as edges_mod
 
 # Defaults chosen by measurement: bench/localize.py, real Sceaux photos against grey renders
 # of their untextured mesh (edges; template localised none) and the synthetic 300-frame walk.
-DEFAULT_DETECTOR = "edges"
+DEFAULT_DETECTOR = "auto"
 DEFAULT_ADAPTER = "none"  # of edges and template: they build their own gradient images
 DESCRIPTOR_ADAPTER = "gradient"  # of the descriptor detectors (the best of them for KAZE)
 DEFAULT_ESTIMATOR = "p3p"  # of the descriptor detectors; edges and template fit their own
 # edges' refusal thresholds, calibrated on the Sceaux photos with seeded drifts (bench)
-EDGE_MIN_SHARE, EDGE_MIN_MARGIN, EDGE_MAX_ROTATION_STD_DEG = 0.45, 0.02, 0.25
+EDGE_MIN_SHARE, EDGE_MIN_MARGIN = 0.45, 0.04
 
 
 @dataclass(frozen=True)
@@ -84,7 +87,8 @@ class Params:
     def adapter_name(self) -> str:
         if self.adapter is not None:
             return self.adapter
-        return DEFAULT_ADAPTER if self.detector in ("edges", "template") else DESCRIPTOR_ADAPTER
+        dense_ones = ("auto", "edges", "template")
+        return DEFAULT_ADAPTER if self.detector in dense_ones else DESCRIPTOR_ADAPTER
 
 
 @dataclass
@@ -106,6 +110,7 @@ class Result:
     edge_share: float | None = None  # edges: share of model edge points on a photo edge
     edge_margin: float | None = None  # edges: best share − the runner-up hypothesis' share
     edges: dict[str, Any] | None = None  # edges with debug_edges: the overlay's points
+    method: str | None = None  # which matcher answered (detector "auto": template or edges)
 
 
 # ----------------------------------------------------------------------------- validation
@@ -243,6 +248,17 @@ def localize(
         p.adapter_name(), photo, render, onnx_model=p.onnx_model, onnx_range=p.onnx_range
     )
     t1 = lap("adapter", t0)
+    if p.detector == "auto":
+        first = _localize_template(g_photo, g_render, xyz, K, R_cam_from_world,
+                                   t_cam_from_world, p, t0, t1, lap, timings)  # fmt: skip
+        first.method = "template"
+        if first.status == "ok":
+            return first
+        t1 = time.perf_counter()
+        second = _localize_edges(g_photo, xyz, K, R_cam_from_world, t_cam_from_world, p, t0,
+                                 t1, lap, timings)  # fmt: skip
+        second.method = "edges"
+        return second
     if p.detector == "edges":
         return _localize_edges(g_photo, xyz, K, R_cam_from_world, t_cam_from_world, p, t0, t1,
                                lap, timings)  # fmt: skip
@@ -552,6 +568,7 @@ def result_dict(result: Result, K: np.ndarray, width: int, height: int) -> dict[
     unity = posed_camera("unity", R.T, camera_center(R, t), K, width, height, AxisMapping.DEFAULT)
     return {
         "status": result.status,
+        "method": result.method,
         "cam_from_world": {
             "R": [[float(v) + 0.0 for v in row] for row in R],
             "t": [float(v) + 0.0 for v in t],
@@ -637,4 +654,6 @@ def localize_upload(
     kw = {k: v for k, v in spec.items() if k in known and v is not None}
     params = Params(**kw, onnx_model=onnx_model, onnx_range=onnx_range)
     result = localize(photo, model, xyz_map, K, R, t, params)
+    if result.method is None:
+        result.method = params.detector
     return result_dict(result, K, w, h)
