@@ -420,8 +420,7 @@ def real_section() -> None:
                          f"{st['wrong']} |")  # fmt: skip
     per_photo = []
     for name in sorted({r["photo"] for r in rows}):
-        sub = [r for r in rows if r["photo"] == name]
-        st = _real_stats(sub)
+        st = _real_stats([r for r in rows if r["photo"] == name])
         per_photo.append(f"{name}: {st['good']}/{st['n']} within 2 px, {st['wrong']} wrong, "
                          f"median after {st['after']:.2f} px")  # fmt: skip
 
