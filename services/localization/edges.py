@@ -47,6 +47,7 @@ SHIFT_STEP = 4
 HYPOTHESES = 4
 ICP_ITERATIONS = 4  # per level
 INLIER_PX = 2.0
+MATCH_PX = 3.0  # px: farthest photo edge pixel the overlay shows as a point's match
 MAX_POINTS = 1500
 STEP = 4  # px: one model edge point per STEP×STEP cell
 # Canny thresholds on the Sobel of the geometry image (normals × 100, log-depth × 400)
@@ -375,7 +376,8 @@ def overlay(ans: Answer, K: np.ndarray, R: np.ndarray, t: np.ndarray) -> dict[st
     """The edge overlay before and after correction, JSON-ready (px, origin at the top-left
     corner): every model edge point projected at the drifted pose (`model_before`) and at
     the answer (`model_after`), the photo edge point it is matched with at the answer
-    (`photo_match`, null where none lies within the inlier distance), and whether it is a
+    (`photo_match`: its nearest photo edge pixel of its orientation, null unless that lies
+    within MATCH_PX and within INLIER_PX across the edge), and whether it is a
     silhouette (else a crease)."""
     me = ans.edges
     if ans.best is None or ans.photo is None:
@@ -386,8 +388,8 @@ def overlay(ans: Answer, K: np.ndarray, R: np.ndarray, t: np.ndarray) -> dict[st
                 else None for x, y in a]  # fmt: skip
 
     after = project_points(me.points_world, K, ans.best.R, ans.best.t)
-    _, q = _lookup(ans.photo, after, _bins(me.normal))
-    q = np.where((ans.best.residuals <= INLIER_PX)[:, None], q, np.nan)
+    d, q = _lookup(ans.photo, after, _bins(me.normal))
+    q = np.where(((ans.best.residuals <= INLIER_PX) & (d <= MATCH_PX))[:, None], q, np.nan)
     return {
         "model_before": pts(project_points(me.points_world, K, R, t)),
         "model_after": pts(after),

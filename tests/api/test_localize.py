@@ -67,7 +67,9 @@ def test_the_default_configuration_also_corrects(api):
     body = post(api, form).get_json()
     assert body["status"] == "ok"
     assert rotation_angle_deg(np.array(body["cam_from_world"]["R"]), fr.R_true) < 0.3
-    # the default is the template matcher: it reports how well the edges fix the rotation
+    # the default (auto) answers with the template matcher where it localises: it reports
+    # how well the edges fix the rotation
+    assert body["method"] == "template"
     assert body["rotation_std_deg"] is not None and 0 < body["rotation_std_deg"] <= 0.25
     assert body["alignment_score"] is not None and 0 < body["alignment_score"] <= 1 + 1e-9
 
