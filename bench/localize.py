@@ -408,7 +408,7 @@ def real_section() -> None:
     # the refusal thresholds' effect on the same answers
     calib = ["| min_edge_share | min_share_margin | accepted | within 2 px | accepted wrongly |",
              "|---|---|---|---|---|"]  # fmt: skip
-    for share in (0.0, 0.40, 0.45, 0.48, 0.50, 0.52):
+    for share in (0.0, 0.45, 0.50, 0.51, 0.52, 0.525, 0.53, 0.54):
         for margin in (-1.0, 0.0, 0.02, 0.04):
             kw = {"min_edge_share": share, "min_share_margin": margin}
             q = pl.Params(**kw)

@@ -60,7 +60,7 @@ class MatchingOptions(In):
     min_edge_share: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] | None = Field(
         None,
         description="edges: refuse when fewer than this share of the model edge points in view "
-        "lie within 2 px of a photo edge of their orientation at the answer (default 0.45)",
+        "lie within 2 px of a photo edge of their orientation at the answer (default 0.525)",
     )
     min_share_margin: Annotated[float, Field(ge=-1, le=1, allow_inf_nan=False)] | None = Field(
         None,

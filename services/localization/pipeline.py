@@ -43,7 +43,7 @@ DEFAULT_ADAPTER = "none"  # of edges and template: they build their own gradient
 DESCRIPTOR_ADAPTER = "gradient"  # of the descriptor detectors (the best of them for KAZE)
 DEFAULT_ESTIMATOR = "p3p"  # of the descriptor detectors; edges and template fit their own
 # edges' refusal thresholds, calibrated on the Sceaux photos with seeded drifts (bench)
-EDGE_MIN_SHARE, EDGE_MIN_MARGIN = 0.45, 0.04
+EDGE_MIN_SHARE, EDGE_MIN_MARGIN = 0.525, 0.04
 
 
 @dataclass(frozen=True)

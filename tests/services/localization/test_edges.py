@@ -19,7 +19,7 @@ needs_data = pytest.mark.skipif(
 EDGES = pipeline.Params(detector="edges")
 # (seed, photo): seeded drifts the bench's ≈ 40 % within-2-px share includes, one per photo
 # where possible (bench/RESULTS.md "Localization on real photos" has the share over many)
-LOCALISED = ((3, 2), (3, 3), (1, 2), (3, 1))
+LOCALISED = ((3, 2), (1, 2), (3, 1), (4, 2))
 
 
 def _drifted(seed: int, k: int) -> sceaux.Drifted:
