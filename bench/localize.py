@@ -402,8 +402,10 @@ def real_section() -> None:
         _real_row(f"edges, refusals off, all {n} frames", _real_stats(rows, lambda r: True)),
         _real_row(f"edges, first {len(base)} frames", _real_stats(rows[: len(base)])),
         _real_row(f"template (previous default), first {len(base)} frames", _real_stats(tpl)),
-        _real_row(f"kaze + gradient (paper 002 without CycleGAN), first {len(base)} frames",
-                  _real_stats(kaze)),  # fmt: skip
+        _real_row(
+            f"kaze + gradient (paper 002 without CycleGAN), first {len(base)} frames",
+            _real_stats(kaze),
+        ),  # fmt: skip
     ]
     # the refusal thresholds' effect on the same answers
     calib = ["| min_edge_share | min_share_margin | accepted | within 2 px | accepted wrongly |",
@@ -433,7 +435,8 @@ def real_section() -> None:
             "(median, 1 core) |\n|---|---|---|---|---|---|---|---|")  # fmt: skip
     share_good = s_def["good"] / n
     share_wrong = s_def["wrong"] / n
-    body = f"""Issue 14 §1. Real photos of Sceaux castle (../shared/data/sceaux-mesh: four 708×532
+    body = (
+        f"""Issue 14 §1. Real photos of Sceaux castle (../shared/data/sceaux-mesh: four 708×532
 photos, calibrated poses, untextured 175 k-face mesh) × {REAL_DRIFTS} seeded drifts each
 (rotation 0.5–2° about a random axis, camera centre moved 1–3 % of the distance to the scene in a
 random direction; seed {REAL_SEED}), against a grey Lambertian render + XYZ map of the mesh at the
@@ -448,7 +451,9 @@ refusals off (the refusal does not change the answer), so both rows come from th
 Paper 002 on its own data: 72 % of frames localised at 1–2 px RMSE (on its inliers; no truth).
 
 {head}
-""" + "\n".join(lines) + f"""
+"""
+        + "\n".join(lines)
+        + f"""
 
 Targets (default, all {n} frames): ≥ 72 % within 2 px — {met(share_good >= 0.72)} \
 ({100 * share_good:.0f} %); ≤ 2 % accepted wrongly — {met(share_wrong <= 0.02)} \
@@ -468,7 +473,11 @@ Refusal thresholds on the same answers (max_rotation_std_deg = {p.max_rotation_s
 throughout; the default is min_edge_share = {p.min_edge_share}, min_share_margin = \
 {p.min_share_margin}):
 
-""" + "\n".join(calib) + "\n\n" + load_note(loads)
+"""
+        + "\n".join(calib)
+        + "\n\n"
+        + load_note(loads)
+    )
     print(body)
     write_section("Localization on real photos (issue 14)", body, machine_description())
 

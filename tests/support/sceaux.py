@@ -74,8 +74,9 @@ class Scene:
         self.views = []
         for ph in cams["photos"]:
             bgr = cv2.imread(str(root / ph["image"]), cv2.IMREAD_COLOR)
-            self.views.append(View(ph["name"], cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), K,
-                                   np.asarray(ph["R"], float), np.asarray(ph["t"], float)))  # fmt: skip
+            rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+            R, t = np.asarray(ph["R"], float), np.asarray(ph["t"], float)
+            self.views.append(View(ph["name"], rgb, K, R, t))
         self._visible: dict[str, np.ndarray] = {}
 
     def cast(self, K: np.ndarray, R: np.ndarray, t: np.ndarray):  # noqa: ANN201
