@@ -234,6 +234,16 @@ def localize(
     `render` (RGB uint8, same size, rendered at that pose) whose pixels carry world points
     `xyz` (float32 H×W×3, NaN where empty). Inputs are assumed validated (`check_*`)."""
     p = params or Params()
+    result = _localize(photo, render, xyz, K, R_cam_from_world, t_cam_from_world, p)
+    if result.method is None:
+        result.method = p.detector
+    return result
+
+
+def _localize(
+    photo: np.ndarray, render: np.ndarray, xyz: np.ndarray, K: np.ndarray,
+    R_cam_from_world: np.ndarray, t_cam_from_world: np.ndarray, p: Params,
+) -> Result:  # fmt: skip
     if p.detector not in matching.DETECTORS:
         raise InvalidInput(f"unknown detector {p.detector!r}", field="params.detector")
     t0 = time.perf_counter()
@@ -654,6 +664,4 @@ def localize_upload(
     kw = {k: v for k, v in spec.items() if k in known and v is not None}
     params = Params(**kw, onnx_model=onnx_model, onnx_range=onnx_range)
     result = localize(photo, model, xyz_map, K, R, t, params)
-    if result.method is None:
-        result.method = params.detector
     return result_dict(result, K, w, h)
