@@ -114,7 +114,7 @@ def test_default_recovers_the_true_pose_on_benchmark_frames(index):
     fp = _benchmark_frame(index)
     f = fp.frame
     r = pipeline.localize(fp.photo, fp.render, fp.xyz, fp.K, f.R_drifted, f.t_drifted)
-    assert pipeline.Params().detector == "template"
+    assert pipeline.Params().detector == "auto" and r.method == "template"
     assert r.status == "ok" and r.inliers >= 50
     assert rotation_angle_deg(f.R_drifted, f.R_true) > 0.3
     assert rotation_angle_deg(r.R_cam_from_world, f.R_true) < 0.2
@@ -129,9 +129,14 @@ def test_a_view_that_does_not_fix_the_pose_is_refused_not_answered_wrongly():
     # frame 222: a doorway and a pilaster on plain walls, parallel edges only
     fp = _benchmark_frame(222)
     f = fp.frame
-    r = pipeline.localize(fp.photo, fp.render, fp.xyz, fp.K, f.R_drifted, f.t_drifted)
+    template = pipeline.Params(detector="template")
+    r = pipeline.localize(fp.photo, fp.render, fp.xyz, fp.K, f.R_drifted, f.t_drifted, template)
     assert r.status == "insufficient_matches"
     assert r.rotation_std_deg is None or r.rotation_std_deg > 0.25
+    np.testing.assert_array_equal(r.R_cam_from_world, f.R_drifted)
+    # the default (auto) then tries edges, which refuses it too (hypotheses too close)
+    r = pipeline.localize(fp.photo, fp.render, fp.xyz, fp.K, f.R_drifted, f.t_drifted)
+    assert r.status == "insufficient_matches" and r.method == "edges"
     np.testing.assert_array_equal(r.R_cam_from_world, f.R_drifted)
 
 
