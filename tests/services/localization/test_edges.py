@@ -72,9 +72,10 @@ def test_the_overlay_holds_the_edges_before_and_after():
     json.dumps(o)  # JSON-ready
     matched = [(a, q) for a, q in zip(o["model_after"], o["photo_match"], strict=True) if q]
     assert 100 < len(matched) <= r.inliers
-    # a match shown is a photo edge pixel within 3 px of the corrected point
+    # a match shown is a photo edge pixel within 3 px of the corrected point (both rounded to
+    # 0.01 px)
     gap = np.array([np.hypot(a[0] - q[0], a[1] - q[1]) for a, q in matched])
-    assert gap.max() <= edges.MATCH_PX + 1e-6
+    assert gap.max() <= edges.MATCH_PX + 0.015
 
 
 def test_model_edges_find_the_boxes_of_a_synthetic_render():
