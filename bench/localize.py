@@ -325,24 +325,15 @@ def _real_run(job: tuple[int, dict]) -> dict:
     cv2.setNumThreads(1)
     index, kw = job
     sc, view, d = _real_frame(index)
-    edges = kw.get("detector", pl.DEFAULT_DETECTOR) == "edges"
-    params = pl.Params(**{**kw, **(_OPEN if edges else {})})
+    params = pl.Params(**kw)
     c0 = time.process_time()
     r = pl.localize(view.photo, d.render, d.xyz, view.K, d.R, d.t, params)
     cpu = time.process_time() - c0
     out = {"index": index, "photo": view.name, "cpu_s": cpu, "before": d.rmse_before_px,
            "status": r.status, "share": r.edge_share, "margin": r.edge_margin,
-           "std": r.rotation_std_deg, "inliers": r.inliers}  # fmt: skip
+           "std": r.rotation_std_deg, "inliers": r.inliers, "method": r.method}  # fmt: skip
     out["after"] = sc.true_rmse_px(view, r.R_cam_from_world, r.t_cam_from_world)
-    if edges:  # the default's own verdict on the same answer
-        finite = bool(np.all(np.isfinite(r.R_cam_from_world)))
-        std = r.rotation_std_deg if r.rotation_std_deg is not None else float("inf")
-        refused = r.status != "ok" or pl.edges_refused(
-            finite, r.inliers, r.edge_share or 0.0, std,
-            r.edge_margin if r.edge_margin is not None else -1.0, pl.Params(**kw))  # fmt: skip
-        out["ok"] = not refused
-    else:
-        out["ok"] = r.status == "ok"
+    out["ok"] = r.status == "ok"
     return out
 
 
@@ -379,6 +370,9 @@ def real_section() -> None:
     with mp.get_context("fork").Pool(WORKERS) as pool:
         rows = pool.map(_real_run, [(i, {}) for i in frames], chunksize=1)
         loads.append(os.getloadavg()[0])
+        opened = pool.map(_real_run, [(i, {"detector": "edges", **_OPEN}) for i in frames],
+                          chunksize=1)  # fmt: skip
+        loads.append(os.getloadavg()[0])
         tpl = pool.map(_real_run, [(i, {"detector": "template"}) for i in base], chunksize=1)
         loads.append(os.getloadavg()[0])
         kaze = pool.map(_real_run, [(i, {"detector": "kaze", "adapter": "gradient"})
@@ -398,9 +392,9 @@ def real_section() -> None:
                           for kw, st in syn)  # fmt: skip
     s_def = _real_stats(rows)
     lines = [
-        _real_row(f"**default (edges), all {n} frames**", s_def),
-        _real_row(f"edges, refusals off, all {n} frames", _real_stats(rows, lambda r: True)),
-        _real_row(f"edges, first {len(base)} frames", _real_stats(rows[: len(base)])),
+        _real_row(f"**default (auto: template, then edges), all {n} frames**", s_def),
+        _real_row(f"edges, refusals off, all {n} frames", _real_stats(opened)),
+        _real_row(f"default, first {len(base)} frames", _real_stats(rows[: len(base)])),
         _real_row(f"template (previous default), first {len(base)} frames", _real_stats(tpl)),
         _real_row(
             f"kaze + gradient (paper 002 without CycleGAN), first {len(base)} frames",
@@ -410,15 +404,15 @@ def real_section() -> None:
     # the refusal thresholds' effect on the same answers
     calib = ["| min_edge_share | min_share_margin | accepted | within 2 px | accepted wrongly |",
              "|---|---|---|---|---|"]  # fmt: skip
-    for share in (0.0, 0.45, 0.50, 0.51, 0.52, 0.525, 0.53, 0.54):
+    for share in (0.0, 0.45, 0.50, 0.51, 0.52, 0.525, 0.53, 0.535, 0.54):
         for margin in (-1.0, 0.0, 0.02, 0.04):
             kw = {"min_edge_share": share, "min_share_margin": margin}
             q = pl.Params(**kw)
-            st = _real_stats(rows, lambda r, q=q: pl.edges_refused(
+            st = _real_stats(opened, lambda r, q=q: pl.edges_refused(
                 True, r["inliers"], r["share"] or 0.0,
                 r["std"] if r["std"] is not None else float("inf"),
                 r["margin"] if r["margin"] is not None else -1.0, q) is False)  # fmt: skip
-            calib.append(f"| {share:.2f} | {margin:.2f} | {st['ok']}/{n} | {st['good']} | "
+            calib.append(f"| {share:.3f} | {margin:.2f} | {st['ok']}/{n} | {st['good']} | "
                          f"{st['wrong']} |")  # fmt: skip
     per_photo = []
     for name in sorted({r["photo"] for r in rows}):
@@ -444,8 +438,9 @@ drifted pose (`tests/support/sceaux.py`, Embree ray casting). Scored by the TRUE
 (px) of up to 6,000 mesh vertices the true pose sees. "Accepted" is the pipeline's own verdict;
 "accepted wrongly" an accepted answer > 5 px off or worse than the drift. CPU time is the
 localising process's `time.process_time` (cv2.setNumThreads(1)), render not counted.
-The default's verdicts are applied by `pipeline.edges_refused` to the answers of one run with
-refusals off (the refusal does not change the answer), so both rows come from the same poses.
+The default is `detector=auto` (template, then edges when template refuses); `method` says
+which answered. The threshold table applies `pipeline.edges_refused` to the answers of the
+run of `detector=edges` with its refusals off (a refusal does not change the answer).
 `bench/localize.py` (LOCALIZE_BENCH_PART=real), wall time {wall / 60:.1f} min.
 
 Paper 002 on its own data: 72 % of frames localised at 1–2 px RMSE (on its inliers; no truth).
