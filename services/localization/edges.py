@@ -10,7 +10,8 @@ orientation, point-to-line ICP), coarse to fine, from several hypotheses:
 1. model edges: Canny on the XYZ map's camera-frame normals and log-depth (the render's grey
    values are not used), each sampled pixel lifted to the world point of its nearer side, with
    its image normal direction (structure tensor of the geometry image);
-2. photo edges: Canny of the blurred grey photo at three blurs (σ = 4, 2, 1.2 px), split into
+2. photo edges: Canny of the blurred grey photo at three blurs (`LEVELS`: σ = 1.5 px at half
+   resolution, then 2 and 1.2 px at full resolution), split into
    `BINS` orientation bins mod 180°; per bin the distance transform of the photo edges of that
    bin and its two neighbours, with the nearest edge pixel (`cv2.distanceTransformWithLabels`);
 3. hypotheses: the image shifts (±`SHIFT_RANGE` px) with the lowest truncated oriented chamfer
@@ -19,7 +20,9 @@ orientation, point-to-line ICP), coarse to fine, from several hypotheses:
    every projected model point, Tukey-weighted Gauss–Newton on the distance across the model
    edge, `dense.fit_pose` — paper 002 §4.7's reprojection error, eq. of §4.9, restricted to
    the edge normal since an edge point fixes nothing along its edge);
-5. the best hypothesis by inlier share at the finest level; refused when the share is low,
+5. the best hypothesis by inlier share at the finest level, then local restarts (the fine
+   levels again from it turned ±`REFINE_STEP` px, kept while the share grows); refused
+   (pipeline) when the share is low,
    the fit's rotation is uncertain (`dense.rotation_std_deg` of the Gauss–Newton Hessian:
    edges all parallel), or another hypothesis ends at a different pose almost as well.
 
