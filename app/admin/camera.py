@@ -3,7 +3,8 @@ the camera's keypoints on it, placed and dragged by clicking; the calibration ru
 with its result drawn on the photo (residual vectors, rejected keypoints), the d_pnp(f) curve
 of paper 001 Fig. 14 and the registration history.
 
-The page is a shell: static/admin/camera.js does the work through the JSON API
+The page is a shell: static/admin/camera.js (and its modules in static/admin/camera/) does the
+work through the JSON API
 (`/api/v1/cameras/{id}/keypoints`, `/calibrate`, `/focal-scan`, `/registrations`, `/photos`),
 so a page and an API client get the same answers and the same refusals."""
 

@@ -1,6 +1,7 @@
 """The 3D view of a site (issue 5 §4): model keypoints (and the site's glTF model), every
 registered camera as a frustum, its photo as the overlay rectangle, and "view from this
-camera". The page is a shell; static/admin/scene.js draws it from the JSON API
+camera". The page is a shell; static/admin/scene.js (and its modules in static/admin/scene/)
+draws it from the JSON API
 (`GET /api/v1/sites/{id}/scene?frame=gltf`, `POST /cameras/{id}/registration/quality`).
 
 `?camera=<id>` opens the view from that camera directly (the alarm console's teleport links
