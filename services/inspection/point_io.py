@@ -1,4 +1,4 @@
-"""Point clouds in and out: PLY (binary or ASCII), LAS and LAZ, read in chunks.
+"""Point clouds in and out: PLY (binary or ASCII), LAS, LAZ and E57, read in chunks.
 
 Survey coordinates (UTM eastings of 500 000 m, northings of 7 000 000 m) do not fit float32
 with millimetres to spare (float32 steps by 0.5 m at 7e6), so every reader subtracts a
@@ -16,13 +16,15 @@ from __future__ import annotations
 import os
 import struct
 from dataclasses import dataclass
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from services.errors import InvalidInput
 
-FORMATS = ("ply", "las", "laz")
+FORMATS = ("ply", "las", "laz", "e57")
 CONFIDENCE_NAMES = ("confidence", "scalar_confidence", "conf", "c")
 CHUNK_POINTS = 1_000_000
 
@@ -48,10 +50,12 @@ _PLY_TYPES = {
 
 @dataclass(frozen=True)
 class CloudInfo:
-    format: str  # ply | las | laz
-    n_points: int
+    format: str  # ply | las | laz | e57
+    n_points: int  # E57: valid and invalid points (invalid ones are skipped when read)
     has_color: bool
     has_confidence: bool
+    has_intensity: bool = False
+    scans: tuple[dict, ...] = ()  # E57: each scan's name, pose and scanner origin (WCS)
 
 
 @dataclass
@@ -61,6 +65,7 @@ class Cloud:
     colors: np.ndarray | None  # (n, 3) uint8
     confidence: np.ndarray | None  # (n,) float32
     format: str
+    intensity: np.ndarray | None = None  # (n,) uint16 (LAS intensity; E57 scaled to 0..65535)
 
     @property
     def n_points(self) -> int:
@@ -72,9 +77,12 @@ def _bad(detail: str) -> InvalidInput:
 
 
 def sniff_format(path: Path) -> str:
-    """'ply', 'las' or 'laz' from the file's first bytes (never from its name)."""
+    """'ply', 'las', 'laz' or 'e57' from the file's first bytes (never from its name)."""
     with open(path, "rb") as f:
-        head = f.read(4)
+        head = f.read(8)
+    if head == b"ASTM-E57":
+        return "e57"
+    head = head[:4]
     if head == b"ply\n" or head[:3] == b"ply" and head[3:4] in (b"\r", b"\n"):
         return "ply"
     if head == b"LASF":
@@ -84,7 +92,9 @@ def sniff_format(path: Path) -> str:
         if len(fmt) != 1:
             raise _bad("the LAS header is truncated")
         return "laz" if fmt[0] & 0x80 else "las"
-    raise _bad("the file is neither PLY ('ply' magic) nor LAS/LAZ ('LASF' signature)")
+    raise _bad(
+        "the file is neither PLY ('ply' magic), LAS/LAZ ('LASF' signature) nor E57 ('ASTM-E57')"
+    )
 
 
 # ------------------------------------------------------------------------------ PLY
@@ -200,57 +210,112 @@ def _to_uint8(channel: np.ndarray) -> np.ndarray:
     return (c >> 8).astype(np.uint8) if c.size and int(c.max()) > 255 else c.astype(np.uint8)
 
 
+@dataclass
+class Chunk:
+    """One block of points as read: world coordinates in float64 (before any shift)."""
+
+    xyz: np.ndarray  # (m, 3) float64 world metres
+    colors: np.ndarray | None  # (m, 3) uint8
+    confidence: np.ndarray | None  # (m,) float32
+    intensity: np.ndarray | None  # (m,) uint16
+
+    def __len__(self) -> int:
+        return len(self.xyz)
+
+
+@dataclass
+class ChunkSource:
+    """A cloud read chunk by chunk: `chunks()` may be called again for another pass.
+    `offset` is known from the header (LAS) or fixed from the first chunk (`local_offset`)."""
+
+    path: Path
+    info: CloudInfo
+    header_offset: np.ndarray | None
+    chunk_points: int
+
+    def chunks(self) -> Iterator[Chunk]:
+        fmt = self.info.format
+        if fmt == "ply":
+            yield from _iter_ply(self.path, self.chunk_points)
+        elif fmt == "e57":
+            yield from _iter_e57(self.path, self.chunk_points)
+        else:
+            yield from _iter_las(self.path, fmt, self.chunk_points)
+
+
+def local_offset(header_offset: np.ndarray | None, first: np.ndarray) -> np.ndarray:
+    """The local frame's offset: the header's (LAS: floor of its minimum) or the floor of the
+    first chunk's minimum, whole metres (module doc)."""
+    if header_offset is not None:
+        return header_offset
+    return np.floor(first.min(axis=0)) if len(first) else np.zeros(3)
+
+
 class _Collector:
     """Accumulates chunks: the offset is fixed from the first chunk (whole metres), then each
     chunk is shifted in float64 and only then stored as float32."""
 
-    def __init__(self, n: int, offset: np.ndarray | None, color: bool, confidence: bool):
+    def __init__(self, n: int, offset: np.ndarray | None, info: CloudInfo):
         self.xyz = np.empty((n, 3), np.float32)
-        self.colors = np.empty((n, 3), np.uint8) if color else None
-        self.confidence = np.empty(n, np.float32) if confidence else None
+        self.colors = np.empty((n, 3), np.uint8) if info.has_color else None
+        self.confidence = np.empty(n, np.float32) if info.has_confidence else None
+        self.intensity = np.empty(n, np.uint16) if info.has_intensity else None
         self.offset = offset
         self.i = 0
 
-    def add(self, xyz64: np.ndarray, colors, confidence) -> None:
-        m = len(xyz64)
+    def add(self, chunk: Chunk) -> None:
+        m = len(chunk)
         if m == 0:
             return
-        if not np.all(np.isfinite(xyz64)):
-            raise _bad("the file holds non-finite coordinates")
         if self.offset is None:
-            self.offset = np.floor(xyz64.min(axis=0))
+            self.offset = local_offset(None, chunk.xyz)
         if self.i + m > len(self.xyz):
             raise _bad("the file holds more points than its header says")
-        self.xyz[self.i : self.i + m] = xyz64 - self.offset
-        if self.colors is not None:
-            self.colors[self.i : self.i + m] = colors
-        if self.confidence is not None:
-            self.confidence[self.i : self.i + m] = confidence
+        self.xyz[self.i : self.i + m] = chunk.xyz - self.offset
+        for name in ("colors", "confidence", "intensity"):
+            dest = getattr(self, name)
+            if dest is not None:
+                dest[self.i : self.i + m] = getattr(chunk, name)
         self.i += m
 
-    def cloud(self, fmt: str) -> Cloud:
-        if self.i != len(self.xyz):
+    def cloud(self, fmt: str, *, exact: bool = True) -> Cloud:
+        if exact and self.i != len(self.xyz):
             raise _bad(f"the file is truncated: {self.i:,} of {len(self.xyz):,} points read")
+        if self.i == 0:
+            raise _bad("the file holds no valid points")
         offset = self.offset if self.offset is not None else np.zeros(3)
-        return Cloud(self.xyz, offset, self.colors, self.confidence, fmt)
+        cut = slice(0, self.i)
+        return Cloud(
+            self.xyz[cut],
+            offset,
+            None if self.colors is None else self.colors[cut],
+            None if self.confidence is None else self.confidence[cut],
+            fmt,
+            None if self.intensity is None else self.intensity[cut],
+        )
 
 
-def _read_ply(path: Path, chunk_points: int) -> Cloud:
+def _finite(xyz: np.ndarray) -> np.ndarray:
+    if not np.all(np.isfinite(xyz)):
+        raise _bad("the file holds non-finite coordinates")
+    return xyz
+
+
+def _iter_ply(path: Path, chunk_points: int) -> Iterator[Chunk]:
     info = _inspect_ply(path)
     header = _ply_header(path)
     props = header.elements[0][2]
     names = [p[0] for p in props]
     color = _color_names(set(names))
     conf = _confidence_name(names)
-    out = _Collector(info.n_points, None, color is not None, conf is not None)
 
-    def take(block: np.ndarray) -> None:
+    def take(block: np.ndarray) -> Chunk:
         xyz = np.stack([block["x"], block["y"], block["z"]], axis=1).astype(np.float64)
         colors = (
             np.stack([_to_uint8(block[c]) for c in color], axis=1) if color is not None else None
         )
         confidence = block[conf].astype(np.float32) if conf is not None else None
-        out.add(xyz, colors, confidence)
+        return Chunk(_finite(xyz), colors, confidence, None)
 
     if header.encoding == "ascii":
         dtype = np.dtype([(n, "f8") for n in names])
@@ -272,15 +337,16 @@ def _read_ply(path: Path, chunk_points: int) -> Cloud:
                         f"the PLY file is truncated: {info.n_points - remaining + len(rows):,}"
                         f" of {info.n_points:,} vertices"
                     )
-                take(rows)
+                yield take(rows)
                 remaining -= k
-        return out.cloud("ply")
+        return
     dtype = _ply_vertex_dtype(header)
     data = np.memmap(path, dtype=dtype, mode="r", offset=header.header_bytes, shape=info.n_points)
-    for i in range(0, info.n_points, chunk_points):
-        take(np.asarray(data[i : i + chunk_points]))
-    del data
-    return out.cloud("ply")
+    try:
+        for i in range(0, info.n_points, chunk_points):
+            yield take(np.asarray(data[i : i + chunk_points]))
+    finally:
+        del data
 
 
 # ------------------------------------------------------------------------------ LAS / LAZ
@@ -317,22 +383,30 @@ def _inspect_las(path: Path, fmt: str) -> CloudInfo:
         count,
         has_color={"red", "green", "blue"} <= names,
         has_confidence=_confidence_name(extra) is not None,
+        has_intensity="intensity" in names,
     )
 
 
-def _read_las(path: Path, fmt: str, chunk_points: int) -> Cloud:
+def _las_header_offset(path: Path) -> np.ndarray | None:
+    import laspy
+
+    with laspy.open(path) as reader:
+        mins = np.asarray(reader.header.mins, dtype=np.float64)
+    return np.floor(mins) if np.all(np.isfinite(mins)) else None
+
+
+def _iter_las(path: Path, fmt: str, chunk_points: int) -> Iterator[Chunk]:
     import laspy
 
     info = _inspect_las(path, fmt)
-    with laspy.open(path) as reader:
+    # lazrs decompresses a LAZ file's chunks on every core
+    backend = laspy.LazBackend.LazrsParallel if fmt == "laz" else None
+    with laspy.open(path, laz_backend=backend) as reader:
         header = reader.header
         extra = [d.name for d in header.point_format.extra_dimensions]
         conf = _confidence_name(extra)
         scales = np.asarray(header.scales, dtype=np.float64)
         offsets = np.asarray(header.offsets, dtype=np.float64)
-        mins = np.asarray(header.mins, dtype=np.float64)
-        offset = np.floor(mins) if np.all(np.isfinite(mins)) else None
-        out = _Collector(info.n_points, offset, info.has_color, conf is not None)
         try:
             for chunk in reader.chunk_iterator(chunk_points):
                 # integers × scale + header offset, in float64, before the local shift
@@ -344,12 +418,159 @@ def _read_las(path: Path, fmt: str, chunk_points: int) -> Cloud:
                     else None
                 )
                 confidence = np.asarray(chunk[conf], dtype=np.float32) if conf else None
-                out.add(xyz, colors, confidence)
+                intensity = np.asarray(chunk.intensity, dtype=np.uint16)
+                yield Chunk(_finite(xyz), colors, confidence, intensity)
         except InvalidInput:
             raise
         except Exception as exc:  # noqa: BLE001  (truncated or corrupt point data)
             raise _bad(f"the {fmt.upper()} point data cannot be read: {exc}") from exc
-    return out.cloud(fmt)
+
+
+# ------------------------------------------------------------------------------ E57
+
+
+def _e57_open(path: Path) -> Any:
+    import pye57
+
+    try:
+        return pye57.E57(str(path))
+    except Exception as exc:  # noqa: BLE001  (libe57 raises E57Exception on any damage)
+        raise _bad(f"the E57 file cannot be read (truncated or damaged): {exc}") from exc
+
+
+def _e57_fields(header: Any) -> tuple[str, list[str]]:
+    names = set(header.point_fields)
+    if {"cartesianX", "cartesianY", "cartesianZ"} <= names:
+        system = "cartesian"
+        fields = ["cartesianX", "cartesianY", "cartesianZ"]
+    elif {"sphericalRange", "sphericalAzimuth", "sphericalElevation"} <= names:
+        system = "spherical"
+        fields = ["sphericalRange", "sphericalAzimuth", "sphericalElevation"]
+    else:
+        raise _bad("an E57 scan has neither cartesian nor spherical coordinates")
+    extra = ["intensity", "colorRed", "colorGreen", "colorBlue", f"{system}InvalidState"]
+    return system, fields + [f for f in extra if f in names]
+
+
+def _e57_scan_info(e57: Any, index: int) -> dict:
+    header = e57.get_header(index)
+    system, fields = _e57_fields(header)
+    has_pose = bool(header.has_pose())
+    rotation = np.asarray(header.rotation, dtype=np.float64) if has_pose else np.array([1.0, 0, 0, 0])
+    translation = (
+        np.asarray(header.translation, dtype=np.float64).ravel() if has_pose else np.zeros(3)
+    )
+    node = header.node
+    try:
+        name = str(node["name"].value())
+    except Exception:  # noqa: BLE001  (the name is optional)
+        name = f"scan {index}"
+    structured = "rowIndex" in header.point_fields or (
+        node.isDefined("indexBounds") and int(node["indexBounds"]["columnMaximum"].value()) > 0
+    )
+    limits = None
+    if node.isDefined("intensityLimits"):
+        lim = node["intensityLimits"]
+        limits = [float(lim["intensityMinimum"].value()), float(lim["intensityMaximum"].value())]
+    return {
+        "index": index,
+        "name": name,
+        "n_points": int(header.point_count),
+        "coordinates": system,
+        "structured": bool(structured),
+        "has_color": "colorRed" in fields,
+        "has_intensity": "intensity" in fields,
+        "intensity_limits": limits,
+        # the pose maps the scan's own frame to the file's (w, x, y, z), the origin is the
+        # scanner's position in it
+        "rotation_wxyz": rotation.tolist(),
+        "origin": translation.tolist(),
+    }
+
+
+def _inspect_e57(path: Path) -> CloudInfo:
+    with _e57_open(path) as e57:
+        try:
+            scans = tuple(_e57_scan_info(e57, i) for i in range(e57.scan_count))
+        except InvalidInput:
+            raise
+        except Exception as exc:  # noqa: BLE001
+            raise _bad(f"the E57 scans cannot be read: {exc}") from exc
+    return CloudInfo(
+        "e57",
+        sum(s["n_points"] for s in scans),
+        has_color=bool(scans) and all(s["has_color"] for s in scans),
+        has_confidence=False,
+        has_intensity=bool(scans) and all(s["has_intensity"] for s in scans),
+        scans=scans,
+    )
+
+
+def _quat_matrix(q: list[float]) -> np.ndarray:
+    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def _iter_e57(path: Path, chunk_points: int) -> Iterator[Chunk]:
+    """Every scan in turn, `chunk_points` records at a time: invalid points skipped, spherical
+    coordinates converted (E57 §8.4: azimuth from +x towards +y, elevation up from the xy
+    plane), the scan's pose applied (world = R·p + t)."""
+    info = _inspect_e57(path)
+    with _e57_open(path) as e57:
+        for scan in info.scans:
+            header = e57.get_header(scan["index"])
+            system, fields = _e57_fields(header)
+            R = _quat_matrix(scan["rotation_wxyz"])
+            t = np.asarray(scan["origin"])
+            lim = scan["intensity_limits"]
+            try:
+                data, buffers = e57.make_buffers(fields, max(1, min(chunk_points, scan["n_points"])))
+                reader = header.points.reader(buffers)
+            except Exception as exc:  # noqa: BLE001
+                raise _bad(f"the E57 scan {scan['name']!r} cannot be read: {exc}") from exc
+            try:
+                while True:
+                    try:
+                        m = int(reader.read())
+                    except Exception as exc:  # noqa: BLE001  (CRC or truncation)
+                        raise _bad(
+                            f"the E57 scan {scan['name']!r} point data cannot be read: {exc}"
+                        ) from exc
+                    if m == 0:
+                        break
+                    valid = np.ones(m, dtype=bool)
+                    state = f"{system}InvalidState"
+                    if state in data:
+                        valid = data[state][:m] == 0
+                    if system == "cartesian":
+                        p = np.stack([data[f][:m][valid] for f in fields[:3]], axis=1)
+                    else:
+                        r, az, el = (data[f][:m][valid].astype(np.float64) for f in fields[:3])
+                        ce = np.cos(el)
+                        p = np.stack([r * ce * np.cos(az), r * ce * np.sin(az), r * np.sin(el)], 1)
+                    xyz = np.asarray(p, dtype=np.float64) @ R.T + t
+                    colors = (
+                        np.stack(
+                            [data[c][:m][valid] for c in ("colorRed", "colorGreen", "colorBlue")], 1
+                        ).astype(np.uint8)
+                        if info.has_color
+                        else None
+                    )
+                    intensity = None
+                    if info.has_intensity:
+                        raw = data["intensity"][:m][valid].astype(np.float64)
+                        lo, hi = lim if lim else (0.0, 1.0)
+                        scaled = (raw - lo) / (hi - lo) if hi > lo else np.zeros_like(raw)
+                        intensity = np.clip(np.rint(scaled * 65535), 0, 65535).astype(np.uint16)
+                    yield Chunk(_finite(xyz), colors, None, intensity)
+            finally:
+                reader.close()
 
 
 # ------------------------------------------------------------------------------ public
@@ -362,19 +583,34 @@ def inspect_cloud(path: Path) -> CloudInfo:
     if os.path.getsize(path) == 0:
         raise _bad("the file is empty")
     fmt = sniff_format(path)
-    info = _inspect_ply(path) if fmt == "ply" else _inspect_las(path, fmt)
+    if fmt == "ply":
+        info = _inspect_ply(path)
+    elif fmt == "e57":
+        info = _inspect_e57(path)
+    else:
+        info = _inspect_las(path, fmt)
     if info.n_points == 0:
         raise _bad("the file holds no points")
     return info
 
 
-def read_cloud(path: Path, *, chunk_points: int = CHUNK_POINTS) -> Cloud:
-    """The whole cloud as float32 local coordinates plus a float64 offset (module doc)."""
+def open_chunks(path: Path, *, chunk_points: int = CHUNK_POINTS) -> ChunkSource:
+    """The cloud as a source of chunks, for passes that never hold it whole."""
     path = Path(path)
-    fmt = sniff_format(path)
-    if fmt == "ply":
-        return _read_ply(path, chunk_points)
-    return _read_las(path, fmt, chunk_points)
+    info = inspect_cloud(path)
+    offset = _las_header_offset(path) if info.format in ("las", "laz") else None
+    return ChunkSource(path, info, offset, chunk_points)
+
+
+def read_cloud(path: Path, *, chunk_points: int = CHUNK_POINTS) -> Cloud:
+    """The whole cloud as float32 local coordinates plus a float64 offset (module doc).
+    E57: invalid points are skipped, so the cloud may hold fewer than the header counts."""
+    source = open_chunks(path, chunk_points=chunk_points)
+    out = _Collector(source.info.n_points, source.header_offset, source.info)
+    for chunk in source.chunks():
+        out.add(chunk)
+    return out.cloud(source.info.format, exact=source.info.format != "e57")
+
 
 
 def write_ply(
@@ -422,6 +658,7 @@ def write_las(
     extra: dict[str, np.ndarray] | None = None,
     compress: bool = False,
     scale: float = 0.0001,
+    intensity: np.ndarray | None = None,
 ) -> None:
     """LAS 1.4 (LAZ when `compress`), integer coordinates of `scale` metres around `offset`;
     `extra` arrays become extra-bytes dimensions (float32 or float64 as given), written in
@@ -448,6 +685,81 @@ def write_las(
             if colors is not None:
                 for j, c in enumerate(("red", "green", "blue")):
                     rec[c] = colors[sl, j].astype(np.uint16) * 257
+            if intensity is not None:
+                rec.intensity = intensity[sl]
             for name, a in extras.items():
                 rec[name] = a[sl]
             writer.write_points(rec)
+
+
+class LasWriter:
+    """A LAS 1.4 / LAZ file written chunk by chunk (the streamed export): the same layout as
+    `write_las`, records appended with `write(...)`; LAZ chunks compress on every core."""
+
+    def __init__(
+        self,
+        path: Path,
+        offset: np.ndarray,
+        *,
+        colors: bool,
+        confidence: bool,
+        intensity: bool,
+        extra: dict[str, Any],
+        compress: bool = False,
+        scale: float = 0.0001,
+    ) -> None:
+        import laspy
+
+        self.scale = scale
+        self.header = laspy.LasHeader(point_format=7 if colors else 6, version="1.4")
+        self.header.offsets = np.asarray(offset, dtype=np.float64)
+        self.header.scales = np.array([scale] * 3)
+        names = dict(extra)
+        if confidence:
+            names["confidence"] = np.float32
+        self.header.add_extra_dims(
+            [laspy.ExtraBytesParams(name=n, type=np.dtype(t)) for n, t in names.items()]
+        )
+        backend = laspy.LazBackend.LazrsParallel if compress else None
+        self._writer = laspy.open(
+            path, mode="w", header=self.header, do_compress=compress, laz_backend=backend
+        )
+        self.n = 0
+
+    def write(
+        self,
+        xyz_local: np.ndarray,
+        *,
+        colors: np.ndarray | None = None,
+        confidence: np.ndarray | None = None,
+        intensity: np.ndarray | None = None,
+        extra: dict[str, np.ndarray] | None = None,
+    ) -> None:
+        import laspy
+
+        m = len(xyz_local)
+        if m == 0:
+            return
+        rec = laspy.ScaleAwarePointRecord.zeros(m, header=self.header)
+        local = np.asarray(xyz_local, dtype=np.float64)
+        rec.X, rec.Y, rec.Z = (np.rint(local[:, j] / self.scale).astype(np.int32) for j in range(3))
+        if colors is not None:
+            for j, c in enumerate(("red", "green", "blue")):
+                rec[c] = colors[:, j].astype(np.uint16) * 257
+        if confidence is not None:
+            rec["confidence"] = confidence
+        if intensity is not None:
+            rec.intensity = intensity
+        for name, a in (extra or {}).items():
+            rec[name] = a
+        self._writer.write_points(rec)
+        self.n += m
+
+    def close(self) -> None:
+        self._writer.close()
+
+    def __enter__(self) -> LasWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
