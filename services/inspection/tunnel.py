@@ -318,17 +318,33 @@ def coordinates(X: np.ndarray, fit: TunnelFit) -> Coordinates:
     return out
 
 
-def fit_summary(fit: TunnelFit, offset: np.ndarray, coords: Coordinates | None = None) -> dict:
-    """The API's `fit` (WCS: the survey offset added back in float64). With `coords`, the
-    rms and inlier ratios count every point once, in the segment it was assigned to."""
+def segment_stats(fit: TunnelFit, coords: Coordinates) -> tuple[np.ndarray, ...]:
+    """Per segment: points, inliers and the inliers' sum of squared deviations (mm²); sums
+    over chunks of a cloud add up to the whole cloud's (fit_summary's `stats`)."""
     k = len(fit.segments)
     thresholds = np.array([s.fit.inlier_threshold for s in fit.segments]) * 1000
+    inl = np.abs(coords.deviation_mm) < thresholds[coords.segment]
+    n_seg = np.bincount(coords.segment, minlength=k)
+    n_in = np.bincount(coords.segment, weights=inl, minlength=k).astype(np.int64)
+    dev = coords.deviation_mm.astype(np.float64)
+    sq = np.bincount(coords.segment, weights=np.where(inl, dev * dev, 0.0), minlength=k)
+    return n_seg, n_in, sq
+
+
+def fit_summary(
+    fit: TunnelFit,
+    offset: np.ndarray,
+    coords: Coordinates | None = None,
+    *,
+    stats: tuple[np.ndarray, ...] | None = None,
+) -> dict:
+    """The API's `fit` (WCS: the survey offset added back in float64). With `coords` (or
+    their `segment_stats`, summed over chunks), the rms and inlier ratios count every point
+    once, in the segment it was assigned to."""
     if coords is not None:
-        inl = np.abs(coords.deviation_mm) < thresholds[coords.segment]
-        n_seg = np.bincount(coords.segment, minlength=k)
-        n_in = np.bincount(coords.segment, weights=inl, minlength=k).astype(np.int64)
-        dev = coords.deviation_mm.astype(np.float64)
-        sq = np.bincount(coords.segment, weights=np.where(inl, dev * dev, 0.0), minlength=k)
+        stats = segment_stats(fit, coords)
+    if stats is not None:
+        n_seg, n_in, sq = stats
     else:
         n_seg = np.array([s.fit.n_points for s in fit.segments])
         n_in = np.array([s.fit.n_inliers for s in fit.segments])
@@ -379,4 +395,5 @@ __all__ = [
     "fit_summary",
     "fit_tunnel",
     "residuals",
+    "segment_stats",
 ]

@@ -60,6 +60,17 @@ def auto_cell(n_points: int, radius_m: float, length_m: float) -> float:
     return max(MIN_CELL_M, math.sqrt(TARGET_POINTS_PER_CELL / density))
 
 
+def grid_geometry(
+    n_used: int, radius_m: float, length_m: float, cell_m: float | None = None
+) -> tuple[float, float, int, int]:
+    """(cell_m, cell_deg, n_along, n_around) of the grid for `n_used` points on the lining."""
+    cell = cell_m or auto_cell(n_used, radius_m, length_m)
+    n_along = max(1, min(MAX_CELLS_ALONG, math.ceil(length_m / cell)))
+    cell = max(cell, length_m / n_along) if length_m > 0 else cell
+    n_around = max(8, min(MAX_CELLS_AROUND, round(360.0 / math.degrees(cell / radius_m))))
+    return cell, 360.0 / n_around, n_along, n_around
+
+
 def _cells(chainage, angle_deg, cell_m, cell_deg, n_along, n_around):
     ci = np.floor(chainage / cell_m).astype(np.int64)
     ai = np.floor(angle_deg / cell_deg).astype(np.int64) % n_around
@@ -85,11 +96,7 @@ def build_grid(
     if use is not None:
         keep &= use
     n_used = int(np.count_nonzero(keep))
-    cell = cell_m or auto_cell(n_used, radius_m, length_m)
-    n_along = max(1, min(MAX_CELLS_ALONG, math.ceil(length_m / cell)))
-    cell = max(cell, length_m / n_along) if length_m > 0 else cell
-    n_around = max(8, min(MAX_CELLS_AROUND, round(360.0 / math.degrees(cell / radius_m))))
-    cell_deg = 360.0 / n_around
+    cell, cell_deg, n_along, n_around = grid_geometry(n_used, radius_m, length_m, cell_m)
     ci, ai, inside = _cells(chainage, angle_deg, cell, cell_deg, n_along, n_around)
     keep &= inside
     flat = np.where(keep, ai * n_along + ci, -1)
