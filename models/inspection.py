@@ -48,6 +48,12 @@ class PointCloud(Base):
     unrolled: Mapped[dict[str, Any] | None]  # grid meta and the PNG keys per layer
     export_key: Mapped[str | None] = mapped_column(String(255))
     timings: Mapped[dict[str, Any] | None]
+    # Streamed clouds (issue 17): the E57 scans (name, pose, scanner origin), the grid plan
+    # and tile jobs, and how many of the chainage tiles are done (one atomic UPDATE each).
+    scans: Mapped[list[Any] | None]
+    tiling: Mapped[dict[str, Any] | None]
+    tiles_total: Mapped[int | None] = mapped_column(Integer)
+    tiles_done: Mapped[int] = mapped_column(Integer, nullable=False, default=0, server_default="0")
     created_by: Mapped[str | None] = mapped_column(String(120))
     created_at: Mapped[created_at_col]
     processed_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime)

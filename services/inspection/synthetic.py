@@ -300,3 +300,59 @@ def make_rig_capture(
         X=np.array(X),
         cam=np.array(cam, dtype=np.int64),
     )
+
+
+def write_tunnel_las(
+    path: Any,
+    n_points: int,
+    *,
+    chunk_points: int = 2_000_000,
+    compress: bool = True,
+    length_m: float = 300.0,
+    radius_m: float = 3.5,
+    noise_mm: float = 5.0,
+    outlier_ratio: float = 0.2,
+    curve_radius_m: float | None = None,
+    defects: tuple[Defect, ...] = BLUE_MOUNTAIN_DEFECTS,
+    origin: tuple[float, float, float] = (500_000.0, 7_000_000.0, 120.0),
+    azimuth_deg: float = 20.0,
+    slope: float = 0.004,
+    seed: int = 0,
+) -> dict:
+    """The tunnel of `make_tunnel` written to LAS/LAZ `chunk_points` at a time (issue 17: a
+    402 M-point cloud is never held): each chunk is an independent draw from the same
+    distribution (its own seed from `seed`), so any prefix is a uniform sample. The file's
+    offset is the origin's floor minus the tunnel's reach. Returns the truth."""
+    from services.inspection import point_io
+
+    reach = length_m + 2 * radius_m
+    offset = np.floor(np.asarray(origin, dtype=np.float64)) - np.array([reach, reach, reach])
+    seeds = np.random.SeedSequence(seed).spawn(max(1, math.ceil(n_points / chunk_points)))
+    truth: dict = {}
+    with point_io.LasWriter(
+        path, offset, colors=True, confidence=True, intensity=False, extra={}, compress=compress
+    ) as writer:
+        done = 0
+        for ss in seeds:
+            m = min(chunk_points, n_points - done)
+            if m <= 0:
+                break
+            t = make_tunnel(
+                m,
+                length_m=length_m,
+                radius_m=radius_m,
+                noise_mm=noise_mm,
+                outlier_ratio=outlier_ratio,
+                curve_radius_m=curve_radius_m,
+                defects=defects,
+                origin=origin,
+                azimuth_deg=azimuth_deg,
+                slope=slope,
+                seed=int(ss.generate_state(1)[0]),
+            )
+            writer.write(
+                t.points - offset, colors=t.colors, confidence=t.confidence
+            )
+            truth = t.truth
+            done += m
+    return truth
