@@ -108,7 +108,10 @@ def stream_case(path: str, truth_json: str, workers: int) -> dict:
         export_bytes = os.path.getsize(Path(tmp) / "export.laz")
     s = r["summary"]
     ang, off = _axis_errors(
-        s["axis_point"], s["axis_direction"], truth["axis_point"], truth["axis_direction"],
+        s["axis_point"],
+        s["axis_direction"],
+        truth["axis_point"],
+        truth["axis_direction"],
         truth["length_m"],
     )
     dch, dang = _spall(r["defects"], truth)
@@ -149,13 +152,22 @@ def equality_case(n: int) -> dict:
     use = cloud.confidence >= 2.0
     fit = tunnel.fit_tunnel(cloud.xyz[use], np.random.default_rng(0))
     co = tunnel.coordinates(cloud.xyz, fit)
-    sub = tunnel.Coordinates(co.chainage[use], co.angle_deg[use], co.deviation_mm[use], co.segment[use])
+    sub = tunnel.Coordinates(
+        co.chainage[use], co.angle_deg[use], co.deviation_mm[use], co.segment[use]
+    )
     m = tunnel.fit_summary(fit, cloud.offset, sub)
     grid, flat, keep = unroll.build_grid(
-        co.chainage, co.angle_deg, co.deviation_mm, radius_m=m["radius"],
-        length_m=m["length_m"], colors=cloud.colors, use=use,
+        co.chainage,
+        co.angle_deg,
+        co.deviation_mm,
+        radius_m=m["radius"],
+        length_m=m["length_m"],
+        colors=cloud.colors,
+        use=use,
     )
-    dm = unroll.find_defects(grid, flat, keep, co.chainage, co.angle_deg, co.deviation_mm, tolerance_mm=15)
+    dm = unroll.find_defects(
+        grid, flat, keep, co.chainage, co.angle_deg, co.deviation_mm, tolerance_mm=15
+    )
     s = r["summary"]
     ds = r["defects"]
     cell_m, cell_deg = grid.cell_m, grid.cell_deg
@@ -170,7 +182,9 @@ def equality_case(n: int) -> dict:
     return {
         "n": n,
         "mode": (m["mode"], s["mode"]),
-        "axis_deg": math.degrees(math.acos(min(1.0, abs(float(np.dot(m["axis_direction"], s["axis_direction"])))))),
+        "axis_deg": math.degrees(
+            math.acos(min(1.0, abs(float(np.dot(m["axis_direction"], s["axis_direction"])))))
+        ),
         "radius_mm": abs(m["radius"] - s["radius"]) * 1000,
         "rms_mm": abs(m["rms_mm"] - s["rms_mm"]),
         "noise_mm": m["noise_mm"],
@@ -217,7 +231,9 @@ def main() -> None:
             rows.append(res)
         finally:
             shutil.rmtree(work, ignore_errors=True)
-    write_section("Tunnel clouds streamed (issue 17)", report(eq, rows, started), machine_description())
+    write_section(
+        "Tunnel clouds streamed (issue 17)", report(eq, rows, started), machine_description()
+    )
 
 
 def _fmt(v, spec):

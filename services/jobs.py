@@ -62,6 +62,7 @@ class JobContext:
     storage: Any
     config: dict[str, Any]
     report: Callable[[float, str | None], None] = _no_report
+    queue: Any = None  # the JobQueue running the job: a handler may submit follow-up jobs
 
 
 @dataclass(frozen=True)
@@ -154,7 +155,7 @@ class JobQueue:
     ) -> None:
         self.url = url
         self.session_factory = session_factory
-        self.context = context
+        self.context = context if context.queue is not None else replace(context, queue=self)
         self.settings = settings or JobSettings()
         self.huey = make_huey(url, name)
         self.immediate = bool(self.huey.immediate)

@@ -18,7 +18,7 @@ Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 
 
 class PointCloudUploadIn(In):
-    file: UploadFile = Field(description="PLY (binary or ASCII), LAS or LAZ")
+    file: UploadFile = Field(description="PLY (binary or ASCII), LAS, LAZ or E57")
     name: str | None = Field(None, max_length=200)
     tolerance_mm: Annotated[float, Field(gt=0, le=1000, allow_inf_nan=False)] = Field(
         15.0, description="defects are regions deviating more than this, mm"
@@ -36,6 +36,31 @@ class PointCloudUploadIn(In):
     max_deviation_mm: Annotated[float, Field(gt=0, le=10000, allow_inf_nan=False)] = Field(
         150.0, description="points further from the lining are not lining (outliers)"
     )
+    pipeline: Literal["auto", "memory", "tiles"] = Field(
+        "auto",
+        description="memory: the whole cloud at once; tiles: streamed in chunks, the unrolled "
+        "grid in chainage tiles that any worker takes; auto: tiles above 5 M points",
+    )
+    tile_length_m: Annotated[float, Field(gt=0, le=10000, allow_inf_nan=False)] | None = Field(
+        None, description="chainage tile length (pipeline=tiles), m (default 25)"
+    )
+
+
+class ScanOut(Out):
+    index: int
+    name: str
+    n_points: int
+    coordinates: Literal["cartesian", "spherical"]
+    structured: bool
+    has_color: bool
+    has_intensity: bool
+    rotation_wxyz: list[float] = Field(description="the scan's pose: its frame to the file's")
+    origin: list[float] = Field(description="the scanner's position, file frame, metres")
+
+
+class TilesOut(Out):
+    total: int
+    done: int
 
 
 class SegmentOut(Out):
@@ -97,7 +122,7 @@ class PointCloudOut(Out):
     name: str
     status: Literal["queued", "processing", "done", "failed"]
     error: str | None
-    format: Literal["ply", "las", "laz"]
+    format: Literal["ply", "las", "laz", "e57"]
     bytes: int
     sha256: str
     n_points: int
@@ -112,6 +137,8 @@ class PointCloudOut(Out):
     unrolled: UnrolledOut | None
     export_url: str | None
     timings: dict[str, float] | None
+    scans: list[ScanOut] | None = Field(description="E57: the file's scans")
+    tiles: TilesOut | None = Field(description="pipeline=tiles: chainage tiles done")
     created_by: str | None
     created_at: dt.datetime
     processed_at: dt.datetime | None

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 import numpy as np
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from models import CylinderFit, Job, PointCloud
@@ -38,8 +39,14 @@ DEFAULT_PARAMS: dict[str, Any] = {
     "cell_m": None,
     "max_deviation_mm": 150.0,
     "seed": 0,
+    "pipeline": "auto",
+    "tile_length_m": None,
 }
 LAYERS = ("deviation", "rgb")
+PIPELINES = ("auto", "memory", "tiles")
+TILES_ABOVE_POINTS = 5_000_000  # pipeline=auto streams clouds larger than this
+TILE_KIND = "point_cloud.tile"
+MERGE_KIND = "point_cloud.merge"
 
 
 def save_stream(stream: BinaryIO, directory: Path, *, max_bytes: int) -> tuple[Path, int, str]:
@@ -81,6 +88,10 @@ def check_params(params: dict[str, Any]) -> dict[str, Any]:
             raise InvalidInput(f"{key} must be positive", field=key)
     if out["cell_m"] is not None and not 0.001 <= float(out["cell_m"]) <= 10:
         raise InvalidInput("cell_m must lie in [0.001, 10] metres", field="cell_m")
+    if out["pipeline"] not in PIPELINES:
+        raise InvalidInput(f"pipeline must be one of {', '.join(PIPELINES)}", field="pipeline")
+    if out["tile_length_m"] is not None and not float(out["tile_length_m"]) > 0:
+        raise InvalidInput("tile_length_m must be positive", field="tile_length_m")
     return out
 
 
@@ -114,6 +125,7 @@ def create_point_cloud(
         has_color=info.has_color,
         has_confidence=info.has_confidence,
         params=options,
+        scans=[dict(s) for s in info.scans] or None,
         created_by=created_by,
     )
     session.add(pc)
@@ -192,12 +204,24 @@ def process_point_cloud(session: Session, storage: Any, point_cloud_id: int) -> 
     In one go, for scripts (the demo); the job runs the same three stages with no
     transaction open during the compute."""
     inputs = _prepare(session, point_cloud_id)
-    return _store(session, _compute(inputs, storage, jobs.JobContext(storage, {}).report))
+    ctx = jobs.JobContext(storage, {})
+    return _store_job(session, _compute(inputs, storage, ctx.report), ctx)
 
 
 def _prepare(session: Session, point_cloud_id: int) -> dict[str, Any]:
     pc = get_point_cloud(session, point_cloud_id)
-    return {"id": pc.id, "source_key": pc.source_key, "params": check_params(pc.params or {})}
+    return {
+        "id": pc.id,
+        "source_key": pc.source_key,
+        "params": check_params(pc.params or {}),
+        "n_points": pc.n_points,
+    }
+
+
+def pipeline_of(params: dict[str, Any], n_points: int) -> str:
+    if params["pipeline"] == "auto":
+        return "tiles" if n_points > TILES_ABOVE_POINTS else "memory"
+    return str(params["pipeline"])
 
 
 def _compute(
@@ -206,6 +230,8 @@ def _compute(
     """The work, reporting progress per stage; no session. Files go to fixed keys that a
     retried run overwrites."""
     params = inputs["params"]
+    if pipeline_of(params, int(inputs.get("n_points") or 0)) == "tiles":
+        return _compute_streamed(inputs, storage, report)
     timings: dict[str, float] = {}
     report(0.0, "read")
     t0 = time.perf_counter()
@@ -296,6 +322,220 @@ def _compute(
     }
 
 
+def _compute_streamed(
+    inputs: dict[str, Any], storage: Any, report: Callable[[float, str | None], None]
+) -> dict[str, Any]:
+    """Issue 17, bounded memory: the sample pass, the fit on the sample, the coordinate pass
+    (the LAS export and the chainage tiles' files, stored under `tiles/`). The tiles are
+    reduced by jobs of their own and merged by a last one (streaming's module doc)."""
+    from services.inspection import streaming
+
+    params = inputs["params"]
+    prefix = f"pointclouds/{inputs['id']}"
+    timer = streaming.Timer()
+    with _local_copy(storage, inputs["source_key"]) as path:
+        source = point_io.open_chunks(path)
+        report(0.0, "sample")
+        t0, c0 = time.perf_counter(), time.process_time()
+        first = streaming.sample_pass(source, params)
+        timer.add("sample", time.perf_counter() - t0, time.process_time() - c0, first["n_points"])
+        if first["n_used"] < 50:
+            raise InvalidInput(
+                f"only {first['n_used']} points pass min_confidence={params['min_confidence']}",
+                field="min_confidence",
+            )
+        report(0.2, "fit")
+        t1 = time.perf_counter()
+        fit = tunnel.fit_tunnel(
+            first["sample"],
+            np.random.default_rng(int(params["seed"])),
+            axis=params["axis"],
+            segment_length_m=float(params["segment_length_m"]),
+        )
+        offset = first["offset"]
+        plan = streaming.plan_grid(fit, first["sample"], first["n_used"], offset, params)
+        fit_s = time.perf_counter() - t1
+        del first["sample"]
+        report(0.3, "deviation, export and tiles")
+        t2 = time.perf_counter()
+        with tempfile.TemporaryDirectory(prefix="tiles-") as tmp:
+            out = Path(tmp) / "export.las"
+            second = streaming.coordinate_pass(
+                source, fit, offset, plan, params, Path(tmp) / "tiles", out
+            )
+            storage.put_file(f"{prefix}/export.las", out)
+            out.unlink()
+            for t in range(plan["n_tiles"]):
+                storage.put_file(f"{prefix}/tiles/{t}.bin", Path(tmp) / "tiles" / f"{t}.bin")
+        has_color = source.info.has_color
+    summary = tunnel.fit_summary(fit, offset, stats=second["stats"])
+    summary["elapsed_ms"] = fit_s * 1000
+    return {
+        "id": inputs["id"],
+        "summary": summary,
+        "offset": [float(v) for v in offset],
+        "n_used": first["n_used"],
+        "plan": {**plan, "has_color": has_color, "tile_points": second["tile_points"]},
+        "export_key": f"{prefix}/export.las",
+        "timings": {
+            "sample_s": timer.stages["sample"]["wall_s"],
+            "fit_s": fit_s,
+            "deviation_export_tiles_s": time.perf_counter() - t2,
+        },
+    }
+
+
+def _store_job(session: Session, outputs: dict[str, Any], ctx: jobs.JobContext) -> dict[str, Any]:
+    if "plan" not in outputs:
+        return _store(session, outputs)
+    return _store_tiled(session, outputs, getattr(ctx, "queue", None), ctx)
+
+
+def _store_tiled(
+    session: Session, outputs: dict[str, Any], queue: Any | None, ctx: jobs.JobContext
+) -> dict[str, Any]:
+    """The fit and the plan; one job per chainage tile (any worker takes them). Without a
+    queue (scripts, tests that run one job) the tiles and the merge run here, in turn."""
+    pc = get_point_cloud(session, outputs["id"])
+    summary = outputs["summary"]
+    row = CylinderFit(
+        point_cloud_id=pc.id,
+        mode=summary["mode"],
+        axis_point=summary["axis_point"],
+        axis_direction=summary["axis_direction"],
+        radius=summary["radius"],
+        rms_mm=summary["rms_mm"],
+        inlier_ratio=summary["inlier_ratio"],
+        summary=summary,
+        elapsed_ms=summary["elapsed_ms"],
+    )
+    session.add(row)
+    pc.offset_x, pc.offset_y, pc.offset_z = outputs["offset"]
+    pc.n_used = outputs["n_used"]
+    pc.export_key = outputs["export_key"]
+    pc.timings = outputs["timings"]
+    plan = outputs["plan"]
+    pc.tiles_total = plan["n_tiles"]
+    pc.tiles_done = 0
+    pc.status = "tiling"
+    pc.error = None
+    pc.defects = None
+    pc.unrolled = None
+    session.flush()
+    tile_jobs: list[int] = []
+    if queue is not None:
+        for t in range(plan["n_tiles"]):
+            job = jobs.submit(session, queue, TILE_KIND, {"point_cloud_id": pc.id, "tile": t})
+            tile_jobs.append(job.id)
+    pc.tiling = {"plan": plan, "tile_jobs": tile_jobs, "merge_job": None}
+    session.flush()
+    if queue is None:
+        for t in range(plan["n_tiles"]):
+            tile_out = _tile_compute(_tile_prepare(session, pc.id, t), ctx.storage)
+            _tile_store(session, tile_out, None)
+        _merge_store(session, _merge_compute(_merge_prepare(session, pc.id), ctx.storage), ctx)
+    return {"point_cloud_id": pc.id, "fit_id": row.id, "tiles": plan["n_tiles"]}
+
+
+def _tile_prepare(session: Session, point_cloud_id: int, tile: int) -> dict[str, Any]:
+    pc = get_point_cloud(session, point_cloud_id)
+    if not pc.tiling:
+        raise NotFound(f"point cloud {pc.id} has no tiles")
+    return {"id": pc.id, "tile": int(tile), "plan": pc.tiling["plan"]}
+
+
+def _tile_compute(inputs: dict[str, Any], storage: Any) -> dict[str, Any]:
+    from services.inspection import streaming
+
+    prefix = f"pointclouds/{inputs['id']}/tiles/{inputs['tile']}"
+    plan = inputs["plan"]
+    with _local_copy(storage, f"{prefix}.bin") as path:
+        result = streaming.reduce_tile(
+            path, plan, inputs["tile"], has_color=bool(plan["has_color"])
+        )
+    with tempfile.TemporaryDirectory(prefix="tile-") as tmp:
+        out = Path(tmp) / "result.npz"
+        streaming.save_tile_result(result, out)
+        storage.put_file(f"{prefix}.npz", out)
+    return {"id": inputs["id"], "tile": inputs["tile"], "n_points": result["n_points"]}
+
+
+def _tile_store(session: Session, outputs: dict[str, Any], queue: Any | None) -> dict[str, Any]:
+    """One more tile done: an atomic increment (two workers finishing at once both count);
+    the one that completes the set queues the merge."""
+    from sqlalchemy import update
+
+    session.execute(
+        update(PointCloud)
+        .where(PointCloud.id == outputs["id"])
+        .values(tiles_done=PointCloud.tiles_done + 1)
+        .execution_options(synchronize_session=False)
+    )
+    pc = get_point_cloud(session, outputs["id"])
+    session.refresh(pc, ["tiles_done", "tiles_total", "tiling"])
+    if queue is not None and pc.tiles_done == pc.tiles_total:
+        job = jobs.submit(session, queue, MERGE_KIND, {"point_cloud_id": pc.id})
+        pc.tiling = {**(pc.tiling or {}), "merge_job": job.id}
+        session.flush()
+    return {**outputs, "tiles_done": pc.tiles_done, "tiles_total": pc.tiles_total}
+
+
+def _merge_prepare(session: Session, point_cloud_id: int) -> dict[str, Any]:
+    pc = get_point_cloud(session, point_cloud_id)
+    if not pc.tiling or pc.tiles_done != pc.tiles_total:
+        raise InvalidInput(f"point cloud {pc.id} has tiles left to do", field="tiles")
+    return {"id": pc.id, "plan": pc.tiling["plan"]}
+
+
+def _merge_compute(inputs: dict[str, Any], storage: Any) -> dict[str, Any]:
+    from services.inspection import streaming
+
+    plan = inputs["plan"]
+    prefix = f"pointclouds/{inputs['id']}"
+    t0 = time.perf_counter()
+    results = []
+    for t in range(plan["n_tiles"]):
+        with _local_copy(storage, f"{prefix}/tiles/{t}.npz") as path:
+            results.append(streaming.load_tile_result(path))
+    grid, defects = streaming.merge_tiles(plan, results, has_color=bool(plan["has_color"]))
+    del results
+    tolerance = float(plan["tolerance_mm"])
+    layers = {}
+    for layer in LAYERS:
+        if layer == "rgb" and grid.rgb is None:
+            continue
+        key = f"{prefix}/unrolled-{layer}.png"
+        storage.put(key, unroll.render_png(grid, layer, tolerance_mm=tolerance))
+        layers[layer] = key
+    return {
+        "id": inputs["id"],
+        "defects": defects,
+        "unrolled": {**grid.meta(), "layers": layers, "tolerance_mm": tolerance},
+        "merge_s": time.perf_counter() - t0,
+    }
+
+
+def _merge_store(session: Session, outputs: dict[str, Any], ctx: Any) -> dict[str, Any]:
+    pc = get_point_cloud(session, outputs["id"])
+    pc.defects = outputs["defects"]
+    pc.unrolled = outputs["unrolled"]
+    pc.timings = {**(pc.timings or {}), "merge_s": outputs["merge_s"]}
+    pc.status = "done"
+    pc.error = None
+    pc.processed_at = dt.datetime.now(dt.UTC)
+    session.flush()
+    storage, n = ctx.storage, int(pc.tiles_total or 0)
+    prefix = f"pointclouds/{pc.id}/tiles/"
+
+    def cleanup() -> None:
+        for t in range(n):
+            for ext in ("bin", "npz"):
+                storage.delete(f"{prefix}{t}.{ext}")
+
+    uow.after_commit(session, cleanup)
+    return {"point_cloud_id": pc.id, "n_defects": len(outputs["defects"])}
+
+
 def _store(session: Session, outputs: dict[str, Any]) -> dict[str, Any]:
     """The fit row and the cloud's results in one short transaction."""
     pc = get_point_cloud(session, outputs["id"])
@@ -339,7 +579,27 @@ jobs.staged(
     jobs.Stages(
         prepare=lambda session, payload, ctx: _prepare(session, int(payload["point_cloud_id"])),
         compute=lambda inputs, ctx: _compute(inputs, ctx.storage, ctx.report),
-        store=lambda session, outputs, ctx: _store(session, outputs),
+        store=_store_job,
+    ),
+)
+jobs.staged(
+    TILE_KIND,
+    jobs.Stages(
+        prepare=lambda session, payload, ctx: _tile_prepare(
+            session, int(payload["point_cloud_id"]), int(payload["tile"])
+        ),
+        compute=lambda inputs, ctx: _tile_compute(inputs, ctx.storage),
+        store=lambda session, outputs, ctx: _tile_store(session, outputs, ctx.queue),
+    ),
+)
+jobs.staged(
+    MERGE_KIND,
+    jobs.Stages(
+        prepare=lambda session, payload, ctx: _merge_prepare(
+            session, int(payload["point_cloud_id"])
+        ),
+        compute=lambda inputs, ctx: _merge_compute(inputs, ctx.storage),
+        store=_merge_store,
     ),
 )
 
@@ -355,6 +615,14 @@ def status_of(session: Session, pc: PointCloud) -> tuple[str, str | None]:
     """done, or the state of its job: queued, processing (running) or failed (with why)."""
     if pc.status == "done":
         return "done", None
+    if pc.status == "tiling":
+        ids = list((pc.tiling or {}).get("tile_jobs") or [])
+        if (pc.tiling or {}).get("merge_job"):
+            ids.append(pc.tiling["merge_job"])
+        for job in session.scalars(select(Job).where(Job.id.in_(ids))) if ids else []:
+            if job.status == "failed":
+                return "failed", job.error
+        return "processing", None
     job = session.get(Job, pc.job_id) if pc.job_id else None
     if job is None:
         return pc.status, pc.error
@@ -396,6 +664,10 @@ def point_cloud_dict(session: Session, pc: PointCloud) -> dict[str, Any]:
         ),
         "export_url": f"{base}/export.las" if status == "done" else None,
         "timings": pc.timings,
+        "scans": pc.scans,
+        "tiles": (
+            {"total": pc.tiles_total, "done": pc.tiles_done} if pc.tiles_total is not None else None
+        ),
         "created_by": pc.created_by,
         "created_at": pc.created_at,
         "processed_at": pc.processed_at,

@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import os
 import struct
-from dataclasses import dataclass
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -456,7 +456,9 @@ def _e57_scan_info(e57: Any, index: int) -> dict:
     header = e57.get_header(index)
     system, fields = _e57_fields(header)
     has_pose = bool(header.has_pose())
-    rotation = np.asarray(header.rotation, dtype=np.float64) if has_pose else np.array([1.0, 0, 0, 0])
+    rotation = (
+        np.asarray(header.rotation, dtype=np.float64) if has_pose else np.array([1.0, 0, 0, 0])
+    )
     translation = (
         np.asarray(header.translation, dtype=np.float64).ravel() if has_pose else np.zeros(3)
     )
@@ -530,7 +532,9 @@ def _iter_e57(path: Path, chunk_points: int) -> Iterator[Chunk]:
             t = np.asarray(scan["origin"])
             lim = scan["intensity_limits"]
             try:
-                data, buffers = e57.make_buffers(fields, max(1, min(chunk_points, scan["n_points"])))
+                data, buffers = e57.make_buffers(
+                    fields, max(1, min(chunk_points, scan["n_points"]))
+                )
                 reader = header.points.reader(buffers)
             except Exception as exc:  # noqa: BLE001
                 raise _bad(f"the E57 scan {scan['name']!r} cannot be read: {exc}") from exc
@@ -610,7 +614,6 @@ def read_cloud(path: Path, *, chunk_points: int = CHUNK_POINTS) -> Cloud:
     for chunk in source.chunks():
         out.add(chunk)
     return out.cloud(source.info.format, exact=source.info.format != "e57")
-
 
 
 def write_ply(

@@ -487,7 +487,10 @@ def process_file(
     t, c = time.perf_counter(), _cpu()
     rng = np.random.default_rng(int(params["seed"]))
     fit = tunnel.fit_tunnel(
-        first["sample"], rng, axis=params["axis"], segment_length_m=float(params["segment_length_m"])
+        first["sample"],
+        rng,
+        axis=params["axis"],
+        segment_length_m=float(params["segment_length_m"]),
     )
     offset = first["offset"]
     plan = plan_grid(fit, first["sample"], first["n_used"], offset, params)
@@ -506,13 +509,11 @@ def process_file(
     report(0.7, "tiles")
     t, c = time.perf_counter(), _cpu()
     has_color = source.info.has_color
-    jobs_args = [
-        (str(tile_dir / f"{i}.bin"), plan, i, has_color) for i in range(plan["n_tiles"])
-    ]
+    jobs_args = [(str(tile_dir / f"{i}.bin"), plan, i, has_color) for i in range(plan["n_tiles"])]
     if workers > 1:
         import multiprocessing as mp
 
-        with mp.get_context("forkserver").Pool(workers) as pool:
+        with mp.get_context("fork").Pool(workers) as pool:
             results = pool.map(_reduce_job, jobs_args, chunksize=1)
     else:
         results = [_reduce_job(a) for a in jobs_args]

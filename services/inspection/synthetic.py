@@ -350,9 +350,7 @@ def write_tunnel_las(
                 slope=slope,
                 seed=int(ss.generate_state(1)[0]),
             )
-            writer.write(
-                t.points - offset, colors=t.colors, confidence=t.confidence
-            )
+            writer.write(t.points - offset, colors=t.colors, confidence=t.confidence)
             truth = t.truth
             done += m
     return truth
