@@ -96,6 +96,15 @@ def stream_case(path: str, truth_json: str, workers: int) -> dict:
     params = point_clouds.check_params({"min_confidence": 2.0})
     with tempfile.TemporaryDirectory(prefix="stream-", dir=os.path.dirname(path)) as tmp:
         t0, c0 = time.perf_counter(), _cpu_all()
+
+        def progress(fraction: float, stage: str | None = None) -> None:
+            print(
+                f"{time.strftime('%H:%M:%S')} {stage} wall {time.perf_counter() - t0:.0f} s "
+                f"cpu {_cpu_all() - c0:.0f} s rss {_vmhwm_mb():.0f} MB",
+                file=sys.stderr,
+                flush=True,
+            )
+
         r = streaming.process_file(
             Path(path),
             params,
@@ -103,6 +112,7 @@ def stream_case(path: str, truth_json: str, workers: int) -> dict:
             export_path=Path(tmp) / "export.laz",
             compress=True,
             workers=workers,
+            report=progress,
         )
         wall, cpu = time.perf_counter() - t0, _cpu_all() - c0
         export_bytes = os.path.getsize(Path(tmp) / "export.laz")
@@ -195,11 +205,12 @@ def equality_case(n: int) -> dict:
 
 
 def _run(args: list[str]) -> dict:
+    # stderr passes through: the stages' progress lines reach the run's log as they happen
     proc = subprocess.run(
-        [sys.executable, __file__, *args], capture_output=True, text=True, cwd=ROOT
+        [sys.executable, __file__, *args], stdout=subprocess.PIPE, text=True, cwd=ROOT
     )
     if proc.returncode != 0:
-        raise RuntimeError(proc.stderr[-3000:])
+        raise RuntimeError(f"{args[0]} failed with exit code {proc.returncode}")
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
@@ -231,9 +242,10 @@ def main() -> None:
             rows.append(res)
         finally:
             shutil.rmtree(work, ignore_errors=True)
-    write_section(
-        "Tunnel clouds streamed (issue 17)", report(eq, rows, started), machine_description()
-    )
+        # after every size, so a run cut short keeps the sizes it finished
+        write_section(
+            "Tunnel clouds streamed (issue 17)", report(eq, rows, started), machine_description()
+        )
 
 
 def _fmt(v, spec):

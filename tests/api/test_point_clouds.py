@@ -154,3 +154,70 @@ def test_failed_processing_is_reported(api, site):
     pc = api.get(r.get_json()["point_cloud"]["url"], role="viewer").get_json()
     assert pc["status"] == "failed" and pc["error"] and pc["fit"] is None
     assert api.get(f"/point-clouds/{pc['id']}/export.las", role="viewer").status_code == 404
+
+
+def test_tiled_pipeline_equals_the_in_memory_one(api, site, files):
+    """Issue 17: pipeline=tiles streams the cloud and reduces chainage tiles as jobs of their
+    own; a tile border runs through the spall (tiles of ~10 m: borders near 10, 20, 30 m)."""
+    mem = upload(api, site["id"], files["t.laz"], filename="t.laz", pipeline="memory")
+    til = upload(
+        api, site["id"], files["t.laz"], filename="t.laz", pipeline="tiles", tile_length_m="10"
+    )
+    assert mem.status_code == til.status_code == 202, til.get_json()
+    a = api.get(mem.get_json()["point_cloud"]["url"], role="viewer").get_json()
+    b = api.get(til.get_json()["point_cloud"]["url"], role="viewer").get_json()
+    assert a["status"] == b["status"] == "done", b
+    assert a["tiles"] is None and b["tiles"]["total"] == b["tiles"]["done"] >= 4
+    assert b["fit"]["radius"] == pytest.approx(a["fit"]["radius"], abs=1e-6)
+    assert b["fit"]["rms_mm"] == pytest.approx(a["fit"]["rms_mm"], abs=1e-6)
+    assert len(a["defects"]) == len(b["defects"]) >= 1
+    cell = a["unrolled"]["cell_m"]
+    for x, y in zip(a["defects"], b["defects"], strict=True):
+        assert abs(x["chainage_m"] - y["chainage_m"]) < cell and x["kind"] == y["kind"]
+        assert x["n_points"] == y["n_points"]
+    img = fetch(api, b["unrolled"]["urls"]["deviation"])
+    assert img.status_code == 200 and img.mimetype == "image/png"
+    las = fetch(api, b["export_url"])
+    assert len(laspy.read(io.BytesIO(las.data)).points) == b["n_points"]
+    r = upload(api, site["id"], files["t.laz"], filename="t.laz", pipeline="bogus")
+    assert r.status_code == 422 and r.get_json()["errors"][0]["field"] == "pipeline"
+    r = upload(api, site["id"], files["t.laz"], filename="t.laz", tile_length_m="-1")
+    assert r.status_code == 422 and r.get_json()["errors"][0]["field"] == "tile_length_m"
+
+
+def test_e57_upload_keeps_scans_and_bad_e57_is_422(api, site, tunnel, tmp_path):
+    import pye57
+
+    path = tmp_path / "t.e57"
+    n = len(tunnel.points)
+    half = n // 2
+    origin = np.floor(tunnel.points.min(axis=0))
+    with pye57.E57(str(path), mode="w") as e:
+        for i, sl in enumerate((slice(0, half), slice(half, n))):
+            local = tunnel.points[sl] - origin - [10.0 * i, 0, 0]
+            e.write_scan_raw(
+                {
+                    "cartesianX": local[:, 0],
+                    "cartesianY": local[:, 1],
+                    "cartesianZ": local[:, 2],
+                    "colorRed": tunnel.colors[sl, 0],
+                    "colorGreen": tunnel.colors[sl, 1],
+                    "colorBlue": tunnel.colors[sl, 2],
+                },
+                name=f"station {i}",
+                rotation=np.array([1.0, 0, 0, 0]),
+                translation=origin + [10.0 * i, 0, 0],
+            )
+    data = path.read_bytes()
+    r = upload(api, site["id"], data, filename="t.e57")
+    assert r.status_code == 202, r.get_json()
+    pc = api.get(r.get_json()["point_cloud"]["url"], role="viewer").get_json()
+    assert pc["format"] == "e57" and pc["status"] == "done", pc
+    assert [s["name"] for s in pc["scans"]] == ["station 0", "station 1"]
+    assert pc["scans"][1]["origin"] == pytest.approx(list(origin + [10.0, 0, 0]))
+    assert pc["fit"]["radius"] == pytest.approx(3.5, abs=0.005)
+    assert any(abs(d["chainage_m"] - 20.0) < 0.3 for d in pc["defects"] if d["peak_mm"] > 0)
+    for bad in (data[: len(data) // 2], b"ASTM-E57" + b"\0" * 4000):
+        r = upload(api, site["id"], bad, filename="t.e57")
+        assert r.status_code == 422 and r.mimetype == PROBLEM, r.get_json()
+        assert r.get_json()["errors"][0]["field"] == "file"
