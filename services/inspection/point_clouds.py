@@ -10,6 +10,7 @@ from __future__ import annotations
 import datetime as dt
 import hashlib
 import logging
+import os
 import tempfile
 import time
 from collections.abc import Callable, Iterator
@@ -457,7 +458,12 @@ def _tile_compute(inputs: dict[str, Any], storage: Any) -> dict[str, Any]:
         out = Path(tmp) / "result.npz"
         streaming.save_tile_result(result, out)
         storage.put_file(f"{prefix}.npz", out)
-    return {"id": inputs["id"], "tile": inputs["tile"], "n_points": result["n_points"]}
+    return {
+        "id": inputs["id"],
+        "tile": inputs["tile"],
+        "n_points": result["n_points"],
+        "worker_pid": os.getpid(),  # which worker took the tile (the scale-out test reads it)
+    }
 
 
 def _tile_store(session: Session, outputs: dict[str, Any], queue: Any | None) -> dict[str, Any]:
