@@ -513,7 +513,9 @@ def process_file(
     if workers > 1:
         import multiprocessing as mp
 
-        with mp.get_context("fork").Pool(workers) as pool:
+        # fresh interpreters: a worker's peak memory is its own (a forked one would count the
+        # parent's pages too)
+        with mp.get_context("spawn").Pool(workers) as pool:
             results = pool.map(_reduce_job, jobs_args, chunksize=1)
     else:
         results = [_reduce_job(a) for a in jobs_args]
