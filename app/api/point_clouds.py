@@ -54,7 +54,7 @@ def body_limit(view: Callable[..., Any]) -> Callable[..., Any]:
 def upload_point_cloud(
     site_id: int, body: PointCloudUploadIn
 ) -> tuple[dict[str, Any], int, dict[str, str]]:
-    """Upload a PLY/LAS/LAZ cloud (multipart `file`); a job fits it (see `job`)."""
+    """Upload a PLY/LAS/LAZ/E57 cloud (multipart `file`); a job fits it (see `job`)."""
     params = body.model_dump(exclude={"file", "name"})
     pc, job = point_clouds.accept_upload(
         db.session,
