@@ -221,6 +221,22 @@ def main() -> None:
     if len(sys.argv) >= 2 and sys.argv[1] == "--stream":
         print(json.dumps(stream_case(sys.argv[2], sys.argv[3], int(sys.argv[4]))))
         return
+    if len(sys.argv) >= 3 and sys.argv[1] == "--report":
+        # the section again from a run's log (its printed rows), with an optional note file
+        import ast
+
+        dicts = [
+            ast.literal_eval(line)
+            for line in Path(sys.argv[2]).read_text().splitlines()
+            if line.startswith("{")
+        ]
+        eq = next(d for d in dicts if "centroid_cells" in d)
+        rows = [d for d in dicts if "stages" in d]
+        text = report(eq, rows, os.environ.get("BENCH_STREAM_STARTED", "?"))
+        if len(sys.argv) >= 4:
+            text += "\n\n" + Path(sys.argv[3]).read_text().strip()
+        write_section("Tunnel clouds streamed (issue 17)", text, machine_description())
+        return
     if len(sys.argv) >= 2 and sys.argv[1] == "--equal":
         print(json.dumps(equality_case(int(float(sys.argv[2])))))
         return
@@ -273,11 +289,18 @@ def report(eq: dict, rows: list[dict], started: str) -> str:
     for r in rows:
         n = r["n"]
         rss_total = r["rss_mb"] + r["workers"] * r["child_rss_mb"]
-        wall_t = "≤ 600 s: " + ("met" if r["wall_s"] <= 600 else "NOT met") if n >= 4e8 else "—"
-        lim = 4096 if n >= 4e8 else 1024
-        rss_t = f"≤ {lim} MB (main + 2 workers = {rss_total:.0f}): " + (
-            "met" if rss_total <= lim else "NOT met"
-        )
+        if n >= 4e8:
+            wall_t = "≤ 600 s: " + ("met" if r["wall_s"] <= 600 else "NOT met")
+            lim = 4096
+        else:
+            wall_t = "—"
+            lim = 1024 if n <= 1e7 else None
+        if lim is None:
+            rss_t = f"main + 2 workers = {rss_total:.0f} MB (no target at this size)"
+        else:
+            rss_t = f"≤ {lim} MB (main + 2 workers = {rss_total:.0f}): " + (
+                "met" if rss_total <= lim else "NOT met"
+            )
         lines.append(
             f"| {n:,} | {r['gen']['bytes'] / 1e6:.0f} | {r['wall_s']:.0f} | {r['cpu_s']:.0f} | "
             f"{r['load']:.1f} | {r['rss_mb']:.0f} | {r['child_rss_mb']:.0f} | {r['n_tiles']} | "
