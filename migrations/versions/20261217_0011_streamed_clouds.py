@@ -17,10 +17,14 @@ branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 
 
+def _json() -> sa.types.TypeEngine:
+    return sa.JSON().with_variant(postgresql.JSONB(astext_type=sa.Text()), 'postgresql')
+
+
 def upgrade() -> None:
     with op.batch_alter_table('point_clouds', schema=None) as batch_op:
-        batch_op.add_column(sa.Column('scans', sa.JSON().with_variant(postgresql.JSONB(astext_type=sa.Text()), 'postgresql'), nullable=True))
-        batch_op.add_column(sa.Column('tiling', sa.JSON().with_variant(postgresql.JSONB(astext_type=sa.Text()), 'postgresql'), nullable=True))
+        batch_op.add_column(sa.Column('scans', _json(), nullable=True))
+        batch_op.add_column(sa.Column('tiling', _json(), nullable=True))
         batch_op.add_column(sa.Column('tiles_total', sa.Integer(), nullable=True))
         batch_op.add_column(
             sa.Column('tiles_done', sa.Integer(), server_default=sa.text('0'), nullable=False)
