@@ -131,7 +131,10 @@ def stream_case(path: str, truth_json: str, workers: int) -> dict:
         "cpu_s": cpu,
         "stages": r["timings"],
         "rss_mb": _vmhwm_mb(),
-        "child_rss_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024,
+        # the workers' own VmHWM (ru_maxrss of a spawned child carries its parent's peak)
+        "child_rss_mb": r["worker_rss_mb"]
+        if r.get("worker_rss_mb") is not None
+        else resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024,
         "workers": workers,
         "axis_deg": ang,
         "axis_offset_mm": off,

@@ -446,11 +446,26 @@ def merge_tiles(
     return grid, out
 
 
+def peak_rss_mb() -> float:
+    """This process's peak resident memory (VmHWM; a spawned worker's is its own, where
+    ru_maxrss would carry its parent's over the fork and exec)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def _reduce_job(args: tuple[str, dict, int, bool]) -> dict:
     path, plan, tile, has_color = args
     c0 = _cpu()
     r = reduce_tile(Path(path), plan, tile, has_color=has_color)
     r["cpu_s"] = _cpu() - c0
+    r["rss_mb"] = peak_rss_mb()
     return r
 
 
@@ -522,6 +537,7 @@ def process_file(
     for a in jobs_args:
         os.unlink(a[0])
     tile_cpu = sum(r.pop("cpu_s") for r in results)
+    worker_rss = max((r.pop("rss_mb") for r in results), default=0.0) if workers > 1 else None
     timer.add("unrolled grid (tiles)", time.perf_counter() - t, _cpu() - c + tile_cpu, n)
     report(0.85, "merge")
     t, c = time.perf_counter(), _cpu()
@@ -543,5 +559,6 @@ def process_file(
         "defects": defects,
         "pngs": pngs,
         "timings": timer.stages,
+        "worker_rss_mb": worker_rss,  # the largest tile worker's peak (workers > 1)
         "info": source.info,
     }
