@@ -233,7 +233,7 @@ def main() -> None:
             for line in Path(sys.argv[2]).read_text().splitlines()
             if line.startswith("{")
         ]
-        eq = next(d for d in dicts if "centroid_cells" in d)
+        eq = next((d for d in dicts if "centroid_cells" in d), None)
         rows = [d for d in dicts if "stages" in d]
         text = report(eq, rows, os.environ.get("BENCH_STREAM_STARTED", "?"))
         if len(sys.argv) >= 4:
@@ -246,7 +246,8 @@ def main() -> None:
     sizes = [int(float(s)) for s in os.environ.get("BENCH_STREAM_SIZES", "1e7,4.02e8").split(",")]
     base = Path(os.environ.get("BENCH_STREAM_DIR", "/tmp"))
     started = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
-    eq = _run(["--equal", os.environ.get("BENCH_STREAM_EQUAL", "3e6")])
+    n_equal = os.environ.get("BENCH_STREAM_EQUAL", "3e6")  # 0: no equality run
+    eq = _run(["--equal", n_equal]) if float(n_equal) > 0 else None
     print(eq, flush=True)
     rows = []
     for n in sizes:
@@ -271,7 +272,7 @@ def _fmt(v, spec):
     return "—" if v is None else format(v, spec)
 
 
-def report(eq: dict, rows: list[dict], started: str) -> str:
+def report(eq: dict | None, rows: list[dict], started: str) -> str:
     lines = [
         "Synthetic 300 m × 7 m tunnel (5 mm noise, 20 % outliers, a 25 mm spall, a 35 mm bulge, "
         "colour and confidence) written to LAZ chunk by chunk, then `streaming.process_file` "
@@ -330,6 +331,8 @@ def report(eq: dict, rows: list[dict], started: str) -> str:
             f"| {r['n']:,} | (generation, not in the target) | {g['gen_wall_s']:.1f} | "
             f"{g['gen_cpu_s']:.1f} | {r['n'] / max(g['gen_wall_s'], 1e-9):,.0f} |"
         )
+    if eq is None:
+        return "\n".join(lines)
     lines += [
         "",
         f"Equality with the in-memory path on a curved {eq['n']:,}-point cloud (the stream fits "
