@@ -56,7 +56,8 @@ def generate(path: str, n: int) -> dict:
     from services.inspection.synthetic import write_tunnel_las
 
     t0, c0 = time.perf_counter(), _cpu_all()
-    truth = write_tunnel_las(Path(path), n, seed=42, compress=True)
+    distinct = int(os.environ.get("BENCH_STREAM_DISTINCT", "0")) or None
+    truth = write_tunnel_las(Path(path), n, seed=42, compress=True, distinct_chunks=distinct)
     return {
         "gen_wall_s": time.perf_counter() - t0,
         "gen_cpu_s": _cpu_all() - c0,

@@ -318,11 +318,14 @@ def write_tunnel_las(
     azimuth_deg: float = 20.0,
     slope: float = 0.004,
     seed: int = 0,
+    distinct_chunks: int | None = None,
 ) -> dict:
     """The tunnel of `make_tunnel` written to LAS/LAZ `chunk_points` at a time (issue 17: a
     402 M-point cloud is never held): each chunk is an independent draw from the same
     distribution (its own seed from `seed`), so any prefix is a uniform sample. The file's
-    offset is the origin's floor minus the tunnel's reach. Returns the truth."""
+    offset is the origin's floor minus the tunnel's reach. `distinct_chunks`: draw only that
+    many chunks and write them again in turn (a cheap cloud of any size for a benchmark: the
+    same distribution, each point repeated). Returns the truth."""
     from services.inspection import point_io
 
     reach = length_m + 2 * radius_m
@@ -333,10 +336,18 @@ def write_tunnel_las(
         path, offset, colors=True, confidence=True, intensity=False, extra={}, compress=compress
     ) as writer:
         done = 0
-        for ss in seeds:
+        drawn: list[Any] = []
+        for i, ss in enumerate(seeds):
             m = min(chunk_points, n_points - done)
             if m <= 0:
                 break
+            if distinct_chunks and i >= distinct_chunks:
+                t = drawn[i % distinct_chunks]
+                writer.write(
+                    t.points[:m] - offset, colors=t.colors[:m], confidence=t.confidence[:m]
+                )
+                done += m
+                continue
             t = make_tunnel(
                 m,
                 length_m=length_m,
@@ -353,4 +364,6 @@ def write_tunnel_las(
             writer.write(t.points - offset, colors=t.colors, confidence=t.confidence)
             truth = t.truth
             done += m
+            if distinct_chunks:
+                drawn.append(t)
     return truth
