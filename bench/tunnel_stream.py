@@ -293,14 +293,17 @@ def report(eq: dict | None, rows: list[dict], started: str) -> str:
     ]
     for r in rows:
         n = r["n"]
-        rss_total = r["rss_mb"] + r["workers"] * r["child_rss_mb"]
+        child = r.get("child_rss_mb")  # None: not measured (see the notes)
+        rss_total = r["rss_mb"] + r["workers"] * (child or 0.0)
         if n >= 4e8:
             wall_t = "≤ 600 s: " + ("met" if r["wall_s"] <= 600 else "NOT met")
             lim = 4096
         else:
             wall_t = "—"
             lim = 1024 if n <= 1e7 else None
-        if lim is None:
+        if child is None:
+            rss_t = f"main {r['rss_mb']:.0f} MB; the workers' own peaks not measured in this run"
+        elif lim is None:
             rss_t = f"main + 2 workers = {rss_total:.0f} MB (no target at this size)"
         else:
             rss_t = f"≤ {lim} MB (main + 2 workers = {rss_total:.0f}): " + (
@@ -308,7 +311,7 @@ def report(eq: dict | None, rows: list[dict], started: str) -> str:
             )
         lines.append(
             f"| {n:,} | {r['gen']['bytes'] / 1e6:.0f} | {r['wall_s']:.0f} | {r['cpu_s']:.0f} | "
-            f"{r['load']:.1f} | {r['rss_mb']:.0f} | {r['child_rss_mb']:.0f} | {r['n_tiles']} | "
+            f"{r['load']:.1f} | {r['rss_mb']:.0f} | {_fmt(child, '.0f')} | {r['n_tiles']} | "
             f"{r['grid'][0]}×{r['grid'][1]} | {r['axis_deg']:.6f} | {r['radius_err_mm']:.4f} | "
             f"{r['rms_mm'] / NOISE_MM:.3f} | {r['n_defects']} | {_fmt(r['spall_dch_m'], '.3f')} | "
             f"{wall_t} | {rss_t} |"
