@@ -14,6 +14,7 @@ from flask.testing import FlaskClient
 from app.extensions import db
 from models import RateLimitCounter, UserSession
 from services.auth import create_user
+from tests.support.inspection_pages import inspection_ids
 
 PASSWORD = "correct horse battery"
 BROWSER = "Mozilla/5.0 (X11; Linux x86_64) Chrome/131.0 Safari/537.36"
@@ -234,6 +235,9 @@ def _admin_pages(app: Any, api: Any) -> list[str]:
         "camera_id": camera["id"],
         "annotation_id": annotation.get_json()["id"],
     }
+    with app.app_context():
+        ids |= inspection_ids(db.session, app.extensions["storage"], site["id"])
+        db.session.commit()
     pages = []
     for rule in app.url_map.iter_rules():
         if rule.endpoint.startswith("admin.") and "GET" in (rule.methods or ()):

@@ -9,6 +9,7 @@ from typing import Any
 from sqlalchemy import select
 
 from models import Annotation, Asset, Camera, Site
+from tests.support.inspection_pages import inspection_ids
 
 # Registered before any page script runs, so a violation during parsing is caught too.
 LISTEN = """
@@ -45,33 +46,6 @@ def _settle(page: Any, path: str) -> None:
     page.wait_for_timeout(400)  # late fetches and module imports
 
 
-def _inspection_ids(session: Any, storage: Any, site_id: int) -> dict[str, int]:
-    """A small processed tunnel cloud (the cloud page's map and three.js view) and a
-    trajectory (issue 15 pages)."""
-    import hashlib
-    import tempfile
-    from pathlib import Path
-
-    from models import Trajectory
-    from services.inspection import point_clouds, point_io
-    from services.inspection.synthetic import make_tunnel
-
-    t = make_tunnel(6000, length_m=15.0, seed=1, defects=())
-    with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "t.ply"
-        point_io.write_ply(path, t.points)
-        data = path.read_bytes()
-        pc, _ = point_clouds.create_point_cloud(
-            session, storage, None, site_id, path, size=len(data),
-            sha256=hashlib.sha256(data).hexdigest(), params={"axis": "straight"},
-        )  # fmt: skip
-    point_clouds.process_point_cloud(session, storage, pc.id)
-    traj = Trajectory(name="walk", storage_key="trajectories/0/upload.zip", n_frames=1, params={})
-    session.add(traj)
-    session.flush()
-    return {"point_cloud_id": pc.id, "trajectory_id": traj.id}
-
-
 def test_every_admin_page_loads_with_no_csp_violation(live_server, new_page, signed_in):
     from services.demo.load import load_demo
 
@@ -83,7 +57,7 @@ def test_every_admin_page_loads_with_no_csp_violation(live_server, new_page, sig
             "asset_id": session.scalars(select(Asset.id)).first(),
             "camera_id": session.scalars(select(Camera.id).order_by(Camera.id)).first(),
             "annotation_id": session.scalars(select(Annotation.id)).first(),
-            **_inspection_ids(session, live_server.app.extensions["storage"], site.id),
+            **inspection_ids(session, live_server.app.extensions["storage"], site.id),
         }
     assert all(ids.values()), ids
     pages = sorted(
