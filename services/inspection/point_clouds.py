@@ -392,12 +392,9 @@ def _store_job(session: Session, outputs: dict[str, Any], ctx: jobs.JobContext) 
     return _store_tiled(session, outputs, getattr(ctx, "queue", None), ctx)
 
 
-def _store_tiled(
-    session: Session, outputs: dict[str, Any], queue: Any | None, ctx: jobs.JobContext
-) -> dict[str, Any]:
-    """The fit and the plan; one job per chainage tile (any worker takes them). Without a
-    queue (scripts, tests that run one job) the tiles and the merge run here, in turn."""
-    pc = get_point_cloud(session, outputs["id"])
+def _add_fit(session: Session, pc: PointCloud, outputs: dict[str, Any]) -> CylinderFit:
+    """The fit row of a processed cloud, and the cloud's offset and used count (both the
+    in-memory and the tiled pipeline store them alike)."""
     summary = outputs["summary"]
     row = CylinderFit(
         point_cloud_id=pc.id,
@@ -413,6 +410,16 @@ def _store_tiled(
     session.add(row)
     pc.offset_x, pc.offset_y, pc.offset_z = outputs["offset"]
     pc.n_used = outputs["n_used"]
+    return row
+
+
+def _store_tiled(
+    session: Session, outputs: dict[str, Any], queue: Any | None, ctx: jobs.JobContext
+) -> dict[str, Any]:
+    """The fit and the plan; one job per chainage tile (any worker takes them). Without a
+    queue (scripts, tests that run one job) the tiles and the merge run here, in turn."""
+    pc = get_point_cloud(session, outputs["id"])
+    row = _add_fit(session, pc, outputs)
     pc.export_key = outputs["export_key"]
     pc.timings = outputs["timings"]
     plan = outputs["plan"]
@@ -545,21 +552,8 @@ def _merge_store(session: Session, outputs: dict[str, Any], ctx: Any) -> dict[st
 def _store(session: Session, outputs: dict[str, Any]) -> dict[str, Any]:
     """The fit row and the cloud's results in one short transaction."""
     pc = get_point_cloud(session, outputs["id"])
-    summary, timings = outputs["summary"], outputs["timings"]
-    row = CylinderFit(
-        point_cloud_id=pc.id,
-        mode=summary["mode"],
-        axis_point=summary["axis_point"],
-        axis_direction=summary["axis_direction"],
-        radius=summary["radius"],
-        rms_mm=summary["rms_mm"],
-        inlier_ratio=summary["inlier_ratio"],
-        summary=summary,
-        elapsed_ms=summary["elapsed_ms"],
-    )
-    session.add(row)
-    pc.offset_x, pc.offset_y, pc.offset_z = outputs["offset"]
-    pc.n_used = outputs["n_used"]
+    timings = outputs["timings"]
+    row = _add_fit(session, pc, outputs)
     pc.defects = outputs["defects"]
     pc.unrolled = outputs["unrolled"]
     pc.export_key = outputs["export_key"]

@@ -36,7 +36,7 @@ from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from services.scada.sources import Backoff, Sink, _iso, _sleep_or_stop
+from services.scada.sources import Backoff, Sink, _iso, _sleep_or_stop, run_reconnecting
 
 log = logging.getLogger(__name__)
 
@@ -87,24 +87,16 @@ class Iec104Source:
     _unknown: set[tuple[int, int]] = field(default_factory=set)
 
     async def run(self, sink: Sink, stop: asyncio.Event) -> None:
-        while not stop.is_set():
-            try:
-                await self._session(sink, stop)
-                if stop.is_set():
-                    return
-                raise ConnectionError("the IEC 104 link was closed")
-            except Exception as exc:  # noqa: BLE001  (reconnect on anything)
-                delay = self.backoff.next_delay()
-                log.warning(
-                    "IEC 104 %s:%d: %s: %s; reconnecting in %.2f s",
-                    self.host,
-                    self.port,
-                    type(exc).__name__,
-                    exc,
-                    delay,
-                )
-                if await self.sleep(stop, delay):
-                    return
+        await run_reconnecting(
+            self._session,
+            sink,
+            stop,
+            self.backoff,
+            f"IEC 104 {self.host}:{self.port}",
+            "link was closed",
+            sleep=self.sleep,
+            logger=log,
+        )
 
     def _client(self, queue: asyncio.Queue[dict[str, Any]], ip: str) -> tuple[Any, Any]:
         """A fresh c104 client per attempt: its own reconnect timer never runs, ours does."""

@@ -38,6 +38,34 @@ async def _sleep_or_stop(stop: asyncio.Event, seconds: float) -> bool:
     return stop.is_set()
 
 
+async def run_reconnecting(
+    session: Callable[[Sink, asyncio.Event], Awaitable[None]],
+    sink: Sink,
+    stop: asyncio.Event,
+    backoff: Backoff,
+    label: str,
+    ended: str,
+    sleep: Callable[[asyncio.Event, float], Awaitable[bool]] = _sleep_or_stop,
+    logger: logging.Logger = log,
+) -> None:
+    """Run one `session` after another until `stop`: a session that fails, or ends while
+    not stopped, is logged and followed by the back-off's next delay (the OPC UA and IEC 104
+    sources share this loop)."""
+    while not stop.is_set():
+        try:
+            await session(sink, stop)
+            if stop.is_set():
+                return
+            raise ConnectionError(f"the {label} {ended}")
+        except Exception as exc:  # noqa: BLE001  (reconnect on anything)
+            delay = backoff.next_delay()
+            logger.warning(
+                "%s: %s: %s; reconnecting in %.2f s", label, type(exc).__name__, exc, delay
+            )
+            if await sleep(stop, delay):
+                return
+
+
 @dataclass
 class Backoff:
     """Exponential back-off with full jitter, reset by a success."""
@@ -205,23 +233,9 @@ class OpcUaSource:
     connections: int = 0
 
     async def run(self, sink: Sink, stop: asyncio.Event) -> None:
-        while not stop.is_set():
-            try:
-                await self._session(sink, stop)
-                if stop.is_set():
-                    return
-                raise ConnectionError("the OPC UA session ended")
-            except Exception as exc:  # noqa: BLE001  (reconnect on anything)
-                delay = self.backoff.next_delay()
-                log.warning(
-                    "OPC UA %s: %s: %s; reconnecting in %.2f s",
-                    self.endpoint,
-                    type(exc).__name__,
-                    exc,
-                    delay,
-                )
-                if await _sleep_or_stop(stop, delay):
-                    return
+        await run_reconnecting(
+            self._session, sink, stop, self.backoff, f"OPC UA {self.endpoint}", "session ended"
+        )
 
     async def _session(self, sink: Sink, stop: asyncio.Event) -> None:
         from asyncua import Client
