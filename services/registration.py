@@ -11,7 +11,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from models import Camera, Registration
-from services.catalog import axis_mapping_of, get_camera
+from services.catalog import axis_mapping_of, get_camera, get_row
 from services.errors import InvalidInput, NotFound
 from services.events import publish
 from services.geometry.calibrated import DISTORTION_NAMES, distortion_vector, undistort_pixels
@@ -233,7 +233,7 @@ def focal_scan(
     match = _matched(camera)
     excluded: list[str] = []
     if registration_id is not None:
-        reg = session.get(Registration, registration_id)
+        reg = get_row(session, Registration, registration_id)
         if reg is None or reg.camera_id != camera.id:
             raise InvalidInput(
                 f"registration {registration_id} is not one of camera {camera.id}'s",

@@ -37,6 +37,7 @@ from sqlalchemy.orm import Session
 
 from models import DeviceAlignment, Job, Site, Trajectory, TrajectoryFrame
 from services import jobs, safejson, uow
+from services.catalog import get_row
 from services.errors import InvalidInput, NotFound, PayloadTooLarge
 from services.geometry.camera import camera_center, rotation_angle_deg
 from services.localization import alignment as align
@@ -198,7 +199,7 @@ def create_trajectory(
     check_frames(data, manifest, members, max_pixels=limits["max_pixels"])
     if manifest.get("pose_frame", "model") == "device" and alignment_id is None:
         raise InvalidInput("device poses need an alignment_id", field="alignment_id")
-    if alignment_id is not None and session.get(DeviceAlignment, alignment_id) is None:
+    if alignment_id is not None and get_row(session, DeviceAlignment, alignment_id) is None:
         raise InvalidInput(f"device alignment {alignment_id} does not exist", field="alignment_id")
     merged = {**manifest_params, **params}
     traj = Trajectory(
@@ -484,7 +485,7 @@ def create_alignment(
     created_by: str | None,
 ) -> DeviceAlignment:
     """Coarse similarity from picked pairs, ICP when both clouds are given; stored."""
-    if session.get(Site, site_id) is None:
+    if get_row(session, Site, site_id) is None:
         raise NotFound(f"site {site_id} does not exist")
     device = [p.get("device") for p in pairs]
     model = [p.get("model") for p in pairs]

@@ -12,7 +12,7 @@ from sqlalchemy.orm import Session
 
 from models import Asset, ScadaIec104Link
 from models.base import utcnow
-from services.catalog import get_site
+from services.catalog import get_row, get_site
 from services.errors import Conflict, InvalidInput, NotFound
 from services.scada.iec104 import Iec104Point
 
@@ -58,7 +58,7 @@ def _check_endpoint(session: Session, host: str, port: int, link_id: int | None)
 
 
 def get_link(session: Session, link_id: int) -> ScadaIec104Link:
-    link = session.get(ScadaIec104Link, link_id)
+    link = get_row(session, ScadaIec104Link, link_id)
     if link is None:
         raise NotFound(f"IEC 104 link {link_id} does not exist")
     return link

@@ -149,6 +149,11 @@ def test_missing_things_and_roles(api, site):
     assert api.get("/sites/999999/scada/iec104-links").status_code == 404
     assert api.put("/scada/iec104-links/999999", json=link_body()).status_code == 404
     assert api.delete("/scada/iec104-links/999999").status_code == 404
+    # an id no 32-bit column can hold is simply not found (schemathesis found a driver overflow)
+    huge = 21042012294030001153507328
+    for method in (api.get, api.delete):
+        assert method(f"/scada/iec104-links/{huge}").status_code == 404
+    assert api.put(f"/scada/iec104-links/{huge}", json=link_body()).status_code == 404
     path = f"/sites/{site['id']}/scada/iec104-links"
     assert api.post(path, json=link_body(), role="operator").status_code == 403
     assert api.get(path, role="viewer").status_code == 403
