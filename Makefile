@@ -67,9 +67,14 @@ serve: migrate
 	trap 'kill $$worker 2>/dev/null' EXIT INT TERM; \
 	$(BIN)/gunicorn -c gunicorn.conf.py wsgi:app
 
-## Install what the tests need and run the whole suite.
+## Install what the tests need and run the whole suite: on every core (pytest-xdist), then the
+## tests marked `serial` (they assert wall-clock bounds) alone. Both parts always run.
+TEST_JOBS ?= $(shell n=$$(nproc 2>/dev/null || echo 2); [ $$n -gt 4 ] && n=4; echo $$n)
 test: venv-dev chromium nginx mono
-	$(BIN)/python -m pytest -q
+	@$(BIN)/python -m pytest -q -n $(TEST_JOBS) -m "not serial"; parallel=$$?; \
+	$(BIN)/python -m pytest -q -m serial; serial=$$?; \
+	echo "parallel part: exit $$parallel; serial part: exit $$serial"; \
+	test $$parallel -eq 0 && test $$serial -eq 0
 
 # The browser tests drive Debian's Chromium (tests/ui); Playwright downloads no browser.
 chromium:

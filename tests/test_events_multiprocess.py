@@ -26,9 +26,13 @@ BIN = ROOT / ".venv" / "bin"
 REDIS_URL = os.environ.get("AVREG_TEST_REDIS_URL", "redis://127.0.0.1:6379/0")
 N_EVENTS = 5
 
-pytestmark = pytest.mark.skipif(
-    not sys.platform.startswith("linux"), reason="reads /proc to find each worker's streams"
-)
+# serial: asserts wall-clock bounds (latency, kill/restart timing); make test runs it alone
+pytestmark = [
+    pytest.mark.serial,
+    pytest.mark.skipif(
+        not sys.platform.startswith("linux"), reason="reads /proc to find each worker's streams"
+    ),
+]
 
 PUBLISHER = """
 import sys, time

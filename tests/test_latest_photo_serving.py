@@ -37,6 +37,9 @@ from tests.support.servers import (
     wait_for_port,
 )
 
+# serial: asserts wall-clock bounds (latency, kill/restart timing); make test runs it alone
+pytestmark = pytest.mark.serial
+
 NGINX = shutil.which("nginx") or ("/usr/sbin/nginx" if Path("/usr/sbin/nginx").exists() else None)
 TTL_S = 1.0
 

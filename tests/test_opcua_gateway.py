@@ -14,6 +14,9 @@ import sqlalchemy as sa
 from tests.support import opcua_server
 from tests.support.servers import ROOT, free_port, kill_group, server_env
 
+# serial: asserts wall-clock bounds (latency, kill/restart timing); make test runs it alone
+pytestmark = pytest.mark.serial
+
 pytest.importorskip("asyncua")
 
 

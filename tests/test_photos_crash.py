@@ -12,11 +12,15 @@ import threading
 import time
 from pathlib import Path
 
+import pytest
 import sqlalchemy as sa
 
 from tests.support import images
 from tests.support.multipart import multipart
 from tests.support.servers import ROOT, flask_cli, free_port, server_env, wait_for_port
+
+# serial: asserts wall-clock bounds (latency, kill/restart timing); make test runs it alone
+pytestmark = pytest.mark.serial
 
 
 def test_kill_mid_upload_then_sweep(tmp_path: Path):

@@ -48,6 +48,7 @@ N_GAP_EVENTS = 12 if FULL else 4  # photos uploaded while the stream's instance 
 NGINX = shutil.which("nginx") or ("/usr/sbin/nginx" if Path("/usr/sbin/nginx").exists() else None)
 
 pytestmark = [
+    pytest.mark.serial,  # wall-clock bounds: make test runs it alone
     pytest.mark.slow,
     pytest.mark.postgres,
     pytest.mark.skipif(

@@ -21,6 +21,9 @@ from app import config as config_module
 from app.extensions import db
 from tests.conftest import _make_app
 
+# serial: asserts wall-clock bounds (latency, kill/restart timing); make test runs it alone
+pytestmark = pytest.mark.serial
+
 ROOT = Path(__file__).resolve().parent.parent
 PASSWORD = "correct horse battery"
 

@@ -23,6 +23,9 @@ from services.inspection.synthetic import write_tunnel_las
 from tests.support.multipart import multipart
 from tests.support.servers import ROOT, flask_cli, gunicorn, server_env
 
+# serial: asserts wall-clock bounds (latency, kill/restart timing); make test runs it alone
+pytestmark = pytest.mark.serial
+
 REDIS_URL = os.environ.get("AVREG_TEST_REDIS_URL", "redis://127.0.0.1:6379/0")
 FAST = {
     "AVREG_JOB_LEASE_S": "3",

@@ -9,7 +9,12 @@ import time
 import urllib.request
 from pathlib import Path
 
+import pytest
+
 from tests.support.servers import ROOT, flask_cli, gunicorn, server_env
+
+# serial: asserts wall-clock bounds (latency, kill/restart timing); make test runs it alone
+pytestmark = pytest.mark.serial
 
 
 def test_worker_process_runs_jobs(tmp_path: Path):

@@ -21,6 +21,9 @@ import pytest
 
 from tests.support.servers import ROOT, flask_cli, gunicorn, server_env
 
+# serial: asserts wall-clock bounds (latency, kill/restart timing); make test runs it alone
+pytestmark = pytest.mark.serial
+
 # Short leases so that a dead worker's job is retried in seconds, not half a minute.
 FAST = {
     "AVREG_JOB_LEASE_S": "3",

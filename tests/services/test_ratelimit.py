@@ -132,6 +132,7 @@ def test_two_engines_share_one_counter(make_storage):
     assert first.get("shared") == 0
 
 
+@pytest.mark.serial  # 8 threads racing for SQLite's lock: a loaded core turns waits into timeouts
 def test_concurrent_increments_from_threads_are_not_lost(make_storage):
     threads_n, per_thread = 8, 25
     storages = [make_storage() for _ in range(4)]  # 4 engines, 2 threads on each pool
