@@ -68,6 +68,8 @@ def create_app(test_config: dict[str, Any] | None = None) -> AvregFlask:
         from app.fastpath import LatestPhotoFastPath
 
         app.wsgi_app = LatestPhotoFastPath(app, app.wsgi_app)  # type: ignore[method-assign]
+        # app/gunicorn_worker.py answers from memory through this same object
+        app.extensions["latest_fast_path"] = app.wsgi_app
     if hops := int(app.config["PROXY_HOPS"]):
         from werkzeug.middleware.proxy_fix import ProxyFix
 

@@ -33,7 +33,7 @@ import uuid
 from collections.abc import Callable, Iterable
 from typing import Any
 
-from werkzeug.http import parse_etags
+from werkzeug.http import parse_etags, parse_range_header
 
 from app.headers import ALWAYS as SECURITY_HEADERS
 from app.logging import log_access
@@ -79,6 +79,30 @@ class LatestPhotoFastPath:
     def __call__(
         self, environ: dict[str, Any], start_response: Callable[..., Any]
     ) -> Iterable[bytes]:
+        answer = self.respond(environ)
+        if answer is None:
+            return self.next(environ, start_response)
+        status, headers, body = answer
+        start_response(status, headers)
+        if environ["REQUEST_METHOD"] == "HEAD" or not body:
+            return [b""]
+        if isinstance(body, bytes):
+            return [body]
+        # an open file: gunicorn sends a wsgi.file_wrapper with sendfile(2)
+        return environ["wsgi.file_wrapper"](body, 65536)  # type: ignore[no-any-return]
+
+    def respond(
+        self, environ: dict[str, Any], *, memory_only: bool = False
+    ) -> tuple[str, list[tuple[str, str]], Any] | None:
+        """The fast path's answer — status, headers (per-request and security headers
+        included), body (bytes, or an open file when `wsgi.file_wrapper` is in `environ`) —
+        logged and counted; or None: the full route answers (nothing logged or counted).
+
+        `memory_only` (the event loop of app/gunicorn_worker.py, which must never wait on
+        the database or object storage): answer only from memory — a cached token and a
+        cached photo whose bytes are a local file or nginx's — and None for anything that
+        would read the database (a miss) or fetch bytes; the worker's thread pool then
+        runs the whole app, this path included, as any other worker would."""
         method = environ.get("REQUEST_METHOD")
         auth = environ.get("HTTP_AUTHORIZATION", "")
         if (
@@ -86,24 +110,26 @@ class LatestPhotoFastPath:
             or not auth.startswith("Bearer ")
             or "HTTP_IF_MODIFIED_SINCE" in environ
         ):
-            return self.next(environ, start_response)
+            return None
         path = environ.get("PATH_INFO", "")
         started = time.perf_counter()
         query = environ.get("QUERY_STRING", "")
         if "undistorted" in query:  # issue 14: Flask's route makes and keeps that image
-            return self.next(environ, start_response)
+            return None
         ranged = "HTTP_RANGE" in environ
         try:
             if (
                 self.photos
                 and not query  # any query parameter (?max_side=…) → the full route
-                and (not ranged or self.accel)  # nginx applies a Range to the file itself
                 and (match := _PATH.match(path)) is not None
             ):
                 rule = LATEST_RULE
-                answer = self._answer(int(match.group(1)), auth[7:].strip(), environ)
+                answer = self._answer(
+                    int(match.group(1)), auth[7:].strip(), environ, memory_only=memory_only
+                )
             elif (
                 not ranged
+                and not memory_only
                 and self.registrations
                 and query in _FRAME_QUERY
                 and (match := _REGISTRATION.match(path)) is not None
@@ -113,28 +139,22 @@ class LatestPhotoFastPath:
                     int(match.group(1)), _FRAME_QUERY[query], auth[7:].strip(), environ
                 )
             else:
-                return self.next(environ, start_response)
+                return None
         except Exception as exc:  # noqa: BLE001  (e.g. the database is down: Flask answers it)
             # Anything unexpected goes to the full route, whose error handlers answer with
             # problem+json (503 during a database outage), never the server's HTML 500.
             log.warning("fast path failed (%s); answering through Flask", exc)
             answer = None
         if answer is None:
-            return self.next(environ, start_response)
+            return None
         status, headers, body = answer
         request_id = (environ.get("HTTP_X_REQUEST_ID") or _request_id())[:64]
         headers.append(("X-Request-ID", request_id))
         headers += SECURITY_HEADERS.items()  # as app/headers.py adds to every Flask answer
-        start_response(status, headers)
         elapsed = time.perf_counter() - started
-        log_access(method, environ["PATH_INFO"], int(status[:3]), elapsed * 1000, request_id)
+        log_access(method, path, int(status[:3]), elapsed * 1000, request_id)
         self._observe(rule, method, int(status[:3]), elapsed)
-        if method == "HEAD" or not body:
-            return [b""]
-        if isinstance(body, bytes):
-            return [body]
-        # an open file: gunicorn sends a wsgi.file_wrapper with sendfile(2)
-        return environ["wsgi.file_wrapper"](body, 65536)  # type: ignore[no-any-return]
+        return status, headers, body
 
     def _observe(self, rule: str, method: str, status: int, seconds: float) -> None:
         """metrics.observe_request, with the labelled series looked up once per process."""
@@ -186,9 +206,9 @@ class LatestPhotoFastPath:
         headers += [("Content-Type", "application/json"), ("Content-Length", str(len(body)))]
         return "200 OK", headers, body
 
-    def _entry(self, camera_id: int, token: str) -> LatestEntry | None:
+    def _entry(self, camera_id: int, token: str, memory_only: bool = False) -> LatestEntry | None:
         """The camera's latest photo for a token that may view: from memory on a hit (token
-        and photo both cached), else one short session."""
+        and photo both cached), else one short session (never with `memory_only`)."""
         principal = cached_principal(token, self.cache)
         if principal is not None:
             if "viewer" not in principal.roles:
@@ -196,12 +216,17 @@ class LatestPhotoFastPath:
             entry = self.index.get(camera_id)
             if entry is not None:
                 return entry
+        if memory_only:
+            return None
         return self._for_viewer(token, lambda session: self.index.load(session, camera_id))  # type: ignore[no-any-return]
 
     def _answer(
-        self, camera_id: int, token: str, environ: dict[str, Any]
+        self, camera_id: int, token: str, environ: dict[str, Any], *, memory_only: bool = False
     ) -> tuple[str, list[tuple[str, str]], Any] | None:
-        entry = self._entry(camera_id, token)
+        ranged = "HTTP_RANGE" in environ
+        if ranged and "HTTP_IF_RANGE" in environ:
+            return None  # Flask weighs If-Range
+        entry = self._entry(camera_id, token, memory_only)
         if entry is None:
             return None
         inm = environ.get("HTTP_IF_NONE_MATCH")
@@ -217,22 +242,47 @@ class LatestPhotoFastPath:
                 ("Content-Length", "0"),
             ]
             return "200 OK", headers, b""
-        headers = [*entry.headers_200, ("Content-Length", str(blob.size))]
+        status, start, length = "200 OK", 0, blob.size
+        headers = [*entry.headers_200]
+        if ranged:
+            # RFC 9110 §14.2 as werkzeug's make_conditional answers it: one satisfiable
+            # range → 206 with Content-Range; several, or none satisfiable (416) → Flask.
+            span = _single_range(environ["HTTP_RANGE"], blob.size)
+            if span is None:
+                return None
+            start, stop = span
+            length = stop - start
+            status = "206 PARTIAL CONTENT"
+            headers.append(("Content-Range", f"bytes {start}-{stop - 1}/{blob.size}"))
+        headers.append(("Content-Length", str(length)))
         if environ["REQUEST_METHOD"] == "HEAD":
-            return "200 OK", headers, b""
+            return status, headers, b""
         if entry.path is not None and "wsgi.file_wrapper" in environ:
             try:
-                return "200 OK", headers, open(entry.path, "rb")  # noqa: SIM115  (closed by the server)
+                file = open(entry.path, "rb")  # noqa: SIM115  (closed by the server)
             except FileNotFoundError:
                 self.index.invalidate(camera_id)
                 return None  # Flask answers (the sweep may have removed it)
+            if start:
+                file.seek(start)  # the server sends Content-Length bytes from here
+            return status, headers, file
+        if memory_only:
+            return None  # the bytes would be fetched from storage: not in an event loop
         try:
             data = serving.read_bytes(self.storage, self.photo_cache, blob.storage_key)
         except NotFound:
             return None
         if len(data) != blob.size:
             return None
-        return "200 OK", headers, data
+        return status, headers, data[start : start + length] if ranged else data
+
+
+def _single_range(header: str, size: int) -> tuple[int, int] | None:
+    """[start, stop) of a single satisfiable byte range, else None."""
+    parsed = parse_range_header(header)
+    if parsed is None or size == 0:
+        return None
+    return parsed.range_for_length(size)  # None for several ranges or an unsatisfiable one
 
 
 _ID_PREFIX = uuid.uuid4().hex[:8]

@@ -17,7 +17,8 @@ stime of every process of the server over the run, ÷ requests) for a 200 and a 
 directly (gunicorn, sendfile) and behind nginx (X-Accel-Redirect: nginx's CPU counted too),
 saturating and paced (50 clients × 32/s). Writes the "Latest photo against nginx" section.
 BENCH_COST_S / BENCH_PACED_S (s per wrk run), BENCH_REPEATS (interleaved saturating repeats),
-BENCH_WORKER_CLASSES (gunicorn worker classes measured directly, default gthread,sync).
+BENCH_WORKER_CLASSES (gunicorn worker classes measured directly, default photo,gthread,sync,gevent;
+"photo" = app.gunicorn_worker.PhotoWorker), BENCH_ACCEL_CLASSES (behind nginx: photo,gthread).
 """
 
 from __future__ import annotations
@@ -360,7 +361,11 @@ def main() -> None:
 COST_S = int(os.environ.get("BENCH_COST_S", "3"))
 PACED_S = int(os.environ.get("BENCH_PACED_S", "6"))
 REPEATS = int(os.environ.get("BENCH_REPEATS", "3"))
-WORKER_CLASSES = os.environ.get("BENCH_WORKER_CLASSES", "gthread,sync").split(",")
+# "photo" is app/gunicorn_worker.py's PhotoWorker (the default since issue 19's measurement)
+WORKER_CLASSES = os.environ.get("BENCH_WORKER_CLASSES", "photo,gthread,sync,gevent").split(",")
+WORKER_CLASS_NAMES = {"photo": "app.gunicorn_worker.PhotoWorker"}
+# behind nginx: the worker classes measured there (the first is the one paced)
+ACCEL_CLASSES = os.environ.get("BENCH_ACCEL_CLASSES", "photo,gthread").split(",")
 TICK_S = 1 / os.sysconf("SC_CLK_TCK")
 
 NGINX_BENCH_CONF = """
@@ -483,6 +488,41 @@ def started(args: list[str], env: dict[str, str], log: Path):
         kill_group(proc)
 
 
+def _worker_env(wc: str) -> dict[str, str]:
+    env = {"AVREG_WORKER_CLASS": WORKER_CLASS_NAMES.get(wc, wc)}
+    if wc == "sync":
+        env["AVREG_THREADS"] = "1"
+    return env
+
+
+def _nginx(stack, nginx_bin, tmp, name, upstream, photo_file, env):
+    ndir = tmp / name
+    ndir.mkdir()
+    static_port, proxy_port = free_port(), free_port()
+    (ndir / "nginx.conf").write_text(
+        NGINX_BENCH_CONF.format(
+            user="user root;" if os.geteuid() == 0 else "",
+            d=ndir,
+            static_port=static_port,
+            proxy_port=proxy_port,
+            photo_file=photo_file,
+            upstream=upstream,
+            photos=tmp / "photos",
+            snippet=ROOT / "deploy" / "nginx" / "avreg-proxy.conf",
+        )
+    )
+    proc = stack.enter_context(
+        started(
+            [nginx_bin, "-p", str(ndir), "-c", str(ndir / "nginx.conf"), "-g", "daemon off;"],
+            env,
+            ndir / "stdout.log",
+        )
+    )
+    wait_for_port(static_port, 10)
+    wait_for_port(proxy_port, 10)
+    return proc, static_port, proxy_port
+
+
 def cost_main() -> None:
     if not shutil.which("wrk"):
         raise SystemExit("wrk is needed: apt-get install wrk")
@@ -496,18 +536,13 @@ def cost_main() -> None:
     gunicorn_cmd = [sys.executable, "-m", "gunicorn", "-c", "gunicorn.conf.py", "wsgi:app"]
     runs: dict[str, list[dict]] = {}
     paced: dict[str, dict] = {}
+    accel = {"AVREG_PHOTO_ACCEL_REDIRECT": "/internal-photos/", "AVREG_PROXY_HOPS": "1"}
     with contextlib.ExitStack() as stack:
         servers = {}
         for name, extra in [
-            *(
-                (
-                    f"direct-{wc}",
-                    {"AVREG_WORKER_CLASS": wc, **({"AVREG_THREADS": "1"} if wc == "sync" else {})},
-                )
-                for wc in WORKER_CLASSES
-            ),
-            ("flask", {"AVREG_LATEST_PHOTO_FAST_PATH": "false"}),
-            ("accel", {"AVREG_PHOTO_ACCEL_REDIRECT": "/internal-photos/", "AVREG_PROXY_HOPS": "1"}),
+            *((f"direct-{wc}", _worker_env(wc)) for wc in WORKER_CLASSES),
+            ("flask", {"AVREG_LATEST_PHOTO_FAST_PATH": "false", "AVREG_WORKER_CLASS": "gthread"}),
+            *((f"accel-{wc}", {**accel, **_worker_env(wc)}) for wc in ACCEL_CLASSES),
         ]:
             port = free_port()
             proc = stack.enter_context(
@@ -519,7 +554,7 @@ def cost_main() -> None:
             )
             servers[name] = (port, proc.pid)
         for port, _ in servers.values():
-            wait_for_port(port, 60)
+            wait_for_port(port, 90)
             wait_for_app(port)
         first_port = servers[f"direct-{WORKER_CLASSES[0]}"][0]
         photo = upload(first_port, token, camera, data)
@@ -534,35 +569,19 @@ def cost_main() -> None:
                     "BENCH_FLOOR_FILE": str(photo_file),
                     "AVREG_BIND": f"127.0.0.1:{floor_port}",
                     "AVREG_WORKERS": "2",
+                    "AVREG_WORKER_CLASS": "gthread",
                 },
                 tmp / "floor.log",
             )
         )
         wait_for_port(floor_port, 60)
-        ndir = tmp / "nginx"
-        ndir.mkdir()
-        static_port, proxy_port = free_port(), free_port()
-        (ndir / "nginx.conf").write_text(
-            NGINX_BENCH_CONF.format(
-                user="user root;" if os.geteuid() == 0 else "",
-                d=ndir,
-                static_port=static_port,
-                proxy_port=proxy_port,
-                photo_file=photo_file,
-                upstream=servers["accel"][0],
-                photos=tmp / "photos",
-                snippet=ROOT / "deploy" / "nginx" / "avreg-proxy.conf",
+        nginxes = {
+            wc: _nginx(
+                stack, nginx_bin, tmp, f"nginx-{wc}", servers[f"accel-{wc}"][0], photo_file, env
             )
-        )
-        nginx = stack.enter_context(
-            started(
-                [nginx_bin, "-p", str(ndir), "-c", str(ndir / "nginx.conf"), "-g", "daemon off;"],
-                env,
-                ndir / "stdout.log",
-            )
-        )
-        wait_for_port(static_port, 10)
-        wait_for_port(proxy_port, 10)
+            for wc in ACCEL_CLASSES
+        }
+        nginx, static_port, _ = nginxes[ACCEL_CLASSES[0]]
         # nginx's own ETag for the reference's 304s
         conn = http.client.HTTPConnection("127.0.0.1", static_port, timeout=10)
         conn.request("GET", "/photo.jpg")
@@ -596,12 +615,15 @@ def cost_main() -> None:
                 '"floor"',
                 [floor.pid],
             ),
-            "behind nginx": (
-                f"http://127.0.0.1:{proxy_port}{latest}",
-                auth,
-                etag,
-                [nginx.pid, servers["accel"][1]],
-            ),
+            **{
+                f"behind nginx-{wc}": (
+                    f"http://127.0.0.1:{nginxes[wc][2]}{latest}",
+                    auth,
+                    etag,
+                    [nginxes[wc][0].pid, servers[f"accel-{wc}"][1]],
+                )
+                for wc in ACCEL_CLASSES
+            },
         }
         # every target answers the same bytes before anything is timed
         for name, (url, headers, _, _) in targets.items():
@@ -622,94 +644,109 @@ def cost_main() -> None:
                     runs.setdefault(f"{name}/{kind}", []).append(res)
                     print(f"  {rep} {name} {kind}: {res['rps']:.0f}/s, cpu µs {res['cpu_us']}")
         print(f"paced runs of {PACED_S} s…")
-        for name, (url, headers, tag, pgids) in targets.items():
-            if name in ("gunicorn floor", "flask route") or (
-                name.startswith("direct-") and name != f"direct-{WORKER_CLASSES[0]}"
-            ):
-                continue
+        paced_loads = []
+        paced_names = ["nginx", f"direct-{WORKER_CLASSES[0]}", f"behind nginx-{ACCEL_CLASSES[0]}"]
+        paced_names += [f"direct-{wc}" for wc in WORKER_CLASSES[1:2]]  # the runner-up, to compare
+        for name in paced_names:
+            url, headers, tag, pgids = targets[name]
             for kind in ("200", "304"):
                 h = headers if kind == "200" else {**headers, "If-None-Match": tag}
+                paced_loads.append(os.getloadavg()[0])
                 paced[f"{name}/{kind}"] = wrk_counted(url, h, PACED_S, pgids, hz=PACED_HZ)
-                loads.append(os.getloadavg()[0])
+                print(f"  paced {name} {kind}: {paced[f'{name}/{kind}']['rps']:.0f}/s")
     shutil.rmtree(tmp, ignore_errors=True)
-    write_cost_section(runs, paced, len(data), loads)
+    write_cost_section(runs, paced, len(data), loads, paced_loads)
 
 
-def write_cost_section(runs, paced, size: int, loads: list[float]) -> None:
+def write_cost_section(
+    runs, paced, size: int, loads: list[float], paced_loads: list[float]
+) -> None:
     med = statistics.median
 
     def cpu(key: str, part: int | None = None) -> float:
         return med(sum(r["cpu_us"]) if part is None else r["cpu_us"][part] for r in runs[key])
 
     ok = lambda c: "met" if c else "**not met**"  # noqa: E731
-    first = f"direct-{WORKER_CLASSES[0]}"
+    wc0, ac0 = WORKER_CLASSES[0], ACCEL_CLASSES[0]
+    first, behind = f"direct-{wc0}", f"behind nginx-{ac0}"
+    label_of = lambda wc: "PhotoWorker (app/gunicorn_worker.py)" if wc == "photo" else wc  # noqa: E731
     lines = [
         f"Photo: 1280×1024 JPEG, {size / 1000:.0f} kB, one file served by all. Servers: gunicorn "
-        f"(2 workers; gthread = 64 threads), SQLite, file storage; nginx 2 workers, sendfile on. "
+        "(2 workers; gthread and PhotoWorker's pool = 64 threads; sync = 1; gevent = 1,000 "
+        "connections), SQLite, file storage; nginx 2 workers, sendfile on. "
         f"wrk -t2 -c{CONNECTIONS} on the same 2-core machine. CPU per request = (utime + stime "
-        "of every process of the server over the run) ÷ requests answered, median of "
+        "of every process of the server over the run, from /proc) ÷ requests answered, median of "
         f"{REPEATS} interleaved {COST_S}-s saturating runs. Behind nginx = nginx + gunicorn "
-        "(X-Accel-Redirect; nginx sends the file). Load average (1 min) during the runs: "
-        f"{min(loads):.1f}–{max(loads):.1f} (the machine was shared: CPU per request is robust "
-        "to that, latency is not).",
+        "(X-Accel-Redirect; nginx sends the file; both processes' CPU counted). Load average "
+        f"(1 min) during the saturating runs: {min(loads):.1f}–{max(loads):.1f} (the machine was "
+        "shared: CPU per request is robust to that, latency and req/s are not).",
         "",
         "| serving | CPU µs / 200 | × nginx | CPU µs / 304 | × nginx | saturating req/s (200 / 304) |",
         "|---|---|---|---|---|---|",
     ]
     n2, n3 = cpu("nginx/200"), cpu("nginx/304")
     names = ["nginx", "gunicorn floor", "flask route", *(f"direct-{wc}" for wc in WORKER_CLASSES)]
-    for name in [*names, "behind nginx"]:
+    for name in [*names, *(f"behind nginx-{wc}" for wc in ACCEL_CLASSES)]:
         c2, c3 = cpu(f"{name}/200"), cpu(f"{name}/304")
         rps2 = med(r["rps"] for r in runs[f"{name}/200"])
         rps3 = med(r["rps"] for r in runs[f"{name}/304"])
-        label = {
-            "nginx": "nginx, static file (reference)",
-            "gunicorn floor": "gunicorn gthread floor: a WSGI app answering a constant 304 / "
-            "sendfile of the file (bench/_floor_app.py)",
-            "behind nginx": "server behind nginx (nginx + gunicorn gthread)",
-            "flask route": "server direct, the full Flask route (LATEST_PHOTO_FAST_PATH=false: "
-            "what answered before the fast path), gthread",
-        }.get(name, f"server direct, gunicorn {name.removeprefix('direct-')}")
+        if name.startswith("behind nginx-"):
+            wc = name.removeprefix("behind nginx-")
+            label = f"server behind nginx (nginx + gunicorn {label_of(wc)})"
+        elif name.startswith("direct-"):
+            label = f"server direct, gunicorn {label_of(name.removeprefix('direct-'))}"
+        else:
+            label = {
+                "nginx": "nginx, static file (reference)",
+                "gunicorn floor": "gunicorn gthread floor: a WSGI app answering a constant 304 / "
+                "sendfile of the file (bench/_floor_app.py)",
+                "flask route": "server direct, the full Flask route (LATEST_PHOTO_FAST_PATH=false: "
+                "what answered before the fast path), gthread",
+            }[name]
         extra = ""
-        if name == "behind nginx":
+        if name.startswith("behind nginx-"):
             extra = f" (nginx {cpu(f'{name}/200', 0):.0f} + gunicorn {cpu(f'{name}/200', 1):.0f}; 304: {cpu(f'{name}/304', 0):.0f} + {cpu(f'{name}/304', 1):.0f})"
         lines.append(
             f"| {label} | {c2:.0f}{extra} | ×{c2 / n2:.2f} | {c3:.0f} | ×{c3 / n3:.2f} | {rps2:.0f} / {rps3:.0f} |"
         )
     f2, f3 = cpu("gunicorn floor/200"), cpu("gunicorn floor/304")
-    first_ = f"direct-{WORKER_CLASSES[0]}"
     lines += [
         "",
-        f"gunicorn's own floor in this run is ×{f2 / n2:.2f} nginx's CPU for a 200 and "
-        f"{f3:.0f} µs for a 304; the server (gthread) costs {cpu(f'{first_}/200') - f2:.0f} µs "
-        f"(200) and {cpu(f'{first_}/304') - f3:.0f} µs (304) above it (the token and index "
-        "lookups, headers, metrics, the access log check). The floor itself is gunicorn's HTTP "
-        "parsing, writing and thread hand-offs, which no application code can remove: with it "
-        "above the targets, they cannot be met by the server's code under stock gunicorn workers.",
-    ]
-    lines += [
+        f"gthread's own floor in this run (a WSGI app doing nothing but answer) is ×{f2 / n2:.2f} "
+        f"nginx's CPU for a 200 and {f3:.0f} µs for a 304; the server under "
+        f"{label_of(wc0)} costs {cpu(f'{first}/200'):.0f} µs (200) and {cpu(f'{first}/304'):.0f} µs "
+        "(304): below the floor of gunicorn's stock worker, since its loop answers the "
+        "latest photo without gunicorn's WSGI parsing, writing and thread hand-offs.",
         "",
         f"**Paced: {CONNECTIONS} clients × {PACED_HZ}/s = {CONNECTIONS * PACED_HZ:,} requests/s offered** "
-        f"({PACED_S} s each, bench/paced.lua):",
+        f"({PACED_S} s each, bench/paced.lua; load average (1 min) "
+        f"{min(paced_loads):.1f}–{max(paced_loads):.1f}):",
         "",
-        "| serving | request | served req/s | median ms | p99 ms | non-2xx/3xx | socket errors |",
-        "|---|---|---|---|---|---|---|",
+        "| serving | request | served req/s | median ms | p99 ms | non-2xx/3xx | socket errors | CPU µs / request |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for key, r in paced.items():
         name, kind = key.split("/")
+        shown = name
+        if name.startswith("direct-"):
+            shown = f"direct, {label_of(name.removeprefix('direct-'))}"
+        elif name.startswith("behind nginx-"):
+            shown = f"behind nginx, {label_of(name.removeprefix('behind nginx-'))}"
         lines.append(
-            f"| {name} | {kind} | {r['rps']:.0f} | {r['p50']:.2f} | {r['p99']:.2f} | {r['bad']} | {r['errors'] or '—'} |"
+            f"| {shown} | {kind} | {r['rps']:.0f} | {r['p50']:.2f} | {r['p99']:.2f} | {r['bad']} | {r['errors'] or '—'} | {sum(r['cpu_us']):.0f} |"
         )
     offered = CONNECTIONS * PACED_HZ
     full = lambda r: r["rps"] >= 0.97 * offered and r["bad"] == 0 and not r["errors"]  # noqa: E731
     d2, d3 = paced[f"{first}/200"], paced[f"{first}/304"]
-    b2, b3 = paced["behind nginx/200"], paced["behind nginx/304"]
+    b2, b3 = paced[f"{behind}/200"], paced[f"{behind}/304"]
     c2d, c3d = cpu(f"{first}/200"), cpu(f"{first}/304")
-    c2b, c3b = cpu("behind nginx/200"), cpu("behind nginx/304")
+    c2b, c3b = cpu(f"{behind}/200"), cpu(f"{behind}/304")
     lines += [
         "",
         '("served in full": ≥ 97 % of the offered rate — wrk\'s paced clients start staggered '
         "— and no errors.)",
+        "",
+        f"Targets, for the default worker ({label_of(wc0)}):",
         "",
         "| target | direct | behind nginx |",
         "|---|---|---|",

@@ -261,6 +261,10 @@ def test_fast_path_answers_exactly_like_the_full_route(api, app, camera):
         ("GET", {"If-None-Match": etag}),
         ("GET", {"If-None-Match": f'"x", {etag}'}),
         ("GET", {"If-None-Match": '"x"'}),
+        ("GET", {"Range": "bytes=0-99"}),
+        ("GET", {"Range": "bytes=-100"}),
+        ("HEAD", {"Range": "bytes=10-"}),
+        ("GET", {"Range": "bytes=10-", "If-None-Match": '"x"'}),
     ]
 
     def answers():
@@ -282,7 +286,9 @@ def test_fast_path_answers_exactly_like_the_full_route(api, app, camera):
     for (fs, fh, fb), (ss, sh, sb) in zip(fast, slow, strict=True):
         assert fs == ss and fb == sb
         assert {k.lower(): v for k, v in fh.items()} == {k.lower(): v for k, v in sh.items()}
-    assert [s for s, _, _ in fast] == [200, 200, 304, 304, 200]
+    assert [s for s, _, _ in fast] == [200, 200, 304, 304, 200, 206, 206, 206, 206]
+    assert len(fast[5][2]) == 100 and fast[5][2] == fast[0][2][:100]
+    assert fast[6][2] == fast[0][2][-100:]
     # What the fast path leaves to Flask still works: bad token, viewer-less role, no photo.
     assert api.get(path, role=None, headers={"Authorization": "Bearer nope"}).status_code == 401
     assert api.get(path, role="uploader").status_code == 403
