@@ -31,7 +31,7 @@ import re
 import time
 import uuid
 from collections.abc import Callable, Iterable
-from typing import Any
+from typing import Any, NamedTuple
 
 from werkzeug.http import parse_etags, parse_range_header
 
@@ -53,6 +53,17 @@ LATEST_CACHE = "private, no-cache"
 REGISTRATION_CACHE = "private, no-cache"
 # the route template Flask would name: one metrics series whichever path answers
 LATEST_RULE = "/api/v1/cameras/<int:camera_id>/photos/latest"
+
+_O_FLAGS = os.O_RDONLY | getattr(os, "O_CLOEXEC", 0)
+
+
+class FileSpan(NamedTuple):
+    """A body for app/gunicorn_worker.py: an open file descriptor (the worker closes it)
+    and the offset to send Content-Length bytes from."""
+
+    fd: int
+    offset: int
+
 
 WSGIApp = Callable[[dict[str, Any], Callable[..., Any]], Iterable[bytes]]
 
@@ -259,6 +270,8 @@ class LatestPhotoFastPath:
             return status, headers, b""
         if entry.path is not None and "wsgi.file_wrapper" in environ:
             try:
+                if environ.get("avreg.file_span"):  # app/gunicorn_worker.py: os.sendfile
+                    return status, headers, FileSpan(os.open(entry.path, _O_FLAGS), start)
                 file = open(entry.path, "rb")  # noqa: SIM115  (closed by the server)
             except FileNotFoundError:
                 self.index.invalidate(camera_id)

@@ -72,11 +72,10 @@ _SWEEP_S = 0.25  # how often idle and slow connections are looked at
 # reads the environ, so one parse serves every repeat).
 _HEADS = 4096
 
-_TOKEN = re.compile(
-    r"[!#$%&'*+.^`|~0-9A-Za-z-]+\Z"
-)  # RFC 9110 token, no "_" (gunicorn drops those)
-_VALUE = re.compile(r"[\x20-\x7e\x80-\xff\t]*\Z")  # no control characters
-_TARGET = re.compile(r"/[!$&'()*+,\-./0-9:;=?@A-Z_a-z~]*\Z")  # origin-form, no "%" or "#"
+# Field lines: an RFC 9110 token (no "_": gunicorn drops those), ":", a value without
+# control characters (so no obs-fold, bare CR or LF), CRLF.
+_FIELDS = re.compile(rb"(?:[!#$%&'*+.^`|~0-9A-Za-z-]+:[\t\x20-\x7e\x80-\xff]*\r\n)*\Z")
+_TARGET = re.compile(rb"/[!$&'()*+,\-./0-9:;=?@A-Z_a-z~]*\Z")  # origin-form, no "%" or "#"
 _REFUSED = ("HTTP_CONTENT_LENGTH", "HTTP_TRANSFER_ENCODING", "HTTP_EXPECT", "HTTP_UPGRADE")
 
 READING, WRITING, POOLED = 0, 1, 2
@@ -120,7 +119,7 @@ class Conn:
         self.deadline = 0.0  # keep-alive idle deadline (no byte of a next request yet)
         self.head_started = 0.0  # when the first byte of an incomplete head arrived
         self.out: memoryview | None = None  # head (and small body) left to send
-        self.file: Any = None  # the open photo being sent
+        self.file: int | None = None  # the descriptor of the photo being sent
         self.offset = 0
         self.remaining = 0
         self.close_after = False
@@ -131,7 +130,7 @@ class Conn:
 
     def close(self) -> None:
         if self.file is not None:
-            self.file.close()
+            os.close(self.file)
             self.file = None
         util.close(self.sock)
 
@@ -147,6 +146,16 @@ class PhotoWorker(ThreadWorker):
         self._wake_w.setblocking(False)
         self._date_second = -1
         self._heads: dict[bytes, dict[str, Any]] = {}
+        self._keys: dict[bytes, str] = {}
+        # gunicorn's request limits (a head over one goes to its parser, which refuses it)
+        cfg = self.cfg
+        self._limit_line = cfg.limit_request_line if 0 < cfg.limit_request_line < 8190 else 8190
+        self._limit_fields = (
+            cfg.limit_request_fields if 0 < cfg.limit_request_fields < 32768 else 32768
+        )
+        self._limit_field_size = (
+            cfg.limit_request_field_size if cfg.limit_request_field_size > 0 else 8190
+        )
         self._date = ""
         self._fast: Any = None
         self._accesslog = False
@@ -263,14 +272,7 @@ class PhotoWorker(ThreadWorker):
                 return
             environ = None
             if self._fast is not None:
-                head = bytes(buf[:end])
-                environ = self._heads.get(head)
-                if environ is None:
-                    environ = self._parse(head)
-                    if environ is not None:
-                        if len(self._heads) >= _HEADS:
-                            self._heads.clear()
-                        self._heads[head] = environ
+                environ = self._environ(bytes(buf[:end]))
             answer = None
             if environ is not None:
                 try:
@@ -287,37 +289,78 @@ class PhotoWorker(ThreadWorker):
 
     # ---- the strict parser ---------------------------------------------------------------
 
+    def _environ(self, head: bytes) -> dict[str, Any] | None:
+        """`_parse`, remembered per head. A proxy's X-Request-ID (nginx: a new one on every
+        request) is kept out of the key and added to a copy."""
+        request_id = None
+        at = head.find(b"\r\nX-Request-ID: ")
+        if at >= 0:
+            stop = head.find(b"\r\n", at + 2)
+            stop = len(head) if stop < 0 else stop
+            line = head[at + 2 : stop]
+            if not _FIELDS.match(line + b"\r\n"):
+                return None
+            request_id = line[13:].strip(b" \t").decode("latin-1")
+            head = head[:at] + head[stop:]
+        environ = self._heads.get(head)
+        if environ is None:
+            environ = self._parse(head)
+            if environ is None:
+                return None
+            if len(self._heads) >= _HEADS:
+                self._heads.clear()
+            self._heads[head] = environ
+        if request_id is not None:
+            if "HTTP_X_REQUEST_ID" in environ:
+                return None  # two of them: the pool judges
+            return {**environ, "HTTP_X_REQUEST_ID": request_id}
+        return environ
+
     def _parse(self, head: bytes) -> dict[str, Any] | None:
         """The environ the fast path reads, for a plain head; None for anything else (the
         pool's gunicorn parser then judges it)."""
-        try:
-            text = head.decode("latin-1")
-        except UnicodeDecodeError:  # pragma: no cover  (latin-1 decodes every byte)
+        line_end = head.find(b"\r\n")
+        request_line = head if line_end < 0 else head[:line_end]
+        if len(request_line) > self._limit_line:
+            return None  # gunicorn's limits are gunicorn's to enforce (its 4xx answers)
+        parts = request_line.split(b" ")
+        if len(parts) != 3 or parts[2] != b"HTTP/1.1" or parts[0] not in (b"GET", b"HEAD"):
             return None
-        lines = text.split("\r\n")
-        parts = lines[0].split(" ")
-        if len(parts) != 3 or parts[2] != "HTTP/1.1" or parts[0] not in ("GET", "HEAD"):
+        if not _TARGET.match(parts[1]):
             return None
-        target = parts[1]
-        if not _TARGET.match(target):
-            return None
+        target = parts[1].decode("ascii")
         path, _, query = target.partition("?")
         environ: dict[str, Any] = {
-            "REQUEST_METHOD": parts[0],
+            "REQUEST_METHOD": parts[0].decode("ascii"),
             "PATH_INFO": path,
             "QUERY_STRING": query,
             "RAW_URI": target,
             "SERVER_PROTOCOL": "HTTP/1.1",
             "wsgi.file_wrapper": FileWrapperMarker,
+            "avreg.file_span": True,  # the fast path answers a local photo with a FileSpan
         }
-        for line in lines[1:]:
-            name, sep, value = line.partition(":")
-            if not sep or not _TOKEN.match(name) or not _VALUE.match(value):
+        if line_end < 0:
+            return environ
+        fields = head[line_end + 2 :]
+        # one pass in C over every field line: token names, no folding or control bytes
+        if not _FIELDS.match(fields + b"\r\n"):
+            return None
+        keys = self._keys
+        lines = fields.split(b"\r\n")
+        if len(lines) > self._limit_fields:
+            return None
+        for line in lines:
+            if len(line) + 2 > self._limit_field_size:
                 return None
-            key = "HTTP_" + name.upper().replace("-", "_")
+            name, _, value = line.partition(b":")
+            key = keys.get(name)
+            if key is None:
+                key = "HTTP_" + name.decode("ascii").upper().replace("-", "_")
+                if len(keys) < 1024:
+                    keys[name] = key
             if key in environ:
                 return None  # a repeated header: gunicorn joins them, the pool judges
-            environ[key] = value.strip(" \t")
+            environ[key] = value.strip(b" \t").decode("latin-1")
         for key in _REFUSED:
             if key in environ:
                 return None
@@ -372,7 +415,7 @@ class PhotoWorker(ThreadWorker):
         file = None
         if head_only:
             if body is not None and not isinstance(body, bytes):
-                body.close()
+                os.close(body.fd)
         elif isinstance(body, bytes):
             if chunked:
                 out += b"%X\r\n%s\r\n0\r\n\r\n" % (len(body), body) if body else b"0\r\n\r\n"
@@ -382,10 +425,10 @@ class PhotoWorker(ThreadWorker):
             file = body
         conn.close_after = close
         if file is not None:
-            conn.file = file
-            conn.offset = file.tell()
+            conn.file = file.fd
+            conn.offset = file.offset
             conn.remaining = (
-                length if length is not None else os.fstat(file.fileno()).st_size - conn.offset
+                length if length is not None else os.fstat(file.fd).st_size - file.offset
             )
         conn.out = memoryview(out)
         if self._accesslog:
@@ -405,10 +448,10 @@ class PhotoWorker(ThreadWorker):
                     conn.out = conn.out[sent:]
             while conn.file is not None:
                 if conn.remaining <= 0:
-                    conn.file.close()
+                    os.close(conn.file)
                     conn.file = None
                     break
-                sent = os.sendfile(conn.fd, conn.file.fileno(), conn.offset, conn.remaining)
+                sent = os.sendfile(conn.fd, conn.file, conn.offset, conn.remaining)
                 if sent == 0:  # the file shrank under us: the answer cannot be completed
                     conn.close_after = True
                     conn.remaining = 0
