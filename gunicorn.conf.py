@@ -1,17 +1,23 @@
-"""gunicorn settings: gthread workers with enough threads for long-lived event streams.
-Override with environment variables, e.g. AVREG_BIND=0.0.0.0:8000 AVREG_WORKERS=4."""
+"""gunicorn settings: PhotoWorker (app/gunicorn_worker.py) with a pool of threads for
+long-lived event streams. Override with environment variables, e.g. AVREG_BIND=0.0.0.0:8000
+AVREG_WORKERS=4 AVREG_WORKER_CLASS=gthread."""
 
 import os
 from pathlib import Path
 
 bind = os.environ.get("AVREG_BIND", "127.0.0.1:8000")
 workers = int(os.environ.get("AVREG_WORKERS", "2"))
-# gthread, chosen by measurement (bench/photos.py nginx, issue 19): sync measured no better
-# per request (cheaper on one request kind, dearer on the other, run to run) and holds a
-# worker per connection: no keep-alive, and an event stream would take a whole worker.
-worker_class = os.environ.get("AVREG_WORKER_CLASS", "gthread")
-# Each open event stream (SSE) holds one thread for as long as the client listens; a VR
-# control room may keep dozens open. Idle threads cost little memory and no CPU.
+# PhotoWorker, chosen by measurement (bench/photos.py nginx, bench/RESULTS.md "Latest photo
+# against nginx (issue 19)", gthread, sync, gevent and it in one run): gthread's threads,
+# keep-alive and semantics for every request, and an event loop that answers the latest
+# photo from memory without gunicorn's WSGI parsing, writing and thread hand-offs — about
+# a third of gthread's CPU per latest-photo request. sync holds a worker per connection (no
+# keep-alive; an event stream would take a whole worker); gevent monkey-patches the app's
+# threads and costs more than gthread. `gthread` stays a supported choice.
+worker_class = os.environ.get("AVREG_WORKER_CLASS", "app.gunicorn_worker.PhotoWorker")
+# Each open event stream (SSE) holds one thread (gthread's, or PhotoWorker's pool's) for as
+# long as the client listens; a VR control room may keep dozens open. Idle threads cost
+# little memory and no CPU.
 threads = int(os.environ.get("AVREG_THREADS", "64"))
 # Calibrations of thousands of keypoints and slow clients must not be killed early.
 timeout = int(os.environ.get("AVREG_TIMEOUT", "60"))
