@@ -12,9 +12,14 @@ file itself (Range included).
 
 Only the plain case is taken: `GET|HEAD /api/v1/cameras/<id>/photos/latest` with a bearer
 token that may view, no query string (any query parameter → Flask), no If-Modified-Since,
-no Range (unless nginx serves the bytes), a camera that has a photo. Anything else — a bad
-token, a missing photo, a thumbnail, a range — goes to Flask, which answers it (and its
-errors) the usual way.
+no If-Range, at most one satisfiable byte range (a 206 as werkzeug's make_conditional
+answers it; nginx applies it itself behind X-Accel-Redirect), a camera that has a photo.
+Anything else — a bad token, a missing photo, a thumbnail, several or unsatisfiable ranges
+— goes to Flask, which answers it (and its errors) the usual way.
+
+`respond()` is the whole decision and answer; `__call__` wraps it as WSGI middleware, and
+app/gunicorn_worker.py calls it from its event loop (`memory_only`), so both serve the same
+bytes under the same checks.
 
 The registration fast path takes `GET|HEAD /api/v1/cameras/<id>/registration` with no query
 or `?frame=unity|gltf|wcs`, a viewer token, and answers a 304 when If-None-Match names the

@@ -39,7 +39,8 @@ keep-alive connections; SIGQUIT/SIGINT stop at once (gthread's `handle_quit`). T
 calls `notify()` (the heartbeat) at least once a second, so `timeout` keeps its meaning.
 
 The inline answers run no `pre_request`/`post_request` hooks (gunicorn.conf.py sets none);
-gunicorn's access log, when `accesslog` is set, gets a line for each of them too.
+gunicorn's access log, when `accesslog` is set, gets a line for each of them too. With TLS
+configured in gunicorn (`certfile`), the worker runs gthread's loop unchanged.
 """
 
 from __future__ import annotations
@@ -171,8 +172,9 @@ class PhotoWorker(ThreadWorker):
         self._accesslog = bool(
             cfg.accesslog or cfg.logconfig or cfg.logconfig_dict or cfg.logconfig_json
         )
-        if cfg.is_ssl:
-            self._fast = None  # TLS: gunicorn's own code wraps and serves every request
+        if cfg.is_ssl:  # TLS in gunicorn: gthread's own loop, unchanged
+            super().run()
+            return
         poller = self.poller
         for listener in self.sockets:
             listener.setblocking(False)
@@ -403,15 +405,14 @@ class PhotoWorker(ThreadWorker):
         chunked = False
         if length is None and not head_only and code not in (204, 304) and code >= 200:
             chunked = True  # gunicorn chunks an HTTP/1.1 answer without a length
-        head = "HTTP/1.1 {}\r\nServer: {}\r\nDate: {}\r\nConnection: {}\r\n{}{}\r\n".format(
-            status,
-            SERVER,
-            self._http_date(),
-            "close" if close else "keep-alive",
-            "Transfer-Encoding: chunked\r\n" if chunked else "",
-            "".join("{}: {}\r\n".format(name, value.strip(" \t")) for name, value in headers),
-        )
-        out = head.encode("latin-1")
+        # gunicorn strips " \t" around values; the fast path's values carry none
+        fields = "".join([f"{name}: {value}\r\n" for name, value in headers])
+        connection = "close" if close else "keep-alive"
+        encoding = "Transfer-Encoding: chunked\r\n" if chunked else ""
+        out = (
+            f"HTTP/1.1 {status}\r\nServer: {SERVER}\r\nDate: {self._http_date()}\r\n"
+            f"Connection: {connection}\r\n{encoding}{fields}\r\n"
+        ).encode("latin-1")
         file = None
         if head_only:
             if body is not None and not isinstance(body, bytes):

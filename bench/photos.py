@@ -367,6 +367,7 @@ WORKER_CLASS_NAMES = {"photo": "app.gunicorn_worker.PhotoWorker"}
 # behind nginx: the worker classes measured there (the first is the one paced)
 ACCEL_CLASSES = os.environ.get("BENCH_ACCEL_CLASSES", "photo,gthread").split(",")
 TICK_S = 1 / os.sysconf("SC_CLK_TCK")
+IDLE_S = float(os.environ.get("BENCH_IDLE_S", "3"))  # the idle CPU measurement
 
 NGINX_BENCH_CONF = """
 {user}
@@ -430,6 +431,7 @@ def wrk_counted(url: str, headers: dict[str, str], duration: int, pgids: list[in
     no latency distribution (seen on a loaded machine)."""
     for _attempt in range(2):
         before = [group_cpu_s(g) for g in pgids]
+        t0 = time.perf_counter()
         cmd = ["wrk", "-t2", f"-c{CONNECTIONS}", f"-d{duration}s", "--latency", "--timeout", "5s"]
         env = dict(os.environ)
         if hz is not None:
@@ -441,6 +443,7 @@ def wrk_counted(url: str, headers: dict[str, str], duration: int, pgids: list[in
             [*cmd, url], check=True, capture_output=True, text=True, env=env
         ).stdout
         after = [group_cpu_s(g) for g in pgids]
+        wall = time.perf_counter() - t0
         lat = dict(re.findall(r"^\s+(50|99)(?:\.0+)?%\s+([\d.]+(?:us|ms|s))\s*$", out, re.M))
         if "99" in lat and "50" in lat:
             break
@@ -457,6 +460,7 @@ def wrk_counted(url: str, headers: dict[str, str], duration: int, pgids: list[in
         "bad": int(non2xx.group(1)) if non2xx else 0,
         "errors": errors.group(1) if errors else "",
         "cpu_us": [(a - b) / max(n, 1) * 1e6 for a, b in zip(after, before, strict=True)],
+        "wall": wall,
     }
 
 
@@ -633,6 +637,14 @@ def cost_main() -> None:
                 check=True,
             ).stdout
             assert got == data, f"{name} does not answer the photo's bytes"
+        # What each server spends with no request at all (the app's event follower and
+        # latest-photo index poll the database; nginx spends nothing), in CPU s per s
+        idle_before = {name: sum(group_cpu_s(g) for g in t[3]) for name, t in targets.items()}
+        time.sleep(IDLE_S)
+        idle = {
+            name: (sum(group_cpu_s(g) for g in t[3]) - idle_before[name]) / IDLE_S
+            for name, t in targets.items()
+        }
         print(f"photo {len(data) / 1000:.0f} kB; saturating runs of {COST_S} s × {REPEATS}…")
         loads = []
         for rep in range(REPEATS):
@@ -655,16 +667,24 @@ def cost_main() -> None:
                 paced[f"{name}/{kind}"] = wrk_counted(url, h, PACED_S, pgids, hz=PACED_HZ)
                 print(f"  paced {name} {kind}: {paced[f'{name}/{kind}']['rps']:.0f}/s")
     shutil.rmtree(tmp, ignore_errors=True)
-    write_cost_section(runs, paced, len(data), loads, paced_loads)
+    write_cost_section(runs, paced, len(data), loads, paced_loads, idle)
 
 
 def write_cost_section(
-    runs, paced, size: int, loads: list[float], paced_loads: list[float]
+    runs, paced, size: int, loads: list[float], paced_loads: list[float], idle: dict[str, float]
 ) -> None:
     med = statistics.median
 
     def cpu(key: str, part: int | None = None) -> float:
         return med(sum(r["cpu_us"]) if part is None else r["cpu_us"][part] for r in runs[key])
+
+    def marginal(key: str) -> float:
+        """CPU per request above what the server spends idle over the run's wall time."""
+        name = key.split("/")[0]
+        return med(
+            (sum(r["cpu_us"]) * r["n"] / 1e6 - idle[name] * r["wall"]) / max(r["n"], 1) * 1e6
+            for r in runs[key]
+        )
 
     ok = lambda c: "met" if c else "**not met**"  # noqa: E731
     wc0, ac0 = WORKER_CLASSES[0], ACCEL_CLASSES[0]
@@ -681,8 +701,8 @@ def write_cost_section(
         f"(1 min) during the saturating runs: {min(loads):.1f}–{max(loads):.1f} (the machine was "
         "shared: CPU per request is robust to that, latency and req/s are not).",
         "",
-        "| serving | CPU µs / 200 | × nginx | CPU µs / 304 | × nginx | saturating req/s (200 / 304) |",
-        "|---|---|---|---|---|---|",
+        "| serving | CPU µs / 200 | × nginx | CPU µs / 304 | × nginx | saturating req/s (200 / 304) | idle CPU ms/s | above idle µs / 200, 304 |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     n2, n3 = cpu("nginx/200"), cpu("nginx/304")
     names = ["nginx", "gunicorn floor", "flask route", *(f"direct-{wc}" for wc in WORKER_CLASSES)]
@@ -707,10 +727,17 @@ def write_cost_section(
         if name.startswith("behind nginx-"):
             extra = f" (nginx {cpu(f'{name}/200', 0):.0f} + gunicorn {cpu(f'{name}/200', 1):.0f}; 304: {cpu(f'{name}/304', 0):.0f} + {cpu(f'{name}/304', 1):.0f})"
         lines.append(
-            f"| {label} | {c2:.0f}{extra} | ×{c2 / n2:.2f} | {c3:.0f} | ×{c3 / n3:.2f} | {rps2:.0f} / {rps3:.0f} |"
+            f"| {label} | {c2:.0f}{extra} | ×{c2 / n2:.2f} | {c3:.0f} | ×{c3 / n3:.2f} | {rps2:.0f} / {rps3:.0f} "
+            f"| {idle[name] * 1000:.1f} | {marginal(f'{name}/200'):.0f}, {marginal(f'{name}/304'):.0f} |"
         )
     f2, f3 = cpu("gunicorn floor/200"), cpu("gunicorn floor/304")
     lines += [
+        "",
+        '"Idle CPU" is what the server spent per second with no request (the app\'s event '
+        'follower and latest-photo index poll the database: EVENTS_POLL_INTERVAL_S); "above '
+        "idle\" subtracts it over each run's wall time. The targets are judged on the full "
+        "CPU per request (the first columns): on a loaded machine fewer requests share the "
+        "idle cost, which inflates them.",
         "",
         f"gthread's own floor in this run (a WSGI app doing nothing but answer) is ×{f2 / n2:.2f} "
         f"nginx's CPU for a 200 and {f3:.0f} µs for a 304; the server under "

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import signal
 import socket
 import subprocess
 import sys
@@ -52,6 +53,7 @@ with app.app_context(), db.unit_of_work() as s:
 class Servers:
     gthread: int
     worker: int
+    worker_proc: subprocess.Popen[bytes]
     camera: int
     admin: str
     viewer: str
@@ -61,7 +63,12 @@ class Servers:
 
 
 @contextlib.contextmanager
-def _server(env: dict[str, str], worker_class: str, log, threads: int) -> Iterator[int]:  # noqa: ANN001
+def _server(
+    env: dict[str, str],
+    worker_class: str,
+    log,
+    threads: int,  # noqa: ANN001
+) -> Iterator[tuple[int, subprocess.Popen[bytes]]]:
     port = free_port()
     proc = subprocess.Popen(
         [sys.executable, "-m", "gunicorn", "-c", "gunicorn.conf.py", "wsgi:app"],
@@ -78,7 +85,7 @@ def _server(env: dict[str, str], worker_class: str, log, threads: int) -> Iterat
         start_new_session=True,
     )
     try:
-        yield port
+        yield port, proc
     finally:
         kill_group(proc)
 
@@ -102,15 +109,15 @@ def servers(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Servers]:
         text=True,
     ).stdout.split()[-1]
     with (tmp / "servers.log").open("ab") as log, contextlib.ExitStack() as stack:
-        g = stack.enter_context(_server(env, "gthread", log, 4))
-        w = stack.enter_context(_server(env, WORKER, log, 2))
+        g, _ = stack.enter_context(_server(env, "gthread", log, 4))
+        w, worker_proc = stack.enter_context(_server(env, WORKER, log, 2))
         for port in (g, w):
             wait_for_port(port, 60)
             wait_for_app(port)
         data = images.jpeg(seed=19)
         photo = _upload(f"http://127.0.0.1:{g}", admin, camera, data)
         time.sleep(0.3)  # the worker's table follower hears of the photo
-        yield Servers(g, w, camera, admin, viewer, uploader, photo, data)
+        yield Servers(g, w, worker_proc, camera, admin, viewer, uploader, photo, data)
 
 
 def _connect(port: int) -> socket.socket:
@@ -351,3 +358,19 @@ def test_a_revoked_token_is_refused_at_once_by_the_worker(servers: Servers) -> N
     )
     assert gone.status_code == 200, gone.text
     assert _exchange(s.worker, _request(latest, token))[0].split(" ")[1] == "401"
+
+
+def test_sigterm_stops_gracefully(servers: Servers) -> None:
+    """Last in this module (it stops the worker's server): SIGTERM closes idle keep-alive
+    connections, and gunicorn exits cleanly well within graceful_timeout (8 s)."""
+    s = servers
+    latest = f"/api/v1/cameras/{s.camera}/photos/latest"
+    with _connect(s.worker) as idle:
+        idle.sendall(_request(latest, s.viewer))
+        reader = Reader(idle)
+        assert reader.answer()[2] == s.data
+        t0 = time.monotonic()
+        s.worker_proc.send_signal(signal.SIGTERM)
+        assert reader.closed()  # the loop closed the idle connection
+        assert s.worker_proc.wait(15) == 0
+    assert time.monotonic() - t0 < 8.0
