@@ -39,14 +39,6 @@ from tests.test_latest_photo_serving import _setup, _upload
 
 WORKER = "app.gunicorn_worker.PhotoWorker"
 HEAD_TIMEOUT_S = 1.0
-UPLOADER = """
-from app import create_app
-from app.extensions import db
-from services.auth import create_token
-app = create_app()
-with app.app_context(), db.unit_of_work() as s:
-    print(create_token(s, name='cam', role='uploader')[1])
-"""
 
 
 @dataclass
@@ -100,14 +92,6 @@ def servers(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Servers]:
         AVREG_EVENTS_NOTIFIER="table",
     )
     camera, admin, _, viewer = _setup(env)
-    uploader = subprocess.run(
-        [sys.executable, "-c", UPLOADER],
-        cwd=ROOT,
-        env=env,
-        check=True,
-        capture_output=True,
-        text=True,
-    ).stdout.split()[-1]
     with (tmp / "servers.log").open("ab") as log, contextlib.ExitStack() as stack:
         g, _ = stack.enter_context(_server(env, "gthread", log, 4))
         w, worker_proc = stack.enter_context(_server(env, WORKER, log, 2))
@@ -115,6 +99,14 @@ def servers(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Servers]:
             wait_for_port(port, 60)
             wait_for_app(port)
         data = images.jpeg(seed=19)
+        made = requests.post(
+            f"http://127.0.0.1:{g}/api/v1/tokens",
+            json={"name": "cam", "role": "uploader"},
+            headers={"Authorization": f"Bearer {admin}"},
+            timeout=10,
+        )
+        assert made.status_code == 201, made.text
+        uploader = made.json()["token"]
         photo = _upload(f"http://127.0.0.1:{g}", admin, camera, data)
         time.sleep(0.3)  # the worker's table follower hears of the photo
         yield Servers(g, w, worker_proc, camera, admin, viewer, uploader, photo, data)
@@ -362,7 +354,7 @@ def test_a_revoked_token_is_refused_at_once_by_the_worker(servers: Servers) -> N
 
 def test_sigterm_stops_gracefully(servers: Servers) -> None:
     """Last in this module (it stops the worker's server): SIGTERM closes idle keep-alive
-    connections, and gunicorn exits cleanly well within graceful_timeout (8 s)."""
+    connections at once, and gunicorn exits cleanly."""
     s = servers
     latest = f"/api/v1/cameras/{s.camera}/photos/latest"
     with _connect(s.worker) as idle:
@@ -371,6 +363,7 @@ def test_sigterm_stops_gracefully(servers: Servers) -> None:
         assert reader.answer()[2] == s.data
         t0 = time.monotonic()
         s.worker_proc.send_signal(signal.SIGTERM)
-        assert reader.closed()  # the loop closed the idle connection
-        assert s.worker_proc.wait(15) == 0
-    assert time.monotonic() - t0 < 8.0
+        assert reader.closed()  # the loop closed the idle connection…
+        assert time.monotonic() - t0 < 2.0  # …at once, not after keepalive or graceful_timeout
+    # the app's own exit (its threads, the engine) takes seconds here, as under gthread
+    assert s.worker_proc.wait(20) == 0
