@@ -37,6 +37,9 @@ from tests.support.servers import (
 )
 from tests.test_latest_photo_serving import _setup, _upload
 
+# serial: a head timeout of 1 s and the pool held by streams are wall-clock bounds
+pytestmark = pytest.mark.serial
+
 WORKER = "app.gunicorn_worker.PhotoWorker"
 HEAD_TIMEOUT_S = 1.0
 
