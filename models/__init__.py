@@ -20,11 +20,13 @@ from models.inspection import (
     POINT_CLOUD_STATES,
     CameraResponse,
     CylinderFit,
+    DenseReconstruction,
     HdrSet,
     PointCloud,
     Rig,
     RigCamera,
     RigCapture,
+    RigCapturePhoto,
 )
 from models.job import JOB_STATES, Job, Lease
 from models.localization import DeviceAlignment, Trajectory, TrajectoryFrame
@@ -93,4 +95,6 @@ __all__ = [
     "Rig",
     "RigCamera",
     "RigCapture",
+    "RigCapturePhoto",
+    "DenseReconstruction",
 ]

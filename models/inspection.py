@@ -190,3 +190,67 @@ class RigCapture(Base):
     result: Mapped[dict[str, Any]]
     created_by: Mapped[str | None] = mapped_column(String(120))
     created_at: Mapped[created_at_col]
+
+    rig: Mapped[Rig] = relationship()
+    photos: Mapped[list[RigCapturePhoto]] = relationship(
+        back_populates="capture",
+        cascade="all, delete-orphan",
+        passive_deletes=True,
+        order_by="RigCapturePhoto.camera_index",
+    )
+
+
+class RigCapturePhoto(Base):
+    """The photo one rig camera took in a capture (issue 16): the bytes in storage under
+    `rig-captures/<capture id>/`, one per camera index (a new upload replaces it)."""
+
+    __tablename__ = "rig_capture_photos"
+    __table_args__ = (UniqueConstraint("rig_capture_id", "camera_index"),)
+
+    id: Mapped[intpk]
+    rig_capture_id: Mapped[int] = mapped_column(
+        ForeignKey("rig_captures.id", ondelete="CASCADE"), nullable=False, index=True
+    )
+    camera_index: Mapped[int] = mapped_column(Integer, nullable=False)
+    storage_key: Mapped[str] = mapped_column(String(255), nullable=False)
+    content_type: Mapped[str] = mapped_column(String(40), nullable=False)
+    sha256: Mapped[str] = mapped_column(String(64), nullable=False)
+    width: Mapped[int] = mapped_column(Integer, nullable=False)
+    height: Mapped[int] = mapped_column(Integer, nullable=False)
+    bytes: Mapped[int] = mapped_column(BigInteger, nullable=False)
+    exposure: Mapped[float | None] = mapped_column(Float)  # relative or seconds, as uploaded
+    hdr_set_id: Mapped[int | None] = mapped_column(ForeignKey("hdr_sets.id", ondelete="SET NULL"))
+    uploaded_by: Mapped[str | None] = mapped_column(String(120))
+    created_at: Mapped[created_at_col]
+
+    capture: Mapped[RigCapture] = relationship(back_populates="photos")
+
+
+DENSE_STATES = ("queued", "processing", "done", "failed")
+
+
+class DenseReconstruction(Base):
+    """A dense reconstruction of rig captures (issue 16 §1): stereo pairs rectified from the
+    rig's calibration, SGBM, filtered and fused into one site cloud (`point_cloud_id`) that
+    the ordinary fit/deviation job processes. `pairs` lists every pair with its counts and
+    the storage keys of its depth and confidence PNGs."""
+
+    __tablename__ = "dense_reconstructions"
+
+    id: Mapped[intpk]
+    rig_id: Mapped[int] = mapped_column(
+        ForeignKey("rigs.id", ondelete="CASCADE"), nullable=False, index=True
+    )
+    capture_ids: Mapped[list[Any]]
+    params: Mapped[dict[str, Any]]
+    status: Mapped[str] = mapped_column(String(12), nullable=False, default="queued")
+    job_id: Mapped[int | None] = mapped_column(ForeignKey("jobs.id", ondelete="SET NULL"))
+    point_cloud_id: Mapped[int | None] = mapped_column(
+        ForeignKey("point_clouds.id", ondelete="SET NULL")
+    )
+    pairs: Mapped[list[Any] | None]
+    counts: Mapped[dict[str, Any] | None]
+    error: Mapped[str | None] = mapped_column(Text)
+    created_by: Mapped[str | None] = mapped_column(String(120))
+    created_at: Mapped[created_at_col]
+    finished_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime)

@@ -331,9 +331,35 @@ class RigCaptureIn(In):
     captured_at: dt.datetime | None = None
 
 
+class RigCapturePhotoIn(In):
+    file: UploadFile = Field(
+        description="JPEG, PNG or TIFF of the rig camera's size (checked from the header "
+        "before decoding), at most PHOTO_MAX_BYTES and PHOTO_MAX_PIXELS"
+    )
+    exposure: Annotated[float, Field(gt=0, le=1e6, allow_inf_nan=False)] | None = Field(
+        None, description="the camera's exposure (seconds or relative), for compensation"
+    )
+
+
+class RigCapturePhotoOut(Out):
+    camera_index: int
+    url: str
+    sha256: str
+    content_type: str
+    width: int
+    height: int
+    bytes: int
+    exposure: float | None
+    uploaded_by: str | None
+    created_at: dt.datetime
+
+
 class RigCaptureOut(Out):
     id: int
     rig_id: int
+    photos: list[RigCapturePhotoOut] = Field(
+        default_factory=list, description="the photo of each rig camera uploaded so far"
+    )
     method: str
     initialised_from: str
     rig: dict[str, Any]

@@ -386,10 +386,13 @@ def register_capture(
 
 
 def capture_dict(capture: RigCapture) -> dict[str, Any]:
+    from services.inspection.capture_photos import photo_dict
+
     return {
         "id": capture.id,
         "rig_id": capture.rig_id,
         **capture.result,
+        "photos": [photo_dict(p) for p in capture.photos],
         "captured_at": capture.captured_at,
         "created_at": capture.created_at,
     }
