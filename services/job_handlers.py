@@ -10,6 +10,7 @@ from typing import Any
 
 from sqlalchemy.orm import Session
 
+import services.inspection.dense  # noqa: F401  (registers dense.reconstruct)
 import services.inspection.point_clouds  # noqa: F401  (registers point_cloud.process)
 from services import jobs
 from services.errors import InvalidInput

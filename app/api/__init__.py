@@ -119,6 +119,7 @@ from app.api import (  # noqa: E402,F401  (routes register on bp)
     alarms,
     cameras,
     control_points,
+    dense,
     events,
     hdr,
     health,

@@ -371,3 +371,67 @@ class RigCaptureOut(Out):
     frame: str
     captured_at: dt.datetime | None
     created_at: dt.datetime
+
+
+# ---- dense reconstruction (issue 16) -------------------------------------------------------
+
+
+class SgbmParamsIn(In):
+    num_disparities: int | None = Field(
+        None, ge=0, le=1024, multiple_of=16, description="0: from min_depth_m…max_depth_m"
+    )
+    min_depth_m: Positive | None = None
+    max_depth_m: Positive | None = None
+    max_disparities: int | None = Field(None, ge=16, le=1024)
+    block_size: int | None = Field(None, ge=1, le=31)
+    p1: int | None = Field(None, ge=0, le=100000)
+    p2: int | None = Field(None, ge=1, le=100000)
+    uniqueness_ratio: int | None = Field(None, ge=0, le=100, description="%; 0 = off")
+    speckle_window: int | None = Field(None, ge=0, le=100000, description="px; 0 = off")
+    speckle_range: int | None = Field(None, ge=1, le=64)
+    pre_filter_cap: int | None = Field(None, ge=1, le=63)
+    mode: Literal["sgbm", "hh", "3way"] | None = None
+    lr_check: bool | None = None
+    lr_max_diff_px: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] | None = None
+    score_window: int | None = Field(None, ge=3, le=31)
+    min_score: Annotated[float, Field(ge=-1, le=1, allow_inf_nan=False)] | None = None
+
+
+class DenseParamsIn(In):
+    pairs: Literal["sequential", "neighbours", "both"] | None = Field(
+        None, description="sequential: each camera with the previous capture (paper 000)"
+    )
+    min_overlap: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] | None = None
+    min_baseline_m: Positive | None = None
+    max_angle_deg: Annotated[float, Field(gt=0, le=120, allow_inf_nan=False)] | None = None
+    depth_guess_m: Positive | None = None
+    voxel_m: Annotated[float, Field(gt=0, le=10, allow_inf_nan=False)] | None = None
+    min_confidence: Annotated[float, Field(ge=0, le=10, allow_inf_nan=False)] | None = None
+    sgbm: SgbmParamsIn | None = None
+
+
+class DenseIn(In):
+    capture_ids: list[Annotated[int, Field(ge=1, le=2**31 - 1)]] | None = Field(
+        None, min_length=1, max_length=1000, description="default: every complete capture"
+    )
+    params: DenseParamsIn | None = None
+
+
+class DenseOut(Out):
+    id: int
+    rig_id: int
+    capture_ids: list[int]
+    params: dict[str, Any]
+    status: Literal["queued", "processing", "done", "failed"]
+    error: str | None
+    job: JobOut | None
+    point_cloud_id: int | None
+    point_cloud_url: str | None
+    point_cloud_status: str | None
+    pairs: list[dict[str, Any]]
+    counts: dict[str, Any] | None
+    depth_png_unit_mm: float
+    confidence_png_scale: float
+    created_by: str | None
+    created_at: dt.datetime
+    finished_at: dt.datetime | None

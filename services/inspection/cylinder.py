@@ -146,10 +146,12 @@ def _hypotheses(
             uv = np.stack([Q @ u, Q @ v], axis=-1)
             c2, r = _circles(uv)
             along = (Q @ d0).mean(axis=1)
-            centres3.append(centroid + c2[:, :1] * u + c2[:, 1:] * v + along[:, None] * d0)
+            with np.errstate(invalid="ignore", over="ignore"):  # collinear triples: inf, dropped
+                centres3.append(centroid + c2[:, :1] * u + c2[:, 1:] * v + along[:, None] * d0)
             rads.append(r)
-        axis = centres3[1] - centres3[0]
-        length = np.linalg.norm(axis, axis=1)
+        with np.errstate(invalid="ignore", over="ignore"):
+            axis = centres3[1] - centres3[0]
+            length = np.linalg.norm(axis, axis=1)
         with np.errstate(invalid="ignore"):
             similar = np.abs(rads[0] - rads[1]) < 0.2 * np.minimum(rads[0], rads[1])
         ok = np.isfinite(rads[0]) & np.isfinite(rads[1]) & (length > 0) & similar

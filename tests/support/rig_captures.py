@@ -24,7 +24,8 @@ def registered_captures(
 ) -> tuple[dict, list[dict], list[RenderedCapture]]:
     """(rig, [capture], [render]): a site, its rig, one registered capture per station with
     every camera's photo uploaded."""
-    site = api.post("/sites", json={"name": "Dense tunnel", "kind": "tunnel"}).get_json()
+    n = len(api.get("/sites", role="viewer").get_json()["items"])
+    site = api.post("/sites", json={"name": f"Dense tunnel {n + 1}", "kind": "tunnel"}).get_json()
     renders = [
         render_rig_capture(station=s, seed=seed, width=width, height=height, **render)
         for s in stations

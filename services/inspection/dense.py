@@ -1,0 +1,490 @@
+"""Dense reconstruction from registered rig captures (issue 16 §1, paper 000 §3.3).
+
+Pairs: for every camera, its frame and the frame of the previous capture (the paper's pairs:
+"For every camera we combine the frame with the frame from the previous capture to form a
+stereo pair"), and within a capture the neighbouring cameras of the ring; a candidate is kept
+when its frustums overlap (`overlap`: the share of the reference view's pixel grid that,
+put at `depth_guess_m`, lands in the other view) and its baseline is long enough. Each pair is
+rectified from the rig's calibration and the capture poses (`cv2.stereoRectify`), matched by
+SGBM, filtered, triangulated and coloured (services/geometry/stereo.py). The points of every
+pair are fused in voxels keeping the observation of highest confidence, written as a LAS
+cloud of the rig's site (colour, confidence) and processed by the ordinary point-cloud job
+(fit, deviation, defects: services/inspection/point_clouds.py).
+
+The job is staged (services/jobs.py): `prepare` reads the captures, `compute` runs with no
+transaction open (reporting progress per pair) and writes the PNGs and the LAS file to fixed
+storage keys, `store` records the cloud (and queues its processing) and the counts.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import hashlib
+import math
+import tempfile
+import time
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from models import DenseReconstruction, Job, PointCloud, RigCapture
+from services import jobs
+from services.catalog import get_row
+from services.errors import InvalidInput, NotFound
+from services.geometry.errors import GeometryError
+from services.geometry.stereo import StereoParams, reconstruct_pair, voxel_fuse
+from services.inspection import capture_photos, point_clouds, point_io
+from services.inspection.rigs import get_rig, model_of
+
+JOB_KIND = "dense.reconstruct"
+PAIR_MODES = ("sequential", "neighbours", "both")
+DEPTH_PNG_MM = 1.0  # the depth PNG's unit: one 16-bit step per millimetre
+
+
+@dataclass(frozen=True)
+class DenseParams:
+    """The job's settings: which pairs, the SGBM and filter settings, the fusion."""
+
+    pairs: str = "both"
+    min_overlap: float = 0.3
+    min_baseline_m: float = 0.05
+    max_angle_deg: float = 60.0
+    depth_guess_m: float = 3.0
+    voxel_m: float = 0.01
+    min_confidence: float = 2.0
+    stereo: StereoParams = StereoParams()
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any] | None) -> DenseParams:
+        data = dict(data or {})
+        sgbm = dict(data.pop("sgbm", None) or {})
+        known = {f.name for f in fields(StereoParams)}
+        unknown = sorted(set(sgbm) - known)
+        if unknown:
+            raise InvalidInput(f"unknown SGBM parameter {unknown[0]!r}", field="params.sgbm")
+        try:
+            stereo = StereoParams(**sgbm).check()
+        except GeometryError as exc:
+            raise InvalidInput(str(exc), field="params.sgbm") from exc
+        top = {f.name for f in fields(cls)} - {"stereo"}
+        unknown = sorted(set(data) - top)
+        if unknown:
+            raise InvalidInput(f"unknown parameter {unknown[0]!r}", field="params")
+        out = cls(stereo=stereo, **data)
+        if out.pairs not in PAIR_MODES:
+            raise InvalidInput("pairs must be sequential, neighbours or both", field="params.pairs")
+        for name in ("min_baseline_m", "depth_guess_m", "voxel_m"):
+            v = getattr(out, name)
+            if not (math.isfinite(v) and v > 0):
+                raise InvalidInput(f"{name} must be a positive number", field=f"params.{name}")
+        if not 0.0 <= out.min_overlap <= 1.0:
+            raise InvalidInput("min_overlap must be in [0, 1]", field="params.min_overlap")
+        if not 0.0 < out.max_angle_deg <= 120.0:
+            raise InvalidInput("max_angle_deg must be in (0, 120]", field="params.max_angle_deg")
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["sgbm"] = d.pop("stereo")
+        return d
+
+
+@dataclass(frozen=True)
+class View:
+    capture: int  # position in the series
+    camera: int
+    K: np.ndarray
+    R: np.ndarray  # cam_from_world
+    t: np.ndarray
+    size: tuple[int, int]
+
+    @property
+    def centre(self) -> np.ndarray:
+        return -self.R.T @ self.t
+
+
+def overlap(a: View, b: View, depth_m: float, grid: int = 16) -> float:
+    """Share of a's pixel grid that, at `depth_m` along a's z, projects inside b's image."""
+    w, h = a.size
+    u, v = np.meshgrid((np.arange(grid) + 0.5) * w / grid, (np.arange(grid) + 0.5) * h / grid)
+    rays = np.linalg.solve(a.K, np.stack([u.ravel(), v.ravel(), np.ones(u.size)]))
+    X = (rays * depth_m).T @ a.R + a.centre  # world points (x_cam = R·X + t)
+    xb = X @ b.R.T + b.t
+    z = xb[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        p = (xb @ b.K.T)[:, :2] / z[:, None]
+    inside = (z > 0) & (p[:, 0] >= 0) & (p[:, 0] < b.size[0]) & (p[:, 1] >= 0)
+    inside &= p[:, 1] < b.size[1]
+    return float(inside.mean())
+
+
+def choose_pairs(series: list[list[View]], params: DenseParams) -> list[tuple[View, View, float]]:
+    """Candidate pairs (sequential: same camera, consecutive captures; neighbours: cameras
+    of one capture) kept by overlap, baseline and the angle between the optical axes."""
+    cands: list[tuple[View, View]] = []
+    if params.pairs in ("sequential", "both"):
+        for prev, cur in zip(series, series[1:], strict=False):
+            for a, b in zip(prev, cur, strict=True):
+                cands.append((a, b))
+    if params.pairs in ("neighbours", "both"):
+        for views in series:
+            for i, a in enumerate(views):
+                for b in views[i + 1 :]:
+                    cands.append((a, b))
+    out = []
+    for a, b in cands:
+        base = float(np.linalg.norm(a.centre - b.centre))
+        cos = float(np.clip(a.R[2] @ b.R[2], -1.0, 1.0))
+        if base < params.min_baseline_m or math.degrees(math.acos(cos)) > params.max_angle_deg:
+            continue
+        ov = min(overlap(a, b, params.depth_guess_m), overlap(b, a, params.depth_guess_m))
+        if ov >= params.min_overlap:
+            out.append((a, b, ov))
+    return out
+
+
+def depth_png(depth: np.ndarray) -> bytes:
+    """16-bit PNG of a depth map in millimetres (0: none)."""
+    mm = np.where(np.isfinite(depth), np.round(depth * 1000.0 / DEPTH_PNG_MM), 0)
+    ok, buf = cv2.imencode(".png", np.clip(mm, 0, 65535).astype(np.uint16))
+    if not ok:
+        raise RuntimeError("cannot encode the depth PNG")
+    return buf.tobytes()
+
+
+def confidence_png(conf: np.ndarray) -> bytes:
+    """8-bit PNG of the confidence (0…10 → 0…250)."""
+    ok, buf = cv2.imencode(".png", np.clip(np.round(conf * 25.0), 0, 255).astype(np.uint8))
+    if not ok:
+        raise RuntimeError("cannot encode the confidence PNG")
+    return buf.tobytes()
+
+
+@dataclass
+class DenseResult:
+    points: np.ndarray  # (n, 3) world
+    colors: np.ndarray  # (n, 3) uint8 RGB
+    confidence: np.ndarray  # (n,)
+    pairs: list[dict]
+    counts: dict
+
+
+def reconstruct_series(
+    series: list[list[View]],
+    images: list[list[np.ndarray]],
+    params: DenseParams,
+    *,
+    report: Any = None,
+    on_pair: Any = None,
+) -> DenseResult:
+    """Every chosen pair matched and triangulated into world points, fused in voxels.
+    `on_pair(k, pair_cloud)` sees each pair (the job stores its PNGs there)."""
+    chosen = choose_pairs(series, params)
+    if not chosen:
+        raise InvalidInput(
+            "no two views overlap enough for stereo: upload more captures or lower "
+            "params.min_overlap",
+            field="params",
+        )
+    pts, cols, confs, pair_rows = [], [], [], []
+    cpu0 = time.process_time()
+    for k, (a, b, ov) in enumerate(chosen):
+        if report:
+            report(k / (len(chosen) + 1), f"pair {k + 1}/{len(chosen)}")
+        R = b.R @ a.R.T
+        t = b.t - R @ a.t
+        img_a, img_b = images[a.capture][a.camera], images[b.capture][b.camera]
+        try:
+            pc = reconstruct_pair(img_a, img_b, a.K, b.K, R, t, params.stereo)
+        except GeometryError as exc:
+            pair_rows.append(_pair_row(k, a, b, ov, error=str(exc)))
+            continue
+        ref = b if pc.rect.swapped else a
+        X = pc.points_cam @ ref.R + ref.centre  # world (x_cam = R·X + t)
+        keep = pc.confidence >= params.min_confidence
+        pts.append(X[keep])
+        cols.append(pc.colors[keep][:, ::-1])  # BGR → RGB
+        confs.append(pc.confidence[keep])
+        row = _pair_row(k, a, b, ov, baseline=pc.rect.baseline_m)
+        row.update(
+            reference=f"{ref.capture}:{ref.camera}",
+            vertical=bool(pc.rect.vertical),
+            rectified_size=list(pc.rect.size),
+            n_valid=int(np.isfinite(pc.depth).sum()),
+            n_points=int(keep.sum()),
+            filters=pc.disparity.counts,
+        )
+        pair_rows.append(row)
+        if on_pair:
+            on_pair(k, pc, row)
+    cpu = time.process_time() - cpu0
+    points = np.concatenate(pts) if pts else np.zeros((0, 3))
+    colors = np.concatenate(cols) if cols else np.zeros((0, 3), np.uint8)
+    conf = np.concatenate(confs) if confs else np.zeros(0, np.float32)
+    if report:
+        report(len(chosen) / (len(chosen) + 1), "fusion")
+    keep = voxel_fuse(points, conf, params.voxel_m) if len(points) else np.zeros(0, int)
+    counts = {
+        "n_pairs": len(chosen),
+        "n_pairs_failed": sum(1 for r in pair_rows if r.get("error")),
+        "n_points_raw": int(len(points)),
+        "n_points": int(len(keep)),
+        "stereo_cpu_s": round(cpu, 3),
+        "points_per_cpu_s": round(len(points) / cpu, 1) if cpu > 0 else None,
+    }
+    return DenseResult(points[keep], colors[keep], conf[keep], pair_rows, counts)
+
+
+def _pair_row(k: int, a: View, b: View, ov: float, **extra: Any) -> dict:
+    return {
+        "index": k,
+        "a": {"capture": a.capture, "camera_index": a.camera},
+        "b": {"capture": b.capture, "camera_index": b.camera},
+        "overlap": round(ov, 4),
+        **extra,
+    }
+
+
+# ------------------------------------------------------------------------------ persistence
+
+
+def start(
+    session: Session,
+    queue: Any,
+    rig_id: int,
+    *,
+    capture_ids: list[int] | None,
+    params: dict[str, Any] | None,
+    created_by: str | None = None,
+) -> DenseReconstruction:
+    """Record a dense reconstruction of a rig's captures (default: every capture with all
+    its photos, in order of registration) and queue its job."""
+    rig = get_rig(session, rig_id)
+    options = DenseParams.from_dict(params)
+    n = len(rig.cameras)
+    if capture_ids is None:
+        rows = session.scalars(
+            select(RigCapture).where(RigCapture.rig_id == rig.id).order_by(RigCapture.id)
+        ).all()
+        rows = [c for c in rows if len(c.photos) == n]
+    else:
+        if len(set(capture_ids)) != len(capture_ids):
+            raise InvalidInput("capture_ids must not repeat", field="capture_ids")
+        rows = []
+        for i, cid in enumerate(capture_ids):
+            c = get_row(session, RigCapture, cid)
+            if c is None or c.rig_id != rig.id:
+                raise InvalidInput(
+                    f"rig {rig.id} has no capture {cid}", field=f"capture_ids.{i}"
+                )
+            missing = sorted(set(range(n)) - {p.camera_index for p in c.photos})
+            if missing:
+                raise InvalidInput(
+                    f"capture {cid} has no photo from camera(s) {missing}",
+                    field=f"capture_ids.{i}",
+                )
+            rows.append(c)
+    if not rows:
+        raise InvalidInput("no capture of this rig has all its photos yet", field="capture_ids")
+    if options.pairs == "sequential" and len(rows) < 2:
+        raise InvalidInput("sequential pairs need at least two captures", field="params.pairs")
+    recon = DenseReconstruction(
+        rig_id=rig.id,
+        capture_ids=[c.id for c in rows],
+        params=options.to_dict(),
+        status="queued",
+        created_by=created_by,
+    )
+    session.add(recon)
+    session.flush()
+    job = jobs.submit(session, queue, JOB_KIND, {"dense_id": recon.id}, created_by=created_by)
+    recon.job_id = job.id
+    session.flush()
+    return recon
+
+
+def _prepare(session: Session, payload: dict[str, Any], ctx: jobs.JobContext) -> dict[str, Any]:
+    recon = get_dense(session, int(payload["dense_id"]))
+    rig = get_rig(session, recon.rig_id)
+    model = model_of(rig)
+    captures = []
+    for cid in recon.capture_ids:
+        c = capture_photos.get_capture(session, int(cid))
+        captures.append(
+            {
+                "id": c.id,
+                "R": c.R_rig_from_world,
+                "t": c.t_rig_from_world,
+                "keys": {p.camera_index: p.storage_key for p in c.photos},
+            }
+        )
+    return {
+        "id": recon.id,
+        "site_id": rig.site_id,
+        "rig_name": rig.name,
+        "params": recon.params,
+        "K": [k.tolist() for k in model.K],
+        "sizes": model.sizes,
+        "R_cam_from_rig": [r.tolist() for r in model.R_cam_from_rig],
+        "t_cam_from_rig": [t.tolist() for t in model.t_cam_from_rig],
+        "captures": captures,
+    }
+
+
+def _views(inputs: dict[str, Any]) -> list[list[View]]:
+    series = []
+    for k, c in enumerate(inputs["captures"]):
+        R_rw, t_rw = np.asarray(c["R"], float), np.asarray(c["t"], float)
+        views = []
+        for i, K in enumerate(inputs["K"]):
+            Rc = np.asarray(inputs["R_cam_from_rig"][i], float)
+            tc = np.asarray(inputs["t_cam_from_rig"][i], float)
+            views.append(
+                View(k, i, np.asarray(K, float), Rc @ R_rw, Rc @ t_rw + tc, tuple(inputs["sizes"][i]))
+            )
+        series.append(views)
+    return series
+
+
+def _key(dense_id: int, name: str) -> str:
+    return f"dense/{dense_id}/{name}"
+
+
+def _compute(inputs: dict[str, Any], ctx: jobs.JobContext) -> dict[str, Any]:
+    storage = ctx.storage
+    params = DenseParams.from_dict(inputs["params"])
+    images = []
+    for c in inputs["captures"]:
+        row = []
+        for i in range(len(inputs["K"])):
+            img = capture_photos._decode(storage.get(c["keys"][i]))
+            if img is None:
+                raise InvalidInput(f"the photo of capture {c['id']} camera {i} cannot be read")
+            row.append(img)
+        images.append(row)
+    dense_id = inputs["id"]
+
+    def on_pair(k: int, pc: Any, row: dict) -> None:
+        storage.put(_key(dense_id, f"pair-{k}-depth.png"), depth_png(pc.depth))
+        storage.put(_key(dense_id, f"pair-{k}-confidence.png"), confidence_png(pc.confidence_map))
+
+    result = reconstruct_series(
+        _views(inputs), images, params, report=ctx.report, on_pair=on_pair
+    )
+    for row in result.pairs:
+        row["a"]["capture_id"] = inputs["captures"][row["a"]["capture"]]["id"]
+        row["b"]["capture_id"] = inputs["captures"][row["b"]["capture"]]["id"]
+    if len(result.points) < 10:
+        raise InvalidInput("stereo found fewer than 10 points: nothing to fuse", field="params")
+    offset = np.floor(result.points.min(axis=0))
+    with tempfile.TemporaryDirectory(prefix="dense-") as tmp:
+        path = Path(tmp) / "dense.las"
+        point_io.write_las(
+            path,
+            (result.points - offset).astype(np.float32),
+            offset,
+            colors=result.colors,
+            confidence=result.confidence.astype(np.float32),
+            compress=False,
+        )
+        storage.put_file(_key(dense_id, "dense.las"), path)
+    return {
+        "id": dense_id,
+        "site_id": inputs["site_id"],
+        "rig_name": inputs["rig_name"],
+        "min_confidence": params.min_confidence,
+        "pairs": result.pairs,
+        "counts": result.counts,
+    }
+
+
+def _store(session: Session, outputs: dict[str, Any], ctx: jobs.JobContext) -> dict[str, Any]:
+    recon = get_dense(session, outputs["id"])
+    if recon.point_cloud_id is None:  # idempotent: a retried store keeps the first cloud
+        key = _key(recon.id, "dense.las")
+        data = ctx.storage.get(key)
+        with tempfile.TemporaryDirectory(prefix="dense-") as tmp:
+            path = Path(tmp) / "dense.las"
+            path.write_bytes(data)
+            pc, _ = point_clouds.create_point_cloud(
+                session,
+                ctx.storage,
+                ctx.queue,
+                outputs["site_id"],
+                path,
+                size=len(data),
+                sha256=hashlib.sha256(data).hexdigest(),
+                name=f"Dense reconstruction {recon.id} ({outputs['rig_name']})",
+                params={"min_confidence": outputs["min_confidence"]},
+                created_by=recon.created_by,
+            )
+        recon.point_cloud_id = pc.id
+    recon.pairs = outputs["pairs"]
+    recon.counts = outputs["counts"]
+    recon.status = "done"
+    recon.finished_at = dt.datetime.now(dt.UTC)
+    session.flush()
+    return {"dense_id": recon.id, "point_cloud_id": recon.point_cloud_id, **outputs["counts"]}
+
+
+jobs.staged(JOB_KIND, jobs.Stages(prepare=_prepare, compute=_compute, store=_store))
+
+
+def get_dense(session: Session, dense_id: int) -> DenseReconstruction:
+    recon = get_row(session, DenseReconstruction, dense_id)
+    if recon is None:
+        raise NotFound(f"dense reconstruction {dense_id} does not exist")
+    return recon
+
+
+def pair_png_key(session: Session, dense_id: int, index: int, layer: str) -> str:
+    recon = get_dense(session, dense_id)
+    if layer not in ("depth", "confidence"):
+        raise NotFound(f"no layer {layer!r}: depth or confidence")
+    rows = recon.pairs or []
+    if not any(r["index"] == index and not r.get("error") for r in rows):
+        raise NotFound(f"dense reconstruction {recon.id} has no pair {index} (yet)")
+    return _key(recon.id, f"pair-{index}-{layer}.png")
+
+
+def dense_dict(session: Session, recon: DenseReconstruction) -> dict[str, Any]:
+    job = session.get(Job, recon.job_id) if recon.job_id else None
+    status, error = recon.status, recon.error
+    if job is not None and status != "done":  # prepare only reads: the job tells the rest
+        if job.status == "failed":
+            status, error = "failed", job.error
+        elif job.status == "running":
+            status = "processing"
+    base = f"/api/v1/dense-reconstructions/{recon.id}"
+    pairs = []
+    for r in recon.pairs or []:
+        row = dict(r)
+        if not r.get("error"):
+            row["depth_url"] = f"{base}/pairs/{r['index']}/depth.png"
+            row["confidence_url"] = f"{base}/pairs/{r['index']}/confidence.png"
+        pairs.append(row)
+    pc = session.get(PointCloud, recon.point_cloud_id) if recon.point_cloud_id else None
+    return {
+        "id": recon.id,
+        "rig_id": recon.rig_id,
+        "capture_ids": recon.capture_ids,
+        "params": recon.params,
+        "status": status,
+        "error": error,
+        "job": jobs.job_dict(job) if job is not None else None,
+        "point_cloud_id": recon.point_cloud_id,
+        "point_cloud_url": f"/api/v1/point-clouds/{pc.id}" if pc is not None else None,
+        "point_cloud_status": pc.status if pc is not None else None,
+        "pairs": pairs,
+        "counts": recon.counts,
+        "depth_png_unit_mm": DEPTH_PNG_MM,
+        "confidence_png_scale": 25.0,
+        "created_by": recon.created_by,
+        "created_at": recon.created_at,
+        "finished_at": recon.finished_at,
+    }
