@@ -55,7 +55,9 @@ def pair_depth(dense_id: int, index: int) -> Response:
 
 @bp.get("/dense-reconstructions/<int:dense_id>/pairs/<int:index>/confidence.png")
 @bp.auth_required(token_auth, roles=["viewer"])
-@bp.doc(responses={200: {"description": "8-bit PNG, 25 × confidence", "content": {"image/png": {}}}})
+@bp.doc(
+    responses={200: {"description": "8-bit PNG, 25 × confidence", "content": {"image/png": {}}}}
+)
 def pair_confidence(dense_id: int, index: int) -> Response:
     """A pair's confidence in the rectified reference view (8-bit: 25 × 0…10)."""
     return _send(dense.pair_png_key(db.session, dense_id, index, "confidence"), "image/png")

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import cv2
 import numpy as np
@@ -44,7 +45,7 @@ class StereoParams:
 
     num_disparities: int = 0  # search range (px), a multiple of 16; 0: from min_depth_m
     min_depth_m: float = 1.5  # the nearest and farthest surface: the automatic search range
-    max_depth_m: float = 20.0
+    max_depth_m: float = 10.0
     max_disparities: int = 512
     min_disparity: int = 0
     block_size: int = 5
@@ -59,7 +60,8 @@ class StereoParams:
     lr_check: bool = True
     lr_max_diff_px: float = 1.0
     score_window: int = 7
-    min_score: float = 0.3  # minimum ZNCC of a kept match
+    min_score: float = 0.5  # minimum ZNCC of a kept match
+    refine_iterations: int = 3  # sub-pixel refinement (0: SGBM's parabola alone)
     alpha: float = 1.0  # stereoRectify: 1 keeps every source pixel (the rest is masked)
 
     @staticmethod
@@ -72,6 +74,7 @@ class StereoParams:
             disp12_max_diff=-1,
             lr_check=False,
             min_score=-1.0,
+            refine_iterations=0,
         )
 
     def check(self) -> StereoParams:
@@ -124,14 +127,17 @@ def _footprint(K: np.ndarray, R: np.ndarray, size: tuple[int, int]) -> np.ndarra
     """(m, 2) normalised rectified coordinates of the image border (x_rect = R·K⁻¹·p)."""
     w, h = size
     t = np.linspace(0.0, 1.0, 25)
-    edge = np.concatenate(
-        [
-            np.stack([t * w, np.zeros_like(t)], 1),
-            np.stack([t * w, np.full_like(t, h)], 1),
-            np.stack([np.zeros_like(t), t * h], 1),
-            np.stack([np.full_like(t, w), t * h], 1),
-        ]
-    ) - 0.5  # pixel corners in OpenCV's centre convention
+    edge = (
+        np.concatenate(
+            [
+                np.stack([t * w, np.zeros_like(t)], 1),
+                np.stack([t * w, np.full_like(t, h)], 1),
+                np.stack([np.zeros_like(t), t * h], 1),
+                np.stack([np.full_like(t, w), t * h], 1),
+            ]
+        )
+        - 0.5
+    )  # pixel corners in OpenCV's centre convention
     rays = np.linalg.solve(K, np.vstack([edge.T, np.ones(len(edge))])).T @ R.T
     if np.any(rays[:, 2] <= 1e-3):
         raise GeometryError("the pair's views turn too far apart to rectify")
@@ -246,13 +252,56 @@ def _grey(image: np.ndarray) -> np.ndarray:
     return image
 
 
+def _normalised(image: np.ndarray, window: int) -> np.ndarray:
+    """Local zero-mean, unit-variance image (gain and offset between cameras cancel)."""
+    a = image.astype(np.float32)
+    k = (window, window)
+    m = cv2.blur(a, k)
+    sd = np.sqrt(np.maximum(cv2.blur(a * a, k) - m * m, 1.0))
+    return (a - m) / sd
+
+
+def refine_subpixel(
+    left: np.ndarray, right: np.ndarray, disp: np.ndarray, window: int, iterations: int
+) -> np.ndarray:
+    """Sub-pixel disparity by 1-D Lucas–Kanade on locally normalised images: minimise
+    Σ_w (L(x) − R(x − d))² over d by Gauss–Newton, d ← d + Σ g·e / Σ g² with g = ∂R(x − d)/∂d
+    = −R'(x − d), e = L − R(x − d). SGBM's parabola fit on integer costs is biased towards
+    integer disparities ("pixel locking", up to ¼ px); this removes most of that bias. Steps
+    are clamped to ±1 px per iteration and the result to ±1.5 px of SGBM's."""
+    if iterations <= 0:
+        return disp
+    ln, rn = _normalised(left, 15), _normalised(right, 15)
+    grad = cv2.Sobel(rn, cv2.CV_32F, 1, 0, ksize=3) / 8.0
+    h, w = disp.shape
+    ok = disp > INVALID
+    d = np.where(ok, disp, 0.0).astype(np.float32)
+    xs0 = np.arange(w, dtype=np.float32)[None, :]
+    ys = np.repeat(np.arange(h, dtype=np.float32)[:, None], w, axis=1)
+    k = (window, window)
+    for _ in range(iterations):
+        mapx = (xs0 - d).astype(np.float32)
+        rw = cv2.remap(rn, mapx, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        gw = -cv2.remap(grad, mapx, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        e = ln - rw
+        num = cv2.blur(gw * e, k)
+        den = cv2.blur(gw * gw, k)
+        step = np.where(den > 1e-3, num / np.maximum(den, 1e-3), 0.0)
+        d = d + np.clip(step, -1.0, 1.0).astype(np.float32)
+    d = np.clip(d, disp - 1.5, disp + 1.5)
+    return np.where(ok, d, INVALID).astype(np.float32)
+
+
 def zncc_at(left: np.ndarray, right: np.ndarray, disp: np.ndarray, window: int) -> np.ndarray:
     """ZNCC (−1…1) of each left pixel's window with the right window at x − d (bilinear)."""
     h, w = disp.shape
     xs = np.arange(w, dtype=np.float32)[None, :] - np.where(disp > INVALID, disp, 0.0)
     ys = np.repeat(np.arange(h, dtype=np.float32)[:, None], w, axis=1)
     warped = cv2.remap(
-        right.astype(np.float32), xs.astype(np.float32), ys, cv2.INTER_LINEAR,
+        right.astype(np.float32),
+        xs.astype(np.float32),
+        ys,
+        cv2.INTER_LINEAR,
         borderMode=cv2.BORDER_REFLECT,
     )
     a = left.astype(np.float32)
@@ -312,6 +361,7 @@ def match(left: np.ndarray, right: np.ndarray, params: StereoParams) -> Disparit
         keep = inside & (back > no_match + 0.5) & (lr_resid <= params.lr_max_diff_px)
         disp[~keep] = INVALID
         counts["lr_rejected"] = int((valid & ~keep).sum())
+    disp = refine_subpixel(gl, gr, disp, params.score_window, params.refine_iterations)
     score = zncc_at(gl, gr, disp, params.score_window)
     low = (disp > INVALID) & (score < params.min_score)
     disp[low] = INVALID
@@ -364,9 +414,13 @@ def reconstruct_pair(
     R_cam2_from_cam1: np.ndarray,
     t_cam2_from_cam1: np.ndarray,
     params: StereoParams | None = None,
+    *,
+    matcher: Any = None,
 ) -> PairCloud:
     """Rectify, match, filter and triangulate a pair; points in the frame of the camera
-    that became the reference (`rect.swapped`: camera 2)."""
+    that became the reference (`rect.swapped`: camera 2). `matcher(left, right, params)
+    -> Disparity` replaces `match` (the benchmark's peers)."""
+    matcher = matcher or match
     params = (params or StereoParams()).check()
     if image1.shape[:2] != image2.shape[:2]:
         raise GeometryError("both images of a pair must have the same size")
@@ -393,11 +447,11 @@ def reconstruct_pair(
     mask_a = cv2.erode(mask_a, np.ones((3, 3), np.uint8))  # not the resampled border
     if rect.vertical:
         ta, tb = np.ascontiguousarray(ra.swapaxes(0, 1)), np.ascontiguousarray(rb.swapaxes(0, 1))
-        d = match(ta, tb, params)
+        d = matcher(ta, tb, params)
         disp = np.ascontiguousarray(d.disparity.T)
         conf = np.ascontiguousarray(d.confidence.T)
     else:
-        d = match(ra, rb, params)
+        d = matcher(ra, rb, params)
         disp, conf = d.disparity, d.confidence
     ok = (disp > INVALID) & (mask_a > 0)
     ok &= disp > 0.5  # at infinity or behind: no depth
@@ -434,9 +488,7 @@ def rectified_rays(rect: Rectification) -> np.ndarray:
     return rays_rect @ rect.R1
 
 
-def voxel_fuse(
-    points: np.ndarray, confidence: np.ndarray, voxel_m: float
-) -> np.ndarray:
+def voxel_fuse(points: np.ndarray, confidence: np.ndarray, voxel_m: float) -> np.ndarray:
     """Indices of the points kept by voxel fusion: in every `voxel_m` cube the observation
     with the highest confidence (the best view) survives."""
     if voxel_m <= 0 or not math.isfinite(voxel_m):

@@ -279,9 +279,7 @@ def start(
         for i, cid in enumerate(capture_ids):
             c = get_row(session, RigCapture, cid)
             if c is None or c.rig_id != rig.id:
-                raise InvalidInput(
-                    f"rig {rig.id} has no capture {cid}", field=f"capture_ids.{i}"
-                )
+                raise InvalidInput(f"rig {rig.id} has no capture {cid}", field=f"capture_ids.{i}")
             missing = sorted(set(range(n)) - {p.camera_index for p in c.photos})
             if missing:
                 raise InvalidInput(
@@ -344,9 +342,8 @@ def _views(inputs: dict[str, Any]) -> list[list[View]]:
         for i, K in enumerate(inputs["K"]):
             Rc = np.asarray(inputs["R_cam_from_rig"][i], float)
             tc = np.asarray(inputs["t_cam_from_rig"][i], float)
-            views.append(
-                View(k, i, np.asarray(K, float), Rc @ R_rw, Rc @ t_rw + tc, tuple(inputs["sizes"][i]))
-            )
+            size = tuple(inputs["sizes"][i])
+            views.append(View(k, i, np.asarray(K, float), Rc @ R_rw, Rc @ t_rw + tc, size))
         series.append(views)
     return series
 
@@ -373,9 +370,7 @@ def _compute(inputs: dict[str, Any], ctx: jobs.JobContext) -> dict[str, Any]:
         storage.put(_key(dense_id, f"pair-{k}-depth.png"), depth_png(pc.depth))
         storage.put(_key(dense_id, f"pair-{k}-confidence.png"), confidence_png(pc.confidence_map))
 
-    result = reconstruct_series(
-        _views(inputs), images, params, report=ctx.report, on_pair=on_pair
-    )
+    result = reconstruct_series(_views(inputs), images, params, report=ctx.report, on_pair=on_pair)
     for row in result.pairs:
         row["a"]["capture_id"] = inputs["captures"][row["a"]["capture"]]["id"]
         row["b"]["capture_id"] = inputs["captures"][row["b"]["capture"]]["id"]

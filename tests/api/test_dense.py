@@ -15,7 +15,9 @@ def test_dense_job_builds_the_site_cloud(api):
     # a section longer than the tunnel is wide, so the fit's PCA finds the axis
     stations = tuple(84.0 + 1.0 * k for k in range(7))
     rig, captures, renders = registered_captures(api, stations=stations, width=128, height=96)
-    r = api.post(f"/rigs/{rig['id']}/dense", json={"params": {"pairs": "sequential"}})
+    r = api.post(
+        f"/rigs/{rig['id']}/dense", json={"params": {"pairs": "sequential", "voxel_m": 0.05}}
+    )
     assert r.status_code == 202, r.get_json()
     dense_id = r.get_json()["id"]
     out = api.get(f"/dense-reconstructions/{dense_id}", role="viewer").get_json()
