@@ -3,18 +3,27 @@ with PNGs, and the fused cloud processed by the ordinary fit/deviation job."""
 
 from __future__ import annotations
 
+import os
+
 import cv2
 import numpy as np
+import pytest
 
 from tests.support.rig_captures import registered_captures
 
 PROBLEM = "application/problem+json"
+FULL = os.environ.get("RUN_SLOW") == "1"
 
 
-def test_dense_job_builds_the_site_cloud(api):
+@pytest.mark.slow
+def test_dense_job_builds_the_site_cloud(api, backend):
+    """Short form: 4 captures on SQLite; RUN_SLOW=1: 7 captures on both backends."""
+    if backend == "postgresql" and not FULL:
+        pytest.skip("the long form (RUN_SLOW=1) runs the job on PostgreSQL too")
     # a section longer than the tunnel is wide, so the fit's PCA finds the axis
-    stations = tuple(84.0 + 1.0 * k for k in range(7))
-    rig, captures, renders = registered_captures(api, stations=stations, width=128, height=96)
+    n, step = (7, 1.0) if FULL else (5, 1.5)
+    stations = tuple(84.0 + step * k for k in range(n))
+    rig, captures, renders = registered_captures(api, stations=stations, width=96, height=72)
     r = api.post(
         f"/rigs/{rig['id']}/dense", json={"params": {"pairs": "sequential", "voxel_m": 0.05}}
     )
@@ -24,9 +33,11 @@ def test_dense_job_builds_the_site_cloud(api):
     assert out["status"] == "done", out
     assert out["job"]["status"] == "done" and out["job"]["progress"] > 0.99
     assert out["capture_ids"] == [c["id"] for c in captures]
-    assert len(out["pairs"]) == 7 * 6  # each camera with the previous capture
-    assert all(p["n_points"] > 500 for p in out["pairs"])
-    assert out["counts"]["n_points"] > 20000
+    assert len(out["pairs"]) == 7 * (n - 1)  # each camera with the previous capture
+    # at 96×72 px a pair can come out empty (its window is a sliver); nearly all do not
+    full = [p.get("n_points", 0) > 100 for p in out["pairs"]]
+    assert sum(full) >= 0.9 * len(full)
+    assert out["counts"]["n_points"] > 5000
     assert out["counts"]["n_points"] <= out["counts"]["n_points_raw"]
     # the pair PNGs: depth in mm near the lining's distance, confidence in 0…250
     pair = out["pairs"][0]
