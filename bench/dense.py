@@ -177,7 +177,7 @@ def _fit(result) -> dict:
         inputs = {
             "id": 0,
             "source_key": "dense.las",
-            "params": point_clouds.check_params({"min_confidence": 2.0}),
+            "params": point_clouds.check_params({"min_confidence": 2.0, "pipeline": "memory"}),
             "n_points": len(result.points),
         }
         out = point_clouds._compute(inputs, store, lambda f, s=None: None)

@@ -16,9 +16,15 @@ DEMO_TUNNEL_NAME = "Demo tunnel"
 
 
 def load_tunnel_site(
-    session: Session, storage: Any, *, timezone: str = "UTC", n_points: int = 300_000
+    session: Session,
+    storage: Any,
+    *,
+    timezone: str = "UTC",
+    n_points: int = 300_000,
+    rig: bool = True,
 ) -> list[str]:
-    """Create the tunnel site with its processed cloud, once; report lines."""
+    """Create the tunnel site with its processed cloud (and, with `rig`, the rig captures
+    and their dense cloud: `load_tunnel_rig`), once; report lines."""
     from services.inspection.synthetic import load_tunnel_demo
 
     site = session.scalar(select(Site).where(Site.name == DEMO_TUNNEL_NAME))
@@ -36,7 +42,65 @@ def load_tunnel_site(
             timezone=timezone,
         )
     cloud = load_tunnel_demo(session, storage, site.id, n_points=n_points)
-    return [
+    lines = [
         f"site {site.id} {DEMO_TUNNEL_NAME!r}:",
         f"  point cloud {cloud.id}: synthetic 300 m tunnel ({cloud.status})",
     ]
+    if rig:
+        capture_ids = load_tunnel_rig(session, storage, site)
+        lines.append(f"  rig captures {capture_ids} with photos, and their dense cloud")
+    return lines
+
+
+def load_tunnel_rig(
+    session: Session,
+    storage: Any,
+    site: Site,
+    *,
+    stations: tuple[float, ...] = (84.0, 85.5, 87.0, 88.5, 90.0),
+    width: int = 192,
+    height: int = 144,
+) -> list[int]:
+    """A TunnelCAM-like rig on the demo tunnel (issue 16): captures rendered around the
+    spall at `stations`, registered jointly from exact lining targets, every camera's photo
+    stored, and their dense reconstruction run and processed at once. Returns the capture
+    ids in chainage order."""
+    from services.inspection import capture_photos, dense, rigs
+    from services.inspection.rig_render import (
+        TunnelModel,
+        encode_png,
+        observations,
+        render_rig_capture,
+        rig_spec,
+    )
+
+    tunnel = TunnelModel(curve_radius_m=1500.0)  # the demo cloud's gentle curve
+    renders = [
+        render_rig_capture(station=s, seed=k, width=width, height=height, tunnel=tunnel)
+        for k, s in enumerate(stations)
+    ]
+    spec = rig_spec(renders[0], name="TunnelCAM (synthetic)")
+    rig = rigs.create_rig(session, site.id, name=spec["name"], cameras=spec["cameras"])
+    ids = []
+    for k, cap in enumerate(renders):
+        capture = rigs.register_capture(
+            session, rig.id, observations(cap, per_camera=10, seed=k), created_by="demo"
+        )
+        for i, img in enumerate(cap.images):
+            capture_photos.put_capture_photo(
+                session,
+                storage,
+                capture.id,
+                i,
+                encode_png(img),
+                max_bytes=50 << 20,
+                max_pixels=width * height,
+                exposure=cap.exposures[i],
+                uploaded_by="demo",
+            )
+        ids.append(capture.id)
+    recon = dense.start(
+        session, None, rig.id, capture_ids=ids, params={"pairs": "sequential"}, created_by="demo"
+    )
+    dense.run_now(session, storage, recon.id)
+    return ids

@@ -263,7 +263,8 @@ def start(
     created_by: str | None = None,
 ) -> DenseReconstruction:
     """Record a dense reconstruction of a rig's captures (default: every capture with all
-    its photos, in order of registration) and queue its job."""
+    its photos, in order of registration) and queue its job (`queue=None`: the caller runs
+    it, see `run_now`)."""
     rig = get_rig(session, rig_id)
     options = DenseParams.from_dict(params)
     n = len(rig.cameras)
@@ -300,9 +301,22 @@ def start(
     )
     session.add(recon)
     session.flush()
-    job = jobs.submit(session, queue, JOB_KIND, {"dense_id": recon.id}, created_by=created_by)
-    recon.job_id = job.id
-    session.flush()
+    if queue is not None:
+        job = jobs.submit(session, queue, JOB_KIND, {"dense_id": recon.id}, created_by=created_by)
+        recon.job_id = job.id
+        session.flush()
+    return recon
+
+
+def run_now(session: Session, storage: Any, dense_id: int) -> DenseReconstruction:
+    """The job's three stages in this transaction, and the cloud processed at once (for
+    scripts: the demo; `start(queue=None)` first). Flushes."""
+    ctx = jobs.JobContext(storage, {})
+    inputs = _prepare(session, {"dense_id": dense_id}, ctx)
+    _store(session, _compute(inputs, ctx), ctx)
+    recon = get_dense(session, dense_id)
+    if recon.point_cloud_id is not None:
+        point_clouds.process_point_cloud(session, storage, recon.point_cloud_id)
     return recon
 
 
