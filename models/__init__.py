@@ -39,6 +39,7 @@ from models.scada import (
     ScadaSample,
 )
 from models.site import SITE_KINDS, Asset, ModelKeypoint, Site
+from models.tour import TOUR_STATES, Tour, TourStation
 
 __all__ = [
     "ANNOTATION_SEVERITIES",
@@ -93,4 +94,7 @@ __all__ = [
     "Rig",
     "RigCamera",
     "RigCapture",
+    "TOUR_STATES",
+    "Tour",
+    "TourStation",
 ]

@@ -133,6 +133,7 @@ from app.api import (  # noqa: E402,F401  (routes register on bp)
     scene,
     sites,
     tokens,
+    tours,
     users,
     views,
 )

@@ -91,7 +91,7 @@ class Hit:
     detail: dict[str, Any]
 
 
-def _latest_fit(session: Session, site_id: int) -> CylinderFit | None:
+def latest_fit(session: Session, site_id: int) -> CylinderFit | None:
     stmt = (
         select(CylinderFit)
         .join(PointCloud, CylinderFit.point_cloud_id == PointCloud.id)
@@ -165,7 +165,7 @@ def cast_ray(
                 f"site {site.id} has no model: PUT /sites/{site.id}/model", field="surface"
             )
     if surface in ("auto", "cylinder"):
-        fit = _latest_fit(session, site.id)
+        fit = latest_fit(session, site.id)
         if fit is not None:
             tried.append(f"cylinder fit {fit.id}")
             h2 = _cylinder_hit(fit, origin, direction)
@@ -207,7 +207,7 @@ def _arrays(reg: Registration) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return K, R, t
 
 
-def _frame(frame: str) -> str:
+def check_frame(frame: str) -> str:
     if frame not in FRAMES:
         raise InvalidInput(f"frame must be one of {', '.join(FRAMES)}", field="frame")
     return frame
@@ -280,7 +280,7 @@ class NewAnnotation:
     status: str = "open"
 
 
-def _new_row(site: Site, fields: NewAnnotation, point: np.ndarray, by: str | None) -> Annotation:
+def new_row(site: Site, fields: NewAnnotation, point: np.ndarray, by: str | None) -> Annotation:
     return Annotation(
         guid=str(uuid.uuid4()),
         site_id=site.id,
@@ -297,14 +297,14 @@ def _new_row(site: Site, fields: NewAnnotation, point: np.ndarray, by: str | Non
     )
 
 
-def _apply_hit(row: Annotation, hit: Hit) -> None:
+def apply_hit(row: Annotation, hit: Hit) -> None:
     row.surface = hit.surface
     row.surface_detail = hit.detail
     row.normal = [float(v) for v in hit.normal]
     row.distance = float(hit.distance)
 
 
-def _finish_create(session: Session, row: Annotation, by: str | None) -> Annotation:
+def finish_create(session: Session, row: Annotation, by: str | None) -> Annotation:
     session.add(row)
     session.flush()
     if row.photo_id is not None:
@@ -360,8 +360,8 @@ def create_from_pixel(
     origin, direction = pixel_ray(K, R, t, (px, py))
     site = _site_of_camera(camera)
     hit = cast_ray(session, storage, site, origin, direction, surface=surface, registration=reg)
-    row = _new_row(site, fields, hit.point, created_by)
-    _apply_hit(row, hit)
+    row = new_row(site, fields, hit.point, created_by)
+    apply_hit(row, hit)
     row.camera_id = camera.id
     row.registration_id = reg.id
     row.photo_id = photo.id if photo is not None else None
@@ -369,7 +369,7 @@ def create_from_pixel(
     vp = viewpoint_of_camera(K, R, t, w, h)
     row.viewpoint = vp.to_dict()
     row.viewpoint_guid = str(uuid.uuid4())
-    return _finish_create(session, row, created_by)
+    return finish_create(session, row, created_by)
 
 
 @dataclass(frozen=True)
@@ -423,7 +423,7 @@ def create_in_3d(
 ) -> Annotation:
     """Pin an annotation placed in a 3D view: at `position` (surface "manual"), or where a
     `ray` (origin, direction) in `frame` first meets the site's model or cylinder."""
-    _frame(frame)
+    check_frame(frame)
     site = get_site(session, site_id)
     mapping = axis_mapping_of(site)
     if (position is None) == (ray is None):
@@ -457,9 +457,9 @@ def create_in_3d(
         camera = get_camera(session, photo.camera_id)
         if camera.asset.site_id != site.id:
             raise InvalidInput(f"photo {photo_id} is not of site {site.id}", field="photo_id")
-    row = _new_row(site, fields, point, created_by)
+    row = new_row(site, fields, point, created_by)
     if hit is not None:
-        _apply_hit(row, hit)
+        apply_hit(row, hit)
     else:
         row.surface = "manual"
         row.surface_detail = {"frame": frame}
@@ -470,7 +470,7 @@ def create_in_3d(
     if vp is not None:
         row.viewpoint = vp.to_dict()
         row.viewpoint_guid = str(uuid.uuid4())
-    return _finish_create(session, row, created_by)
+    return finish_create(session, row, created_by)
 
 
 # --------------------------------------------------------------------------- life cycle
@@ -658,7 +658,7 @@ def comment_dict(c: AnnotationComment) -> dict[str, Any]:
 
 def present(row: Annotation, frame: str, *, comments: bool = True) -> dict[str, Any]:
     """The annotation posed in `frame`: `world` always WCS metres, `position` in `frame`."""
-    frame = _frame(frame)
+    frame = check_frame(frame)
     mapping = axis_mapping_of(row.site)
     world = np.array([row.x, row.y, row.z])
     out: dict[str, Any] = {
