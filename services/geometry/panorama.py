@@ -12,11 +12,16 @@ right, and the panorama pixel's ray lands on the world point it shows.
 Colour: each camera's exposure differs (the rig's off-axis cameras bracket longer, paper 000
 §"Lighting"), so a gain per camera and channel is found by least squares over the overlaps
 (Brown & Lowe 2007, "Automatic panoramic image stitching", §6, eq. 29:
-``e = Σᵢⱼ Nᵢⱼ((gᵢĪᵢⱼ − gⱼĪⱼᵢ)²/σ_N² + (1 − gᵢ)²/σ_g²)``), and the seams are feathered with
-the weight ``w(x)·w(y)`` that falls linearly from 1 at an image's centre to 0 at its border
-(§7 there); the output is ``Σ wᵢ·gᵢ·Iᵢ / Σ wᵢ``. Multi-band blending is not used: on the
-synthetic rig, whose overlaps are registered exactly, feathering already leaves seam
-differences at the level of the texture (bench/panorama.py).
+``e = Σᵢⱼ Nᵢⱼ((gᵢĪᵢⱼ − gⱼĪⱼᵢ)²/σ_N² + (1 − gᵢ)²/σ_g²)``, :func:`estimate_gains`). Wide
+lenses also darken towards their corners, and neighbouring cameras see an overlap at
+different distances from their centres, so by default the gains are found together with one
+vignetting ``V(ρ) = exp(c₁ρ² + c₂ρ⁴)`` shared by the rig's identical lenses, in the log
+domain (Goldman & Chen 2005, :func:`estimate_photometry`). The seams are feathered with the
+weight ``w(x)·w(y)`` that falls linearly from 1 at an image's centre to 0 at its border
+(Brown & Lowe §7); the output is ``Σ wᵢ·gᵢ·Iᵢ/V(ρᵢ) / Σ wᵢ``. Multi-band blending is not
+used: with the overlaps registered through the surface and the photometry compensated, the
+cameras disagree in their overlaps at the level of the sensor noise (bench/panorama.py), so
+there is no low-frequency step left for it to spread.
 
 The paper's naive stitch (``method="naive"``) is kept as the reference: every ray meets a
 sphere of radius ``sphere_radius_m`` about ``C``, each pixel takes the single camera whose
@@ -373,6 +378,95 @@ def estimate_gains(
     return gains
 
 
+def _rho2(cam: PanoCamera, x: NDArray, y: NDArray) -> NDArray[np.float32]:
+    """Squared distance from the principal point over the half-diagonal (0 centre, 1 corner)."""
+    K = cam.K
+    half = (cam.width / 2.0) ** 2 + (cam.height / 2.0) ** 2
+    r2 = ((x - K[0, 2]) ** 2 + (y - K[1, 2]) ** 2) / half
+    return np.clip(r2, 0.0, 2.0).astype(np.float32)  # outside the image: irrelevant, finite
+
+
+def vignetting_factor(rho2: NDArray, coeffs: ArrayLike) -> NDArray[np.float32]:
+    """The lens fall-off V = exp(c₁ρ² + c₂ρ⁴) (1 at the principal point)."""
+    c1, c2 = (float(c) for c in coeffs)
+    return np.exp(c1 * rho2 + c2 * rho2 * rho2).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class Photometry:
+    """Per camera and channel gains (n, 3) and the rig's common vignetting ``(c₁, c₂)``."""
+
+    gains: FloatArray
+    vignetting: tuple[float, float] = (0.0, 0.0)
+
+
+def estimate_photometry(
+    images: Sequence[NDArray],
+    cams: Sequence[PanoCamera],
+    center: ArrayLike,
+    surface: Surface,
+    *,
+    grid_width: int = 512,
+    max_per_pair: int = 4000,
+) -> Photometry:
+    """Gains and a vignetting shared by the rig's identical lenses, jointly, in the log domain
+    (Goldman & Chen 2005, "Vignette and exposure calibration and compensation", eq. 3 with
+    one response: ``log Iᵢ = log Lₓ − log gᵢ + log V(ρᵢ)``): two cameras seeing one point
+    differ by ``log gⱼ − log gᵢ + c₁(ρᵢ² − ρⱼ²) + c₂(ρᵢ⁴ − ρⱼ⁴)``. Where neighbours overlap
+    at different distances from their centres, the fall-off is observable; a mean log gain of
+    0 per channel fixes the scale. Linear least squares over every pair's overlap samples."""
+    C = np.asarray(center, dtype=np.float64)
+    n = len(cams)
+    gh = grid_width // 2
+    d = _band_directions(grid_width, gh, 0, gh).reshape(-1, 3)
+    rel = d * cast_distances(C, d, surface)[:, None]
+    logs, rhos, seen = [], [], []
+    for img, cam in zip(images, cams, strict=True):
+        x, y, inside = _project(cam, C, rel)
+        smp = _sample(img, x, y)
+        ok = inside & np.all((smp > _DARK) & (smp < _BRIGHT), axis=1)
+        logs.append(np.log(np.maximum(smp, 1.0)))
+        rhos.append(_rho2(cam, x, y))
+        seen.append(ok)
+    rng = np.random.default_rng(0)
+    rows_A, rows_b = [], []
+    nu = 3 * n + 2  # log-gains (camera-major, BGR), c1, c2
+    for i in range(n):
+        for j in range(i + 1, n):
+            m = np.flatnonzero(seen[i] & seen[j])
+            if len(m) < _MIN_OVERLAP_SAMPLES:
+                continue
+            if len(m) > max_per_pair:
+                m = rng.choice(m, max_per_pair, replace=False)
+            ri, rj = rhos[i][m].astype(np.float64), rhos[j][m].astype(np.float64)
+            for ch in range(3):
+                A = np.zeros((len(m), nu))
+                # log Iᵢ − log Iⱼ = −log gᵢ + log gⱼ + c₁(ρᵢ² − ρⱼ²) + c₂(ρᵢ⁴ − ρⱼ⁴)
+                A[:, 3 * i + ch] = -1.0
+                A[:, 3 * j + ch] = 1.0
+                A[:, -2] = ri - rj
+                A[:, -1] = ri * ri - rj * rj
+                rows_A.append(A)
+                rows_b.append(logs[i][m, ch] - logs[j][m, ch])
+    if not rows_A:
+        return Photometry(np.ones((n, 3)))
+    A = np.vstack(rows_A)
+    b = np.concatenate(rows_b)
+    w = math.sqrt(len(b))
+    gauge = np.zeros((3, nu))
+    for ch in range(3):
+        gauge[ch, ch : 3 * n : 3] = w
+    ridge = np.zeros((2, nu))
+    ridge[0, -2] = ridge[1, -1] = 1e-3 * w
+    A = np.vstack([A, gauge, ridge])
+    b = np.concatenate([b, np.zeros(5)])
+    x, *_ = np.linalg.lstsq(A, b, rcond=None)
+    gains = np.exp(x[: 3 * n].reshape(n, 3))
+    if not np.all(np.isfinite(gains)) or not np.all(np.isfinite(x[-2:])):
+        raise GeometryError("exposure compensation found no finite solution", field="images")
+    return Photometry(gains, (float(x[-2]), float(x[-1])))
+
+
 # --------------------------------------------------------------------------- stitching
 
 
@@ -383,6 +477,7 @@ class Panorama:
 
     image: NDArray[np.uint8]
     gains: FloatArray
+    vignetting: tuple[float, float]
     method: str
     surface: str
     coverage: float  # fraction of pixels seen by at least one camera
@@ -399,6 +494,7 @@ def stitch(
     width: int = DEFAULT_WIDTH,
     method: str = "feather",
     exposure_compensation: bool = True,
+    vignetting: bool = True,
     tile_rows: int = 256,
     keep_labels: bool = False,
     progress: Callable[[float], None] | None = None,
@@ -426,10 +522,14 @@ def stitch(
         raise GeometryError("the station centre must be finite", field="center")
     naive = method == "naive"
     cast_on = sphere_surface(surface.sphere_radius_m) if naive else surface
-    if naive or not exposure_compensation:
-        gains = np.ones((len(cams), 3))
-    else:
-        gains = estimate_gains(images, cams, C, cast_on)
+    photometry = Photometry(np.ones((len(cams), 3)))
+    if not naive and exposure_compensation:
+        if vignetting:
+            photometry = estimate_photometry(images, cams, C, cast_on)
+        else:
+            photometry = Photometry(estimate_gains(images, cams, C, cast_on))
+    gains = photometry.gains
+    vig = photometry.vignetting
     g32 = gains.astype(np.float32)
     axes = _optical_axes(cams)
     out = np.zeros((height, width, 3), dtype=np.uint8)
@@ -460,7 +560,9 @@ def stitch(
                 continue
             wgt = _feather(cam, x, y, inside)
             s = _sample(img, x, y)
-            acc += s * (g32[i] * wgt[..., None])
+            # the sample corrected by 1/V(ρ): the weight carries it (wsum does not)
+            wgt_v = wgt / vignetting_factor(_rho2(cam, x, y), vig) if vig != (0.0, 0.0) else wgt
+            acc += s * (g32[i] * wgt_v[..., None])
             wsum += wgt
             better = wgt > wbest
             wbest[better] = wgt[better]
@@ -477,6 +579,7 @@ def stitch(
     return Panorama(
         image=out,
         gains=gains,
+        vignetting=vig,
         method=method,
         surface=cast_on.kind,
         coverage=seen_total / float(width * height),
@@ -554,6 +657,45 @@ def seam_difference(image: NDArray[np.uint8], labels: NDArray[np.int8]) -> dict[
         "ratio": s / t if t > 0 else 0.0,
         "n_seam_pairs": int(seam.size),
     }
+
+
+def overlap_disagreement(
+    images: Sequence[NDArray],
+    cams: Sequence[PanoCamera],
+    center: ArrayLike,
+    surface: Surface,
+    gains: ArrayLike | None = None,
+    *,
+    vignetting: tuple[float, float] = (0.0, 0.0),
+    width: int = 1024,
+) -> dict[str, float]:
+    """How much two cameras disagree where both see a panorama pixel: the mean absolute BGR
+    difference (0..255) of their samples, each times its gain, over every pair's overlap on a
+    ``width × width/2`` grid. This is the colour step a seam shows before any blending hides
+    it: parallax (a wrong surface) and exposure differences raise it, while a blend's blur,
+    which lowers neighbour differences, does not."""
+    C = np.asarray(center, dtype=np.float64)
+    g = np.ones((len(cams), 3)) if gains is None else np.asarray(gains, dtype=np.float64)
+    h = width // 2
+    d = _band_directions(width, h, 0, h).reshape(-1, 3)
+    rel = d * cast_distances(C, d, surface)[:, None]
+    samples, seen = [], []
+    for img, cam, gi in zip(images, cams, g, strict=True):
+        x, y, inside = _project(cam, C, rel)
+        smp = _sample(img, x, y) * gi.astype(np.float32)
+        if vignetting != (0.0, 0.0):
+            smp /= vignetting_factor(_rho2(cam, x, y), vignetting)[:, None]
+        samples.append(smp)
+        seen.append(inside)
+    total, count = 0.0, 0
+    for i in range(len(cams)):
+        for j in range(i + 1, len(cams)):
+            m = seen[i] & seen[j]
+            n = int(m.sum())
+            if n:
+                total += float(np.abs(samples[i][m] - samples[j][m]).mean(axis=1).sum())
+                count += n
+    return {"disagreement": total / count if count else 0.0, "n_overlap_pixels": count}
 
 
 def resize_level(image: NDArray[np.uint8], width: int) -> NDArray[np.uint8]:

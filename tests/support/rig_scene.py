@@ -33,7 +33,9 @@ class RenderedRig:
     exposures: list[float]
 
 
-def render_rig(scale: float = 0.25, exposures: tuple[float, ...] | None = None) -> RenderedRig:
+def render_rig(
+    scale: float = 0.25, exposures: tuple[float, ...] | None = None, vignetting: float = 0.0
+) -> RenderedRig:
     scene = make_rig_capture(points_per_camera=1, noise_px=0.0)
     n = len(scene.K)
     exposures = exposures or tuple(1.0 + 0.12 * ((i % 3) - 1) for i in range(n))
@@ -56,6 +58,10 @@ def render_rig(scale: float = 0.25, exposures: tuple[float, ...] | None = None) 
         lam = (-b2 + np.sqrt(b2 * b2 - 4 * a2 * c2)) / (2 * a2)
         X = o + lam[:, None] * d
         col = lining_colour(X) * exposures[i]
+        if vignetting:
+            half = (w / 2) ** 2 + (h / 2) ** 2
+            rho2 = ((xs.ravel() - K[0, 2]) ** 2 + (ys.ravel() - K[1, 2]) ** 2) / half
+            col *= (1.0 - vignetting * rho2)[:, None]
         images.append(np.clip(np.rint(col), 0, 255).astype(np.uint8).reshape(h, w, 3))
         depths.append(lam.reshape(h, w))  # rays have z = 1: λ is the depth
     return RenderedRig(images, cams, C, depths, list(exposures))

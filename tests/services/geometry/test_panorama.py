@@ -144,6 +144,23 @@ def test_a_panorama_pixel_shows_the_colour_of_its_world_point(rig, tunnel):
     assert np.median(np.abs(got - scale * truth)) < 6.0
 
 
+def test_gains_and_the_rigs_vignetting_are_found_together(tunnel):
+    """Goldman & Chen's joint fit: the exposures and a 30 % lens fall-off of the rig."""
+    vig = render_rig(scale=0.25, vignetting=0.3)
+    ph = P.estimate_photometry(vig.images, vig.cams, vig.center, tunnel, grid_width=256)
+    product = ph.gains.mean(axis=1) * np.asarray(vig.exposures)
+    assert np.ptp(product) / product.mean() < 0.02
+    rho2 = np.linspace(0.0, 1.0, 11)
+    assert np.max(np.abs(P.vignetting_factor(rho2, ph.vignetting) - (1 - 0.3 * rho2))) < 0.03
+    fixed = P.overlap_disagreement(
+        vig.images, vig.cams, vig.center, tunnel, ph.gains, vignetting=ph.vignetting, width=256
+    )
+    gains_only = P.estimate_gains(vig.images, vig.cams, vig.center, tunnel, grid_width=256)
+    left = P.overlap_disagreement(vig.images, vig.cams, vig.center, tunnel, gains_only, width=256)
+    assert fixed["disagreement"] < 2.0
+    assert left["disagreement"] > 2 * fixed["disagreement"]
+
+
 def test_gains_undo_the_exposure_differences(rig, tunnel):
     g = P.estimate_gains(rig.images, rig.cams, rig.center, tunnel, grid_width=256)
     product = g[:, 0] * np.asarray(rig.exposures)
@@ -164,8 +181,9 @@ def test_feathering_with_the_tunnel_beats_the_papers_naive_stitch_at_the_seams(r
 
 
 def test_tiling_does_not_change_the_image(rig, tunnel):
-    a = P.stitch(rig.images, rig.cams, rig.center, tunnel, width=256, tile_rows=128)
-    b = P.stitch(rig.images, rig.cams, rig.center, tunnel, width=256, tile_rows=7)
+    kw = {"width": 256, "exposure_compensation": False}
+    a = P.stitch(rig.images, rig.cams, rig.center, tunnel, tile_rows=128, **kw)
+    b = P.stitch(rig.images, rig.cams, rig.center, tunnel, tile_rows=7, **kw)
     assert np.array_equal(a.image, b.image)
 
 
@@ -200,3 +218,18 @@ def test_bad_surfaces_are_refused():
         P.cylinder_surface([0, 0, 0], [1, 0, 0], -1.0)
     with pytest.raises(GeometryError):
         P.pixels_from_directions(np.zeros((1, 3)), 10, 5)
+
+
+def test_cameras_agree_in_their_overlaps_only_with_the_tunnel_and_the_gains(rig, tunnel):
+    """The colour step at a seam before blending: parallax on the paper's sphere and the
+    exposure differences without gains each show up; the tunnel and the gains remove both."""
+    g = P.estimate_gains(rig.images, rig.cams, rig.center, tunnel, grid_width=256)
+    ours = P.overlap_disagreement(rig.images, rig.cams, rig.center, tunnel, g, width=256)
+    no_gains = P.overlap_disagreement(rig.images, rig.cams, rig.center, tunnel, width=256)
+    sphere = P.overlap_disagreement(
+        rig.images, rig.cams, rig.center, P.sphere_surface(10.0), g, width=256
+    )
+    assert ours["n_overlap_pixels"] > 500
+    assert ours["disagreement"] < 2.0
+    assert no_gains["disagreement"] > 3 * ours["disagreement"]
+    assert sphere["disagreement"] > 3 * ours["disagreement"]
