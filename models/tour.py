@@ -66,7 +66,7 @@ class TourStation(Base):
     surface: Mapped[str] = mapped_column(String(10), nullable=False)  # cylinder | sphere
     surface_detail: Mapped[dict[str, Any]]
     levels: Mapped[list[Any]]
-    gains: Mapped[list[Any]]  # per camera, per channel (B, G, R)
+    photometry: Mapped[dict[str, Any]]  # {gains: per camera (B, G, R), vignetting: [c1, c2]}
     coverage: Mapped[float] = mapped_column(Float, nullable=False)
     seams: Mapped[dict[str, Any]]
 

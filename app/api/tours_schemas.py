@@ -29,6 +29,9 @@ class TourIn(In):
         "naive: the paper's (a sphere, nearest camera, no gains)",
     )
     exposure_compensation: bool = True
+    vignetting: bool = Field(
+        True, description="fit the rig's common lens fall-off with the gains (Goldman & Chen)"
+    )
     sphere_radius_m: Annotated[float, Field(gt=0, le=10000, allow_inf_nan=False)] = Field(
         10.0, description="where the site has no cylinder fit (and for naive): sphere radius, m"
     )
@@ -76,7 +79,10 @@ class StationOut(Out):
     surface: Literal["cylinder", "sphere"]
     surface_detail: dict[str, Any]
     coverage: float = Field(description="fraction of the panorama seen by a camera")
-    gains: list[list[float]] = Field(description="exposure gains per camera (B, G, R)")
+    photometry: dict[str, Any] = Field(
+        description="gains per camera (B, G, R) and the vignetting [c1, c2]: "
+        "V(ρ) = exp(c1·ρ² + c2·ρ⁴), ρ from the principal point over the half-diagonal"
+    )
     seams: dict[str, Any] = Field(
         description="mean |ΔBGR| across seams, inside cameras, ratio, number of seam pairs"
     )

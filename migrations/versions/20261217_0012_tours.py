@@ -61,7 +61,7 @@ def upgrade() -> None:
         sa.Column('surface', sa.String(length=10), nullable=False),
         sa.Column('surface_detail', _json(), nullable=False),
         sa.Column('levels', _json(), nullable=False),
-        sa.Column('gains', _json(), nullable=False),
+        sa.Column('photometry', _json(), nullable=False),
         sa.Column('coverage', sa.Float(), nullable=False),
         sa.Column('seams', _json(), nullable=False),
         sa.ForeignKeyConstraint(

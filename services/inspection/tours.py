@@ -116,7 +116,7 @@ def _captures_of(session: Session, site_id: int, capture_ids: list[int]) -> list
             raise InvalidInput(
                 f"rig capture {cid} is not a capture of site {site_id}", field=f"capture_ids.{k}"
             )
-        missing = _missing_images(session, cap, rig)
+        missing = _missing_images(cap, rig)
         if missing:
             raise InvalidInput(
                 f"rig capture {cid} has no photo for camera {missing[0]!r}: upload the "
@@ -137,6 +137,7 @@ def create_tour(
     width: int = pano.DEFAULT_WIDTH,
     method: str = "feather",
     exposure_compensation: bool = True,
+    vignetting: bool = True,
     sphere_radius_m: float = pano.DEFAULT_SPHERE_RADIUS_M,
     created_by: str | None = None,
 ) -> Tour:
@@ -160,6 +161,7 @@ def create_tour(
             "width": width,
             "method": method,
             "exposure_compensation": exposure_compensation,
+            "vignetting": vignetting,
             "sphere_radius_m": sphere_radius_m,
             "level_widths": [width, *[w for w in LEVEL_WIDTHS if w < width]],
         },
@@ -198,21 +200,19 @@ def get_station(session: Session, tour_id: int, index: int) -> TourStation:
 
 
 def _capture_images(session: Session, storage: Any, capture: RigCapture) -> list[np.ndarray]:
-    from services.inspection.rig_photos import capture_images
+    from services.inspection.capture_photos import capture_images
 
     return capture_images(session, storage, capture.id)
 
 
-def _missing_images(session: Session, capture: RigCapture, rig: Rig) -> list[str]:
-    from services.inspection.rig_photos import missing_cameras
+def _missing_images(capture: RigCapture, rig: Rig) -> list[str]:
+    """The rig cameras (names) without a photo in this capture."""
+    have = {p.camera_index for p in capture.photos}
+    return [c.name for c in rig.cameras if c.index not in have]
 
-    return missing_cameras(session, capture.id)
 
-
-def _source_photo(session: Session, capture_id: int, camera_index: int) -> int | None:
-    from services.inspection.rig_photos import photo_id_of
-
-    return photo_id_of(session, capture_id, camera_index)
+def _photo_url(capture_id: int, camera_index: int) -> str:
+    return f"/api/v1/rig-captures/{capture_id}/photos/{camera_index}"
 
 
 # --------------------------------------------------------------------------- the job
@@ -302,6 +302,7 @@ def _compute(inputs: dict[str, Any], ctx: jobs.JobContext) -> dict[str, Any]:
             width=int(params["width"]),
             method=params["method"],
             exposure_compensation=bool(params["exposure_compensation"]),
+            vignetting=bool(params.get("vignetting", True)),
             keep_labels=True,
             progress=report,
         )
@@ -322,7 +323,7 @@ def _compute(inputs: dict[str, Any], ctx: jobs.JobContext) -> dict[str, Any]:
                 "R_world_from_rig": st.R_world_from_rig.tolist(),
                 "surface": p.surface,
                 "levels": levels,
-                "gains": p.gains.tolist(),
+                "photometry": {"gains": p.gains.tolist(), "vignetting": list(p.vignetting)},
                 "coverage": p.coverage,
                 "seams": seams,
             }
@@ -427,7 +428,7 @@ def station_dict(st: TourStation, frame: str, mapping: AxisMapping, n: int) -> d
         "surface": st.surface,
         "surface_detail": st.surface_detail,
         "coverage": st.coverage,
-        "gains": st.gains,
+        "photometry": st.photometry,
         "seams": st.seams,
         "levels": [
             {
@@ -543,11 +544,10 @@ def mark_anomaly(
     }
     source = _source_of(session, st, hit.point)
     if source is not None:
+        # the capture photo that shows the pin most, and where: a rig photo is no camera
+        # Photo row, so it is named here (its camera is the rig camera's, when it has one)
         row.surface_detail["source"] = source
-        row.camera_id = source.get("camera_id")
-        row.photo_id = source.get("photo_id")
-        if row.photo_id is not None:
-            row.pixel_x, row.pixel_y = source["pixel"]["x"], source["pixel"]["y"]
+        row.camera_id = source["camera_id"]
     up = np.array([0.0, 0.0, 1.0]) if abs(d[2]) < 0.99 else np.array([1.0, 0.0, 0.0])
     vp = make_viewpoint(centre, d, up, _VIEW_FOV_DEG, 2.0)
     row.viewpoint = vp.to_dict()
@@ -582,9 +582,9 @@ def _source_of(session: Session, st: TourStation, point: np.ndarray) -> dict[str
     return {
         "capture_id": cap.id,
         "rig_camera": rc.name,
-        "rig_camera_index": i,
+        "camera_index": i,
         "camera_id": rc.camera_id,
-        "photo_id": _source_photo(session, cap.id, i),
+        "photo_url": _photo_url(cap.id, i),
         "pixel": {"x": float(p[0] / p[2]), "y": float(p[1] / p[2])},
     }
 
