@@ -356,5 +356,16 @@ async function load() {
   return false;
 }
 
+// For tests and the curious: look somewhere, and where a hotspot is on the screen.
+state.look = (lon, lat) => { state.lon = lon; state.lat = lat; render(); };
+state.hotspotOnScreen = (which) => {
+  const h = hotspots.children.find((c) => c.userData.which === which);
+  if (!h) return null;
+  const p = h.getWorldPosition(new THREE.Vector3()).project(camera);
+  if (p.z > 1) return null;
+  const r = canvas.getBoundingClientRect();
+  return { x: r.left + ((p.x + 1) / 2) * r.width, y: r.top + ((1 - p.y) / 2) * r.height };
+};
+
 window.addEventListener("resize", () => { resize(); render(); });
 poll(load, 1000);
