@@ -36,7 +36,29 @@ def load_tunnel_site(
             timezone=timezone,
         )
     cloud = load_tunnel_demo(session, storage, site.id, n_points=n_points)
-    return [
+    report = [
         f"site {site.id} {DEMO_TUNNEL_NAME!r}:",
         f"  point cloud {cloud.id}: synthetic 300 m tunnel ({cloud.status})",
     ]
+    return report + load_tunnel_tour(session, storage, site)
+
+
+DEMO_TOUR_WIDTH = 4096  # the demo loads at once: a quarter of the default's pixels
+
+
+def load_tunnel_tour(session: Session, storage: Any, site: Site) -> list[str]:
+    """The 360° tour over the demo rig's captures (issue 16 §2): t16a's `load_tunnel_rig`
+    registers the rig captures with their photos; their panoramas are stitched here, at once,
+    onto the site's fitted tunnel."""
+    from services.demo.rig import load_tunnel_rig
+    from services.inspection import tours
+
+    capture_ids = load_tunnel_rig(session, storage, site)
+    if not capture_ids:
+        return []
+    tour = tours.create_tour(
+        session, None, site.id, capture_ids=list(capture_ids), width=DEMO_TOUR_WIDTH,
+        name="Demo tunnel walk (rig captures)", created_by="demo",
+    )  # fmt: skip
+    tours.build_now(session, storage, tour.id)
+    return [f"  tour {tour.id}: {len(tour.stations)} stations, /admin/tours/{tour.id}"]

@@ -129,7 +129,7 @@ def _captures_of(session: Session, site_id: int, capture_ids: list[int]) -> list
 
 def create_tour(
     session: Session,
-    queue: jobs.JobQueue,
+    queue: jobs.JobQueue | None,
     site_id: int,
     *,
     capture_ids: list[int],
@@ -142,7 +142,7 @@ def create_tour(
     created_by: str | None = None,
 ) -> Tour:
     """Record a tour of the site over these captures (each registered, with its photos) and
-    queue the job that stitches them."""
+    queue the job that stitches them (`queue` None: no job; :func:`build_now` stitches it)."""
     site = get_site(session, site_id)
     if method not in METHODS:
         raise InvalidInput(f"method must be one of {', '.join(METHODS)}", field="method")
@@ -169,10 +169,19 @@ def create_tour(
     )
     session.add(tour)
     session.flush()
-    job = jobs.submit(session, queue, JOB_KIND, {"tour_id": tour.id}, created_by=created_by)
-    tour.job_id = job.id
-    session.flush()
+    if queue is not None:
+        job = jobs.submit(session, queue, JOB_KIND, {"tour_id": tour.id}, created_by=created_by)
+        tour.job_id = job.id
+        session.flush()
     return tour
+
+
+def build_now(session: Session, storage: Any, tour_id: int) -> Tour:
+    """Stitch a tour in this process and unit of work (the demo loader; no job queue)."""
+    ctx = jobs.JobContext(storage=storage, config={})
+    inputs = _prepare(session, {"tour_id": tour_id}, ctx)
+    _store(session, _compute(inputs, ctx), ctx)
+    return get_tour(session, tour_id)
 
 
 def get_tour(session: Session, tour_id: int) -> Tour:

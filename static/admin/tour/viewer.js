@@ -190,10 +190,12 @@ function hop(index) {
   const from = state.tour.stations[state.index];
   state.index = index;
   const st = station();
-  if (from && from !== st) {
-    // keep looking the way we moved (along the tunnel)
-    const a = xyz(from.world.position);
-    const b = xyz(st.world.position);
+  // keep looking the way we moved (along the tunnel); at the start, towards the next station
+  const towards = from && from !== st ? [from, st]
+    : st.neighbours.next !== null ? [st, state.tour.stations[st.neighbours.next]] : null;
+  if (towards) {
+    const a = xyz(towards[0].world.position);
+    const b = xyz(towards[1].world.position);
     const d = [b[0] - a[0], b[1] - a[1]];
     if (Math.hypot(...d) > 1e-6) state.lon = Math.atan2(d[1], d[0]) / DEG;
   }
