@@ -14,8 +14,8 @@ import services.inspection.point_clouds  # noqa: F401  (registers point_cloud.pr
 from services import jobs
 from services.errors import InvalidInput
 from services.inference import service as _inference  # noqa: F401  (registers infer_state)
-from services.localization import trajectories as _trajectories  # noqa: F401  (localize.trajectory)
 from services.inspection import tours as _tours  # noqa: F401  (tour.build)
+from services.localization import trajectories as _trajectories  # noqa: F401  (localize.trajectory)
 
 SELFTEST_MAX_SLEEP_S = 120.0
 

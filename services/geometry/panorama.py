@@ -54,6 +54,13 @@ from services.geometry.errors import GeometryError
 
 FloatArray = NDArray[np.float64]
 
+
+def _dot3(v: NDArray, a: ArrayLike) -> NDArray:
+    """v (..., 3) · a (3,) as element-wise products: a matrix product of a tall array calls
+    BLAS, whose threads, oversubscribed on a shared machine, make it 10-100× slower."""
+    a0, a1, a2 = (float(c) for c in np.asarray(a).reshape(3))
+    return v[..., 0] * a0 + v[..., 1] * a1 + v[..., 2] * a2
+
 METHODS = ("feather", "naive")
 DEFAULT_WIDTH = 8192
 DEFAULT_SPHERE_RADIUS_M = 10.0
@@ -250,10 +257,10 @@ def cast_distances(center: ArrayLike, d: NDArray, surface: Surface) -> NDArray:
         w = C - a  # float64: the station relative to the axis point (small)
         w_s = float(w @ uax)
         w_perp = w - w_s * uax
-        d_s = d @ uax.astype(d.dtype)
+        d_s = _dot3(d, uax)
         d_perp = d - d_s[..., None] * uax.astype(d.dtype)
         A = np.einsum("...k,...k->...", d_perp, d_perp).astype(np.float64)
-        B = 2.0 * (d_perp @ w_perp.astype(d.dtype)).astype(np.float64)
+        B = 2.0 * _dot3(d_perp, w_perp).astype(np.float64)
         Cc = float(w_perp @ w_perp) - p.radius**2
         disc = B * B - 4.0 * A * Cc
         ok = (A > 1e-12) & (disc >= 0)
@@ -289,13 +296,14 @@ def _project(cam: PanoCamera, center: FloatArray, rel: NDArray[np.float32]):
     """Pixel maps (x, y) and depth of points ``center + rel`` (..., 3) in one camera."""
     R = cam.R_cam_from_world.astype(np.float32)
     t0 = (cam.R_cam_from_world @ center + cam.t_cam_from_world).astype(np.float32)
-    xc = rel @ R.T + t0
-    z = xc[..., 2]
+    xc0 = _dot3(rel, R[0]) + t0[0]
+    xc1 = _dot3(rel, R[1]) + t0[1]
+    z = _dot3(rel, R[2]) + t0[2]
     with np.errstate(divide="ignore", invalid="ignore"):
         zi = np.where(z > 1e-6, 1.0 / z, 0.0).astype(np.float32)
     K = cam.K
-    x = (K[0, 0] * xc[..., 0] + K[0, 1] * xc[..., 1]) * zi + K[0, 2]
-    y = K[1, 1] * xc[..., 1] * zi + K[1, 2]
+    x = (K[0, 0] * xc0 + K[0, 1] * xc1) * zi + K[0, 2]
+    y = K[1, 1] * xc1 * zi + K[1, 2]
     inside = (z > 1e-6) & (x >= 0) & (x <= cam.width) & (y >= 0) & (y <= cam.height)
     return x.astype(np.float32), y.astype(np.float32), inside
 
@@ -407,7 +415,6 @@ def estimate_photometry(
     surface: Surface,
     *,
     grid_width: int = 512,
-    max_per_pair: int = 4000,
 ) -> Photometry:
     """Gains and a vignetting shared by the rig's identical lenses, jointly, in the log domain
     (Goldman & Chen 2005, "Vignette and exposure calibration and compensation", eq. 3 with
@@ -428,39 +435,55 @@ def estimate_photometry(
         logs.append(np.log(np.maximum(smp, 1.0)))
         rhos.append(_rho2(cam, x, y))
         seen.append(ok)
-    rng = np.random.default_rng(0)
-    rows_A, rows_b = [], []
+    # The normal equations summed pair by pair (no design matrix: its rows have three or four
+    # non-zeros, and a tall matrix product is slow where BLAS threads are oversubscribed).
     nu = 3 * n + 2  # log-gains (camera-major, BGR), c1, c2
+    AtA = np.zeros((nu, nu))
+    Atb = np.zeros(nu)
+    c1, c2 = nu - 2, nu - 1
+    n_rows = 0
     for i in range(n):
         for j in range(i + 1, n):
-            m = np.flatnonzero(seen[i] & seen[j])
-            if len(m) < _MIN_OVERLAP_SAMPLES:
+            m = seen[i] & seen[j]
+            cnt = int(m.sum())
+            if cnt < _MIN_OVERLAP_SAMPLES:
                 continue
-            if len(m) > max_per_pair:
-                m = rng.choice(m, max_per_pair, replace=False)
             ri, rj = rhos[i][m].astype(np.float64), rhos[j][m].astype(np.float64)
+            d2, d4 = ri - rj, ri * ri - rj * rj
+            s2, s4 = float(d2.sum()), float(d4.sum())
+            s22, s24, s44 = float((d2 * d2).sum()), float((d2 * d4).sum()), float((d4 * d4).sum())
             for ch in range(3):
-                A = np.zeros((len(m), nu))
-                # log Iᵢ − log Iⱼ = −log gᵢ + log gⱼ + c₁(ρᵢ² − ρⱼ²) + c₂(ρᵢ⁴ − ρⱼ⁴)
-                A[:, 3 * i + ch] = -1.0
-                A[:, 3 * j + ch] = 1.0
-                A[:, -2] = ri - rj
-                A[:, -1] = ri * ri - rj * rj
-                rows_A.append(A)
-                rows_b.append(logs[i][m, ch] - logs[j][m, ch])
-    if not rows_A:
+                # a row: log Iᵢ − log Iⱼ = −log gᵢ + log gⱼ + c₁·d2 + c₂·d4
+                b = (logs[i][m, ch] - logs[j][m, ch]).astype(np.float64)
+                gi, gj = 3 * i + ch, 3 * j + ch
+                AtA[gi, gi] += cnt
+                AtA[gj, gj] += cnt
+                AtA[gi, gj] -= cnt
+                AtA[gj, gi] -= cnt
+                for c, sc in ((c1, s2), (c2, s4)):
+                    AtA[gi, c] -= sc
+                    AtA[c, gi] -= sc
+                    AtA[gj, c] += sc
+                    AtA[c, gj] += sc
+                AtA[c1, c1] += s22
+                AtA[c2, c2] += s44
+                AtA[c1, c2] += s24
+                AtA[c2, c1] += s24
+                sb = float(b.sum())
+                Atb[gi] -= sb
+                Atb[gj] += sb
+                Atb[c1] += float((b * d2).sum())
+                Atb[c2] += float((b * d4).sum())
+                n_rows += cnt
+    if n_rows == 0:
         return Photometry(np.ones((n, 3)))
-    A = np.vstack(rows_A)
-    b = np.concatenate(rows_b)
-    w = math.sqrt(len(b))
-    gauge = np.zeros((3, nu))
+    w2 = float(n_rows)  # the gauge rows weigh like all the data together
     for ch in range(3):
-        gauge[ch, ch : 3 * n : 3] = w
-    ridge = np.zeros((2, nu))
-    ridge[0, -2] = ridge[1, -1] = 1e-3 * w
-    A = np.vstack([A, gauge, ridge])
-    b = np.concatenate([b, np.zeros(5)])
-    x, *_ = np.linalg.lstsq(A, b, rcond=None)
+        idx = np.arange(ch, 3 * n, 3)
+        AtA[np.ix_(idx, idx)] += w2
+    AtA[c1, c1] += 1e-6 * w2  # a ridge: where no overlap tells the fall-off, none is assumed
+    AtA[c2, c2] += 1e-6 * w2
+    x = np.linalg.solve(AtA, Atb)
     gains = np.exp(x[: 3 * n].reshape(n, 3))
     if not np.all(np.isfinite(gains)) or not np.all(np.isfinite(x[-2:])):
         raise GeometryError("exposure compensation found no finite solution", field="images")
@@ -524,10 +547,11 @@ def stitch(
     cast_on = sphere_surface(surface.sphere_radius_m) if naive else surface
     photometry = Photometry(np.ones((len(cams), 3)))
     if not naive and exposure_compensation:
+        grid = min(512, width)  # the overlaps sampled no finer than the output
         if vignetting:
-            photometry = estimate_photometry(images, cams, C, cast_on)
+            photometry = estimate_photometry(images, cams, C, cast_on, grid_width=grid)
         else:
-            photometry = Photometry(estimate_gains(images, cams, C, cast_on))
+            photometry = Photometry(estimate_gains(images, cams, C, cast_on, grid_width=grid))
     gains = photometry.gains
     vig = photometry.vignetting
     g32 = gains.astype(np.float32)
@@ -549,7 +573,7 @@ def stitch(
             if not inside.any():
                 continue
             if naive:
-                score = np.where(inside, d @ axes[i], -np.inf).astype(np.float32)
+                score = np.where(inside, _dot3(d, axes[i]), -np.inf).astype(np.float32)
                 better = score > wbest
                 if better.any():
                     s = _sample(img, x, y)

@@ -20,13 +20,26 @@ STATIONS = (80.0, 82.0, 81.0)  # listed out of order: the tour sorts them by cha
 WIDTH = 256
 
 
-@pytest.fixture
-def scene(api, app):
-    rig, captures, renders = registered_captures(api, stations=STATIONS, width=160, height=128)
+def make_scene(api, app, stations):
+    rig, captures, renders = registered_captures(api, stations=stations, width=128, height=96)
     site_id = api.get(f"/rigs/{rig['id']}").get_json()["site_id"]
     with app.app_context(), db.unit_of_work() as session:
         exact_fit(session, site_id, renders[0].truth)
     return {"site_id": site_id, "rig": rig, "captures": captures, "renders": renders}
+
+
+@pytest.fixture
+def scene(api, app):
+    """Three stations of a registered rig with their photos, and the exact lining fit."""
+    return make_scene(api, app, STATIONS)
+
+
+def fetch(api, path):
+    """GET a file response and close it (send_file keeps the file open until closed)."""
+    r = api.get(path, role="viewer")
+    r.get_data()
+    r.close()
+    return r
 
 
 def _tour(api, scene, **body):
@@ -37,7 +50,11 @@ def _tour(api, scene, **body):
         role="operator",
     )
     assert r.status_code == 202, r.get_json()
-    return r.get_json()
+    out = r.get_json()
+    assert out["tour"]["status"] == "queued" and out["tour"]["stations"] == []
+    # the job ran once the request committed (JOBS_URL=immediate)
+    out["tour"] = api.get(r.headers["Location"] + "?frame=wcs").get_json()
+    return out
 
 
 def test_a_tour_orders_its_stations_along_the_chainage(api, scene):
@@ -70,11 +87,14 @@ def test_a_tour_orders_its_stations_along_the_chainage(api, scene):
     listed = api.get(f"/sites/{scene['site_id']}/tours", role="viewer").get_json()
     assert [t["id"] for t in listed["items"]] == [tour_id]
     assert listed["items"][0]["n_stations"] == 3
+    # one scene (rendering and registering captures is the slow part) for these too
+    check_the_panorama_jpeg(api, tour)
+    check_unity_frame(api, tour)
+    check_bad_panorama_and_mark_requests(api, tour)
 
 
-def test_the_panorama_jpeg_is_the_stitch_of_the_capture(api, scene):
-    tour = _tour(api, scene)["tour"]
-    r = api.get(f"/tours/{tour['id']}/stations/1/panorama.jpg?level=0", role="viewer")
+def check_the_panorama_jpeg(api, tour):
+    r = fetch(api, f"/tours/{tour['id']}/stations/1/panorama.jpg?level=0")
     assert r.status_code == 200 and r.mimetype == "image/jpeg"
     img = cv2.imdecode(np.frombuffer(r.data, np.uint8), cv2.IMREAD_COLOR)
     assert img.shape == (WIDTH // 2, WIDTH, 3)
@@ -82,8 +102,8 @@ def test_the_panorama_jpeg_is_the_stitch_of_the_capture(api, scene):
     assert img[WIDTH // 4].mean() > 40
 
 
-def test_unity_frame_gives_the_sphere_as_unitys_panoramic_skybox(api, scene):
-    tour = _tour(api, scene)["tour"]
+def check_unity_frame(api, tour):
+    """The sphere is Unity's Skybox/Panoramic as it is, for the default mapping."""
     out = api.get(f"/tours/{tour['id']}?frame=unity", role="viewer").get_json()
     assert out["frame"] == "unity" and out["axis_mapping"]
     s = out["stations"][0]
@@ -107,32 +127,34 @@ def test_unity_frame_gives_the_sphere_as_unitys_panoramic_skybox(api, scene):
         assert np.allclose(back, d_w, atol=1e-9)
 
 
-def test_a_marked_pin_reprojects_onto_its_source_photo_within_1_px(api, scene):
+def test_a_marked_pin_reprojects_onto_its_source_photo_within_1_px(api, app):
     """Issue 16 §2: panorama pixel → ray from the station → fitted cylinder → annotation; the
     pin seen through the source camera's true pose is where the panorama took that pixel."""
+    scene = make_scene(api, app, (81.0,))
     tour = _tour(api, scene)["tour"]
-    st = tour["stations"][1]
+    st = tour["stations"][0]
     render = next(
         r for c, r in zip(scene["captures"], scene["renders"], strict=True)
         if c["id"] == st["capture_id"]
     )  # fmt: skip
     rng = np.random.default_rng(3)
+    axis = np.asarray(render.truth["axis_direction"])
     marked = 0
-    for _ in range(12):
-        u, v = float(rng.uniform(0, WIDTH)), float(rng.uniform(WIDTH * 0.2, WIDTH * 0.3))
+    for _ in range(40):
+        u, v = float(rng.uniform(0, WIDTH)), float(rng.uniform(0, WIDTH / 2))
+        d = P.directions_from_pixels([u], [v], WIDTH, WIDTH // 2)[0]
+        if abs(d @ axis) > 0.4:  # towards the tunnel's ends: no camera of the ring there
+            continue
         r = api.post(
-            f"/tours/{tour['id']}/stations/1/annotations?frame=wcs",
+            f"/tours/{tour['id']}/stations/0/annotations?frame=wcs",
             json={"label": "spall?", "severity": "high", "u": u, "v": v},
             role="operator",
         )
-        if r.status_code == 422:  # the ray runs along the tunnel and meets no wall
-            assert r.get_json()["errors"][0]["field"] == "surface"
-            continue
         assert r.status_code == 201, r.get_json()
         a = r.get_json()
         assert a["surface"] == "cylinder"
         detail = a["surface_detail"]
-        assert detail["tour_id"] == tour["id"] and detail["station"] == 1
+        assert detail["tour_id"] == tour["id"] and detail["station"] == 0
         src = detail["source"]
         i = src["camera_index"]
         R, t = render.cam_from_world(i)
@@ -232,8 +254,7 @@ def test_tours_need_a_token_and_the_operator_role(api, bare_site):
     assert api.get("/tours/999999/stations/0/panorama.jpg").status_code == 404
 
 
-def test_bad_panorama_and_mark_requests(api, scene):
-    tour = _tour(api, scene)["tour"]
+def check_bad_panorama_and_mark_requests(api, tour):
     base = f"/tours/{tour['id']}/stations"
     assert api.get(f"{base}/7/panorama.jpg").status_code == 404
     r = api.get(f"{base}/0/panorama.jpg?level=3")
@@ -257,4 +278,4 @@ def test_bad_panorama_and_mark_requests(api, scene):
                     role="viewer").status_code == 403  # fmt: skip
     assert api.post(f"{base}/9/annotations", json={"label": "x", "u": 1, "v": 1},
                     role="operator").status_code == 404  # fmt: skip
-    assert api.get(f"/sites/{scene['site_id']}/annotations").get_json()["items"] == []
+    assert api.get(f"/sites/{tour['site_id']}/annotations").get_json()["items"] == []
