@@ -35,7 +35,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Any:
                         width=640 if big else 160, height=512 if big else 128)  # fmt: skip
         tour = tours.create_tour(
             session, app.extensions["jobs"], ids["site_id"], capture_ids=ids["capture_ids"],
-            width=4096 if big else 1024, name="Outflow tunnel walk",
+            width=4096 if big else 512, name="Outflow tunnel walk",
         )  # fmt: skip
         live.site_id, live.tour_id = ids["site_id"], tour.id  # type: ignore[attr-defined]
     try:
