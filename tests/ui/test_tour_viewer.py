@@ -106,6 +106,11 @@ def test_look_and_hop(server, page_as):
     expect(page.locator("#tour-root")).to_have_attribute("data-loaded-index", "1")
     expect(page.locator("#station-label")).to_contain_text("Station 2 of 3")
     expect(page.locator("#chainage-strip button[data-index='1']")).to_have_class("on")
+    # the strip places the stations by chainage (1 m apart: 0 %, 50 %, 100 %)
+    lefts = page.evaluate(
+        "[...document.querySelectorAll('#chainage-strip button')].map((b) => b.style.left)"
+    )
+    assert [float(v.rstrip("%")) for v in lefts] == pytest.approx([0, 50, 100], abs=5)
 
     page.click("#chainage-strip button[data-index='2']")
     expect(page.locator("#tour-root")).to_have_attribute("data-loaded-index", "2")
@@ -148,7 +153,12 @@ def test_mark_anomaly_pins_an_annotation_on_the_fitted_tunnel(server, page_as):
 def test_screenshot(server, page_as):
     page = page_as("operator")
     _open(page, server)
-    page.evaluate("() => { const s = window.avregTour; s.look(s.lon + 35, 8); }")
+    page.click("#mark-toggle")
+    page.evaluate("() => { const s = window.avregTour; s.look(s.lon + 70, 15); }")
+    box = page.locator("#tour-canvas").bounding_box()
+    page.mouse.click(box["x"] + box["width"] * 0.3, box["y"] + box["height"] * 0.45)
+    expect(page.locator("#last-mark")).to_be_visible()
+    page.evaluate("() => { const s = window.avregTour; s.look(s.lon - 25, 12); }")
     page.wait_for_timeout(300)
     SCREENSHOTS.mkdir(parents=True, exist_ok=True)
     page.locator("main").screenshot(path=str(SCREENSHOTS / "tour-viewer.png"))

@@ -37,6 +37,7 @@ window.avregTour = state; // for tests and the curious
 const gltfFromWorld = ([x, y, z]) => new THREE.Vector3(x, z, -y);
 const worldFromGltf = (v) => [v.x, -v.z, v.y];
 const xyz = (p) => [p.x, p.y, p.z];
+const metres = (v, digits) => num(Math.abs(v) < 0.5 * 10 ** -digits ? 0 : v, digits); // no "-0.00"
 
 // services/geometry/panorama.py pixels_from_directions, for a world direction
 export function pixelOfWorldDirection([x, y, z], width, height) {
@@ -158,7 +159,7 @@ function showFacts(st) {
   const facts = document.getElementById("station-facts");
   const w = st.world.position;
   const rows = [
-    ["Chainage", `${num(st.chainage_m, 2)} m`],
+    ["Chainage", `${metres(st.chainage_m, 2)} m`],
     ["Station (WCS)", `${num(w.x, 3)}, ${num(w.y, 3)}, ${num(w.z, 3)} m`],
     ["Projected on", st.surface === "cylinder" ? `the fitted tunnel (fit ${st.surface_detail.cylinder_fit_id})` : `a sphere of ${num(st.surface_detail.sphere_radius_m, 1)} m`],
     ["Coverage", `${num(st.coverage * 100, 1)} %`],
@@ -173,15 +174,17 @@ function showStrip() {
   const lo = Math.min(...ch);
   const hi = Math.max(...ch);
   const pos = (c) => (hi > lo ? ((c - lo) / (hi - lo)) * 100 : 50);
-  const buttons = state.tour.stations.map((s) => el("button", {
-    type: "button", class: s.index === state.index ? "on" : "", style: `left: ${pos(s.chainage_m)}%`,
-    title: `station ${s.index + 1}: chainage ${num(s.chainage_m, 2)} m`,
-    "aria-label": `station ${s.index + 1} at chainage ${num(s.chainage_m, 2)} m`,
+  // positions through the CSSOM: the CSP refuses style attributes
+  const at = (node, pct) => { node.style.left = `${pct}%`; return node; };
+  const buttons = state.tour.stations.map((s) => at(el("button", {
+    type: "button", class: s.index === state.index ? "on" : "",
+    title: `station ${s.index + 1}: chainage ${metres(s.chainage_m, 2)} m`,
+    "aria-label": `station ${s.index + 1} at chainage ${metres(s.chainage_m, 2)} m`,
     "aria-current": s.index === state.index ? "true" : null,
     dataset: { index: s.index }, onclick: () => hop(s.index),
-  }));
-  const ticks = [el("span", { class: "tick", style: "left: 0%", text: `${num(lo, 1)} m` })];
-  if (hi > lo) ticks.push(el("span", { class: "tick", style: "left: 100%", text: `${num(hi, 1)} m` }));
+  }), pos(s.chainage_m)));
+  const ticks = [at(el("span", { class: "tick", text: `${metres(lo, 1)} m` }), 0)];
+  if (hi > lo) ticks.push(at(el("span", { class: "tick", text: `${metres(hi, 1)} m` }), 100));
   strip.replaceChildren(...buttons, ...ticks);
 }
 
@@ -203,7 +206,7 @@ function hop(index) {
   state.level = level;
   root.dataset.loadedIndex = "";
   document.getElementById("station-label").textContent =
-    `Station ${st.index + 1} of ${state.tour.stations.length} · chainage ${num(st.chainage_m, 2)} m`;
+    `Station ${st.index + 1} of ${state.tour.stations.length} · chainage ${metres(st.chainage_m, 2)} m`;
   document.getElementById("prev-station").disabled = st.neighbours.previous === null;
   document.getElementById("next-station").disabled = st.neighbours.next === null;
   buildHotspots();
