@@ -29,7 +29,7 @@ from models.base import utcnow
 from services import jobs
 from services.annotations import service as annotations
 from services.catalog import axis_mapping_of, get_row, get_site
-from services.errors import Conflict, InvalidInput, NotFound
+from services.errors import InvalidInput, NotFound
 from services.geometry import panorama as pano
 from services.geometry.errors import GeometryError
 from services.geometry.frames import (
@@ -596,8 +596,3 @@ def _source_of(session: Session, st: TourStation, point: np.ndarray) -> dict[str
         "photo_url": _photo_url(cap.id, i),
         "pixel": {"x": float(p[0] / p[2]), "y": float(p[1] / p[2])},
     }
-
-
-def require_done(session: Session, tour: Tour) -> None:
-    if tour.status != "done":
-        raise Conflict(f"tour {tour.id} is not built yet ({tour.status})", field="tour_id")
