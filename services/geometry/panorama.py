@@ -656,30 +656,42 @@ def pixel_sources(
     return PixelSource(X, cam_of, px)
 
 
-def seam_difference(image: NDArray[np.uint8], labels: NDArray[np.int8]) -> dict[str, float]:
+def seam_difference(
+    image: NDArray[np.uint8], labels: NDArray[np.int8], *, band_rows: int = 256
+) -> dict[str, float]:
     """Colour difference across seams: the mean absolute BGR difference (0..255, averaged over
     channels) of neighbouring pixels (right and down neighbours) whose contributing cameras
     differ (``seam``), beside the same for neighbours of one camera (``interior``, the texture's
-    own variation) and their ratio."""
-    img = image.astype(np.float32)
-    diffs_seam, diffs_in = [], []
-    for a, b, la, lb in (
-        (img[:, :-1], img[:, 1:], labels[:, :-1], labels[:, 1:]),
-        (img[:-1], img[1:], labels[:-1], labels[1:]),
-    ):
-        valid = (la >= 0) & (lb >= 0)
-        dd = np.abs(a - b).mean(axis=-1)
-        diffs_seam.append(dd[valid & (la != lb)])
-        diffs_in.append(dd[valid & (la == lb)])
-    seam = np.concatenate(diffs_seam)
-    interior = np.concatenate(diffs_in)
-    s = float(seam.mean()) if seam.size else 0.0
-    t = float(interior.mean()) if interior.size else 0.0
+    own variation) and their ratio. In bands of rows (an 8192-wide image in float would be
+    400 MB)."""
+    sums = {"seam": 0.0, "in": 0.0}
+    counts = {"seam": 0, "in": 0}
+    H = image.shape[0]
+    for r0 in range(0, H, band_rows):
+        r1 = min(H, r0 + band_rows + 1)  # one row more: the down neighbours of the last row
+        img = image[r0:r1].astype(np.float32)
+        lab = labels[r0:r1]
+        pairs = [(img[:, :-1], img[:, 1:], lab[:, :-1], lab[:, 1:])]
+        if r1 - r0 > 1:
+            pairs.append((img[:-1], img[1:], lab[:-1], lab[1:]))
+        for k, (a, b, la, lb) in enumerate(pairs):
+            if k == 0 and r0 + band_rows < H:  # the extra row's right pairs: the next band's
+                a, b, la, lb = a[:-1], b[:-1], la[:-1], lb[:-1]
+            valid = (la >= 0) & (lb >= 0)
+            dd = np.abs(a - b).mean(axis=-1)
+            on_seam = valid & (la != lb)
+            inside = valid & (la == lb)
+            sums["seam"] += float(dd[on_seam].sum())
+            counts["seam"] += int(on_seam.sum())
+            sums["in"] += float(dd[inside].sum())
+            counts["in"] += int(inside.sum())
+    s = sums["seam"] / counts["seam"] if counts["seam"] else 0.0
+    t = sums["in"] / counts["in"] if counts["in"] else 0.0
     return {
         "seam": s,
         "interior": t,
         "ratio": s / t if t > 0 else 0.0,
-        "n_seam_pairs": int(seam.size),
+        "n_seam_pairs": counts["seam"],
     }
 
 

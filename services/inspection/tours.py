@@ -208,10 +208,27 @@ def get_station(session: Session, tour_id: int, index: int) -> TourStation:
 # --------------------------------------------------------------------------- images
 
 
-def _capture_images(session: Session, storage: Any, capture: RigCapture) -> list[np.ndarray]:
-    from services.inspection.capture_photos import capture_images
+@dataclass(frozen=True)
+class _StoredPhoto:
+    storage_key: str
 
-    return capture_images(session, storage, capture.id)
+
+def _photo_keys(capture: RigCapture, rig: Rig) -> list[str]:
+    """The storage keys of the capture's photos in rig camera order (read by the job's compute,
+    one station at a time, so a long tour never holds every photo)."""
+    by_index = {p.camera_index: p.storage_key for p in capture.photos}
+    missing = _missing_images(capture, rig)
+    if missing:
+        raise InvalidInput(
+            f"rig capture {capture.id} has no photo for camera {missing[0]!r}", field="photos"
+        )
+    return [by_index[c.index] for c in rig.cameras]
+
+
+def _images(storage: Any, keys: list[str]) -> list[np.ndarray]:
+    from services.inspection.capture_photos import photo_image
+
+    return [photo_image(storage, _StoredPhoto(k)) for k in keys]
 
 
 def _missing_images(capture: RigCapture, rig: Rig) -> list[str]:
@@ -231,7 +248,7 @@ def _photo_url(capture_id: int, camera_index: int) -> str:
 class _StationInput:
     capture_id: int
     cams: list[pano.PanoCamera]
-    images: list[np.ndarray]
+    photo_keys: list[str]
     centre: np.ndarray
     R_world_from_rig: np.ndarray
 
@@ -263,8 +280,7 @@ def _prepare(session: Session, payload: dict[str, Any], ctx: jobs.JobContext) ->
         centre = -R.T @ np.asarray(cap.t_rig_from_world, float)
         stations.append(
             _StationInput(
-                cap.id, _pano_cameras(rig, cap), _capture_images(session, ctx.storage, cap),
-                centre, R.T,
+                cap.id, _pano_cameras(rig, cap), _photo_keys(cap, rig), centre, R.T,
             )
         )  # fmt: skip
     chain = [_chainage(fit, s.centre) for s in stations]
@@ -304,7 +320,7 @@ def _compute(inputs: dict[str, Any], ctx: jobs.JobContext) -> dict[str, Any]:
             ctx.report(min((k + f) / n, 0.99), f"station {k + 1}/{n}")
 
         p = pano.stitch(
-            st.images,
+            _images(ctx.storage, st.photo_keys),
             st.cams,
             st.centre,
             inputs["surface"],

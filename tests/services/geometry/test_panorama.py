@@ -233,3 +233,23 @@ def test_cameras_agree_in_their_overlaps_only_with_the_tunnel_and_the_gains(rig,
     assert ours["disagreement"] < 2.0
     assert no_gains["disagreement"] > 3 * ours["disagreement"]
     assert sphere["disagreement"] > 3 * ours["disagreement"]
+
+
+def test_seam_difference_in_bands_counts_every_pair_once():
+    rng = np.random.default_rng(9)
+    img = rng.integers(0, 255, (37, 50, 3), dtype=np.uint8)
+    lab = rng.integers(-1, 3, (37, 50)).astype(np.int8)
+    whole = P.seam_difference(img, lab, band_rows=1000)
+    banded = P.seam_difference(img, lab, band_rows=4)
+    assert banded["n_seam_pairs"] == whole["n_seam_pairs"]
+    assert banded["seam"] == pytest.approx(whole["seam"], rel=1e-6)
+    assert banded["interior"] == pytest.approx(whole["interior"], rel=1e-6)
+    # by hand: right and down neighbours with two different cameras
+    f = img.astype(float)
+    d_r = np.abs(f[:, 1:] - f[:, :-1]).mean(-1)
+    d_d = np.abs(f[1:] - f[:-1]).mean(-1)
+    m_r = (lab[:, 1:] >= 0) & (lab[:, :-1] >= 0) & (lab[:, 1:] != lab[:, :-1])
+    m_d = (lab[1:] >= 0) & (lab[:-1] >= 0) & (lab[1:] != lab[:-1])
+    assert whole["n_seam_pairs"] == m_r.sum() + m_d.sum()
+    expect = (d_r[m_r].sum() + d_d[m_d].sum()) / (m_r.sum() + m_d.sum())
+    assert whole["seam"] == pytest.approx(expect, rel=1e-6)
