@@ -40,35 +40,34 @@ def load_tunnel_site(
         f"site {site.id} {DEMO_TUNNEL_NAME!r}:",
         f"  point cloud {cloud.id}: synthetic 300 m tunnel ({cloud.status})",
     ]
-    return report + load_tunnel_tour(session, storage, site)
+    capture_ids = _rig_capture_ids(session, storage, site)
+    return report + load_tunnel_tour(session, storage, site, capture_ids)
 
 
-DEMO_TOUR_WIDTH = 4096  # the demo loads at once: a quarter of the default's pixels
+DEMO_TOUR_WIDTH = 2048  # the demo rig's photos are small; it loads at once
 
 
 def _rig_capture_ids(session: Session, storage: Any, site: Site) -> list[int] | None:
-    """The demo rig's registered captures with their photos, from engineer t16a's
-    `load_tunnel_rig(session, storage, site)` (issue 16 §1, same branch family); None while
-    that loader is not in this tree."""
-    try:
-        from services.demo.rig import load_tunnel_rig  # type: ignore[import-not-found]
-    except ImportError:
-        return None
-    return list(load_tunnel_rig(session, storage, site))
+    """The demo rig's registered captures with their photos: engineer t16a's
+    `load_tunnel_rig(session, storage, site)` (issue 16 §1), to live in this module; None
+    while it is not in this tree."""
+    loader = globals().get("load_tunnel_rig")
+    return None if loader is None else list(loader(session, storage, site))
 
 
-def load_tunnel_tour(session: Session, storage: Any, site: Site) -> list[str]:
+def load_tunnel_tour(
+    session: Session, storage: Any, site: Site, capture_ids: list[int] | None
+) -> list[str]:
     """The 360° tour over the demo rig's captures (issue 16 §2), stitched here, at once,
     onto the site's fitted tunnel."""
     from services.inspection import tours
 
-    capture_ids = _rig_capture_ids(session, storage, site)
     if capture_ids is None:
         return ["  no rig captures to tour (the demo rig loader is not installed)"]
     if not capture_ids:
         return []
     tour = tours.create_tour(
-        session, None, site.id, capture_ids=capture_ids, width=DEMO_TOUR_WIDTH,
+        session, None, site.id, capture_ids=list(capture_ids), width=DEMO_TOUR_WIDTH,
         name="Demo tunnel walk (rig captures)", created_by="demo",
     )  # fmt: skip
     tours.build_now(session, storage, tour.id)

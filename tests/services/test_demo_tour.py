@@ -16,8 +16,7 @@ def test_the_demo_tours_its_rig_captures(app, monkeypatch):
         built = tour_site(session, storage(), stations=(80.0, 81.0), width=96, height=80)
         site = session.get(Site, built["site_id"])
         monkeypatch.setattr(tunnel, "DEMO_TOUR_WIDTH", 256)
-        monkeypatch.setattr(tunnel, "_rig_capture_ids", lambda *a: built["capture_ids"])
-        report = tunnel.load_tunnel_tour(session, storage(), site)
+        report = tunnel.load_tunnel_tour(session, storage(), site, built["capture_ids"])
         tour = session.scalars(select(Tour)).one()
         assert tour.status == "done" and [s.index for s in tour.stations] == [0, 1]
         assert tour.stations[0].chainage_m < tour.stations[1].chainage_m
@@ -26,11 +25,10 @@ def test_the_demo_tours_its_rig_captures(app, monkeypatch):
         assert report == [f"  tour {tour.id}: 2 stations, /admin/tours/{tour.id}"]
 
 
-def test_without_the_rig_loader_the_demo_says_so(app, monkeypatch):
+def test_without_the_rig_loader_the_demo_says_so(app):
     with app.app_context(), db.unit_of_work() as session:
         site = Site(name="T", kind="tunnel", timezone="UTC")
         session.add(site)
         session.flush()
-        monkeypatch.setattr(tunnel, "_rig_capture_ids", lambda *a: None)
-        assert "not installed" in tunnel.load_tunnel_tour(session, storage(), site)[0]
+        assert "not installed" in tunnel.load_tunnel_tour(session, storage(), site, None)[0]
         assert session.scalar(select(func.count(Tour.id))) == 0
