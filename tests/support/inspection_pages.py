@@ -6,13 +6,13 @@ from typing import Any
 
 
 def inspection_ids(session: Any, storage: Any, site_id: int) -> dict[str, int]:
-    """A small processed tunnel cloud (the cloud page's map and three.js view) and a
-    trajectory (issue 15 pages)."""
+    """A small processed tunnel cloud (the cloud page's map and three.js view), a
+    trajectory (issue 15 pages) and a tour (issue 16: its viewer page; not built)."""
     import hashlib
     import tempfile
     from pathlib import Path
 
-    from models import Trajectory
+    from models import Tour, Trajectory
     from services.inspection import point_clouds, point_io
     from services.inspection.synthetic import make_tunnel
 
@@ -28,5 +28,7 @@ def inspection_ids(session: Any, storage: Any, site_id: int) -> dict[str, int]:
     point_clouds.process_point_cloud(session, storage, pc.id)
     traj = Trajectory(name="walk", storage_key="trajectories/0/upload.zip", n_frames=1, params={})
     session.add(traj)
+    tour = Tour(site_id=site_id, name="walk", status="queued", capture_ids=[], params={})
+    session.add(tour)
     session.flush()
-    return {"point_cloud_id": pc.id, "trajectory_id": traj.id}
+    return {"point_cloud_id": pc.id, "trajectory_id": traj.id, "tour_id": tour.id}
