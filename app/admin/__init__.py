@@ -123,5 +123,5 @@ from app.admin import camera as _camera  # noqa: E402,F401
 from app.admin import inspection as _inspection  # noqa: E402,F401
 from app.admin import overview as _overview  # noqa: E402,F401
 from app.admin import scene as _scene  # noqa: E402,F401
-from app.admin import tours as _tours  # noqa: E402,F401
 from app.admin import setup as _setup  # noqa: E402,F401
+from app.admin import tours as _tours  # noqa: E402,F401
