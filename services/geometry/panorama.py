@@ -61,6 +61,7 @@ def _dot3(v: NDArray, a: ArrayLike) -> NDArray:
     a0, a1, a2 = (float(c) for c in np.asarray(a).reshape(3))
     return v[..., 0] * a0 + v[..., 1] * a1 + v[..., 2] * a2
 
+
 METHODS = ("feather", "naive")
 DEFAULT_WIDTH = 8192
 DEFAULT_SPHERE_RADIUS_M = 10.0

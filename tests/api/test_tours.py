@@ -77,9 +77,7 @@ def test_a_tour_orders_its_stations_along_the_chainage(api, scene):
     assert st[2]["neighbours"] == {"previous": 1, "next": None}
     for s, c in zip(st, [80.0, 81.0, 82.0], strict=True):
         render = scene["renders"][STATIONS.index(c)]
-        assert np.allclose(
-            [s["position"][k] for k in "xyz"], render.truth["rig_centre"], atol=1e-4
-        )
+        assert np.allclose([s["position"][k] for k in "xyz"], render.truth["rig_centre"], atol=1e-4)
         assert s["surface"] == "cylinder" and s["coverage"] > 0.5
         assert [lv["width"] for lv in s["levels"]] == [WIDTH]
         assert s["seams"]["n_seam_pairs"] > 0
