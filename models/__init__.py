@@ -41,6 +41,7 @@ from models.scada import (
     ScadaSample,
 )
 from models.site import SITE_KINDS, Asset, ModelKeypoint, Site
+from models.tour import TOUR_STATES, Tour, TourStation
 
 __all__ = [
     "ANNOTATION_SEVERITIES",
@@ -97,4 +98,7 @@ __all__ = [
     "RigCapture",
     "RigCapturePhoto",
     "DenseReconstruction",
+    "TOUR_STATES",
+    "Tour",
+    "TourStation",
 ]

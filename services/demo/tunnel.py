@@ -49,6 +49,7 @@ def load_tunnel_site(
     if rig:
         capture_ids = load_tunnel_rig(session, storage, site)
         lines.append(f"  rig captures {capture_ids} with photos, and their dense cloud")
+        lines += load_tunnel_tour(session, storage, site, capture_ids)
     return lines
 
 
@@ -104,3 +105,23 @@ def load_tunnel_rig(
     )
     dense.run_now(session, storage, recon.id)
     return ids
+
+
+DEMO_TOUR_WIDTH = 2048  # the demo rig's photos are small; it loads at once
+
+
+def load_tunnel_tour(
+    session: Session, storage: Any, site: Site, capture_ids: list[int]
+) -> list[str]:
+    """The 360° tour over the demo rig's captures (issue 16 §2), stitched here, at once,
+    onto the site's fitted tunnel."""
+    from services.inspection import tours
+
+    if not capture_ids:
+        return []
+    tour = tours.create_tour(
+        session, None, site.id, capture_ids=list(capture_ids), width=DEMO_TOUR_WIDTH,
+        name="Demo tunnel walk (rig captures)", created_by="demo",
+    )  # fmt: skip
+    tours.build_now(session, storage, tour.id)
+    return [f"  tour {tour.id}: {len(tour.stations)} stations, /admin/tours/{tour.id}"]
