@@ -312,6 +312,13 @@ def _real_frame(index: int):  # noqa: ANN202
     return _REAL, view, _REAL.drift(view, rng)
 
 
+# The default before this change (auto: template, then nearest-edge ICP alone), same 48 frames
+# and scoring: bench/RESULTS.md's run of 2026-12-17 06:41 UTC (its code is gone, not re-run).
+REAL_PREVIOUS = (
+    "| previous default (auto with nearest-edge ICP edges), all 48 frames, run of 2026-12-17 "
+    "06:41 UTC, not re-run | 48 | 25 (52 %) | 15 (31 %) | 0 (0.0 %) | 18.7 | 1.73 | "
+    "1.09 (p90 1.44) |"
+)
 # refusals off: the answer every frame gets, so the bench can apply any thresholds to it
 _OPEN = {"min_edge_share": 0.0, "min_share_margin": -1.0, "max_rotation_std_deg": 180.0,
          "min_inlier_share": 0.0}  # fmt: skip
@@ -393,6 +400,7 @@ def real_section() -> None:
     s_def = _real_stats(rows)
     lines = [
         _real_row(f"**default (auto: template, then edges), all {n} frames**", s_def),
+        REAL_PREVIOUS,
         _real_row(f"edges, refusals off, all {n} frames", _real_stats(opened)),
         _real_row(f"default, first {len(base)} frames", _real_stats(rows[: len(base)])),
         _real_row(f"template (previous default), first {len(base)} frames", _real_stats(tpl)),
@@ -404,8 +412,8 @@ def real_section() -> None:
     # the refusal thresholds' effect on the same answers
     calib = ["| min_edge_share | min_share_margin | accepted | within 2 px | accepted wrongly |",
              "|---|---|---|---|---|"]  # fmt: skip
-    for share in (0.0, 0.45, 0.50, 0.51, 0.52, 0.525, 0.53, 0.535, 0.54):
-        for margin in (-1.0, 0.0, 0.02, 0.04):
+    for share in (0.0, 0.22, 0.23, 0.24, 0.245, 0.25, 0.255, 0.26):
+        for margin in (-1.0, 0.01, 0.02, 0.04):
             kw = {"min_edge_share": share, "min_share_margin": margin}
             q = pl.Params(**kw)
             st = _real_stats(opened, lambda r, q=q: pl.edges_refused(
@@ -438,8 +446,10 @@ drifted pose (`tests/support/sceaux.py`, Embree ray casting). Scored by the TRUE
 (px) of up to 6,000 mesh vertices the true pose sees. "Accepted" is the pipeline's own verdict;
 "accepted wrongly" an accepted answer > 5 px off or worse than the drift. CPU time is the
 localising process's `time.process_time` (cv2.setNumThreads(1)), render not counted.
-The default is `detector=auto` (template, then edges when template refuses); `method` says
-which answered. The threshold table applies `pipeline.edges_refused` to the answers of the
+The default is `detector=auto` (template, then edges when template refuses a frame its fit
+determined: `pipeline.template_hands_over`); `method` says which answered. Edges: coarse
+oriented-chamfer hypotheses and nearest-edge ICP, then moving edges along the normals and a
+camera-centre search (services/localization/edges.py). The threshold table applies `pipeline.edges_refused` to the answers of the
 run of `detector=edges` with its refusals off (a refusal does not change the answer).
 `bench/localize.py` (LOCALIZE_BENCH_PART=real), wall time {wall / 60:.1f} min.
 

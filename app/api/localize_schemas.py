@@ -60,12 +60,13 @@ class MatchingOptions(In):
     min_edge_share: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] | None = Field(
         None,
         description="edges: refuse when fewer than this share of the model edge points in view "
-        "lie within 2 px of a photo edge of their orientation at the answer (default 0.525)",
+        "have a photo edge of their orientation within 1 px along their normal at the answer "
+        "(default 0.25)",
     )
     min_share_margin: Annotated[float, Field(ge=-1, le=1, allow_inf_nan=False)] | None = Field(
         None,
         description="edges: refuse when a hypothesis ending more than 6 px away scores within "
-        "this share of the best (default 0.04): the scene does not tell the poses apart",
+        "this share of the best (default 0.02): the scene does not tell the poses apart",
     )
     debug_edges: bool | None = Field(
         None,

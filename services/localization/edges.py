@@ -4,27 +4,32 @@ gap of an untextured model.
 A grey render of a textureless mesh shares almost nothing with a photo but *where the
 geometry's edges are*: silhouettes (depth discontinuities) and creases (normal
 discontinuities). Those are read off the XYZ map, not the render's shading, lifted to 3D, and
-aligned to the photo's edges by an oriented distance transform (chamfer matching with edge
-orientation, point-to-line ICP), coarse to fine, from several hypotheses:
+aligned to the photo's edges, coarse to fine, from several hypotheses:
 
 1. model edges: Canny on the XYZ map's camera-frame normals and log-depth (the render's grey
    values are not used), each sampled pixel lifted to the world point of its nearer side, with
    its image normal direction (structure tensor of the geometry image);
-2. photo edges: Canny of the blurred grey photo at three blurs (`LEVELS`: σ = 1.5 px at half
-   resolution, then 2 and 1.2 px at full resolution), split into
-   `BINS` orientation bins mod 180°; per bin the distance transform of the photo edges of that
-   bin and its two neighbours, with the nearest edge pixel (`cv2.distanceTransformWithLabels`);
-3. hypotheses: the image shifts (±`SHIFT_RANGE` px) with the lowest truncated oriented chamfer
-   cost at the coarsest blur, each turned into a camera rotation;
-4. each hypothesis: point-to-line ICP at each blur (the nearest same-orientation photo edge of
-   every projected model point, Tukey-weighted Gauss–Newton on the distance across the model
-   edge, `dense.fit_pose` — paper 002 §4.7's reprojection error, eq. of §4.9, restricted to
-   the edge normal since an edge point fixes nothing along its edge);
-5. the best hypothesis by inlier share at the finest level, then local restarts (the fine
-   levels again from it turned ±`REFINE_STEP` px, kept while the share grows); refused
-   (pipeline) when the share is low,
-   the fit's rotation is uncertain (`dense.rotation_std_deg` of the Gauss–Newton Hessian:
-   edges all parallel), or another hypothesis ends at a different pose almost as well.
+2. photo edges, coarse: Canny of the blurred grey photo at quarter and half resolution
+   (`LEVELS`), split into `BINS` orientation bins mod 180°; per bin the distance transform
+   of the photo edges of that bin and its two neighbours, with the nearest edge pixel
+   (`cv2.distanceTransformWithLabels`);
+3. hypotheses: the image shifts (±`SHIFT_RANGE` px) with the lowest truncated oriented
+   chamfer cost at quarter resolution, each turned into a camera rotation;
+4. coarse fit of each: point-to-line ICP on the nearest same-orientation photo edge, rotation
+   only on the first levels (`fit_across`: Tukey-weighted Gauss–Newton on the distance across
+   the model edge — paper 002 §4.7's reprojection error, §4.9, restricted to the edge normal
+   since an edge point fixes nothing along its edge);
+5. fine fit of the `REFINED` best: moving edges (RAPID; Harris 1990, Drummond & Cipolla
+   2002: `normal_search`) — along each point's normal the strongest photo log-gradient
+   pointing that way, to a sub-pixel offset, then the same Gauss–Newton step, over blurs and
+   radii shrinking along `ME_STAGES`. Nearest-edge ICP stalls 1–2 px off on a textured
+   facade (a nearby parallel edge wins), the strongest gradient along the normal does not;
+6. the best by `edge_score` (share of points with a photo edge of their orientation within
+   `SCORE_PX` along the normal), then a camera-centre search (`translation_search`: a drift's
+   translation looks like a rotation, the remainder is parallax the local fit leaves) and a
+   last fine stage. Refused (pipeline) when the share is low, the fit's rotation is uncertain
+   (`dense.rotation_std_deg` of the Gauss–Newton Hessian: edges all parallel), or another
+   hypothesis ends at a different pose almost as well.
 
 The result carries the photo and model edge points at the answer (`debug`), so a UI can draw
 the overlay before and after.
@@ -39,19 +44,30 @@ import cv2
 import numpy as np
 
 from services.geometry.camera import project_points
-from services.localization import dense
 
 BINS = 12  # orientation bins over 180°; a model point looks in its bin and both neighbours
-# (reduction, photo blur σ px at that size, ICP truncation full-resolution px), coarse to fine
-LEVELS = ((2, 1.5, 16.0), (1, 2.0, 8.0), (1, 1.2, 4.0), (1, 1.2, 2.5))
-REFINE_STEP = 3.0  # px: image shifts tried around the best pose while they raise its share
+ROT_DOF, ALL_DOF = (0, 1, 2), (0, 1, 2, 3, 4, 5)  # pose parameters fitted (`fit_across`)
+# coarse nearest-edge ICP: (reduction, photo blur σ px at that size, truncation full-res px,
+# parameters fitted) — rotation only while the matches are coarse (better conditioned)
+LEVELS = ((4, 1.0, 24.0, ROT_DOF), (2, 1.5, 12.0, ROT_DOF), (2, 1.0, 6.0, ALL_DOF))
+ICP_ITERATIONS = 5  # per level
+# moving edges: (log-gradient blur σ px, normal search radius px, iterations)
+ME_STAGES = ((3.0, 8, 4), (2.0, 5, 4), (1.0, 2, 5))
+SEARCH_STAGES = ((2.0, 5, 3), (1.0, 2, 4))  # of each translation hypothesis
+TRANSLATION_STEPS = (0.02, 0.01)  # × median depth: camera-centre steps searched
+SEARCH_POINTS = 1200  # model points of the translation search (all of them at the end)
+FINE_SIGMA, SCORE_RADIUS = 1.0, 3  # the score's normal search
+ORIENT_COS = 0.85  # a photo gradient counts when within ≈ 32° of the model edge's normal
+MIN_STRENGTH = 0.02  # log-intensity gradient per px: weaker is no edge
+CONVERGED_PX = 0.05  # px: a moving-edges stage stops when its step moves no point more
+SCORE_PX = 1.0  # px: a model point "on" a photo edge for the score (the share)
 SHIFT_RANGE = 64  # px: image shifts searched for hypotheses (the drift: 1–3 % and 0.5–2°)
 SHIFT_STEP = 4
-HYPOTHESES = 4
-ICP_ITERATIONS = 4  # per level
+HYPOTHESES = 3
+REFINED = 2  # of the hypotheses after ICP (by its inlier share) refined by moving edges
 INLIER_PX = 2.0
-MATCH_PX = 3.0  # px: farthest photo edge pixel the overlay shows as a point's match
-MAX_POINTS = 1500
+MATCH_PX = 2.0  # px: farthest photo edge point the overlay shows as a point's match
+MAX_POINTS = 2500
 STEP = 4  # px: one model edge point per STEP×STEP cell
 # Canny thresholds on the Sobel of the geometry image (normals × 100, log-depth × 400)
 CREASE_LOW, CREASE_HIGH = 60, 140
@@ -225,12 +241,6 @@ def _lookup(pe: PhotoEdges, uv: np.ndarray, bins: np.ndarray):  # noqa: ANN202
     return np.where(np.isfinite(d), d, np.inf), q
 
 
-def _axes(normal: np.ndarray) -> np.ndarray:
-    """(n, 2, 2) columns: tangent, normal (dense.fit_pose's weighted axes)."""
-    tangent = np.stack([-normal[:, 1], normal[:, 0]], 1)
-    return np.stack([tangent, normal], axis=2)
-
-
 @dataclass(frozen=True)
 class Alignment:
     R: np.ndarray
@@ -240,34 +250,37 @@ class Alignment:
     residuals: np.ndarray  # (n,) across-edge distance at the answer of every model point
     hessian: np.ndarray
     rmse_px: float  # over the inliers
+    matches: np.ndarray | None = None  # (n, 2) photo edge point of each model point, NaN none
 
 
 def icp(me: ModelEdges, levels: list[PhotoEdges], K: np.ndarray, R: np.ndarray, t: np.ndarray,
-        truncations: tuple[float, ...], iterations: int = ICP_ITERATIONS) -> Alignment:  # fmt: skip
-    """Point-to-line ICP against each level in turn (module docstring 4)."""
+        truncations: tuple[float, ...], iterations: int = ICP_ITERATIONS,
+        free: tuple[tuple[int, ...], ...] | None = None,
+        ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Point-to-line ICP against each level in turn (module docstring 4): the nearest
+    same-orientation photo edge of every projected model point, Tukey-weighted Gauss–Newton
+    across the model edge; `free` per level: the pose parameters fitted (`fit_across`)."""
     bins = _bins(me.normal)
-    weights = np.tile([0.0, 1.0], (len(me.xy), 1))
-    axes = _axes(me.normal)
-    H = np.zeros((6, 6))
-    for pe, trunc in zip(levels, truncations, strict=True):
+    for k, (pe, trunc) in enumerate(zip(levels, truncations, strict=True)):
+        dof = free[k] if free is not None else ALL_DOF
         for _ in range(iterations):
             uv = project_points(me.points_world, K, R, t)
             d, q = _lookup(pe, uv, bins)
             ok = d <= trunc
             if ok.sum() < 12:
                 break
-            fit = dense.fit_pose(me.points_world[ok], q[ok], weights[ok], axes[ok], K, R, t,
-                                 scales=(trunc / 2.5,), kernel="tukey",
-                                 iterations_per_scale=1)  # fmt: skip
-            if not (np.all(np.isfinite(fit.R_cam_from_world))
-                    and np.all(np.isfinite(fit.t_cam_from_world))):  # fmt: skip
+            across = np.sum((q[ok] - uv[ok]) * me.normal[ok], axis=1)
+            fit = fit_across(me.points_world[ok], me.normal[ok], across, K, R, t,
+                             scale=trunc / 2.5, free=dof)  # fmt: skip
+            if fit is None:
                 break
-            R, t, H = fit.R_cam_from_world, fit.t_cam_from_world, fit.hessian
-    return score(me, levels[-1], K, R, t, H)
+            R, t = fit[0], fit[1]
+    return R, t
 
 
 def score(me: ModelEdges, pe: PhotoEdges, K: np.ndarray, R: np.ndarray, t: np.ndarray,
           H: np.ndarray | None = None) -> Alignment:  # fmt: skip
+    """The nearest-edge inlier share of (R, t) on one level (the ICP's own measure)."""
     uv = project_points(me.points_world, K, R, t)
     d, q = _lookup(pe, uv, _bins(me.normal))
     across = np.abs(np.sum((q - uv) * me.normal, axis=1))
@@ -279,6 +292,189 @@ def score(me: ModelEdges, pe: PhotoEdges, K: np.ndarray, R: np.ndarray, t: np.nd
     if H is None:
         H = np.zeros((6, 6))
     return Alignment(R, t, float(inl.sum() / n_in), int(inl.sum()), across, H, rmse)
+
+
+def fit_across(X: np.ndarray, normal: np.ndarray, across: np.ndarray, K: np.ndarray,
+               R: np.ndarray, t: np.ndarray, scale: float,
+               free: tuple[int, ...] = (0, 1, 2, 3, 4, 5),
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:  # fmt: skip
+    """One Tukey-weighted Gauss–Newton step (c = 2.5·`scale` px) of the point-to-line
+    error: each model point X_i should move `across`_i px along its image normal n_i
+    (paper 002 §4.9's reprojection error restricted to the edge normal). Jacobian of
+    n·π(X) for x_cam' = exp(ω)·x_cam + v: with a = nᵀ ∂π/∂x_cam, ∂/∂ω = x_cam × a,
+    ∂/∂v = a. `free`: the parameters fitted (0–2 rotation about the camera centre, 3–5
+    camera-frame translation). → (R, t, Hessian 6×6 at 1 px noise) or None if degenerate."""
+    pc = X @ R.T + t
+    z = pc[:, 2]
+    if len(z) < 6 or not np.all(z > 1e-6):
+        keep = z > 1e-6
+        if keep.sum() < 6:
+            return None
+        X, normal, across, pc, z = X[keep], normal[keep], across[keep], pc[keep], z[keep]
+    fx, fy = K[0, 0], K[1, 1]
+    nu, nv = normal[:, 0] * fx, normal[:, 1] * fy
+    a = np.stack([nu / z, nv / z, -(nu * pc[:, 0] + nv * pc[:, 1]) / z**2], axis=1)
+    J = np.concatenate([np.cross(pc, a), a], axis=1)
+    c = 2.5 * scale
+    r = np.abs(across)
+    w = np.where(r < c, (1.0 - (r / c) ** 2) ** 2, 0.0)
+    if np.count_nonzero(w) < 6:
+        return None
+    Jw = J * w[:, None]
+    H = Jw.T @ J
+    g = Jw.T @ across
+    f = list(free)
+    delta = np.zeros(6)
+    try:
+        delta[f] = np.linalg.solve(H[np.ix_(f, f)] + 1e-9 * np.eye(len(f)), g[f])
+    except np.linalg.LinAlgError:
+        return None
+    if not np.all(np.isfinite(delta)):
+        return None
+    dR = cv2.Rodrigues(delta[:3])[0]
+    return dR @ R, dR @ t + delta[3:], H
+
+
+def gradients(grey: np.ndarray, sigma: float) -> np.ndarray:
+    """Gradient (h, w, 2: x, y) of the blurred log-intensity: contrast-invariant edge
+    strength (a shadowed and a sunlit edge of the same step weigh alike)."""
+    f = cv2.GaussianBlur(np.log1p(grey.astype(np.float32)), (0, 0), sigma)
+    gx = cv2.Sobel(f, cv2.CV_32F, 1, 0, scale=0.125)
+    return np.dstack([gx, cv2.Sobel(f, cv2.CV_32F, 0, 1, scale=0.125)])
+
+
+def normal_search(me: ModelEdges, grad: np.ndarray, K: np.ndarray,
+                  R: np.ndarray, t: np.ndarray, radius: int):  # noqa: ANN201  # fmt: skip
+    """Moving edges (RAPID; Harris 1990, Drummond & Cipolla 2002): along each projected
+    model point's image normal, ±`radius` px in 1 px steps, the photo's log-gradient
+    component along that normal (bilinear); the strongest sample whose gradient points
+    along the normal (within ORIENT_COS) is the point's photo edge, its offset refined by a
+    parabola through its neighbours (sub-pixel). → (uv (n, 2) projections, offset (n,) px
+    along the normal, strength (n,), interior (n,) bool: a true peak inside the window)."""
+    grad2 = grad
+    uv = project_points(me.points_world, K, R, t)
+    n = me.normal
+    offs = np.arange(-radius, radius + 1, dtype=np.float32)
+    fin = np.all(np.isfinite(uv), axis=1)
+    base = np.where(fin[:, None], uv, -1e4).astype(np.float32) - 0.5  # pixel centres
+    maps = base[:, None, :] + offs[None, :, None] * n[:, None, :].astype(np.float32)
+    sxy = cv2.remap(grad2, maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                    borderValue=0)  # fmt: skip
+    sx, sy = sxy[..., 0], sxy[..., 1]
+    along = np.abs(sx * n[:, None, 0] + sy * n[:, None, 1])
+    resp = np.where(along * along >= ORIENT_COS**2 * (sx * sx + sy * sy), along, 0.0)
+    k = np.argmax(resp, axis=1)
+    rows = np.arange(len(k))
+    kk = np.clip(k, 1, len(offs) - 2)
+    a, b, c = resp[rows, kk - 1], resp[rows, kk], resp[rows, kk + 1]
+    den = a - 2.0 * b + c
+    safe = np.where(np.abs(den) > 1e-9, den, 1.0)
+    frac = np.where(np.abs(den) > 1e-9, np.clip(0.5 * (a - c) / safe, -0.5, 0.5), 0.0)
+    h, w = grad2.shape[:2]
+    inside = fin & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] < w) & (uv[:, 1] < h)
+    interior = inside & (k > 0) & (k < len(offs) - 1)
+    return uv, offs[kk] + frac, resp[rows, k], interior, inside
+
+
+def refine(me: ModelEdges, grads: dict[float, np.ndarray], K: np.ndarray,
+           R: np.ndarray, t: np.ndarray, stages: tuple[tuple[float, int, int], ...] = None,
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """Moving-edges alignment: at each (blur σ, search radius, iterations) of `stages`, the
+    normal search's photo edge of every point, then a Tukey-weighted Gauss–Newton step on
+    the across-edge offsets (`fit_across`, scale radius/3 px) → (R, t, Hessian)."""
+    H = np.zeros((6, 6))
+    for sigma, radius, iters in stages or ME_STAGES:
+        for _ in range(iters):
+            _, off, strength, interior, _ = normal_search(me, grads[sigma], K, R, t, radius)
+            ok = interior & (strength > MIN_STRENGTH)
+            fit = fit_across(me.points_world[ok], me.normal[ok], off[ok], K, R, t,
+                             scale=max(radius / 3.0, 0.7))  # fmt: skip
+            if fit is None:
+                break
+            moved = _motion_px(me, K, R, t, fit[0], fit[1])
+            R, t, H = fit
+            if moved < CONVERGED_PX:
+                break
+    return R, t, H
+
+
+def _motion_px(me: ModelEdges, K: np.ndarray, R0: np.ndarray, t0: np.ndarray, R1: np.ndarray,
+               t1: np.ndarray) -> float:  # fmt: skip
+    """Largest image motion (px) of a few model points between two poses."""
+    X = me.points_world[:: max(1, len(me.points_world) // 32)]
+    d = project_points(X, K, R1, t1) - project_points(X, K, R0, t0)
+    m = np.max(np.abs(d)) if len(d) else 0.0
+    return float(m) if np.isfinite(m) else float("inf")
+
+
+def edge_score(me: ModelEdges, grads: dict[float, np.ndarray],
+               K: np.ndarray, R: np.ndarray, t: np.ndarray, H: np.ndarray | None = None,
+               ) -> Alignment:  # fmt: skip
+    """The answer's measure: the share of model points in view with a photo edge of their
+    orientation (strength > MIN_STRENGTH) within SCORE_PX along their normal at σ = 1 px;
+    every point's offset is its residual (inf: none found), the inliers are those within
+    INLIER_PX."""
+    uv, off, strength, interior, inside = normal_search(me, grads[FINE_SIGMA], K, R, t,
+                                                        SCORE_RADIUS)  # fmt: skip
+    found = interior & (strength > MIN_STRENGTH)
+    across = np.where(found, np.abs(off), np.inf)
+    inl = across <= INLIER_PX
+    n_in = max(int(inside.sum()), 1)
+    rmse = float(np.sqrt(np.mean(across[inl] ** 2))) if inl.any() else float("nan")
+    q = np.where(found[:, None], uv + off[:, None] * me.normal, np.nan)
+    share = float(np.count_nonzero(across <= SCORE_PX) / n_in)
+    return Alignment(R, t, share, int(inl.sum()), across,
+                     H if H is not None else np.zeros((6, 6)), rmse, q)  # fmt: skip
+
+
+def move_centre(R: np.ndarray, t: np.ndarray, step_cam: np.ndarray, centroid_cam: np.ndarray):  # noqa: ANN201
+    """The camera centre moved by `step_cam` (camera axes) and turned so that the point
+    `centroid_cam` (camera axes) stays where it was in the image: a translation hypothesis
+    whose image effect is only the parallax (the rotation a drift's translation is mistaken
+    for is taken out)."""
+    C = -R.T @ t
+    moved = centroid_cam - step_cam
+    axis = np.cross(moved, centroid_cam)
+    s = float(np.linalg.norm(axis))
+    w = np.zeros(3) if s < 1e-12 else axis / s * math.atan2(s, float(moved @ centroid_cam))
+    Rn = cv2.Rodrigues(w)[0] @ R
+    return Rn, -Rn @ (C + R.T @ step_cam)
+
+
+def translation_search(me: ModelEdges, grads: dict, K: np.ndarray, best: Alignment
+                       ) -> Alignment:  # fmt: skip
+    """Coordinate search over the camera centre (module docstring 5): ± each camera axis by
+    TRANSLATION_STEPS × the median depth, the view turned back onto the scene
+    (`move_centre`), refined by moving edges, kept while the score grows. Rotation and
+    translation of a drift look alike in the image; the remainder is parallax, which the
+    local fit alone leaves a few px short."""
+    sub = _subsample(me, SEARCH_POINTS)
+    cur = edge_score(sub, grads, K, best.R, best.t, best.hessian)
+    for step in TRANSLATION_STEPS:
+        for _ in range(2):
+            improved = False
+            pc = sub.points_world @ cur.R.T + cur.t
+            centroid = np.median(pc, axis=0)
+            depth = float(np.median(pc[:, 2]))
+            for axis in range(3):
+                for sign in (1.0, -1.0):
+                    dc = np.zeros(3)
+                    dc[axis] = sign * step * depth
+                    R0, t0 = move_centre(cur.R, cur.t, dc, centroid)
+                    R1, t1, H = refine(sub, grads, K, R0, t0, SEARCH_STAGES)
+                    a = edge_score(sub, grads, K, R1, t1, H)
+                    if a.inlier_share > cur.inlier_share + 1e-3:
+                        cur, improved = a, True
+            if not improved:
+                break
+    return cur
+
+
+def _subsample(me: ModelEdges, count: int) -> ModelEdges:
+    if len(me.xy) <= count:
+        return me
+    k = np.linspace(0, len(me.xy) - 1, count).astype(int)
+    return ModelEdges(me.xy[k], me.points_world[k], me.normal[k], me.silhouette[k])
 
 
 def shift_hypotheses(me: ModelEdges, pe: PhotoEdges, K: np.ndarray, R: np.ndarray,
@@ -330,60 +526,57 @@ def pose_distance_px(me: ModelEdges, K: np.ndarray, a: Alignment, b: Alignment) 
 @dataclass(frozen=True)
 class Answer:
     best: Alignment | None
-    runner_up: Alignment | None  # the best hypothesis ending elsewhere (> 2 px away)
+    runner_up: Alignment | None  # the best hypothesis ending elsewhere (> 3 × INLIER_PX away)
     edges: ModelEdges
-    photo: PhotoEdges | None  # the finest level
     hypotheses: int
-    photo_edges: int = 0  # edge pixels of the photo at the finest level
+    photo_edges: int = 0  # edge pixels of the photo (Canny, the finest ICP level)
 
 
 def align(grey_photo: np.ndarray, xyz: np.ndarray, K: np.ndarray, R: np.ndarray,
           t: np.ndarray) -> Answer:  # fmt: skip
-    """Steps 1–5 of the module docstring (no refusal: that is the caller's)."""
+    """Steps 1–6 of the module docstring (no refusal: that is the caller's)."""
     me = model_edges(xyz, R, t)
     if len(me.xy) < 12:
-        return Answer(None, None, me, None, 0)
+        return Answer(None, None, me, 0)
     cache: dict[tuple[int, float], PhotoEdges] = {}
-    for scale, sigma, _ in LEVELS:
+    for scale, sigma, _, _ in LEVELS:
         if (scale, sigma) not in cache:
             cache[(scale, sigma)] = photo_edges(grey_photo, sigma, scale)
-    levels = [cache[(sc, sg)] for sc, sg, _ in LEVELS]
-    truncs = tuple(tr for _, _, tr in LEVELS)
+    levels = [cache[(sc, sg)] for sc, sg, _, _ in LEVELS]
+    truncs = tuple(lv[2] for lv in LEVELS)
+    free = tuple(lv[3] for lv in LEVELS)
+    sigmas = {sg for sg, _, _ in ME_STAGES + SEARCH_STAGES} | {FINE_SIGMA}
+    grads = {sg: gradients(grey_photo, sg) for sg in sigmas}
     shifts = shift_hypotheses(me, levels[0], K, R, t)
     if not any(np.hypot(*s) < SHIFT_STEP for s in shifts):
         shifts.append(np.zeros(2))
-    results = []
+    coarse = []
     for s in shifts:
         R0, t0 = rotate_for_shift(K, R, t, s)
-        results.append(icp(me, levels, K, R0, t0, truncs))
+        R1, t1 = icp(me, levels, K, R0, t0, truncs, free=free)
+        coarse.append(score(me, levels[-1], K, R1, t1))
+    coarse.sort(key=lambda a: -a.inlier_share)
+    results = []
+    for c in coarse[:REFINED]:
+        R2, t2, H = refine(me, grads, K, c.R, c.t)
+        results.append(edge_score(me, grads, K, R2, t2, H))
     results.sort(key=lambda a: -a.inlier_share)
-    best = results[0]
-    # local restarts: the fine levels again from the best pose turned by a few px each way,
-    # kept while the share grows (nearest-edge ICP stalls a few px short on texture)
-    fine, fine_t = levels[1:], truncs[1:]
-    for _ in range(3):
-        improved = False
-        for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1)):
-            R0, t0 = rotate_for_shift(K, best.R, best.t, REFINE_STEP * np.array([dx, dy]))
-            a = icp(me, fine, K, R0, t0, fine_t)
-            if a.inlier_share > best.inlier_share + 1e-3:
-                best, improved = a, True
-        if not improved:
-            break
+    best = translation_search(me, grads, K, results[0])
+    R3, t3, H = refine(me, grads, K, best.R, best.t, ME_STAGES[-1:])
+    best = edge_score(me, grads, K, R3, t3, H)
     runner = next((a for a in results if pose_distance_px(me, K, a, best) > 3 * INLIER_PX), None)
     n_photo = int(np.count_nonzero(levels[-1].mask))
-    return Answer(best, runner, me, levels[-1], len(results), n_photo)
+    return Answer(best, runner, me, len(results), n_photo)
 
 
 def overlay(ans: Answer, K: np.ndarray, R: np.ndarray, t: np.ndarray) -> dict[str, list]:
     """The edge overlay before and after correction, JSON-ready (px, origin at the top-left
     corner): every model edge point projected at the drifted pose (`model_before`) and at
     the answer (`model_after`), the photo edge point it is matched with at the answer
-    (`photo_match`: its nearest photo edge pixel of its orientation, null unless that lies
-    within MATCH_PX and within INLIER_PX across the edge), and whether it is a
-    silhouette (else a crease)."""
+    (`photo_match`: the normal search's edge, null unless within MATCH_PX along the
+    normal), and whether it is a silhouette (else a crease)."""
     me = ans.edges
-    if ans.best is None or ans.photo is None:
+    if ans.best is None or ans.best.matches is None:
         return {"model_before": [], "model_after": [], "photo_match": [], "silhouette": []}
 
     def pts(a: np.ndarray) -> list:
@@ -391,8 +584,7 @@ def overlay(ans: Answer, K: np.ndarray, R: np.ndarray, t: np.ndarray) -> dict[st
                 else None for x, y in a]  # fmt: skip
 
     after = project_points(me.points_world, K, ans.best.R, ans.best.t)
-    d, q = _lookup(ans.photo, after, _bins(me.normal))
-    q = np.where(((ans.best.residuals <= INLIER_PX) & (d <= MATCH_PX))[:, None], q, np.nan)
+    q = np.where((ans.best.residuals <= MATCH_PX)[:, None], ans.best.matches, np.nan)
     return {
         "model_before": pts(project_points(me.points_world, K, R, t)),
         "model_after": pts(after),

@@ -3,13 +3,16 @@
 photo + model render at the drifted pose + the render's XYZ map + K + the drifted pose →
 domain adapter → then one of two matchers:
 
-* `detector="auto"` (the default): "template" first; when it refuses the frame, "edges".
-  The template matcher is the more precise where the render looks like the photo (the
-  synthetic benchmark) and refuses real photos against untextured renders, where edges work;
+* `detector="auto"` (the default): "template" first; when it refuses the frame although
+  its fit fixed the pose (`template_hands_over`: enough matches, a certain rotation, too
+  few of them agreeing), "edges". The template matcher is the more precise where the
+  render looks like the photo (the synthetic benchmark) and refuses real photos against
+  untextured renders, where edges work;
 * `detector="edges"` (services/localization/edges.py): model-based edge
-  alignment — silhouette and crease edges of the XYZ map aligned to the photo's edges by
-  oriented distance transforms, coarse to fine, several hypotheses (works on real photos
-  against untextured renders: bench/localize.py's Sceaux section);
+  alignment — silhouette and crease edges of the XYZ map aligned to the photo's edges,
+  coarse (oriented distance transforms, several hypotheses) to fine (moving edges along
+  the normals, a camera-centre search) (real photos against untextured renders:
+  bench/localize.py's Sceaux section);
 * `detector="template"` (services/localization/dense.py): render edge points
   lifted through the XYZ map, found in the photo by normalised cross-correlation in windows
   around their predicted positions, coarse to fine, with a robust weighted pose fit;
@@ -43,7 +46,7 @@ DEFAULT_ADAPTER = "none"  # of edges and template: they build their own gradient
 DESCRIPTOR_ADAPTER = "gradient"  # of the descriptor detectors (the best of them for KAZE)
 DEFAULT_ESTIMATOR = "p3p"  # of the descriptor detectors; edges and template fit their own
 # edges' refusal thresholds, calibrated on the Sceaux photos with seeded drifts (bench)
-EDGE_MIN_SHARE, EDGE_MIN_MARGIN = 0.525, 0.04
+EDGE_MIN_SHARE, EDGE_MIN_MARGIN = 0.25, 0.02
 
 
 @dataclass(frozen=True)
@@ -76,8 +79,8 @@ class Params:
     # …nor is one where fewer than this share of the fine matches agree with the fitted pose
     # (a pose locked on to the wrong one of repeated bays leaves a quarter or more astray)
     min_inlier_share: float = 0.75
-    # edges: refuse when fewer than this share of the model edge points in view lie within
-    # 2 px of a photo edge of their orientation at the answer…
+    # edges: refuse when fewer than this share of the model edge points in view have a photo
+    # edge of their orientation within 1 px along their normal at the answer…
     min_edge_share: float = EDGE_MIN_SHARE
     # …or when a hypothesis ending elsewhere (> 6 px away) scores within this of the best
     min_share_margin: float = EDGE_MIN_MARGIN
@@ -262,7 +265,7 @@ def _localize(
         first = _localize_template(g_photo, g_render, xyz, K, R_cam_from_world,
                                    t_cam_from_world, p, t0, t1, lap, timings)  # fmt: skip
         first.method = "template"
-        if first.status == "ok":
+        if first.status == "ok" or not template_hands_over(first, p):
             return first
         t1 = time.perf_counter()
         second = _localize_edges(g_photo, xyz, K, R_cam_from_world, t_cam_from_world, p, t0,
@@ -504,10 +507,10 @@ def _localize_edges(
         return Result("insufficient_matches", R0, tv0, None, None, 0, 0, elapsed_ms=(
             time.perf_counter() - t0) * 1000.0, timings_ms=timings, **counts)  # fmt: skip
     inl = np.flatnonzero(best.residuals <= edges_mod.INLIER_PX)
-    before = edges_mod.score(ans.edges, ans.photo, K, R0, tv0)
     # RMSE before (paper 002 §4.9) over the answer's inliers: their distance across the edge
-    # to the photo edge point each is matched with at the drifted pose
-    rb = before.residuals[inl]
+    # to the photo edge point each is matched with, at the drifted pose
+    uv0 = project_points(ans.edges.points_world[inl], K, R0, tv0)
+    rb = np.abs(np.sum((best.matches[inl] - uv0) * ans.edges.normal[inl], axis=1))
     rb = rb[np.isfinite(rb)]
     rmse_b = float(np.sqrt(np.mean(np.minimum(rb, 1e3) ** 2))) if len(rb) else None
     std = dense.rotation_std_deg(best.hessian)
@@ -523,6 +526,18 @@ def _localize_edges(
         timings_ms=timings, rotation_std_deg=std if np.isfinite(std) else None,
         edge_share=best.inlier_share, edge_margin=margin, edges=overlay, **counts,
     )  # fmt: skip
+
+
+def template_hands_over(result: Result, p: Params) -> bool:
+    """`detector="auto"`: whether the template matcher's refusal goes on to edges. Only when
+    it found the scene's structure (at least `min_inliers` fine matches) and its fit fixed
+    the pose (rotation uncertainty within `max_rotation_std_deg`) but too few of its matches
+    agreed: the appearance gap of a photo against an untextured render. A refusal because
+    the visible geometry does not fix the pose (edges all parallel), or because nothing
+    matched, is final: edge alignment sees the same geometry, and on the synthetic walk
+    answered such frames wrongly (bench/localize.py)."""
+    std = result.rotation_std_deg
+    return result.matches >= p.min_inliers and std is not None and std <= p.max_rotation_std_deg
 
 
 def edges_refused(finite: bool, inliers: int, share: float, rotation_std_deg: float,
