@@ -134,10 +134,24 @@ def test_a_view_that_does_not_fix_the_pose_is_refused_not_answered_wrongly():
     assert r.status == "insufficient_matches"
     assert r.rotation_std_deg is None or r.rotation_std_deg > 0.25
     np.testing.assert_array_equal(r.R_cam_from_world, f.R_drifted)
-    # the default (auto) then tries edges, which refuses it too (hypotheses too close)
+    # the default (auto) keeps that refusal: the geometry does not fix the pose, so edges,
+    # seeing the same geometry, are not asked (pipeline.template_hands_over)
     r = pipeline.localize(fp.photo, fp.render, fp.xyz, fp.K, f.R_drifted, f.t_drifted)
-    assert r.status == "insufficient_matches" and r.method == "edges"
+    assert r.status == "insufficient_matches" and r.method == "template"
     np.testing.assert_array_equal(r.R_cam_from_world, f.R_drifted)
+
+
+def test_auto_hands_over_to_edges_only_when_the_template_fit_fixed_the_pose():
+    p = pipeline.Params()
+
+    def refused(matches: int, std: float | None) -> pipeline.Result:
+        return pipeline.Result("insufficient_matches", np.eye(3), np.zeros(3), None, None, 0,
+                               matches, matches, 0, 0, 0.0, rotation_std_deg=std)  # fmt: skip
+
+    assert pipeline.template_hands_over(refused(200, 0.12), p)  # matches disagree: real photos
+    assert not pipeline.template_hands_over(refused(200, 0.30), p)  # parallel edges only
+    assert not pipeline.template_hands_over(refused(200, None), p)
+    assert not pipeline.template_hands_over(refused(p.min_inliers - 1, 0.05), p)  # nothing matched
 
 
 def test_alignment_score_is_highest_at_the_true_pose():

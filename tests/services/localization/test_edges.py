@@ -6,10 +6,12 @@ from __future__ import annotations
 
 import json
 
+import cv2
 import numpy as np
 import pytest
 
-from services.localization import edges, pipeline
+from services.geometry.camera import camera_center, project_points, rotation_angle_deg
+from services.localization import dense, edges, pipeline
 from tests.support import localization as L
 from tests.support import sceaux
 
@@ -17,9 +19,9 @@ needs_data = pytest.mark.skipif(
     not sceaux.available(), reason="../shared/data/sceaux-mesh (real Sceaux photos) is absent"
 )
 EDGES = pipeline.Params(detector="edges")
-# (seed, photo): seeded drifts the bench's ≈ 40 % within-2-px share includes, one per photo
-# where possible (bench/RESULTS.md "Localization on real photos" has the share over many)
-LOCALISED = ((3, 2), (1, 2), (3, 1), (4, 2))
+# the refusals off: the answer itself, whatever its verdict
+OPEN = pipeline.Params(detector="edges", min_edge_share=0.0, min_share_margin=-1.0,
+                       max_rotation_std_deg=180.0)  # fmt: skip
 
 
 def _drifted(seed: int, k: int) -> sceaux.Drifted:
@@ -28,17 +30,102 @@ def _drifted(seed: int, k: int) -> sceaux.Drifted:
 
 
 @needs_data
-@pytest.mark.parametrize(("seed", "k"), LOCALISED)
-def test_real_drifted_frames_are_localised_within_2_px(seed, k):
+@pytest.mark.parametrize("k", [0, 2])
+def test_moving_edges_hold_the_true_pose_of_a_real_photo(k):
+    # the fine stage's own precision: started at the true pose, it stays within 1 px (bench
+    # frames: 0.3-0.55 px; nearest-edge ICP drifts to a median 1.6 px from there)
     sc = sceaux.scene()
-    d = _drifted(seed, k)
+    d = _drifted(0, k)
+    v = d.view
+    me = edges.model_edges(d.xyz, d.R, d.t)
+    grey = cv2.cvtColor(v.photo, cv2.COLOR_RGB2GRAY)
+    grads = {s: edges.gradients(grey, s) for s in (2.0, 1.0)}
+    R, t, H = edges.refine(me, grads, v.K, v.R, v.t, ((2.0, 5, 4), (1.0, 2, 5)))
+    assert sc.true_rmse_px(v, R, t) < 1.0
+    assert edges.edge_score(me, grads, v.K, R, t).inlier_share > 0.2
+
+
+@needs_data
+@pytest.mark.parametrize("k", [1, 3])
+def test_a_real_drifted_frame_is_brought_closer(k):
+    # one seeded drift per photo (not chosen): the answer, refusals off, is at least twice as
+    # close to the truth as the drift (bench: 46 of 48 frames)
+    sc = sceaux.scene()
+    d = _drifted(0, k)
     v = d.view
     assert d.rmse_before_px > 5.0 and 0.5 <= d.drift_deg <= 2.0 and 0.01 <= d.drift_share <= 0.03
-    r = pipeline.localize(v.photo, d.render, d.xyz, v.K, d.R, d.t, EDGES)
+    r = pipeline.localize(v.photo, d.render, d.xyz, v.K, d.R, d.t, OPEN)
     assert r.status == "ok"
-    assert sc.true_rmse_px(v, r.R_cam_from_world, r.t_cam_from_world) < 2.0
-    assert r.edge_share is not None and r.edge_share >= EDGES.min_edge_share
+    assert sc.true_rmse_px(v, r.R_cam_from_world, r.t_cam_from_world) < 0.5 * d.rmse_before_px
+    assert r.edge_share is not None and 0.0 < r.edge_share < 1.0
     assert r.rmse_after_px is not None and r.rmse_after_px < r.rmse_before_px
+
+
+def _line_camera():  # noqa: ANN202
+    K = np.array([[200.0, 0, 80], [0, 200.0, 60], [0, 0, 1]])
+    return K, np.eye(3), np.zeros(3)
+
+
+def test_normal_search_finds_a_step_edge_to_a_tenth_of_a_pixel():
+    K, R, t = _line_camera()
+    # a vertical step between pixel columns 89 and 90: at x = 90 px (origin at the top-left
+    # corner), sub-pixel on the blurred ramp. Low contrast: the log-gradient's peak sits
+    # toward the dark side of a strong step (≈ 0.3 px for 60 → 180 at these blurs)
+    x_edge = 90.0
+    xs = np.arange(160) + 0.5
+    img = np.where(xs < x_edge, 100.0, 112.0)[None, :].repeat(120, 0)
+    img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 1.0)
+    u0 = np.array([87.5, 88.0, 91.0, 92.6])  # model points near the line, off by −2.5…+2.6 px
+    v0 = np.array([30.0, 50.0, 70.0, 90.0])
+    X = np.stack([(u0 - K[0, 2]) / K[0, 0], (v0 - K[1, 2]) / K[1, 1], np.ones(4)], 1) * 5.0
+    me = edges.ModelEdges(np.stack([u0, v0], 1), X, np.tile([1.0, 0.0], (4, 1)),
+                          np.zeros(4, bool))  # fmt: skip
+    uv, off, strength, interior, inside = edges.normal_search(
+        me, edges.gradients(img, 1.0), K, R, t, 4
+    )
+    assert interior.all() and inside.all() and np.all(strength > edges.MIN_STRENGTH)
+    np.testing.assert_allclose(uv[:, 0] + off, x_edge, atol=0.1)
+    # a normal across the edge's direction sees no edge of its orientation
+    me_wrong = edges.ModelEdges(me.xy, X, np.tile([0.0, 1.0], (4, 1)), me.silhouette)
+    _, _, strength, _, _ = edges.normal_search(me_wrong, edges.gradients(img, 1.0), K, R, t, 4)
+    assert np.all(strength < edges.MIN_STRENGTH)
+
+
+def test_fit_across_recovers_a_pose_from_across_edge_offsets_only():
+    rng = np.random.default_rng(3)
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    X = rng.uniform([-2, -1.5, 6], [2, 1.5, 10], (300, 3))
+    ang = rng.uniform(0, np.pi, 300)
+    normal = np.stack([np.cos(ang), np.sin(ang)], 1)
+    R_true = cv2.Rodrigues(np.array([0.01, -0.015, 0.005]))[0]
+    t_true = np.array([0.05, -0.03, 0.1])
+    target = project_points(X, K, R_true, t_true)
+    R, t = np.eye(3), np.zeros(3)
+    for _ in range(6):
+        across = np.sum((target - project_points(X, K, R, t)) * normal, axis=1)
+        R, t, H = edges.fit_across(X, normal, across, K, R, t, scale=40.0)
+    np.testing.assert_allclose(R, R_true, atol=1e-6)
+    np.testing.assert_allclose(t, t_true, atol=1e-5)
+    assert 0.0 < dense.rotation_std_deg(H) < 0.25  # 300 points in all orientations fix it
+    # rotation only: the camera centre stays where it was
+    across = np.sum((target - project_points(X, K, np.eye(3), np.zeros(3))) * normal, axis=1)
+    R1, t1, _ = edges.fit_across(X, normal, across, K, np.eye(3), np.zeros(3), 40.0,
+                                 free=edges.ROT_DOF)  # fmt: skip
+    np.testing.assert_allclose(camera_center(R1, t1), 0.0, atol=1e-12)
+    assert rotation_angle_deg(R1, np.eye(3)) > 0.3
+
+
+def test_move_centre_moves_the_camera_and_keeps_the_scene_centre_in_place():
+    R = cv2.Rodrigues(np.array([0.1, 0.2, -0.05]))[0]
+    t = np.array([0.3, -0.2, 4.0])
+    centroid = np.array([0.2, -0.1, 9.0])  # camera axes
+    step = np.array([0.18, 0.0, -0.09])
+    R1, t1 = edges.move_centre(R, t, step, centroid)
+    np.testing.assert_allclose(camera_center(R1, t1), camera_center(R, t) + R.T @ step, atol=1e-12)
+    X = R.T @ (centroid - t)  # the same world point, seen from both
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    np.testing.assert_allclose(project_points(X[None], K, R1, t1),
+                               project_points(X[None], K, R, t), atol=1e-9)  # fmt: skip
 
 
 @needs_data
@@ -53,9 +140,10 @@ def test_a_frame_the_scene_does_not_fix_is_refused():
     other = _drifted(0, 2)
     r = pipeline.localize(v.photo, other.render, other.xyz, v.K, other.R, other.t, EDGES)
     assert r.status == "insufficient_matches"
-    # the default (auto) falls back to edges when the template matcher refuses, and refuses too
+    # the default (auto): the template matcher finds nothing in a blank photo, and that
+    # refusal stands
     r = pipeline.localize(blank, d.render, d.xyz, v.K, d.R, d.t, pipeline.Params())
-    assert r.status == "insufficient_matches" and r.method == "edges"
+    assert r.status == "insufficient_matches" and r.method == "template"
 
 
 @needs_data
