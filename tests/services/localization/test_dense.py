@@ -198,12 +198,20 @@ def test_frames_the_shift_prior_misled_are_now_localised(index):
     assert r.alignment_score is not None and r.alignment_score > 0.4
 
 
-def test_a_fit_most_matches_disagree_with_is_refused():
-    # frame 122: repeated corridor bays; the best prior's pose is 1.6° off with a confident
+def test_a_fit_most_matches_disagree_with_is_refused_and_handed_to_edges():
+    # frame 122: repeated corridor bays; template's best prior pose is 1.6° off with a confident
     # rotation, but a third of its fine matches are not inliers
     fp = _benchmark_frame(122)
     f = fp.frame
-    r = pipeline.localize(fp.photo, fp.render, fp.xyz, fp.K, f.R_drifted, f.t_drifted)
+    template = pipeline.Params(detector="template")
+    r = pipeline.localize(fp.photo, fp.render, fp.xyz, fp.K, f.R_drifted, f.t_drifted, template)
     assert r.status == "insufficient_matches"
     assert r.inliers < 0.75 * r.matches
     np.testing.assert_array_equal(r.R_cam_from_world, f.R_drifted)
+    # its fit fixed the pose, so the default (auto) hands the frame to edges, which land on
+    # the true pose (measured 0.18° off from a 4.3° drift)
+    assert pipeline.template_hands_over(r, template)
+    r = pipeline.localize(fp.photo, fp.render, fp.xyz, fp.K, f.R_drifted, f.t_drifted)
+    assert r.status == "ok" and r.method == "edges"
+    assert rotation_angle_deg(f.R_drifted, f.R_true) > 2.0
+    assert rotation_angle_deg(r.R_cam_from_world, f.R_true) < 0.5
