@@ -57,7 +57,10 @@ def generate(path: str, n: int) -> dict:
 
     t0, c0 = time.perf_counter(), _cpu_all()
     distinct = int(os.environ.get("BENCH_STREAM_DISTINCT", "0")) or None
-    truth = write_tunnel_las(Path(path), n, seed=42, compress=True, distinct_chunks=distinct)
+    workers = int(os.environ.get("BENCH_STREAM_GEN_WORKERS", "2"))
+    truth = write_tunnel_las(
+        Path(path), n, seed=42, compress=True, distinct_chunks=distinct, workers=workers
+    )
     return {
         "gen_wall_s": time.perf_counter() - t0,
         "gen_cpu_s": _cpu_all() - c0,

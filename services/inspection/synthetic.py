@@ -302,6 +302,15 @@ def make_rig_capture(
     )
 
 
+def _tunnel_chunk(args: tuple[int, dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+    """One chunk of `write_tunnel_las` (a worker's share): local points (float64), colours,
+    confidence and the truth."""
+    m, kw = args
+    offset = kw.pop("offset")
+    t = make_tunnel(m, **kw)
+    return t.points - offset, t.colors, t.confidence, t.truth
+
+
 def write_tunnel_las(
     path: Any,
     n_points: int,
@@ -319,51 +328,65 @@ def write_tunnel_las(
     slope: float = 0.004,
     seed: int = 0,
     distinct_chunks: int | None = None,
+    workers: int = 1,
 ) -> dict:
     """The tunnel of `make_tunnel` written to LAS/LAZ `chunk_points` at a time (issue 17: a
     402 M-point cloud is never held): each chunk is an independent draw from the same
     distribution (its own seed from `seed`), so any prefix is a uniform sample. The file's
     offset is the origin's floor minus the tunnel's reach. `distinct_chunks`: draw only that
     many chunks and write them again in turn (a cheap cloud of any size for a benchmark: the
-    same distribution, each point repeated). Returns the truth."""
+    same distribution, each point repeated). `workers` > 1 draws the chunks on that many
+    processes (the same file as one process writes: each chunk has its own seed). Returns the
+    truth."""
     from services.inspection import point_io
 
     reach = length_m + 2 * radius_m
     offset = np.floor(np.asarray(origin, dtype=np.float64)) - np.array([reach, reach, reach])
     seeds = np.random.SeedSequence(seed).spawn(max(1, math.ceil(n_points / chunk_points)))
+    sizes = [min(chunk_points, n_points - i * chunk_points) for i in range(len(seeds))]
+    n_draw = min(len(seeds), distinct_chunks) if distinct_chunks else len(seeds)
+    kw = {
+        "length_m": length_m,
+        "radius_m": radius_m,
+        "noise_mm": noise_mm,
+        "outlier_ratio": outlier_ratio,
+        "curve_radius_m": curve_radius_m,
+        "defects": defects,
+        "origin": origin,
+        "azimuth_deg": azimuth_deg,
+        "slope": slope,
+        "offset": offset,
+    }
+    tasks = [(sizes[i], {**kw, "seed": int(seeds[i].generate_state(1)[0])}) for i in range(n_draw)]
     truth: dict = {}
-    with point_io.LasWriter(
-        path, offset, colors=True, confidence=True, intensity=False, extra={}, compress=compress
-    ) as writer:
-        done = 0
-        drawn: list[Any] = []
-        for i, ss in enumerate(seeds):
-            m = min(chunk_points, n_points - done)
-            if m <= 0:
-                break
-            if distinct_chunks and i >= distinct_chunks:
-                t = drawn[i % distinct_chunks]
-                writer.write(
-                    t.points[:m] - offset, colors=t.colors[:m], confidence=t.confidence[:m]
-                )
-                done += m
-                continue
-            t = make_tunnel(
-                m,
-                length_m=length_m,
-                radius_m=radius_m,
-                noise_mm=noise_mm,
-                outlier_ratio=outlier_ratio,
-                curve_radius_m=curve_radius_m,
-                defects=defects,
-                origin=origin,
-                azimuth_deg=azimuth_deg,
-                slope=slope,
-                seed=int(ss.generate_state(1)[0]),
-            )
-            writer.write(t.points - offset, colors=t.colors, confidence=t.confidence)
-            truth = t.truth
-            done += m
-            if distinct_chunks:
-                drawn.append(t)
+    pool = None
+    if workers > 1 and n_draw > 1:
+        import multiprocessing as mp
+
+        pool = mp.get_context("spawn").Pool(workers)
+        drawn_iter = pool.imap(_tunnel_chunk, tasks)
+    else:
+        drawn_iter = map(_tunnel_chunk, tasks)
+    try:
+        with point_io.LasWriter(
+            path,
+            offset,
+            colors=True,
+            confidence=True,
+            intensity=False,
+            extra={},
+            compress=compress,
+        ) as writer:
+            drawn: list[Any] = []
+            for i, m in enumerate(sizes):
+                if i < n_draw:
+                    local, colors, confidence, truth = next(drawn_iter)
+                    if distinct_chunks:
+                        drawn.append((local, colors, confidence))
+                else:
+                    local, colors, confidence = drawn[i % distinct_chunks]
+                writer.write(local[:m], colors=colors[:m], confidence=confidence[:m])
+    finally:
+        if pool is not None:
+            pool.terminate()
     return truth
