@@ -233,14 +233,30 @@ class ChunkSource:
     header_offset: np.ndarray | None
     chunk_points: int
 
-    def chunks(self) -> Iterator[Chunk]:
+    def chunks(
+        self, start: int = 0, stop: int | None = None, *, coordinates_only: bool = False
+    ) -> Iterator[Chunk]:
+        """The points `[start, stop)` in chunks (a point range: LAS/LAZ seek to it, LAZ
+        through its chunk table; PLY maps it; E57 scans cannot seek, so an E57 source is read
+        whole: `seekable`). `coordinates_only`: xyz and confidence are all the caller needs
+        (a LAZ file then decompresses only those layers: lazrs' selective decompression;
+        colours and intensity come back None)."""
         fmt = self.info.format
+        stop = self.info.n_points if stop is None else min(stop, self.info.n_points)
         if fmt == "ply":
-            yield from _iter_ply(self.path, self.chunk_points)
+            yield from _iter_ply(self.path, self.chunk_points, start, stop)
         elif fmt == "e57":
+            if start != 0 or stop != self.info.n_points:
+                raise ValueError("an E57 source is read whole (its scans cannot seek)")
             yield from _iter_e57(self.path, self.chunk_points)
         else:
-            yield from _iter_las(self.path, fmt, self.chunk_points)
+            yield from _iter_las(
+                self.path, fmt, self.chunk_points, start, stop, coordinates_only=coordinates_only
+            )
+
+    @property
+    def seekable(self) -> bool:
+        return self.info.format != "e57"
 
 
 def local_offset(header_offset: np.ndarray | None, first: np.ndarray) -> np.ndarray:
@@ -301,7 +317,9 @@ def _finite(xyz: np.ndarray) -> np.ndarray:
     return xyz
 
 
-def _iter_ply(path: Path, chunk_points: int) -> Iterator[Chunk]:
+def _iter_ply(
+    path: Path, chunk_points: int, start: int = 0, stop: int | None = None
+) -> Iterator[Chunk]:
     info = _inspect_ply(path)
     header = _ply_header(path)
     props = header.elements[0][2]
@@ -317,7 +335,10 @@ def _iter_ply(path: Path, chunk_points: int) -> Iterator[Chunk]:
         confidence = block[conf].astype(np.float32) if conf is not None else None
         return Chunk(_finite(xyz), colors, confidence, None)
 
+    stop = info.n_points if stop is None else stop
     if header.encoding == "ascii":
+        if start != 0 or stop != info.n_points:
+            raise ValueError("an ASCII PLY file is read whole")
         dtype = np.dtype([(n, "f8") for n in names])
         with open(path, "rb") as f:
             f.seek(header.header_bytes)
@@ -343,8 +364,8 @@ def _iter_ply(path: Path, chunk_points: int) -> Iterator[Chunk]:
     dtype = _ply_vertex_dtype(header)
     data = np.memmap(path, dtype=dtype, mode="r", offset=header.header_bytes, shape=info.n_points)
     try:
-        for i in range(0, info.n_points, chunk_points):
-            yield take(np.asarray(data[i : i + chunk_points]))
+        for i in range(start, stop, chunk_points):
+            yield take(np.asarray(data[i : min(i + chunk_points, stop)]))
     finally:
         del data
 
@@ -395,30 +416,54 @@ def _las_header_offset(path: Path) -> np.ndarray | None:
     return np.floor(mins) if np.all(np.isfinite(mins)) else None
 
 
-def _iter_las(path: Path, fmt: str, chunk_points: int) -> Iterator[Chunk]:
+def _iter_las(
+    path: Path,
+    fmt: str,
+    chunk_points: int,
+    start: int = 0,
+    stop: int | None = None,
+    *,
+    coordinates_only: bool = False,
+) -> Iterator[Chunk]:
     import laspy
 
     info = _inspect_las(path, fmt)
-    # lazrs decompresses a LAZ file's chunks on every core
-    backend = laspy.LazBackend.LazrsParallel if fmt == "laz" else None
-    with laspy.open(path, laz_backend=backend) as reader:
+    stop = info.n_points if stop is None else stop
+    # one decompressing thread: the pipelines spread point ranges over processes instead
+    # (lazrs' parallel backend decodes a whole read at once, which costs memory and gains
+    # nothing once every core has a range)
+    backend = laspy.LazBackend.Lazrs if fmt == "laz" else None
+    kwargs: dict[str, Any] = {}
+    if fmt == "laz" and coordinates_only:
+        sel = laspy.DecompressionSelection
+        kwargs["decompression_selection"] = sel.XY_RETURNS_CHANNEL | sel.Z | sel.ALL_EXTRA_BYTES
+    with laspy.open(path, laz_backend=backend, **kwargs) as reader:
         header = reader.header
         extra = [d.name for d in header.point_format.extra_dimensions]
         conf = _confidence_name(extra)
         scales = np.asarray(header.scales, dtype=np.float64)
         offsets = np.asarray(header.offsets, dtype=np.float64)
         try:
-            for chunk in reader.chunk_iterator(chunk_points):
+            if start:
+                reader.seek(start)
+            left = stop - start
+            while left > 0:
+                chunk = reader.read_points(min(chunk_points, left))
+                if len(chunk) == 0:
+                    raise _bad(f"the {fmt.upper()} file ends before its header's point count")
+                left -= len(chunk)
                 # integers × scale + header offset, in float64, before the local shift
                 xyz = np.stack([chunk.X, chunk.Y, chunk.Z], axis=1).astype(np.float64)
                 xyz = xyz * scales + offsets
                 colors = (
                     np.stack([_to_uint8(np.asarray(chunk[c])) for c in ("red", "green", "blue")], 1)
-                    if info.has_color
+                    if info.has_color and not coordinates_only
                     else None
                 )
                 confidence = np.asarray(chunk[conf], dtype=np.float32) if conf else None
-                intensity = np.asarray(chunk.intensity, dtype=np.uint16)
+                intensity = (
+                    None if coordinates_only else np.asarray(chunk.intensity, dtype=np.uint16)
+                )
                 yield Chunk(_finite(xyz), colors, confidence, intensity)
         except InvalidInput:
             raise
@@ -697,7 +742,9 @@ def write_las(
 
 class LasWriter:
     """A LAS 1.4 / LAZ file written chunk by chunk (the streamed export): the same layout as
-    `write_las`, records appended with `write(...)`; LAZ chunks compress on every core."""
+    `write_las`, records appended with `write(...)`; LAZ chunks compress on every core unless
+    `parallel=False`. A LAZ file's chunks hold LAZ_CHUNK_POINTS points each (the last one
+    fewer), so files of whole chunks can be joined (`join_las`)."""
 
     def __init__(
         self,
@@ -710,6 +757,7 @@ class LasWriter:
         extra: dict[str, Any],
         compress: bool = False,
         scale: float = 0.0001,
+        parallel: bool = True,
     ) -> None:
         import laspy
 
@@ -723,7 +771,12 @@ class LasWriter:
         self.header.add_extra_dims(
             [laspy.ExtraBytesParams(name=n, type=np.dtype(t)) for n, t in names.items()]
         )
-        backend = laspy.LazBackend.LazrsParallel if compress else None
+        # parallel=False where the caller already keeps every core busy (one range each)
+        backend = (
+            (laspy.LazBackend.LazrsParallel if parallel else laspy.LazBackend.Lazrs)
+            if compress
+            else None
+        )
         self._writer = laspy.open(
             path, mode="w", header=self.header, do_compress=compress, laz_backend=backend
         )
@@ -766,3 +819,98 @@ class LasWriter:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+# ------------------------------------------------------------------------------ joining
+
+LAZ_CHUNK_POINTS = 50_000  # laspy/lazrs' default LAZ chunk size (the writers use it)
+_HDR_LEGACY_COUNT = 107  # u32, then 5 × u32 by return
+_HDR_BOUNDS = 179  # max x, min x, max y, min y, max z, min z (f64)
+_HDR_EVLRS = 235  # u64 start of the first EVLR, u32 their number
+_HDR_COUNT = 247  # u64, then 15 × u64 by return
+
+
+def _copy_range(src: Any, dst: Any, start: int, length: int) -> None:
+    src.seek(start)
+    left = length
+    while left > 0:
+        block = src.read(min(left, 1 << 24))
+        if not block:
+            raise _bad("a part of the export ends early")
+        dst.write(block)
+        left -= len(block)
+
+
+def join_las(parts: list[Path], out: Path) -> int:
+    """One LAS 1.4 / LAZ file from parts written by `LasWriter` with the same header (the
+    streamed export, one part per point range, in order): the header's counts and bounds
+    summed, the point records (LAS) or the compressed chunks and their chunk table (LAZ, every
+    part but the last made of whole LAZ_CHUNK_POINTS chunks: LAZ 1.4 chunks are decoded
+    independently, so they can be moved as they are). Returns the number of points."""
+    import laspy
+    import lazrs
+
+    heads = []
+    for part in parts:
+        with laspy.open(part) as reader:
+            h = reader.header
+            n = int(h.point_count)
+            if h.number_of_evlrs:
+                raise ValueError(f"{part}: EVLRs are not joined")
+            vlr = h.vlrs.get("LasZipVlr")
+            heads.append(
+                {
+                    "path": part,
+                    "n": n,
+                    "start": int(h.offset_to_point_data),
+                    "mins": np.asarray(h.mins, np.float64),
+                    "maxs": np.asarray(h.maxs, np.float64),
+                    "laz": bool(vlr),
+                    "vlr": lazrs.LazVlr(vlr[0].record_data_bytes()) if vlr else None,
+                }
+            )
+    heads = [h for h in heads if h["n"] > 0] or heads[:1]
+    if not heads:
+        raise ValueError("nothing to join")
+    first = heads[0]
+    with open(first["path"], "rb") as f:
+        header = bytearray(f.read(first["start"]))
+    laz = first["laz"]
+    for h in heads[:-1]:
+        if laz and h["n"] % LAZ_CHUNK_POINTS:
+            raise ValueError(f"{h['path']}: {h['n']} points are not whole LAZ chunks")
+    total = sum(h["n"] for h in heads)
+    mins = np.min([h["mins"] for h in heads], axis=0)
+    maxs = np.max([h["maxs"] for h in heads], axis=0)
+    legacy = struct.unpack_from("<I", header, _HDR_LEGACY_COUNT)[0]
+    struct.pack_into("<I", header, _HDR_LEGACY_COUNT, total if legacy and total < 1 << 32 else 0)
+    struct.pack_into("<5I", header, _HDR_LEGACY_COUNT + 4, *([0] * 5))
+    struct.pack_into(
+        "<6d", header, _HDR_BOUNDS, maxs[0], mins[0], maxs[1], mins[1], maxs[2], mins[2]
+    )
+    struct.pack_into("<QI", header, _HDR_EVLRS, 0, 0)
+    struct.pack_into("<Q", header, _HDR_COUNT, total)
+    struct.pack_into("<15Q", header, _HDR_COUNT + 8, *([0] * 15))
+    with open(out, "wb") as dst:
+        dst.write(header)
+        if not laz:
+            for h in heads:
+                with open(h["path"], "rb") as src:
+                    record = (os.path.getsize(h["path"]) - h["start"]) // max(h["n"], 1)
+                    _copy_range(src, dst, h["start"], h["n"] * record)
+            return total
+        dst.write(struct.pack("<q", -1))  # the chunk table's offset, patched below
+        table: list[tuple[int, int]] = []
+        for h in heads:
+            with open(h["path"], "rb") as src:
+                src.seek(h["start"])
+                chunks = lazrs.read_chunk_table(src, h["vlr"])
+                src.seek(h["start"])
+                (table_at,) = struct.unpack("<q", src.read(8))
+                _copy_range(src, dst, h["start"] + 8, table_at - h["start"] - 8)
+            table += [(int(c), int(b)) for c, b in chunks]
+        table_offset = dst.tell()
+        lazrs.write_chunk_table(dst, table, first["vlr"])
+        dst.seek(first["start"])
+        dst.write(struct.pack("<q", table_offset))
+    return total
