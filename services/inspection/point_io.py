@@ -841,6 +841,25 @@ def _copy_range(src: Any, dst: Any, start: int, length: int) -> None:
         left -= len(block)
 
 
+def _extra_stats_at(header: bytes) -> list[tuple[int, str]]:
+    """Where the ExtraBytes VLR keeps each dimension's min and max in a header (offset of the
+    min, struct code of the value), for the dimensions that set them (LAS 1.4 R15 §2.5.2)."""
+    at = struct.unpack_from("<H", header, 94)[0]
+    out: list[tuple[int, str]] = []
+    for _ in range(struct.unpack_from("<I", header, 100)[0]):
+        user = header[at + 2 : at + 18].rstrip(b"\0")
+        record_id, length = struct.unpack_from("<HH", header, at + 18)
+        data = at + 54
+        if user == b"LASF_Spec" and record_id == 4:
+            for j in range(data, data + length - 191, 192):
+                kind, options = header[j + 2], header[j + 3]
+                code = "d" if kind in (9, 10) else ("Q" if kind % 2 else "q")
+                if options & 0b110 == 0b110 and 1 <= kind <= 10:
+                    out.append((j + 64, code))
+        at = data + length
+    return out
+
+
 def join_las(parts: list[Path], out: Path) -> int:
     """One LAS 1.4 / LAZ file from parts written by `LasWriter` with the same header (the
     streamed export, one part per point range, in order): the header's counts and bounds
@@ -873,8 +892,16 @@ def join_las(parts: list[Path], out: Path) -> int:
     if not heads:
         raise ValueError("nothing to join")
     first = heads[0]
-    with open(first["path"], "rb") as f:
-        header = bytearray(f.read(first["start"]))
+    raw = []
+    for h in heads:
+        with open(h["path"], "rb") as f:
+            raw.append(f.read(h["start"]))
+    header = bytearray(raw[0])
+    for at, code in _extra_stats_at(raw[0]):  # each extra dimension's min and max
+        lo = min(struct.unpack_from("<" + code, r, at)[0] for r in raw)
+        hi = max(struct.unpack_from("<" + code, r, at + 24)[0] for r in raw)
+        struct.pack_into("<" + code, header, at, lo)
+        struct.pack_into("<" + code, header, at + 24, hi)
     laz = first["laz"]
     for h in heads[:-1]:
         if laz and h["n"] % LAZ_CHUNK_POINTS:

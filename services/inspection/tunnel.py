@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -268,7 +269,12 @@ class Coordinates:
 
 
 def coordinates(X: np.ndarray, fit: TunnelFit) -> Coordinates:
-    """Chainage, angle from the crown and deviation of every point (chunks of CHUNK)."""
+    """Chainage, angle from the crown and deviation of every point (chunks of CHUNK).
+
+    Per segment, one 3 × 3 product gives a point's frame coordinates (along the axis d, along
+    the crown c, along d × c): the chainage is the first plus the segment's start, the
+    distance from the axis is the norm of the other two (they span the plane ⟂ d), the angle
+    their atan2 (paper 000: the remap into cylindrical coordinates)."""
     n = len(X)
     out = Coordinates(
         np.empty(n), np.empty(n, np.float32), np.empty(n, np.float32), np.empty(n, np.int16)
@@ -280,40 +286,53 @@ def coordinates(X: np.ndarray, fit: TunnelFit) -> Coordinates:
     R = np.array([s.fit.cylinder.radius for s in segs])
     S = np.array([s.start for s in segs])
     C0 = np.array([s.chainage_start for s in segs])
-    crowns = np.array([crown_and_right(s.direction)[0] for s in segs])
-    rights = np.array([crown_and_right(s.direction)[1] for s in segs])
+    # rows d, crown, d × crown: orthonormal, so |q|² − (q·d)² = (q·c)² + (q·r)²
+    frames = np.array([np.stack([s.direction, *crown_and_right(s.direction)]) for s in segs])
+    start_chainage = C0 + np.einsum("ij,ij->i", P - S, D)  # chainage of P on each segment
     # Boundaries between consecutive segments: bisector planes through the joint.
     M = np.array([(segs[i].end + segs[i + 1].start) / 2 for i in range(k - 1)]).reshape(-1, 3)
     Nrm = np.array(
         [(D[i] + D[i + 1]) / np.linalg.norm(D[i] + D[i + 1]) for i in range(k - 1)]
     ).reshape(-1, 3)
+    mn = np.einsum("ij,ij->i", M, Nrm)  # the joint planes: x·N = M·N
     for i in range(0, n, CHUNK):
-        x = np.asarray(X[i : i + CHUNK], dtype=np.float64)
-        idx = np.zeros(len(x), dtype=np.int64)
-        if k > 1:
+        # float64 columns: products of (n, 3) by 3 × 3 are slow in BLAS, columns are not
+        cols = [np.asarray(X[i : i + CHUNK, j], dtype=np.float64) for j in range(3)]
+        m = len(cols[0])
+        if k == 1:
+            groups: list[tuple[int, Any]] = [(0, slice(0, m))]
+            idx = np.zeros(m, dtype=np.int64)
+        else:
             # the section along the reference axis, then the bisector planes at the joints
-            s_ref = (x - fit.reference.point) @ fit.reference.direction
+            rp, rd = fit.reference.point, fit.reference.direction
+            s_ref = sum((cols[j] - rp[j]) * rd[j] for j in range(3))
             idx = np.searchsorted(fit.bounds[1:-1], s_ref, side="right")
             for _ in range(2):
-                down = idx > 0
                 j = np.maximum(idx - 1, 0)
-                below = down & (np.einsum("ij,ij->i", x - M[j], Nrm[j]) < 0)
-                up = idx < k - 1
+                below = (idx > 0) & (sum(cols[a] * Nrm[j, a] for a in range(3)) < mn[j])
                 j = np.minimum(idx, k - 2)
-                above = up & (np.einsum("ij,ij->i", x - M[j], Nrm[j]) >= 0)
+                above = (idx < k - 1) & (sum(cols[a] * Nrm[j, a] for a in range(3)) >= mn[j])
                 idx = idx - below + above
-        q = x - P[idx]
-        d = D[idx]
-        along = np.einsum("ij,ij->i", q, d)
-        w = q - along[:, None] * d
-        rho = np.sqrt(np.einsum("ij,ij->i", w, w))
-        out.deviation_mm[i : i + CHUNK] = (rho - R[idx]) * 1000.0
-        out.chainage[i : i + CHUNK] = C0[idx] + np.einsum("ij,ij->i", x - S[idx], d)
-        ang = np.degrees(
-            np.arctan2(np.einsum("ij,ij->i", w, rights[idx]), np.einsum("ij,ij->i", w, crowns[idx]))
-        )
-        out.angle_deg[i : i + CHUNK] = np.mod(ang, 360.0)
-        out.segment[i : i + CHUNK] = idx
+            order = np.argsort(idx.astype(np.int16), kind="stable")
+            cuts = np.searchsorted(idx[order], np.arange(k + 1))
+            groups = [(g, order[cuts[g] : cuts[g + 1]]) for g in range(k) if cuts[g + 1] > cuts[g]]
+        dev = out.deviation_mm[i : i + m]
+        chain = out.chainage[i : i + m]
+        angle = out.angle_deg[i : i + m]
+        for g, sel in groups:
+            u = [cols[j][sel] - P[g, j] for j in range(3)]
+            F = frames[g]
+            along, across, right = (
+                F[r, 0] * u[0] + F[r, 1] * u[1] + F[r, 2] * u[2] for r in range(3)
+            )
+            rho = np.sqrt(across * across + right * right)
+            dev[sel] = (rho - R[g]) * 1000.0
+            chain[sel] = along + start_chainage[g]
+            a = np.arctan2(right, across)
+            a *= 180.0 / math.pi
+            a[a < 0] += 360.0
+            angle[sel] = a
+        out.segment[i : i + m] = idx
     out.angle_deg[out.angle_deg >= 360.0] = 0.0
     return out
 
