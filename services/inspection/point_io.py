@@ -241,17 +241,27 @@ class ChunkSource:
         whole: `seekable`). `coordinates_only`: xyz and confidence are all the caller needs
         (a LAZ file then decompresses only those layers: lazrs' selective decompression;
         colours and intensity come back None)."""
-        fmt = self.info.format
         stop = self.info.n_points if stop is None else min(stop, self.info.n_points)
-        if fmt == "ply":
-            yield from _iter_ply(self.path, self.chunk_points, start, stop)
-        elif fmt == "e57":
+        if self.info.format == "e57":
             if start != 0 or stop != self.info.n_points:
                 raise ValueError("an E57 source is read whole (its scans cannot seek)")
             yield from _iter_e57(self.path, self.chunk_points)
+            return
+        yield from self.blocks([(start, stop)], coordinates_only=coordinates_only)
+
+    def blocks(
+        self, blocks: list[tuple[int, int]], *, coordinates_only: bool = False
+    ) -> Iterator[Chunk]:
+        """The points of several ranges `[a, b)` in turn, from one open file (LAS, LAZ,
+        binary PLY)."""
+        fmt = self.info.format
+        if fmt == "ply":
+            yield from _iter_ply(self.path, self.chunk_points, blocks)
+        elif fmt == "e57":
+            raise ValueError("an E57 source is read whole (its scans cannot seek)")
         else:
             yield from _iter_las(
-                self.path, fmt, self.chunk_points, start, stop, coordinates_only=coordinates_only
+                self.path, fmt, self.chunk_points, blocks, coordinates_only=coordinates_only
             )
 
     @property
@@ -318,7 +328,7 @@ def _finite(xyz: np.ndarray) -> np.ndarray:
 
 
 def _iter_ply(
-    path: Path, chunk_points: int, start: int = 0, stop: int | None = None
+    path: Path, chunk_points: int, blocks: list[tuple[int, int]] | None = None
 ) -> Iterator[Chunk]:
     info = _inspect_ply(path)
     header = _ply_header(path)
@@ -335,9 +345,9 @@ def _iter_ply(
         confidence = block[conf].astype(np.float32) if conf is not None else None
         return Chunk(_finite(xyz), colors, confidence, None)
 
-    stop = info.n_points if stop is None else stop
+    blocks = [(0, info.n_points)] if blocks is None else blocks
     if header.encoding == "ascii":
-        if start != 0 or stop != info.n_points:
+        if blocks != [(0, info.n_points)]:
             raise ValueError("an ASCII PLY file is read whole")
         dtype = np.dtype([(n, "f8") for n in names])
         with open(path, "rb") as f:
@@ -364,8 +374,9 @@ def _iter_ply(
     dtype = _ply_vertex_dtype(header)
     data = np.memmap(path, dtype=dtype, mode="r", offset=header.header_bytes, shape=info.n_points)
     try:
-        for i in range(start, stop, chunk_points):
-            yield take(np.asarray(data[i : min(i + chunk_points, stop)]))
+        for start, stop in blocks:
+            for i in range(start, stop, chunk_points):
+                yield take(np.asarray(data[i : min(i + chunk_points, stop)]))
     finally:
         del data
 
@@ -420,15 +431,14 @@ def _iter_las(
     path: Path,
     fmt: str,
     chunk_points: int,
-    start: int = 0,
-    stop: int | None = None,
+    blocks: list[tuple[int, int]] | None = None,
     *,
     coordinates_only: bool = False,
 ) -> Iterator[Chunk]:
     import laspy
 
     info = _inspect_las(path, fmt)
-    stop = info.n_points if stop is None else stop
+    blocks = [(0, info.n_points)] if blocks is None else blocks
     # one decompressing thread: the pipelines spread point ranges over processes instead
     # (lazrs' parallel backend decodes a whole read at once, which costs memory and gains
     # nothing once every core has a range)
@@ -444,14 +454,7 @@ def _iter_las(
         scales = np.asarray(header.scales, dtype=np.float64)
         offsets = np.asarray(header.offsets, dtype=np.float64)
         try:
-            if start:
-                reader.seek(start)
-            left = stop - start
-            while left > 0:
-                chunk = reader.read_points(min(chunk_points, left))
-                if len(chunk) == 0:
-                    raise _bad(f"the {fmt.upper()} file ends before its header's point count")
-                left -= len(chunk)
+            for chunk in _las_blocks(reader, fmt, blocks, chunk_points):
                 # integers × scale + header offset, in float64, before the local shift
                 xyz = np.stack([chunk.X, chunk.Y, chunk.Z], axis=1).astype(np.float64)
                 xyz = xyz * scales + offsets
@@ -469,6 +472,23 @@ def _iter_las(
             raise
         except Exception as exc:  # noqa: BLE001  (truncated or corrupt point data)
             raise _bad(f"the {fmt.upper()} point data cannot be read: {exc}") from exc
+
+
+def _las_blocks(
+    reader: Any, fmt: str, blocks: list[tuple[int, int]], chunk_points: int
+) -> Iterator[Any]:
+    at = 0
+    for start, stop in blocks:
+        if start != at:
+            reader.seek(start)  # LAZ: through the chunk table
+        left = stop - start
+        while left > 0:
+            chunk = reader.read_points(min(chunk_points, left))
+            if len(chunk) == 0:
+                raise _bad(f"the {fmt.upper()} file ends before its header's point count")
+            left -= len(chunk)
+            yield chunk
+        at = stop
 
 
 # ------------------------------------------------------------------------------ E57

@@ -1,29 +1,38 @@
-"""Tunnel clouds of any size in bounded memory, split into chainage tiles (issue 17).
+"""Tunnel clouds of any size in bounded memory, split into point ranges and chainage tiles
+(issue 17).
 
 Paper 000's tunnel cloud has 402 M points; the in-memory path (point_clouds._compute) holds
 every point and its coordinates at once. This path never holds more than one chunk of the
-cloud (point_io.CHUNK_POINTS) plus fixed-size state:
+cloud (point_io.CHUNK_POINTS) per process plus fixed-size state, and its per-point work is
+cut into **point ranges** (RANGE_POINTS consecutive points of the file; LAS/LAZ seek to them,
+LAZ through its chunk table; an E57 file is one range) that separate processes or separate
+jobs on the queue do side by side:
 
-1. **sample pass** — read the cloud chunk by chunk, keep a uniform reservoir sample
-   (Vitter's Algorithm R, vectorised per chunk) of the points that pass `min_confidence`;
+1. **sample** — per range, the points that pass `min_confidence` and a uniform reservoir
+   sample of them (Vitter's Algorithm R, vectorised per chunk) with the range's share of
+   SAMPLE_POINTS slots: together a proportionally stratified sample of the cloud. A LAZ file
+   decompresses only its coordinates and extra bytes here (lazrs' selective decompression);
 2. **fit** — `tunnel.fit_tunnel` on the sample (PCA → MLESAC → Tukey IRLS → LM, or chained
-   segments; it subsamples far below the sample size anyway), and the grid's cell size from
-   the sample's share of lining points (`unroll.grid_geometry`);
-3. **coordinate pass** — read again; per chunk: chainage, angle and deviation
-   (`tunnel.coordinates`), the fit's per-segment inlier statistics (summed), the LAS/LAZ
-   export (appended), and each lining point's cell, written to the file of its **chainage
-   tile** (`cells_per_tile` grid columns; a cell never straddles two tiles);
-4. **tiles** — each tile alone (a job of its own on the queue, or a process of a pool):
-   the cells' medians, colours and counts, and for the cells beyond the tolerance the sums
-   the defect regions need (`reduce_tile`);
+   segments), and the grid's cell size from the sample's share of lining points
+   (`unroll.grid_geometry`);
+3. **ranges** — per range: chainage, angle and deviation (`tunnel.coordinates`), the fit's
+   per-segment inlier statistics (summed), the range's part of the LAS/LAZ export, and each
+   lining point's cell, written to the file of its **chainage tile** (`cells_per_tile` grid
+   columns; a cell never straddles two tiles), one file per (tile, range);
+4. **tiles** — each tile alone: its ranges' files, the cells' medians, colours and counts,
+   and for the cells beyond the tolerance the sums the defect regions need (`reduce_tile`);
 5. **merge** — the tiles' grid blocks side by side, connected regions labelled on the whole
    grid (so a spall across a tile border is one defect), each region's description from its
-   cells' sums (`merge_tiles`), the PNGs.
+   cells' sums (`merge_tiles`), the PNGs, and the export parts joined in range order
+   (`point_io.join_las`: the same file one writer would have written).
 
-The cell medians, counts and colours equal the in-memory `unroll.build_grid` on the same
-grid geometry; the defect descriptions equal `unroll.find_defects` up to float summation
-order. Only the geometry's cell size comes from the sample (the share of points within
-`max_deviation_mm`), so it can differ from the in-memory one by a fraction of a percent.
+The ranges, their seeds and the tiles depend on the cloud and the parameters only, never on
+how many processes or workers share them, so one process, a pool and N queue workers give the
+same numbers. The cell medians, counts and colours equal the in-memory `unroll.build_grid` on
+the same grid geometry; the defect descriptions equal `unroll.find_defects` up to float
+summation order. Only the geometry's cell size comes from the sample (the share of points
+within `max_deviation_mm`), so it can differ from the in-memory one by a fraction of a
+percent.
 """
 
 from __future__ import annotations
@@ -43,6 +52,12 @@ from services.errors import InvalidInput
 from services.inspection import point_io, tunnel, unroll
 
 SAMPLE_POINTS = 2_000_000
+# the sample pass reads every point of clouds up to SAMPLE_READ × the sample; of bigger LAS,
+# LAZ and PLY clouds, every s-th block of LAZ_CHUNK_POINTS points (at least SAMPLE_READ × the
+# sample), so its cost stops growing with the cloud; the counts are then estimates and the
+# coordinate pass counts every point exactly
+SAMPLE_READ = 10
+RANGE_POINTS = 8_000_000  # points per range (a multiple of point_io.LAZ_CHUNK_POINTS)
 TILE_LENGTH_M = 25.0
 TILE_POINTS = 4_000_000  # at most this many points (about) per tile: its memory is bounded
 TILE_DTYPE = np.dtype(
@@ -110,25 +125,110 @@ def _use_mask(chunk: point_io.Chunk, min_confidence: float | None) -> np.ndarray
     return chunk.confidence >= float(min_confidence)  # paper 000: threshold c
 
 
-def sample_pass(
-    source: point_io.ChunkSource, params: dict[str, Any], *, sample_points: int = SAMPLE_POINTS
-) -> dict[str, Any]:
-    """Pass 1: the offset, the counts, and the reservoir sample (local float32)."""
-    rng = np.random.default_rng(int(params["seed"]))
-    res = Reservoir(sample_points, rng)
-    offset = source.header_offset
-    n = n_use = 0
+def plan_ranges(source: point_io.ChunkSource, range_points: int = RANGE_POINTS) -> list:
+    """The point ranges [start, stop) of a cloud: whole LAZ chunks each (so the export's
+    parts join as they are); an E57 file is one range (its scans cannot seek)."""
+    n = source.info.n_points
+    if not source.seekable:
+        return [[0, n]]
+    z = point_io.LAZ_CHUNK_POINTS
+    step = max(z, -(-int(range_points) // z) * z)
+    return [[a, min(a + step, n)] for a in range(0, n, step)]
+
+
+def cloud_offset(source: point_io.ChunkSource) -> np.ndarray:
+    """The local frame's offset: the LAS header's, or the floor of the first chunk's minimum."""
+    if source.header_offset is not None:
+        return np.asarray(source.header_offset, np.float64)
     for chunk in source.chunks():
-        if offset is None:
-            offset = point_io.local_offset(None, chunk.xyz)
+        if len(chunk):
+            return point_io.local_offset(None, chunk.xyz)
+    raise InvalidInput("the file holds no valid points", field="file")
+
+
+def sample_slots(ranges: list, n_points: int, sample_points: int) -> list[int]:
+    """Each range's share of the sample's slots (proportional; the remainder to the first)."""
+    sizes = [b - a for a, b in ranges]
+    if len(ranges) == 1:
+        return [sample_points]
+    slots = [sample_points * m // max(n_points, 1) for m in sizes]
+    for i in range(sample_points - sum(slots)):
+        slots[i % len(slots)] += 1
+    return slots
+
+
+def sample_range(
+    source: point_io.ChunkSource,
+    params: dict[str, Any],
+    offset: np.ndarray,
+    rng_range: list,
+    index: int,
+    slots: int,
+    stride: int = 1,
+) -> dict[str, Any]:
+    """Pass 1 over one range (every `stride`-th block of LAZ_CHUNK_POINTS points of it): the
+    points read, those that pass `min_confidence`, and a reservoir sample of `slots` of them
+    (local float32), seeded by (seed, range)."""
+    rng = np.random.default_rng([int(params["seed"]), index])
+    res = Reservoir(slots, rng)
+    n = n_use = 0
+    start, stop = rng_range
+    need_conf = params["min_confidence"] is not None
+    if stride > 1:
+        z = point_io.LAZ_CHUNK_POINTS
+        chunks = source.blocks(
+            [(a, min(a + z, stop)) for a in range(start, stop, z * stride)],
+            coordinates_only=True,
+        )
+    else:
+        chunks = source.chunks(start, stop, coordinates_only=True)
+    for chunk in chunks:
         local = (chunk.xyz - offset).astype(np.float32)
-        use = _use_mask(chunk, params["min_confidence"])
+        use = _use_mask(chunk, params["min_confidence"]) if need_conf else None
         res.add(local if use is None else local[use])
         n += len(chunk)
         n_use += len(chunk) if use is None else int(np.count_nonzero(use))
+    return {"n_points": n, "n_used": n_use, "sample": res.sample(), "rss_mb": peak_rss_mb()}
+
+
+def sample_pass(
+    source: point_io.ChunkSource,
+    params: dict[str, Any],
+    *,
+    sample_points: int = SAMPLE_POINTS,
+    range_points: int = RANGE_POINTS,
+    map_fn: Callable[..., list] | None = None,
+) -> dict[str, Any]:
+    """Pass 1: the offset, the ranges, the counts and the stratified reservoir sample.
+    `map_fn(function, argument tuples)` runs the ranges (a pool's starmap; default: here, in
+    turn — the same result)."""
+    offset = cloud_offset(source)
+    ranges = plan_ranges(source, range_points)
+    total = source.info.n_points
+    stride = max(1, total // (SAMPLE_READ * sample_points)) if source.seekable else 1
+    slots = sample_slots(ranges, total, sample_points)
+    args = [(source, params, offset, r, i, slots[i], stride) for i, r in enumerate(ranges)]
+    parts = (map_fn or _starmap)(sample_range, args)
+    n = sum(p["n_points"] for p in parts)
     if n == 0:
         raise InvalidInput("the file holds no valid points", field="file")
-    return {"offset": offset, "n_points": n, "n_used": n_use, "sample": res.sample()}
+    n_used = sum(p["n_used"] for p in parts)
+    if stride > 1:  # estimates from the blocks read (the header's count is exact)
+        n_used = round(n_used * total / n)
+        n = total
+    return {
+        "offset": offset,
+        "ranges": ranges,
+        "stride": stride,
+        "n_points": n,
+        "n_used": n_used,
+        "sample": np.concatenate([p["sample"] for p in parts]),
+        "rss_mb": max(p["rss_mb"] for p in parts),
+    }
+
+
+def _starmap(fn: Callable[..., Any], args: list[tuple]) -> list:
+    return [fn(*a) for a in args]
 
 
 def plan_grid(
@@ -161,19 +261,26 @@ def plan_grid(
     }
 
 
-def coordinate_pass(
+def tile_file(tile_dir: Path, tile: int, rng_index: int) -> Path:
+    return tile_dir / f"{tile}-{rng_index}.bin"
+
+
+def coordinate_range(
     source: point_io.ChunkSource,
     fit: tunnel.TunnelFit,
     offset: np.ndarray,
     plan: dict[str, Any],
     params: dict[str, Any],
+    rng_range: list,
+    index: int,
     tile_dir: Path,
     export_path: Path | None,
     *,
     compress: bool = False,
 ) -> dict[str, Any]:
-    """Pass 2: coordinates per chunk; the fit's statistics; the export; the tile files
-    `tile_dir/<t>.bin` (TILE_DTYPE records)."""
+    """Pass 2 over one range, chunk by chunk: coordinates; the fit's statistics; the range's
+    export part; its lining points' records in `tile_file(tile_dir, t, index)` (TILE_DTYPE),
+    for the tiles it has points in. Returns the statistics and the points per tile."""
     tile_dir.mkdir(parents=True, exist_ok=True)
     k = len(fit.segments)
     n_seg = np.zeros(k, np.int64)
@@ -181,11 +288,14 @@ def coordinate_pass(
     sq = np.zeros(k)
     cell, cell_deg = plan["cell_m"], plan["cell_deg"]
     n_along, n_around, cpt = plan["n_along"], plan["n_around"], plan["cells_per_tile"]
+    n_tiles = plan["n_tiles"]
     max_dev = plan["max_deviation_mm"]
-    files = [open(tile_dir / f"{t}.bin", "wb") for t in range(plan["n_tiles"])]  # noqa: SIM115
-    counts = np.zeros(plan["n_tiles"], np.int64)
+    files: dict[int, Any] = {}
+    counts = np.zeros(n_tiles, np.int64)
     writer = None
     has_color = source.info.has_color
+    start, stop = rng_range
+    n = 0
     try:
         if export_path is not None:
             writer = point_io.LasWriter(
@@ -196,8 +306,10 @@ def coordinate_pass(
                 intensity=source.info.has_intensity,
                 extra=_EXTRA,
                 compress=compress,
+                parallel=False,  # the ranges keep the cores busy
             )
-        for chunk in source.chunks():
+        for chunk in source.chunks(start, stop):
+            n += len(chunk)
             local = (chunk.xyz - offset).astype(np.float32)
             coords = tunnel.coordinates(local, fit)
             use = _use_mask(chunk, params["min_confidence"])
@@ -223,31 +335,53 @@ def coordinate_pass(
             if use is not None:
                 keep &= use
             ci = np.floor(coords.chainage / cell).astype(np.int64)
-            ai = np.floor(coords.angle_deg / cell_deg).astype(np.int64) % n_around
             keep &= (ci >= 0) & (ci < n_along)
-            rec = np.empty(int(np.count_nonzero(keep)), TILE_DTYPE)
-            rec["ci"] = ci[keep]
-            rec["ai"] = ai[keep]
-            rec["ch"] = coords.chainage[keep]
-            rec["ang"] = coords.angle_deg[keep]
-            rec["dev"] = coords.deviation_mm[keep]
+            pick = np.flatnonzero(keep)
+            ci = ci[pick]
+            tile = ci // cpt
+            order = np.argsort(tile.astype(np.int32), kind="stable")
+            pick, ci, tile = pick[order], ci[order], tile[order]
+            rec = np.empty(len(pick), TILE_DTYPE)
+            rec["ci"] = ci
+            ang = coords.angle_deg[pick]
+            rec["ai"] = np.floor(ang / cell_deg).astype(np.int64) % n_around
+            rec["ch"] = coords.chainage[pick]
+            rec["ang"] = ang
+            rec["dev"] = coords.deviation_mm[pick]
             if has_color and chunk.colors is not None:
-                rec["rgb"] = chunk.colors[keep]
+                rec["rgb"] = chunk.colors[pick]
             else:
                 rec["rgb"] = 0
-            tile = rec["ci"] // cpt
-            order = np.argsort(tile, kind="stable")
-            rec, tile = rec[order], tile[order]
-            bounds = np.searchsorted(tile, np.arange(plan["n_tiles"] + 1))
+            bounds = np.searchsorted(tile, np.arange(n_tiles + 1))
             for t in np.flatnonzero(np.diff(bounds)):
-                files[t].write(rec[bounds[t] : bounds[t + 1]].tobytes())
+                f = files.get(int(t))
+                if f is None:
+                    f = files[int(t)] = open(tile_file(tile_dir, int(t), index), "wb")  # noqa: SIM115
+                f.write(rec[bounds[t] : bounds[t + 1]].tobytes())
                 counts[t] += bounds[t + 1] - bounds[t]
     finally:
-        for f in files:
+        for f in files.values():
             f.close()
         if writer is not None:
             writer.close()
-    return {"stats": (n_seg, n_in, sq), "tile_points": counts.tolist()}
+    return {
+        "range": index,
+        "n_points": n,
+        "stats": [n_seg.tolist(), n_in.tolist(), sq.tolist()],
+        "tile_points": counts.tolist(),
+        "rss_mb": peak_rss_mb(),
+    }
+
+
+def sum_stats(results: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The fit's per-segment statistics of the whole cloud from its ranges' (in range order)."""
+    ordered = sorted(results, key=lambda r: r["range"])
+    n_seg = np.sum([np.asarray(r["stats"][0], np.int64) for r in ordered], axis=0)
+    n_in = np.sum([np.asarray(r["stats"][1], np.int64) for r in ordered], axis=0)
+    sq = np.zeros(len(ordered[0]["stats"][2]))
+    for r in ordered:
+        sq += np.asarray(r["stats"][2], np.float64)
+    return n_seg, n_in, sq
 
 
 def _subset(coords: tunnel.Coordinates, use: np.ndarray) -> tunnel.Coordinates:
@@ -256,15 +390,21 @@ def _subset(coords: tunnel.Coordinates, use: np.ndarray) -> tunnel.Coordinates:
     )
 
 
-def reduce_tile(path: Path, plan: dict[str, Any], tile: int, *, has_color: bool) -> dict:
-    """One tile's grid block (medians, counts, colours) and, for its cells beyond the
-    tolerance, the sums of their beyond-tolerance points (count, chainage sum/min/max, sin and
-    cos sums and min/max of the angle), as `unroll.find_defects` describes a region."""
+def reduce_tile(
+    paths: Path | list[Path], plan: dict[str, Any], tile: int, *, has_color: bool
+) -> dict:
+    """One tile's grid block (medians, counts, colours) from its records (the files of its
+    ranges, in range order) and, for its cells beyond the tolerance, the sums of their
+    beyond-tolerance points (count, chainage sum/min/max, sin and cos sums and min/max of the
+    angle), as `unroll.find_defects` describes a region."""
     n_along, n_around, cpt = plan["n_along"], plan["n_around"], plan["cells_per_tile"]
     c0 = tile * cpt
     width = min(cpt, n_along - c0)
     max_dev, tol = plan["max_deviation_mm"], plan["tolerance_mm"]
-    rec = np.fromfile(path, dtype=TILE_DTYPE)
+    files = [paths] if isinstance(paths, (str, Path)) else list(paths)
+    parts = [np.fromfile(p, dtype=TILE_DTYPE) for p in files]
+    rec = np.concatenate(parts) if len(parts) != 1 else parts[0]
+    del parts
     key = rec["ai"].astype(np.int64) * width + (rec["ci"].astype(np.int64) - c0)
     n_cells = width * n_around
     dev = np.clip(rec["dev"].astype(np.float64), -max_dev, max_dev)
@@ -460,13 +600,57 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def _reduce_job(args: tuple[str, dict, int, bool]) -> dict:
-    path, plan, tile, has_color = args
+def _timed(fn: Callable[..., dict], *args: Any) -> dict:
+    """`fn(*args)` with its CPU seconds (this process's, the LAZ thread included)."""
     c0 = _cpu()
-    r = reduce_tile(Path(path), plan, tile, has_color=has_color)
-    r["cpu_s"] = _cpu() - c0
+    out = fn(*args)
+    out["cpu_s"] = _cpu() - c0
+    return out
+
+
+def _reduce_job(
+    paths: list[str], plan: dict[str, Any], tile: int, has_color: bool
+) -> dict[str, Any]:
+    r = reduce_tile([Path(p) for p in paths], plan, tile, has_color=has_color)
     r["rss_mb"] = peak_rss_mb()
     return r
+
+
+def tile_inputs(tile_dir: Path, ranges: list[dict], tile: int) -> list[Path]:
+    """The files of one tile, in range order (ranges with no point in it wrote none)."""
+    ordered = sorted(ranges, key=lambda r: r["range"])
+    return [tile_file(tile_dir, tile, r["range"]) for r in ordered if r["tile_points"][tile]]
+
+
+class _Runner:
+    """Runs a stage's calls here in turn (`workers` ≤ 1) or on a pool of fresh interpreters
+    (spawned: a worker's peak memory is its own; a forked one would count the parent's
+    pages), in order, with each call's CPU seconds."""
+
+    def __init__(self, workers: int) -> None:
+        self.pool = None
+        if workers > 1:
+            import multiprocessing as mp
+
+            self.pool = mp.get_context("spawn").Pool(workers)
+
+    def starmap(self, fn: Callable[..., dict], args: list[tuple]) -> list[dict]:
+        calls = [(fn, *a) for a in args]
+        if self.pool is None:
+            return [_timed(*c) for c in calls]
+        return self.pool.starmap(_timed, calls, chunksize=1)
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.close()
+            self.pool.join()
+
+    def terminate(self) -> None:
+        if self.pool is not None:
+            self.pool.terminate()
+
+
+EXPORT_FORMATS = ("las", "laz")
 
 
 def process_file(
@@ -479,66 +663,123 @@ def process_file(
     workers: int = 1,
     chunk_points: int = point_io.CHUNK_POINTS,
     sample_points: int = SAMPLE_POINTS,
+    range_points: int = RANGE_POINTS,
     report: Callable[[float, str | None], None] | None = None,
     timer: Timer | None = None,
 ) -> dict[str, Any]:
-    """The whole streamed pipeline in this process (tiles on `workers` processes): the
-    fit summary, defects, grid, plan and per-stage timings. `params` as
-    point_clouds.check_params answers them."""
+    """The whole streamed pipeline in this process, every stage's ranges or tiles on
+    `workers` processes: the fit summary, defects, grid, plan and per-stage timings (wall;
+    CPU of this process and the workers' calls). `params` as point_clouds.check_params
+    answers them; the export (LAS, or LAZ when `compress`) goes to `export_path`."""
     report = report or (lambda f, s=None: None)
     timer = timer or Timer()
     source = point_io.open_chunks(path, chunk_points=chunk_points)
-    report(0.0, "sample")
-    t, c = time.perf_counter(), _cpu()
-    first = sample_pass(source, params, sample_points=sample_points)
-    n = first["n_points"]
-    timer.add("import + sample", time.perf_counter() - t, _cpu() - c, n)
-    if first["n_used"] < 50:
-        raise InvalidInput(
-            f"only {first['n_used']} points pass min_confidence={params['min_confidence']}",
-            field="min_confidence",
-        )
-    report(0.2, "fit")
-    t, c = time.perf_counter(), _cpu()
-    rng = np.random.default_rng(int(params["seed"]))
-    fit = tunnel.fit_tunnel(
-        first["sample"],
-        rng,
-        axis=params["axis"],
-        segment_length_m=float(params["segment_length_m"]),
-    )
-    offset = first["offset"]
-    plan = plan_grid(fit, first["sample"], first["n_used"], offset, params)
-    fit_s = time.perf_counter() - t
-    timer.add("fit (sample)", fit_s, _cpu() - c, len(first["sample"]))
-    del first["sample"]
-    report(0.3, "deviation, tiles and export")
-    t, c = time.perf_counter(), _cpu()
-    tile_dir = work_dir / "tiles"
-    second = coordinate_pass(
-        source, fit, offset, plan, params, tile_dir, export_path, compress=compress
-    )
-    timer.add("deviation + chainage/angle + export", time.perf_counter() - t, _cpu() - c, n)
-    summary = tunnel.fit_summary(fit, offset, stats=second["stats"])
-    summary["elapsed_ms"] = fit_s * 1000
-    report(0.7, "tiles")
-    t, c = time.perf_counter(), _cpu()
-    has_color = source.info.has_color
-    jobs_args = [(str(tile_dir / f"{i}.bin"), plan, i, has_color) for i in range(plan["n_tiles"])]
-    if workers > 1:
-        import multiprocessing as mp
+    runner = _Runner(workers)
+    rss = [0.0]
 
-        # fresh interpreters: a worker's peak memory is its own (a forked one would count the
-        # parent's pages too)
-        with mp.get_context("spawn").Pool(workers) as pool:
-            results = pool.map(_reduce_job, jobs_args, chunksize=1)
-    else:
-        results = [_reduce_job(a) for a in jobs_args]
-    for a in jobs_args:
-        os.unlink(a[0])
-    tile_cpu = sum(r.pop("cpu_s") for r in results)
-    worker_rss = max((r.pop("rss_mb") for r in results), default=0.0) if workers > 1 else None
-    timer.add("unrolled grid (tiles)", time.perf_counter() - t, _cpu() - c + tile_cpu, n)
+    def worker_rss(results: list[dict]) -> None:
+        rss[0] = max([rss[0], *(r.pop("rss_mb", 0.0) for r in results)])
+
+    def cpu_of(results: list[dict]) -> float:
+        # a call run here is in this process's own CPU time already
+        spent = sum(r.pop("cpu_s", 0.0) for r in results)
+        return spent if workers > 1 else 0.0
+
+    try:
+        report(0.0, "sample")
+        t, c = time.perf_counter(), _cpu()
+        parts: list[dict] = []
+
+        def sample_map(fn: Callable[..., dict], args: list[tuple]) -> list[dict]:
+            parts.extend(runner.starmap(fn, args))
+            return parts
+
+        first = sample_pass(
+            source,
+            params,
+            sample_points=sample_points,
+            range_points=range_points,
+            map_fn=sample_map,
+        )
+        worker_rss(parts)
+        n = first["n_points"]
+        timer.add("import + sample", time.perf_counter() - t, _cpu() - c + cpu_of(parts), n)
+        if first["n_used"] < 50:
+            raise InvalidInput(
+                f"only {first['n_used']} points pass min_confidence={params['min_confidence']}",
+                field="min_confidence",
+            )
+        report(0.2, "fit")
+        t, c = time.perf_counter(), _cpu()
+        rng = np.random.default_rng(int(params["seed"]))
+        fit = tunnel.fit_tunnel(
+            first["sample"],
+            rng,
+            axis=params["axis"],
+            segment_length_m=float(params["segment_length_m"]),
+        )
+        offset = first["offset"]
+        plan = plan_grid(fit, first["sample"], first["n_used"], offset, params)
+        plan["ranges"] = first["ranges"]
+        fit_s = time.perf_counter() - t
+        timer.add("fit (sample)", fit_s, _cpu() - c, len(first["sample"]))
+        del first["sample"]
+        report(0.3, "deviation, export and tiles per range")
+        t, c = time.perf_counter(), _cpu()
+        tile_dir = work_dir / "tiles"
+        part_dir = work_dir / "export-parts"
+        ext = "laz" if compress else "las"
+        if export_path is not None:
+            part_dir.mkdir(parents=True, exist_ok=True)
+        args = [
+            (
+                source,
+                fit,
+                offset,
+                plan,
+                params,
+                r,
+                i,
+                tile_dir,
+                part_dir / f"{i}.{ext}" if export_path is not None else None,
+            )
+            for i, r in enumerate(plan["ranges"])
+        ]
+        ranges = runner.starmap(
+            _coordinate_range_compressed if compress else coordinate_range, args
+        )
+        worker_rss(ranges)
+        range_cpu = cpu_of(ranges)
+        if export_path is not None:
+            parts_paths = [a[-1] for a in args]
+            point_io.join_las(parts_paths, export_path)
+            for pp in parts_paths:
+                pp.unlink()
+        timer.add(
+            "deviation + chainage/angle + export (ranges)",
+            time.perf_counter() - t,
+            _cpu() - c + range_cpu,
+            n,
+        )
+        summary = tunnel.fit_summary(fit, offset, stats=sum_stats(ranges))
+        summary["elapsed_ms"] = fit_s * 1000
+        report(0.7, "tiles")
+        t, c = time.perf_counter(), _cpu()
+        has_color = source.info.has_color
+        targs = [
+            ([str(p) for p in tile_inputs(tile_dir, ranges, i)], plan, i, has_color)
+            for i in range(plan["n_tiles"])
+        ]
+        results = runner.starmap(_reduce_job, targs)
+        worker_rss(results)
+        for a in targs:
+            for pp in a[0]:
+                os.unlink(pp)
+        timer.add("unrolled grid (tiles)", time.perf_counter() - t, _cpu() - c + cpu_of(results), n)
+        runner.close()
+    except BaseException:
+        runner.terminate()
+        raise
     report(0.85, "merge")
     t, c = time.perf_counter(), _cpu()
     grid, defects = merge_tiles(plan, results, has_color=has_color)
@@ -553,12 +794,18 @@ def process_file(
         "summary": summary,
         "offset": [float(v) for v in offset],
         "n_points": n,
-        "n_used": first["n_used"],
+        "n_used": int(summary["n_points"]),  # counted by the coordinate pass, every point
+        "sample_stride": first["stride"],
         "plan": plan,
+        "ranges": ranges,
         "grid": grid,
         "defects": defects,
         "pngs": pngs,
         "timings": timer.stages,
-        "worker_rss_mb": worker_rss,  # the largest tile worker's peak (workers > 1)
+        "worker_rss_mb": rss[0] if workers > 1 else None,  # the largest worker's own peak
         "info": source.info,
     }
+
+
+def _coordinate_range_compressed(*args: Any) -> dict[str, Any]:
+    return coordinate_range(*args, compress=True)
