@@ -109,6 +109,7 @@ def stream_case(path: str, truth_json: str, workers: int) -> dict:
                 flush=True,
             )
 
+        load0 = os.getloadavg()[0]
         r = streaming.process_file(
             Path(path),
             params,
@@ -120,6 +121,10 @@ def stream_case(path: str, truth_json: str, workers: int) -> dict:
         )
         wall, cpu = time.perf_counter() - t0, _cpu_all() - c0
         export_bytes = os.path.getsize(Path(tmp) / "export.laz")
+        import laspy
+
+        with laspy.open(Path(tmp) / "export.laz") as check:  # the joined export is whole
+            export_points = int(check.header.point_count)
     s = r["summary"]
     ang, off = _axis_errors(
         s["axis_point"],
@@ -150,6 +155,10 @@ def stream_case(path: str, truth_json: str, workers: int) -> dict:
         "grid": list(r["grid"].shape),
         "n_tiles": r["plan"]["n_tiles"],
         "export_bytes": export_bytes,
+        "export_points": export_points,
+        "n_ranges": len(r["plan"]["ranges"]),
+        "sample_stride": r["sample_stride"],
+        "load_start": load0,
         "load": os.getloadavg()[0],
     }
 
@@ -255,17 +264,25 @@ def main() -> None:
     print(eq, flush=True)
     rows = []
     for n in sizes:
-        work = Path(tempfile.mkdtemp(prefix="tunnel-stream-", dir=base))
+        # BENCH_STREAM_REUSE=1: a cloud generated before (`--gen DIR/cloud-N.laz N >
+        # DIR/cloud-N.json`) is used and kept (generation is not part of the target)
+        kept = base / f"cloud-{n}.laz"
+        reuse = os.environ.get("BENCH_STREAM_REUSE") == "1" and kept.exists()
+        work = base if reuse else Path(tempfile.mkdtemp(prefix="tunnel-stream-", dir=base))
         try:
-            path = str(work / "cloud.laz")
-            gen = _run(["--gen", path, str(n)])
+            path = str(kept if reuse else work / "cloud.laz")
+            if reuse:
+                gen = json.loads(kept.with_suffix(".json").read_text())
+            else:
+                gen = _run(["--gen", path, str(n)])
             print({k: v for k, v in gen.items() if k != "truth"}, flush=True)
             res = _run(["--stream", path, json.dumps(gen["truth"]), "2"])
             res["gen"] = {k: v for k, v in gen.items() if k != "truth"}
             print(res, flush=True)
             rows.append(res)
         finally:
-            shutil.rmtree(work, ignore_errors=True)
+            if not reuse:
+                shutil.rmtree(work, ignore_errors=True)
         # after every size, so a run cut short keeps the sizes it finished
         write_section(
             "Tunnel clouds streamed (issue 17)", report(eq, rows, started), machine_description()
@@ -280,9 +297,10 @@ def report(eq: dict | None, rows: list[dict], started: str) -> str:
     lines = [
         "Synthetic 300 m × 7 m tunnel (5 mm noise, 20 % outliers, a 25 mm spall, a 35 mm bulge, "
         "colour and confidence) written to LAZ chunk by chunk, then `streaming.process_file` "
-        "end to end in a fresh process (import + 2 M-point reservoir sample, fit on the sample, "
-        "deviation + chainage/angle + LAZ export, the unrolled grid in chainage tiles on 2 "
-        "worker processes, merge: defects across tile borders and both PNGs). "
+        "end to end in a fresh process with 2 worker processes (import + 2 M-point stratified "
+        "reservoir sample per 8 M-point range, fit on the sample, deviation + chainage/angle + "
+        "LAZ export parts + tile records per range, the unrolled grid per chainage tile, "
+        "merge: export parts joined, defects across tile borders and both PNGs). "
         f"Run started {started}; the machine was shared with other sessions' work, so wall "
         "times are inflated: the load average is beside each row, CPU time (user + sys, this "
         "process and its workers) is the robust figure. Paper 000: 402 M points for the Blue "
@@ -291,8 +309,8 @@ def report(eq: dict | None, rows: list[dict], started: str) -> str:
         "Targets (issue 17): 402 M end to end ≤ 10 min on 2 cores, peak RSS ≤ 4 GB; 10 M peak "
         "RSS ≤ 1 GB.",
         "",
-        "| points | LAZ in (MB) | end to end wall (s) | CPU (s) | load avg | peak RSS main (MB) | peak RSS largest tile worker (MB) | tiles | grid | axis error (°) | radius error (mm) | rms / noise | defects | spall Δchainage (m) | wall target | RSS target |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| points | LAZ in (MB) | ranges | end to end wall (s) | CPU (s) | CPU µs/point | load avg start / end | peak RSS main (MB) | peak RSS largest worker (MB) | tiles | grid | axis error (°) | radius error (mm) | rms / noise | defects | spall Δchainage (m) | LAZ export (MB, points) | wall target | RSS target |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         n = r["n"]
@@ -313,10 +331,13 @@ def report(eq: dict | None, rows: list[dict], started: str) -> str:
                 "met" if rss_total <= lim else "NOT met"
             )
         lines.append(
-            f"| {n:,} | {r['gen']['bytes'] / 1e6:.0f} | {r['wall_s']:.0f} | {r['cpu_s']:.0f} | "
-            f"{r['load']:.1f} | {r['rss_mb']:.0f} | {_fmt(child, '.0f')} | {r['n_tiles']} | "
+            f"| {n:,} | {r['gen']['bytes'] / 1e6:.0f} | {r.get('n_ranges', '—')} | "
+            f"{r['wall_s']:.0f} | {r['cpu_s']:.0f} | {r['cpu_s'] / n * 1e6:.2f} | "
+            f"{r.get('load_start', float('nan')):.1f} / {r['load']:.1f} | {r['rss_mb']:.0f} | "
+            f"{_fmt(child, '.0f')} | {r['n_tiles']} | "
             f"{r['grid'][0]}×{r['grid'][1]} | {r['axis_deg']:.6f} | {r['radius_err_mm']:.4f} | "
             f"{r['rms_mm'] / NOISE_MM:.3f} | {r['n_defects']} | {_fmt(r['spall_dch_m'], '.3f')} | "
+            f"{r['export_bytes'] / 1e6:.0f}, {r.get('export_points', 0):,} | "
             f"{wall_t} | {rss_t} |"
         )
     lines += [
@@ -324,19 +345,21 @@ def report(eq: dict | None, rows: list[dict], started: str) -> str:
         "Per stage (points per second = points / wall; CPU includes the LAZ threads and, for "
         "the tiles, the workers):",
         "",
-        "| points | stage | wall (s) | CPU (s) | points/s (wall) |",
-        "|---|---|---|---|---|",
+        "| points | stage | wall (s) | CPU (s) | points/s (wall) | CPU µs/point |",
+        "|---|---|---|---|---|---|",
     ]
     for r in rows:
         for name, st in r["stages"].items():
             lines.append(
                 f"| {r['n']:,} | {name} | {st['wall_s']:.1f} | {st['cpu_s']:.1f} | "
-                f"{st['points'] / max(st['wall_s'], 1e-9):,.0f} |"
+                f"{st['points'] / max(st['wall_s'], 1e-9):,.0f} | "
+                f"{st['cpu_s'] / max(st['points'], 1) * 1e6:.3f} |"
             )
         g = r["gen"]
         lines.append(
             f"| {r['n']:,} | (generation, not in the target) | {g['gen_wall_s']:.1f} | "
-            f"{g['gen_cpu_s']:.1f} | {r['n'] / max(g['gen_wall_s'], 1e-9):,.0f} |"
+            f"{g['gen_cpu_s']:.1f} | {r['n'] / max(g['gen_wall_s'], 1e-9):,.0f} | "
+            f"{g['gen_cpu_s'] / r['n'] * 1e6:.3f} |"
         )
     if eq is None:
         return "\n".join(lines)
