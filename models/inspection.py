@@ -54,6 +54,10 @@ class PointCloud(Base):
     tiling: Mapped[dict[str, Any] | None]
     tiles_total: Mapped[int | None] = mapped_column(Integer)
     tiles_done: Mapped[int] = mapped_column(Integer, nullable=False, default=0, server_default="0")
+    # ... and of the point ranges (the per-point work: deviation, export part, tile records),
+    # which come before the tiles
+    ranges_total: Mapped[int | None] = mapped_column(Integer)
+    ranges_done: Mapped[int] = mapped_column(Integer, nullable=False, default=0, server_default="0")
     created_by: Mapped[str | None] = mapped_column(String(120))
     created_at: Mapped[created_at_col]
     processed_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime)

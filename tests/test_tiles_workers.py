@@ -52,11 +52,13 @@ def _worker(env: dict[str, str], log: Path) -> subprocess.Popen[bytes]:
         )
 
 
-def _tile_jobs(db: Path) -> list[tuple[int, str, str | None, int, str | None]]:
+def _tile_jobs(
+    db: Path, kind: str = "point_cloud.tile"
+) -> list[tuple[int, str, str | None, int, str | None]]:
     with sqlite3.connect(db, timeout=10) as con:
         return con.execute(
-            "SELECT id, status, lease_owner, attempts, result FROM jobs "
-            "WHERE kind = 'point_cloud.tile' ORDER BY id"
+            "SELECT id, status, lease_owner, attempts, result FROM jobs WHERE kind = ? ORDER BY id",
+            (kind,),
         ).fetchall()
 
 
@@ -64,11 +66,26 @@ def _tile_jobs(db: Path) -> list[tuple[int, str, str | None, int, str | None]]:
 def test_two_workers_share_the_tiles_and_a_killed_one_is_replaced(tmp_path: Path):
     cloud = tmp_path / "tunnel.laz"
     write_tunnel_las(cloud, 600_000, seed=9)
-    form = {"pipeline": "tiles", "tile_length_m": "30", "min_confidence": "2"}
+    form = {
+        "pipeline": "tiles",
+        "tile_length_m": "30",
+        "min_confidence": "2",
+        "range_points": "100000",  # 6 range jobs: the per-point work is shared too
+        "export_format": "laz",
+    }
     params = point_clouds.check_params(
-        {"pipeline": "tiles", "tile_length_m": 30.0, "min_confidence": 2.0}
+        {
+            "pipeline": "tiles",
+            "tile_length_m": 30.0,
+            "min_confidence": 2.0,
+            "range_points": 100_000,
+            "export_format": "laz",
+        }
     )
-    reference = streaming.process_file(cloud, params, tmp_path / "ref")
+    reference = streaming.process_file(
+        cloud, params, tmp_path / "ref", export_path=tmp_path / "ref.laz", compress=True
+    )
+    assert len(reference["plan"]["ranges"]) == 6
     env = server_env(
         tmp_path,
         JOBS_URL=REDIS_URL,
@@ -107,7 +124,7 @@ def test_two_workers_share_the_tiles_and_a_killed_one_is_replaced(tmp_path: Path
             b = _worker(env, tmp_path / "worker-b.log")
             procs += [a, b]
             # kill A in the middle of a tile, once it has finished at least one
-            deadline = time.monotonic() + 120
+            deadline = time.monotonic() + 300  # the machine is shared: generous
             killed = None
             while killed is None and time.monotonic() < deadline:
                 rows = _tile_jobs(db)
@@ -128,7 +145,27 @@ def test_two_workers_share_the_tiles_and_a_killed_one_is_replaced(tmp_path: Path
                 if got["status"] in ("done", "failed"):
                     break
                 time.sleep(0.2)
+            if got["status"] == "done":
+                req = urllib.request.Request(
+                    f"http://127.0.0.1:{port}{got['export_url']}",
+                    headers={"Authorization": f"Bearer {token}"},
+                )
+                with urllib.request.urlopen(req, timeout=60) as r:
+                    (tmp_path / "got.laz").write_bytes(r.read())
         assert got["status"] == "done", got
+        assert got["ranges"] == {"total": 6, "done": 6}
+        # both workers did per-point work (deviation, export part, tile records) of ranges
+        range_pids = {json.loads(r[4])["worker_pid"] for r in _tile_jobs(db, "point_cloud.range")}
+        assert range_pids == {a.pid, b.pid}
+        # the export joined from the ranges' parts is the one process's export, point for point
+        import laspy
+        import numpy as np
+
+        assert got["export_url"].endswith("/export.laz")
+        mine, ref = laspy.read(tmp_path / "got.laz"), laspy.read(tmp_path / "ref.laz")
+        assert len(mine.points) == len(ref.points) == 600_000
+        for dim in ("X", "Y", "Z", "red", "deviation_mm", "chainage_m", "angle_deg"):
+            assert np.array_equal(np.asarray(mine[dim]), np.asarray(ref[dim])), dim
         rows = _tile_jobs(db)
         pids = {json.loads(r[4])["worker_pid"] for r in rows}
         assert pids == {a.pid, b.pid}  # both took tiles

@@ -44,6 +44,16 @@ class PointCloudUploadIn(In):
     tile_length_m: Annotated[float, Field(gt=0, le=10000, allow_inf_nan=False)] | None = Field(
         None, description="chainage tile length (pipeline=tiles), m (default 25)"
     )
+    range_points: Annotated[int, Field(ge=50_000, le=10**9)] | None = Field(
+        None,
+        description="pipeline=tiles: points per range job (the per-point work; rounded up to "
+        "whole 50,000-point LAZ chunks; default 8,000,000)",
+    )
+    export_format: Literal["las", "laz"] = Field(
+        "las",
+        description="the export with deviation_mm, chainage_m and angle_deg: LAS 1.4 "
+        "(…/export.las) or LAZ (…/export.laz)",
+    )
 
 
 class ScanOut(Out):
@@ -139,6 +149,9 @@ class PointCloudOut(Out):
     timings: dict[str, float] | None
     scans: list[ScanOut] | None = Field(description="E57: the file's scans")
     tiles: TilesOut | None = Field(description="pipeline=tiles: chainage tiles done")
+    ranges: TilesOut | None = Field(
+        description="pipeline=tiles: point ranges done (the per-point work, before the tiles)"
+    )
     created_by: str | None
     created_at: dt.datetime
     processed_at: dt.datetime | None

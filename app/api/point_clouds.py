@@ -107,6 +107,20 @@ def unrolled_png(point_cloud_id: int, query: UnrolledQuery) -> Response:
 @bp.auth_required(token_auth, **VIEW)
 @bp.doc(responses={200: {"description": "LAS 1.4", "content": {"application/vnd.las": {}}}})
 def export_las(point_cloud_id: int) -> Response:
-    """The cloud with deviation_mm, chainage_m and angle_deg as extra LAS dimensions."""
-    key = point_clouds.export_key(db.session, point_cloud_id)
+    """The cloud with deviation_mm, chainage_m and angle_deg as extra LAS dimensions
+    (export_format=las; a LAZ export is at …/export.laz)."""
+    key = point_clouds.export_key(db.session, point_cloud_id, "las")
     return _send(key, "application/vnd.las", f"point-cloud-{point_cloud_id}.las")
+
+
+@bp.get("/point-clouds/<int:point_cloud_id>/export.laz")
+@bp.auth_required(token_auth, **VIEW)
+@bp.doc(
+    responses={
+        200: {"description": "LAZ (LAS 1.4 compressed)", "content": {"application/vnd.laszip": {}}}
+    }
+)
+def export_laz(point_cloud_id: int) -> Response:
+    """The export_format=laz export: the same records as export.las, compressed."""
+    key = point_clouds.export_key(db.session, point_cloud_id, "laz")
+    return _send(key, "application/vnd.laszip", f"point-cloud-{point_cloud_id}.laz")

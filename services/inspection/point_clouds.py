@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import datetime as dt
 import hashlib
+import json
 import logging
 import os
 import tempfile
@@ -42,10 +43,14 @@ DEFAULT_PARAMS: dict[str, Any] = {
     "seed": 0,
     "pipeline": "auto",
     "tile_length_m": None,
+    "export_format": "las",
+    "range_points": None,
 }
 LAYERS = ("deviation", "rgb")
 PIPELINES = ("auto", "memory", "tiles")
 TILES_ABOVE_POINTS = 5_000_000  # pipeline=auto streams clouds larger than this
+EXPORT_FORMATS = ("las", "laz")
+RANGE_KIND = "point_cloud.range"
 TILE_KIND = "point_cloud.tile"
 MERGE_KIND = "point_cloud.merge"
 
@@ -93,6 +98,10 @@ def check_params(params: dict[str, Any]) -> dict[str, Any]:
         raise InvalidInput(f"pipeline must be one of {', '.join(PIPELINES)}", field="pipeline")
     if out["tile_length_m"] is not None and not float(out["tile_length_m"]) > 0:
         raise InvalidInput("tile_length_m must be positive", field="tile_length_m")
+    if out["range_points"] is not None and not 50_000 <= int(out["range_points"]) <= 10**9:
+        raise InvalidInput("range_points must lie in [50000, 1e9]", field="range_points")
+    if out["export_format"] not in EXPORT_FORMATS:
+        raise InvalidInput("export_format must be las or laz", field="export_format")
     return out
 
 
@@ -293,21 +302,24 @@ def _compute(
         layers[layer] = key
     report(0.8, "LAS export")
     t3 = time.perf_counter()
+    ext = params["export_format"]
     with tempfile.TemporaryDirectory(prefix="export-") as tmp:
-        out = Path(tmp) / "export.las"
+        out = Path(tmp) / f"export.{ext}"
         point_io.write_las(
             out,
             cloud.xyz,
             cloud.offset,
             colors=cloud.colors,
             confidence=cloud.confidence,
+            intensity=cloud.intensity,
             extra={
                 "deviation_mm": coords.deviation_mm,
                 "chainage_m": coords.chainage,
                 "angle_deg": coords.angle_deg,
             },
+            compress=ext == "laz",
         )
-        storage.put_file(f"{prefix}/export.las", out)
+        storage.put_file(f"{prefix}/export.{ext}", out)
     timings["export_s"] = time.perf_counter() - t3
     report(0.95, "saving")
     summary["elapsed_ms"] = timings["fit_s"] * 1000
@@ -318,7 +330,7 @@ def _compute(
         "n_used": n_used,
         "defects": defects,
         "unrolled": {**grid.meta(), "layers": layers, "tolerance_mm": tolerance},
-        "export_key": f"{prefix}/export.las",
+        "export_key": f"{prefix}/export.{ext}",
         "timings": timings,
     }
 
@@ -326,20 +338,18 @@ def _compute(
 def _compute_streamed(
     inputs: dict[str, Any], storage: Any, report: Callable[[float, str | None], None]
 ) -> dict[str, Any]:
-    """Issue 17, bounded memory: the sample pass, the fit on the sample, the coordinate pass
-    (the LAS export and the chainage tiles' files, stored under `tiles/`). The tiles are
-    reduced by jobs of their own and merged by a last one (streaming's module doc)."""
+    """Issue 17, bounded memory: the sample pass (its point ranges in turn), the fit on the
+    sample and the plan. The per-point work is done by one job per point range, the grid by
+    one job per chainage tile, and a last job merges (streaming's module doc)."""
     from services.inspection import streaming
 
     params = inputs["params"]
-    prefix = f"pointclouds/{inputs['id']}"
-    timer = streaming.Timer()
     with _local_copy(storage, inputs["source_key"]) as path:
         source = point_io.open_chunks(path)
         report(0.0, "sample")
-        t0, c0 = time.perf_counter(), time.process_time()
+        t0 = time.perf_counter()
         first = streaming.sample_pass(source, params)
-        timer.add("sample", time.perf_counter() - t0, time.process_time() - c0, first["n_points"])
+        sample_s = time.perf_counter() - t0
         if first["n_used"] < 50:
             raise InvalidInput(
                 f"only {first['n_used']} points pass min_confidence={params['min_confidence']}",
@@ -356,33 +366,21 @@ def _compute_streamed(
         offset = first["offset"]
         plan = streaming.plan_grid(fit, first["sample"], first["n_used"], offset, params)
         fit_s = time.perf_counter() - t1
-        del first["sample"]
-        report(0.3, "deviation, export and tiles")
-        t2 = time.perf_counter()
-        with tempfile.TemporaryDirectory(prefix="tiles-") as tmp:
-            out = Path(tmp) / "export.las"
-            second = streaming.coordinate_pass(
-                source, fit, offset, plan, params, Path(tmp) / "tiles", out
-            )
-            storage.put_file(f"{prefix}/export.las", out)
-            out.unlink()
-            for t in range(plan["n_tiles"]):
-                storage.put_file(f"{prefix}/tiles/{t}.bin", Path(tmp) / "tiles" / f"{t}.bin")
-        has_color = source.info.has_color
-    summary = tunnel.fit_summary(fit, offset, stats=second["stats"])
-    summary["elapsed_ms"] = fit_s * 1000
+        info = source.info
     return {
         "id": inputs["id"],
-        "summary": summary,
+        "fit": tunnel.fit_to_dict(fit),
         "offset": [float(v) for v in offset],
-        "n_used": first["n_used"],
-        "plan": {**plan, "has_color": has_color, "tile_points": second["tile_points"]},
-        "export_key": f"{prefix}/export.las",
-        "timings": {
-            "sample_s": timer.stages["sample"]["wall_s"],
+        "plan": {
+            **plan,
+            "ranges": first["ranges"],
+            "has_color": info.has_color,
+            "has_confidence": info.has_confidence,
+            "has_intensity": info.has_intensity,
+            "export_format": params["export_format"],
             "fit_s": fit_s,
-            "deviation_export_tiles_s": time.perf_counter() - t2,
         },
+        "timings": {"sample_s": sample_s, "fit_s": fit_s},
     }
 
 
@@ -416,58 +414,173 @@ def _add_fit(session: Session, pc: PointCloud, outputs: dict[str, Any]) -> Cylin
 def _store_tiled(
     session: Session, outputs: dict[str, Any], queue: Any | None, ctx: jobs.JobContext
 ) -> dict[str, Any]:
-    """The fit and the plan; one job per chainage tile (any worker takes them). Without a
-    queue (scripts, tests that run one job) the tiles and the merge run here, in turn."""
+    """The plan and the fit; one job per point range (any worker takes them; the last one
+    done queues the tiles, the last tile the merge). Without a queue (scripts, tests that run
+    one job) the ranges, the tiles and the merge run here, in turn."""
     pc = get_point_cloud(session, outputs["id"])
-    row = _add_fit(session, pc, outputs)
-    pc.export_key = outputs["export_key"]
-    pc.timings = outputs["timings"]
     plan = outputs["plan"]
+    pc.timings = outputs["timings"]
+    pc.ranges_total = len(plan["ranges"])
+    pc.ranges_done = 0
     pc.tiles_total = plan["n_tiles"]
     pc.tiles_done = 0
     pc.status = "tiling"
     pc.error = None
     pc.defects = None
     pc.unrolled = None
+    pc.export_key = None
+    pc.offset_x, pc.offset_y, pc.offset_z = outputs["offset"]
     session.flush()
-    tile_jobs: list[int] = []
+    range_jobs: list[int] = []
     if queue is not None:
-        for t in range(plan["n_tiles"]):
-            job = jobs.submit(session, queue, TILE_KIND, {"point_cloud_id": pc.id, "tile": t})
-            tile_jobs.append(job.id)
-    pc.tiling = {"plan": plan, "tile_jobs": tile_jobs, "merge_job": None}
+        for r in range(len(plan["ranges"])):
+            job = jobs.submit(session, queue, RANGE_KIND, {"point_cloud_id": pc.id, "range": r})
+            range_jobs.append(job.id)
+    pc.tiling = {
+        "plan": plan,
+        "fit": outputs["fit"],
+        "offset": outputs["offset"],
+        "range_jobs": range_jobs,
+        "tile_jobs": [],
+        "merge_job": None,
+    }
     session.flush()
     if queue is None:
+        for r in range(len(plan["ranges"])):
+            _range_store(
+                session, _range_compute(_range_prepare(session, pc.id, r), ctx.storage), None
+            )
         for t in range(plan["n_tiles"]):
             tile_out = _tile_compute(_tile_prepare(session, pc.id, t), ctx.storage)
             _tile_store(session, tile_out, None)
         _merge_store(session, _merge_compute(_merge_prepare(session, pc.id), ctx.storage), ctx)
-    return {"point_cloud_id": pc.id, "fit_id": row.id, "tiles": plan["n_tiles"]}
+    return {"point_cloud_id": pc.id, "ranges": len(plan["ranges"]), "tiles": plan["n_tiles"]}
 
 
-def _tile_prepare(session: Session, point_cloud_id: int, tile: int) -> dict[str, Any]:
+def _tiling(session: Session, point_cloud_id: int) -> tuple[PointCloud, dict[str, Any]]:
     pc = get_point_cloud(session, point_cloud_id)
     if not pc.tiling:
         raise NotFound(f"point cloud {pc.id} has no tiles")
-    return {"id": pc.id, "tile": int(tile), "plan": pc.tiling["plan"]}
+    return pc, pc.tiling
+
+
+def _range_prepare(session: Session, point_cloud_id: int, index: int) -> dict[str, Any]:
+    pc, tiling = _tiling(session, point_cloud_id)
+    if not 0 <= index < len(tiling["plan"]["ranges"]):
+        raise NotFound(f"point cloud {pc.id} has no range {index}")
+    return {
+        "id": pc.id,
+        "range": int(index),
+        "source_key": pc.source_key,
+        "params": check_params(pc.params or {}),
+        "plan": tiling["plan"],
+        "fit": tiling["fit"],
+        "offset": tiling["offset"],
+    }
+
+
+def _range_compute(inputs: dict[str, Any], storage: Any) -> dict[str, Any]:
+    """One point range's per-point work (chainage, angle, deviation, the fit's statistics, its
+    part of the export and its lining points' tile records), stored under `ranges/`,
+    `export-parts/` and `tiles/<tile>/<range>.bin`; a retried range overwrites them."""
+    from services.inspection import streaming
+
+    plan, r = inputs["plan"], inputs["range"]
+    prefix = f"pointclouds/{inputs['id']}"
+    ext = plan["export_format"]
+    fit = tunnel.fit_from_dict(inputs["fit"])
+    with (
+        tempfile.TemporaryDirectory(prefix="range-") as tmp,
+        _local_copy(storage, inputs["source_key"]) as path,
+    ):
+        part = Path(tmp) / f"export.{ext}"
+        result = streaming.coordinate_range(
+            point_io.open_chunks(path),
+            fit,
+            np.asarray(inputs["offset"], np.float64),
+            plan,
+            inputs["params"],
+            plan["ranges"][r],
+            r,
+            Path(tmp) / "tiles",
+            part,
+            compress=ext == "laz",
+        )
+        for t, count in enumerate(result["tile_points"]):
+            if count:
+                tile_path = streaming.tile_file(Path(tmp) / "tiles", t, r)
+                storage.put_file(f"{prefix}/tiles/{t}/{r}.bin", tile_path)
+                tile_path.unlink()
+        storage.put_file(f"{prefix}/export-parts/{r}.{ext}", part)
+    result.pop("rss_mb", None)
+    storage.put(f"{prefix}/ranges/{r}.json", json.dumps(result).encode())
+    return {
+        "id": inputs["id"],
+        "range": r,
+        "n_points": result["n_points"],
+        "worker_pid": os.getpid(),  # which worker took the range (the scale-out test reads it)
+    }
+
+
+def _range_store(session: Session, outputs: dict[str, Any], queue: Any | None) -> dict[str, Any]:
+    """One more range done: an atomic increment (two workers finishing at once both count);
+    the one that completes the set queues the tiles."""
+    from sqlalchemy import update
+
+    session.execute(
+        update(PointCloud)
+        .where(PointCloud.id == outputs["id"])
+        .values(ranges_done=PointCloud.ranges_done + 1)
+        .execution_options(synchronize_session=False)
+    )
+    pc = get_point_cloud(session, outputs["id"])
+    session.refresh(pc, ["ranges_done", "ranges_total", "tiling"])
+    if queue is not None and pc.ranges_done == pc.ranges_total:
+        tiling = pc.tiling or {}
+        ids = [
+            jobs.submit(session, queue, TILE_KIND, {"point_cloud_id": pc.id, "tile": t}).id
+            for t in range(int(tiling["plan"]["n_tiles"]))
+        ]
+        pc.tiling = {**tiling, "tile_jobs": ids}
+        session.flush()
+    return {**outputs, "ranges_done": pc.ranges_done, "ranges_total": pc.ranges_total}
+
+
+def _range_results(storage: Any, point_cloud_id: int, n_ranges: int) -> list[dict[str, Any]]:
+    prefix = f"pointclouds/{point_cloud_id}/ranges"
+    return [json.loads(storage.get(f"{prefix}/{r}.json")) for r in range(n_ranges)]
+
+
+def _tile_prepare(session: Session, point_cloud_id: int, tile: int) -> dict[str, Any]:
+    pc, tiling = _tiling(session, point_cloud_id)
+    if pc.ranges_done != pc.ranges_total:
+        raise InvalidInput(f"point cloud {pc.id} has ranges left to do", field="ranges")
+    return {"id": pc.id, "tile": int(tile), "plan": tiling["plan"]}
 
 
 def _tile_compute(inputs: dict[str, Any], storage: Any) -> dict[str, Any]:
+    """One chainage tile's grid block from the records its ranges wrote (in range order)."""
+    from contextlib import ExitStack
+
     from services.inspection import streaming
 
-    prefix = f"pointclouds/{inputs['id']}/tiles/{inputs['tile']}"
-    plan = inputs["plan"]
-    with _local_copy(storage, f"{prefix}.bin") as path:
-        result = streaming.reduce_tile(
-            path, plan, inputs["tile"], has_color=bool(plan["has_color"])
-        )
+    plan, t = inputs["plan"], inputs["tile"]
+    prefix = f"pointclouds/{inputs['id']}"
+    ranges = _range_results(storage, inputs["id"], len(plan["ranges"]))
+    with ExitStack() as stack:
+        paths = [
+            stack.enter_context(_local_copy(storage, f"{prefix}/tiles/{t}/{r['range']}.bin"))
+            for r in sorted(ranges, key=lambda r: r["range"])
+            if r["tile_points"][t]
+        ]
+        result = streaming.reduce_tile(paths, plan, t, has_color=bool(plan["has_color"]))
     with tempfile.TemporaryDirectory(prefix="tile-") as tmp:
         out = Path(tmp) / "result.npz"
         streaming.save_tile_result(result, out)
-        storage.put_file(f"{prefix}.npz", out)
+        storage.put_file(f"{prefix}/tiles/{t}.npz", out)
     return {
         "id": inputs["id"],
-        "tile": inputs["tile"],
+        "tile": t,
         "n_points": result["n_points"],
         "worker_pid": os.getpid(),  # which worker took the tile (the scale-out test reads it)
     }
@@ -494,18 +607,28 @@ def _tile_store(session: Session, outputs: dict[str, Any], queue: Any | None) ->
 
 
 def _merge_prepare(session: Session, point_cloud_id: int) -> dict[str, Any]:
-    pc = get_point_cloud(session, point_cloud_id)
-    if not pc.tiling or pc.tiles_done != pc.tiles_total:
+    pc, tiling = _tiling(session, point_cloud_id)
+    if pc.tiles_done != pc.tiles_total or pc.ranges_done != pc.ranges_total:
         raise InvalidInput(f"point cloud {pc.id} has tiles left to do", field="tiles")
-    return {"id": pc.id, "plan": pc.tiling["plan"]}
+    return {"id": pc.id, "plan": tiling["plan"], "fit": tiling["fit"], "offset": tiling["offset"]}
 
 
 def _merge_compute(inputs: dict[str, Any], storage: Any) -> dict[str, Any]:
+    """The grid and the defects from the tiles, the fit's statistics from the ranges, the
+    export parts joined into one file."""
+    from contextlib import ExitStack
+
     from services.inspection import streaming
 
     plan = inputs["plan"]
     prefix = f"pointclouds/{inputs['id']}"
     t0 = time.perf_counter()
+    ranges = _range_results(storage, inputs["id"], len(plan["ranges"]))
+    fit = tunnel.fit_from_dict(inputs["fit"])
+    summary = tunnel.fit_summary(
+        fit, np.asarray(inputs["offset"]), stats=streaming.sum_stats(ranges)
+    )
+    summary["elapsed_ms"] = float(plan.get("fit_s", 0.0)) * 1000
     results = []
     for t in range(plan["n_tiles"]):
         with _local_copy(storage, f"{prefix}/tiles/{t}.npz") as path:
@@ -520,33 +643,55 @@ def _merge_compute(inputs: dict[str, Any], storage: Any) -> dict[str, Any]:
         key = f"{prefix}/unrolled-{layer}.png"
         storage.put(key, unroll.render_png(grid, layer, tolerance_mm=tolerance))
         layers[layer] = key
+    ext = plan["export_format"]
+    with ExitStack() as stack, tempfile.TemporaryDirectory(prefix="export-") as tmp:
+        parts = [
+            stack.enter_context(_local_copy(storage, f"{prefix}/export-parts/{r}.{ext}"))
+            for r in range(len(plan["ranges"]))
+        ]
+        out = Path(tmp) / f"export.{ext}"
+        point_io.join_las([Path(q) for q in parts], out)
+        storage.put_file(f"{prefix}/export.{ext}", out)
     return {
         "id": inputs["id"],
+        "summary": summary,
+        "offset": inputs["offset"],
+        "n_used": int(summary["n_points"]),
         "defects": defects,
         "unrolled": {**grid.meta(), "layers": layers, "tolerance_mm": tolerance},
+        "export_key": f"{prefix}/export.{ext}",
         "merge_s": time.perf_counter() - t0,
     }
 
 
 def _merge_store(session: Session, outputs: dict[str, Any], ctx: Any) -> dict[str, Any]:
     pc = get_point_cloud(session, outputs["id"])
+    row = _add_fit(session, pc, outputs)
     pc.defects = outputs["defects"]
     pc.unrolled = outputs["unrolled"]
+    pc.export_key = outputs["export_key"]
     pc.timings = {**(pc.timings or {}), "merge_s": outputs["merge_s"]}
     pc.status = "done"
     pc.error = None
     pc.processed_at = dt.datetime.now(dt.UTC)
     session.flush()
-    storage, n = ctx.storage, int(pc.tiles_total or 0)
-    prefix = f"pointclouds/{pc.id}/tiles/"
+    storage = ctx.storage
+    plan = (pc.tiling or {}).get("plan") or {}
+    n_tiles, n_ranges = int(pc.tiles_total or 0), int(pc.ranges_total or 0)
+    ext = plan.get("export_format", "las")
+    prefix = f"pointclouds/{pc.id}"
 
     def cleanup() -> None:
-        for t in range(n):
-            for ext in ("bin", "npz"):
-                storage.delete(f"{prefix}{t}.{ext}")
+        for t in range(n_tiles):
+            storage.delete(f"{prefix}/tiles/{t}.npz")
+            for r in range(n_ranges):
+                storage.delete(f"{prefix}/tiles/{t}/{r}.bin")
+        for r in range(n_ranges):
+            storage.delete(f"{prefix}/ranges/{r}.json")
+            storage.delete(f"{prefix}/export-parts/{r}.{ext}")
 
     uow.after_commit(session, cleanup)
-    return {"point_cloud_id": pc.id, "n_defects": len(outputs["defects"])}
+    return {"point_cloud_id": pc.id, "fit_id": row.id, "n_defects": len(outputs["defects"])}
 
 
 def _store(session: Session, outputs: dict[str, Any]) -> dict[str, Any]:
@@ -583,6 +728,16 @@ jobs.staged(
     ),
 )
 jobs.staged(
+    RANGE_KIND,
+    jobs.Stages(
+        prepare=lambda session, payload, ctx: _range_prepare(
+            session, int(payload["point_cloud_id"]), int(payload["range"])
+        ),
+        compute=lambda inputs, ctx: _range_compute(inputs, ctx.storage),
+        store=lambda session, outputs, ctx: _range_store(session, outputs, ctx.queue),
+    ),
+)
+jobs.staged(
     TILE_KIND,
     jobs.Stages(
         prepare=lambda session, payload, ctx: _tile_prepare(
@@ -616,7 +771,8 @@ def status_of(session: Session, pc: PointCloud) -> tuple[str, str | None]:
     if pc.status == "done":
         return "done", None
     if pc.status == "tiling":
-        ids = list((pc.tiling or {}).get("tile_jobs") or [])
+        ids = list((pc.tiling or {}).get("range_jobs") or [])
+        ids += list((pc.tiling or {}).get("tile_jobs") or [])
         if (pc.tiling or {}).get("merge_job"):
             ids.append(pc.tiling["merge_job"])
         for job in session.scalars(select(Job).where(Job.id.in_(ids))) if ids else []:
@@ -662,11 +818,20 @@ def point_cloud_dict(session: Session, pc: PointCloud) -> dict[str, Any]:
             if status == "done"
             else None
         ),
-        "export_url": f"{base}/export.las" if status == "done" else None,
+        "export_url": (
+            f"{base}/export.{(pc.export_key or 'export.las').rsplit('.', 1)[-1]}"
+            if status == "done"
+            else None
+        ),
         "timings": pc.timings,
         "scans": pc.scans,
         "tiles": (
             {"total": pc.tiles_total, "done": pc.tiles_done} if pc.tiles_total is not None else None
+        ),
+        "ranges": (
+            {"total": pc.ranges_total, "done": pc.ranges_done}
+            if pc.ranges_total is not None
+            else None
         ),
         "created_by": pc.created_by,
         "created_at": pc.created_at,
@@ -693,8 +858,15 @@ def unrolled_key(session: Session, point_cloud_id: int, layer: str) -> str:
     return str(key)
 
 
-def export_key(session: Session, point_cloud_id: int) -> str:
+def export_key(session: Session, point_cloud_id: int, fmt: str | None = None) -> str:
+    """The export's storage key; `fmt` (las|laz) must be the format it was written in."""
     pc = _done(session, point_cloud_id)
     if not pc.export_key:
         raise NotFound(f"point cloud {pc.id} has no export")
+    have = pc.export_key.rsplit(".", 1)[-1]
+    if fmt is not None and fmt != have:
+        raise NotFound(
+            f"point cloud {pc.id}'s export is {have.upper()}: "
+            f"/api/v1/point-clouds/{pc.id}/export.{have}"
+        )
     return pc.export_key

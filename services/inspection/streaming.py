@@ -203,7 +203,7 @@ def sample_pass(
     `map_fn(function, argument tuples)` runs the ranges (a pool's starmap; default: here, in
     turn — the same result)."""
     offset = cloud_offset(source)
-    ranges = plan_ranges(source, range_points)
+    ranges = plan_ranges(source, int(params.get("range_points") or range_points))
     total = source.info.n_points
     stride = max(1, total // (SAMPLE_READ * sample_points)) if source.seekable else 1
     slots = sample_slots(ranges, total, sample_points)

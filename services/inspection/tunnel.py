@@ -404,6 +404,74 @@ def fit_summary(
     }
 
 
+def _cyl_dict(c: Cylinder) -> dict:
+    return {"point": c.point.tolist(), "direction": c.direction.tolist(), "radius": c.radius}
+
+
+def _cyl(d: dict) -> Cylinder:
+    return Cylinder(np.asarray(d["point"], float), np.asarray(d["direction"], float), d["radius"])
+
+
+def fit_to_dict(fit: TunnelFit) -> dict:
+    """The fit as JSON-able numbers (a streamed cloud's range jobs get it from the database);
+    floats round-trip exactly through JSON (shortest repr), so `fit_from_dict` gives the same
+    coordinates."""
+    return {
+        "mode": fit.mode,
+        "segment_length": fit.segment_length,
+        "straightness_mm": fit.straightness_mm,
+        "reference": _cyl_dict(fit.reference),
+        "bounds": np.asarray(fit.bounds, float).tolist(),
+        "segments": [
+            {
+                "cylinder": _cyl_dict(s.fit.cylinder),
+                "sigma": s.fit.sigma,
+                "rms": s.fit.rms,
+                "n_points": int(s.fit.n_points),
+                "n_inliers": int(s.fit.n_inliers),
+                "inlier_threshold": s.fit.inlier_threshold,
+                "chainage_min": s.fit.chainage_min,
+                "chainage_max": s.fit.chainage_max,
+                "start": s.start.tolist(),
+                "end": s.end.tolist(),
+                "chainage_start": s.chainage_start,
+                "gap": s.gap,
+            }
+            for s in fit.segments
+        ],
+    }
+
+
+def fit_from_dict(d: dict) -> TunnelFit:
+    segments = [
+        Segment(
+            fit=CylinderFit(
+                cylinder=_cyl(s["cylinder"]),
+                sigma=float(s["sigma"]),
+                rms=float(s["rms"]),
+                n_points=int(s["n_points"]),
+                n_inliers=int(s["n_inliers"]),
+                inlier_threshold=float(s["inlier_threshold"]),
+                chainage_min=float(s["chainage_min"]),
+                chainage_max=float(s["chainage_max"]),
+            ),
+            start=np.asarray(s["start"], float),
+            end=np.asarray(s["end"], float),
+            chainage_start=float(s["chainage_start"]),
+            gap=float(s["gap"]),
+        )
+        for s in d["segments"]
+    ]
+    return TunnelFit(
+        mode=d["mode"],
+        segments=segments,
+        segment_length=d["segment_length"],
+        straightness_mm=float(d["straightness_mm"]),
+        reference=_cyl(d["reference"]),
+        bounds=np.asarray(d["bounds"], float),
+    )
+
+
 __all__ = [
     "AXIS_MODES",
     "Coordinates",
@@ -411,7 +479,9 @@ __all__ = [
     "TunnelFit",
     "coordinates",
     "crown_and_right",
+    "fit_from_dict",
     "fit_summary",
+    "fit_to_dict",
     "fit_tunnel",
     "residuals",
     "segment_stats",

@@ -185,6 +185,44 @@ def test_tiled_pipeline_equals_the_in_memory_one(api, site, files):
     assert r.status_code == 422 and r.get_json()["errors"][0]["field"] == "tile_length_m"
 
 
+def test_tiled_pipeline_in_ranges_with_a_laz_export(api, site, files, tunnel):
+    """Issue 17: range_points cuts the per-point work into range jobs (here 50,000-point
+    ranges of a 40,000-point cloud: one; and the 40 k cloud in one range equals the memory
+    path); export_format=laz writes the export as LAZ, served at …/export.laz only."""
+    mem = upload(api, site["id"], files["t.laz"], filename="t.laz", pipeline="memory")
+    til = upload(
+        api,
+        site["id"],
+        files["t.laz"],
+        filename="t.laz",
+        pipeline="tiles",
+        range_points="50000",
+        export_format="laz",
+    )
+    assert til.status_code == 202, til.get_json()
+    a = api.get(mem.get_json()["point_cloud"]["url"], role="viewer").get_json()
+    b = api.get(til.get_json()["point_cloud"]["url"], role="viewer").get_json()
+    assert b["status"] == "done", b
+    assert b["ranges"] == {"total": 1, "done": 1} and a["ranges"] is None
+    assert b["n_used"] == a["n_used"] == len(tunnel.points)
+    assert b["export_url"].endswith("/export.laz") and a["export_url"].endswith("/export.las")
+    laz = fetch(api, b["export_url"])
+    assert laz.status_code == 200 and laz.mimetype == "application/vnd.laszip"
+    assert laz.data[:4] == b"LASF" and laz.data[104] & 0x80  # a compressed point format
+    got = laspy.read(io.BytesIO(laz.data))
+    ref = laspy.read(io.BytesIO(fetch(api, a["export_url"]).data))
+    assert len(got.points) == len(ref.points) == len(tunnel.points)
+    assert np.array_equal(got.X, ref.X) and np.array_equal(got.Z, ref.Z)
+    dev = np.asarray(got["deviation_mm"]) - np.asarray(ref["deviation_mm"])
+    assert np.abs(dev).max() < 0.05  # the fits differ within the noise (sample vs all)
+    wrong = api.get(f"/point-clouds/{b['id']}/export.las", role="viewer")
+    assert wrong.status_code == 404 and "export.laz" in wrong.get_json()["detail"]
+    for field, value in (("export_format", "zip"), ("range_points", "10")):
+        r = upload(api, site["id"], files["t.laz"], filename="t.laz", **{field: value})
+        assert r.status_code == 422, (field, r.get_json())
+        assert r.get_json()["errors"][0]["field"] == field
+
+
 def test_e57_upload_keeps_scans_and_bad_e57_is_422(api, site, tunnel, tmp_path):
     import pye57
 
