@@ -13,7 +13,7 @@ import pytest
 
 from services.errors import InvalidInput
 from services.inspection import point_clouds, point_io, streaming, tunnel, unroll
-from services.inspection.synthetic import write_tunnel_las
+from services.inspection.synthetic import Defect, write_tunnel_las
 
 
 def test_reservoir_sample_is_uniform_over_the_stream():
@@ -292,3 +292,118 @@ def test_broken_e57_files_are_refused_on_file(tmp_path):
             point_io.inspect_cloud(bad)
             point_io.read_cloud(bad)
         assert exc.value.field == "file", bad
+
+
+# ------------------------------------------------------------------------------ point ranges
+
+
+@pytest.fixture(scope="module")
+def ranged_cloud(tmp_path_factory):
+    path = tmp_path_factory.mktemp("ranges") / "tunnel.laz"
+    spall = Defect(chainage_m=30.0, angle_deg=60.0, length_m=1.6, width_m=1.1, depth_mm=25.0)
+    truth = write_tunnel_las(
+        path, 60_000, chunk_points=20_000, seed=11, length_m=60.0, defects=(spall,)
+    )
+    return path, truth
+
+
+def test_point_ranges_give_the_one_range_result_and_one_export(ranged_cloud, tmp_path):
+    """Two ranges (50 k, 10 k points), each with its own export part, equal one range:
+    the same fit (every point in the sample, in stream order), cells, defects and export."""
+    import laspy
+
+    path, _ = ranged_cloud
+    params = point_clouds.check_params({"min_confidence": 2.0, "tile_length_m": 15.0})
+    runs = {}
+    for name, rp in (("one", 10**9), ("two", 50_000)):
+        runs[name] = streaming.process_file(
+            path,
+            params,
+            tmp_path / name,
+            export_path=tmp_path / f"{name}.laz",
+            compress=True,
+            chunk_points=20_000,
+            sample_points=100_000,
+            range_points=rp,
+        )
+    one, two = runs["one"], runs["two"]
+    assert [len(one["plan"]["ranges"]), len(two["plan"]["ranges"])] == [1, 2]
+    assert two["plan"]["ranges"] == [[0, 50_000], [50_000, 60_000]]
+    assert one["n_used"] == two["n_used"] == two["summary"]["n_points"]
+    assert two["summary"]["rms_mm"] == pytest.approx(one["summary"]["rms_mm"], rel=1e-12)
+    assert two["summary"]["radius"] == pytest.approx(one["summary"]["radius"], rel=1e-12)
+    assert np.array_equal(one["grid"].count, two["grid"].count)
+    assert np.array_equal(one["grid"].median_mm, two["grid"].median_mm, equal_nan=True)
+    assert len(one["defects"]) == len(two["defects"]) >= 1
+    for a, b in zip(one["defects"], two["defects"], strict=True):
+        for key in ("chainage_m", "angle_deg", "area_m2", "peak_mm"):
+            assert a[key] == pytest.approx(b[key], rel=1e-9, abs=1e-9), key
+    # the parts joined: one LAZ with every point, as one writer writes it
+    a, b = laspy.read(tmp_path / "one.laz"), laspy.read(tmp_path / "two.laz")
+    assert len(a.points) == len(b.points) == 60_000
+    for dim in ("X", "Y", "Z", "red", "confidence", "deviation_mm", "chainage_m", "angle_deg"):
+        assert np.array_equal(np.asarray(a[dim]), np.asarray(b[dim])), dim
+    assert np.allclose(a.header.mins, b.header.mins) and np.allclose(a.header.maxs, b.header.maxs)
+    src = laspy.read(path)
+    assert np.abs(np.asarray(b.x) - np.asarray(src.x)).max() < 2e-4
+
+
+def test_sample_pass_reads_every_sth_chunk_of_a_big_cloud(ranged_cloud):
+    """Beyond SAMPLE_READ × the sample the pass reads every s-th LAZ chunk: the counts are
+    estimates (the coordinate pass counts exactly), the fit is still the tunnel's."""
+    path, truth = ranged_cloud
+    params = point_clouds.check_params({"min_confidence": 2.0})
+    source = point_io.open_chunks(path, chunk_points=20_000)
+    full = streaming.sample_pass(source, params, sample_points=20_000)
+    part = streaming.sample_pass(source, params, sample_points=3_000)
+    assert full["stride"] == 1 and part["stride"] == 60_000 // 30_000 == 2
+    assert part["n_points"] == full["n_points"] == 60_000
+    assert len(part["sample"]) == 3_000
+    # one 50 k chunk in two read: the share that passes min_confidence is estimated
+    assert part["n_used"] == pytest.approx(full["n_used"], rel=0.02)
+    assert part["n_used"] != full["n_used"]
+    fit = tunnel.fit_tunnel(part["sample"], np.random.default_rng(0))
+    assert abs(fit.radius - truth["radius_m"]) < 1e-3
+
+
+def test_join_las_refuses_parts_of_partial_laz_chunks(tmp_path):
+    off = np.zeros(3)
+    parts = []
+    for i, n in enumerate((30_000, 20_000)):  # the first part ends inside a LAZ chunk
+        p = tmp_path / f"{i}.laz"
+        with point_io.LasWriter(
+            p, off, colors=False, confidence=False, intensity=False, extra={}, compress=True
+        ) as w:
+            w.write(np.full((n, 3), float(i), np.float32))
+        parts.append(p)
+    with pytest.raises(ValueError, match="whole LAZ chunks"):
+        point_io.join_las(parts, tmp_path / "out.laz")
+    # LAS parts of any size join
+    las = []
+    for i, n in enumerate((30_000, 20_000)):
+        p = tmp_path / f"{i}.las"
+        with point_io.LasWriter(
+            p, off, colors=False, confidence=False, intensity=False, extra={}
+        ) as w:
+            w.write(np.full((n, 3), float(i + 1), np.float32))
+        las.append(p)
+    assert point_io.join_las(las, tmp_path / "out.las") == 50_000
+    back = point_io.read_cloud(tmp_path / "out.las")
+    assert back.n_points == 50_000
+    assert np.allclose(back.xyz[:30_000] + back.offset, 1.0, atol=1e-3)
+    assert np.allclose(back.xyz[30_000:] + back.offset, 2.0, atol=1e-3)
+
+
+def test_fit_round_trips_through_json():
+    import json
+
+    from services.inspection.synthetic import make_tunnel
+
+    t = make_tunnel(15_000, length_m=40.0, curve_radius_m=300.0, seed=2)
+    X = (t.points - np.floor(t.points.min(axis=0))).astype(np.float32)
+    fit = tunnel.fit_tunnel(X, np.random.default_rng(0), axis="piecewise", segment_length_m=10)
+    back = tunnel.fit_from_dict(json.loads(json.dumps(tunnel.fit_to_dict(fit))))
+    assert len(back.segments) == len(fit.segments) > 1
+    a, b = tunnel.coordinates(X, fit), tunnel.coordinates(X, back)
+    assert np.array_equal(a.chainage, b.chainage) and np.array_equal(a.deviation_mm, b.deviation_mm)
+    assert np.array_equal(a.segment, b.segment)
