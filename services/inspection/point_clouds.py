@@ -2,7 +2,9 @@
 job (cylinder fit, deviation, unrolled images, defects, LAS export) and what the API serves.
 
 Storage keys: `pointclouds/<id>/source.<ply|las|laz>`, `.../unrolled-deviation.png`,
-`.../unrolled-rgb.png`, `.../export.las`.
+`.../unrolled-rgb.png`, `.../export.las` or `.../export.laz` (`export_format`); a streamed
+cloud also `.../ranges/<r>.json`, `.../export-parts/<r>.<las|laz>`, `.../tiles/<t>/<r>.bin`
+and `.../tiles/<t>.npz` until its merge is done.
 """
 
 from __future__ import annotations
