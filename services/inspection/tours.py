@@ -72,16 +72,15 @@ def _chainage(fit: CylinderFit | None, centre: np.ndarray) -> float | None:
     if fit.mode != "piecewise" or len(segments) <= 1:
         u = np.asarray(fit.axis_direction, float)
         return float((centre - np.asarray(fit.axis_point, float)) @ (u / np.linalg.norm(u)))
-    best: tuple[float, float] | None = None
-    for seg in segments:
+
+    def placed(seg: dict) -> tuple[float, float]:
+        """(how far the station lies outside the segment, its chainage on the segment)"""
         u = np.asarray(seg["axis_direction"], float)
         s = float((centre - np.asarray(seg["axis_point"], float)) @ (u / np.linalg.norm(u)))
         length = float(seg["chainage_end_m"]) - float(seg["chainage_start_m"])
-        outside = max(0.0, -s, s - length)
-        if best is None or outside < best[0]:
-            best = (outside, float(seg["chainage_start_m"]) + s)
-    assert best is not None  # noqa: S101  (segments is not empty here)
-    return best[1]
+        return max(0.0, -s, s - length), float(seg["chainage_start_m"]) + s
+
+    return min((placed(seg) for seg in segments), key=lambda p: p[0])[1]
 
 
 def _path_chainages(centres: np.ndarray) -> np.ndarray:

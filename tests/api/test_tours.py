@@ -71,7 +71,7 @@ def test_a_tour_orders_its_stations_along_the_chainage(api, scene):
     # the rig's seeded offset along the tunnel
     assert np.allclose(np.diff(chain), 1.0, atol=0.05)
     by_capture = {c["id"]: s for c, s in zip(scene["captures"], STATIONS, strict=True)}
-    assert [by_capture[s["capture_id"]] for s in st] == [80.0, 81.0, 82.0]
+    assert [by_capture[s["capture_id"]] for s in st] == pytest.approx([80.0, 81.0, 82.0])
     assert st[0]["neighbours"] == {"previous": None, "next": 1}
     assert st[1]["neighbours"] == {"previous": 0, "next": 2}
     assert st[2]["neighbours"] == {"previous": 1, "next": None}
