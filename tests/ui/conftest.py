@@ -184,3 +184,32 @@ def signed_in(live_server: LiveServer, new_page: Callable[..., Any]) -> Callable
         return page
 
     return make
+
+
+@pytest.fixture
+def patient_expect() -> Iterator[None]:
+    """A loaded CI machine can take more than expect's 5 s to answer a poll; 15 s for the
+    modules that ask for it (as the pages' own action timeout), and back to the default after."""
+    from playwright.sync_api import expect
+
+    expect.set_options(timeout=15_000)
+    yield
+    expect.set_options(timeout=5_000)
+
+
+@pytest.fixture
+def page_as(server: Any, new_page: Callable[..., Any]) -> Iterator[Callable[..., Any]]:
+    """Signed-in pages on the module's own `server`; after the test, none of them asked
+    another host for anything."""
+    elsewhere: list[str] = []
+
+    def make(username: str = "operator") -> Any:
+        page = new_page()
+        page.on(
+            "request", lambda r: None if r.url.startswith(server.url) else elsewhere.append(r.url)
+        )
+        sign_in(page, server.url, username)
+        return page
+
+    yield make
+    assert elsewhere == []

@@ -23,7 +23,7 @@ from models import Annotation, Job, PointCloud, Trajectory
 from services import catalog
 from services.inspection import point_clouds, point_io
 from services.inspection.synthetic import Defect, make_tunnel
-from tests.ui.conftest import LiveServer, _migrated_app, create_users, serve, sign_in
+from tests.ui.conftest import LiveServer, _migrated_app, create_users, serve
 
 SCREENSHOTS = Path(__file__).resolve().parents[2] / "docs" / "screenshots"
 SPALL = Defect(chainage_m=12.0, angle_deg=60.0, length_m=2.0, width_m=1.2, depth_mm=25.0)
@@ -64,30 +64,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Any:
         db.dispose(app)
 
 
-@pytest.fixture(autouse=True)
-def _patient_expect() -> Any:
-    """A loaded CI machine can take more than expect's 5 s to answer a poll; 15 s here, as
-    the pages' own action timeout (conftest), and back to the default after."""
-    expect.set_options(timeout=15_000)
-    yield
-    expect.set_options(timeout=5_000)
-
-
-@pytest.fixture
-def page_as(server: Any, new_page: Any) -> Any:
-    """Signed-in pages; after the test, none of them asked another host for anything."""
-    elsewhere: list[str] = []
-
-    def make(username: str = "operator") -> Any:
-        page = new_page()
-        page.on(
-            "request", lambda r: None if r.url.startswith(server.url) else elsewhere.append(r.url)
-        )
-        sign_in(page, server.url, username)
-        return page
-
-    yield make
-    assert elsewhere == []
+pytestmark = pytest.mark.usefixtures("patient_expect")  # fixtures in tests/ui/conftest.py
 
 
 def _running_job(session: Any, kind: str, progress: float, stage: str) -> Job:

@@ -18,7 +18,7 @@ from app.extensions import db
 from models import Annotation
 from services.inspection import tours
 from tests.support.tours import tour_site
-from tests.ui.conftest import LiveServer, _migrated_app, create_users, serve, sign_in
+from tests.ui.conftest import LiveServer, _migrated_app, create_users, serve
 
 SCREENSHOTS = Path(__file__).resolve().parents[2] / "docs" / "screenshots"
 
@@ -46,27 +46,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Any:
         db.dispose(app)
 
 
-@pytest.fixture(autouse=True)
-def _patient_expect() -> Any:
-    expect.set_options(timeout=15_000)
-    yield
-    expect.set_options(timeout=5_000)
-
-
-@pytest.fixture
-def page_as(server: Any, new_page: Any) -> Any:
-    elsewhere: list[str] = []
-
-    def make(username: str = "operator") -> Any:
-        page = new_page()
-        page.on(
-            "request", lambda r: None if r.url.startswith(server.url) else elsewhere.append(r.url)
-        )
-        sign_in(page, server.url, username)
-        return page
-
-    yield make
-    assert elsewhere == []
+pytestmark = pytest.mark.usefixtures("patient_expect")  # fixtures in tests/ui/conftest.py
 
 
 def _open(page: Any, server: Any) -> None:
