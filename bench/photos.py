@@ -30,6 +30,7 @@ import json
 import os
 import re
 import shutil
+import signal
 import socket
 import statistics
 import subprocess
@@ -788,7 +789,15 @@ def write_cost_section(
     write_section("Latest photo against nginx (issue 19)", text, machine_description())
 
 
+def _exit_on_signal(signum: int, _frame: object) -> None:
+    """SIGTERM/SIGHUP unwind like Ctrl-C: the ExitStacks stop every server and nginx they
+    started (each runs in a session of its own, so nothing else would)."""
+    raise SystemExit(128 + signum)
+
+
 if __name__ == "__main__":
+    signal.signal(signal.SIGTERM, _exit_on_signal)
+    signal.signal(signal.SIGHUP, _exit_on_signal)
     if sys.argv[1:] == ["nginx"]:
         cost_main()
     else:
