@@ -76,6 +76,16 @@ def panorama(tour_id: int, index: int, query: PanoramaQuery) -> Response:
     return _send(tours.panorama_key(db.session, tour_id, index, query.level), "image/jpeg")
 
 
+@bp.get("/tours/<int:tour_id>/stations/<int:index>/tiles/<int:level>/<int:row>/<int:col>.jpg")
+@bp.auth_required(token_auth, **VIEW)
+@bp.doc(responses={200: {"description": "JPEG", "content": {"image/jpeg": {}}}})
+def panorama_tile(tour_id: int, index: int, level: int, row: int, col: int) -> Response:
+    """One tile of a station's panorama level (`levels[i].tiles`: square tiles of `size` px,
+    row 0 at the top, column 0 at u = 0; the last row and column may be narrower)."""
+    key = tours.tile_key(db.session, tour_id, index, level, row, col)
+    return _send(key, "image/jpeg")
+
+
 @bp.post("/tours/<int:tour_id>/stations/<int:index>/annotations")
 @bp.auth_required(token_auth, **EDIT)
 @bp.input(FrameQuery, location="query", arg_name="query")

@@ -35,6 +35,18 @@ class TourIn(In):
     sphere_radius_m: Annotated[float, Field(gt=0, le=10000, allow_inf_nan=False)] = Field(
         10.0, description="where the site has no cylinder fit (and for naive): sphere radius, m"
     )
+    tile_size: int = Field(
+        1024, ge=64, le=4096, multiple_of=16,
+        description="levels wider than this are also stored as square tiles of this size, px",
+    )  # fmt: skip
+
+
+class TilesOut(Out):
+    size: int = Field(description="tile edge, px (the last row and column may be narrower)")
+    rows: int
+    cols: int
+    bytes: int = Field(description="all the level's tiles together")
+    url_template: str = Field(description="{row} (0 at the top) and {col} (0 at u = 0)")
 
 
 class LevelOut(Out):
@@ -43,6 +55,7 @@ class LevelOut(Out):
     height: int
     bytes: int
     url: str
+    tiles: TilesOut | None = Field(None, description="null: the level is a single image")
 
 
 class SphereOut(Out):

@@ -45,6 +45,8 @@ from services.pagination import Page, paginate
 JOB_KIND = "tour.build"
 MAX_CAPTURES = 500
 LEVEL_WIDTHS = (2048, 512)  # the smaller levels, beside the full size (level 0)
+DEFAULT_TILE_SIZE = 1024  # px: a level wider than this is also stored as square tiles
+MIN_TILE_SIZE, MAX_TILE_SIZE = 64, 4096
 JPEG_QUALITY = 90
 METHODS = pano.METHODS
 # The viewer's marked ray: a 60° view about it, for the BCF viewpoint of the pin.
@@ -138,6 +140,7 @@ def create_tour(
     exposure_compensation: bool = True,
     vignetting: bool = True,
     sphere_radius_m: float = pano.DEFAULT_SPHERE_RADIUS_M,
+    tile_size: int = DEFAULT_TILE_SIZE,
     created_by: str | None = None,
 ) -> Tour:
     """Record a tour of the site over these captures (each registered, with its photos) and
@@ -150,6 +153,13 @@ def create_tour(
         pano.sphere_surface(sphere_radius_m)
     except GeometryError as exc:
         raise InvalidInput(exc.message, field=exc.field) from exc
+    if isinstance(tile_size, bool) or not isinstance(tile_size, int) or not (
+        MIN_TILE_SIZE <= tile_size <= MAX_TILE_SIZE and tile_size % 16 == 0
+    ):
+        raise InvalidInput(
+            f"tile_size must be a multiple of 16 in {MIN_TILE_SIZE}…{MAX_TILE_SIZE}",
+            field="tile_size",
+        )
     _captures_of(session, site.id, capture_ids)
     tour = Tour(
         site_id=site.id,
@@ -163,6 +173,7 @@ def create_tour(
             "vignetting": vignetting,
             "sphere_radius_m": sphere_radius_m,
             "level_widths": [width, *[w for w in LEVEL_WIDTHS if w < width]],
+            "tile_size": tile_size,
         },
         created_by=created_by,
     )
@@ -300,6 +311,26 @@ def _key(tour_id: int, capture_id: int, level: int) -> str:
     return f"tours/{tour_id}/captures/{capture_id}/level{level}.jpg"
 
 
+def _tile_key(level_key: str, row: int, col: int) -> str:
+    return level_key.removesuffix(".jpg") + f"/tile-{row}-{col}.jpg"
+
+
+def _store_tiles(storage: Any, image: np.ndarray, level_key: str, size: int) -> dict | None:
+    """A level wider than one tile, cut in `size`-px squares (the last row and column
+    narrower), row 0 at the top, column 0 at the left edge (u = 0); None: no tiles."""
+    h, w = image.shape[:2]
+    if w <= size:
+        return None
+    rows, cols = math.ceil(h / size), math.ceil(w / size)
+    total = 0
+    for r in range(rows):
+        for c in range(cols):
+            data = _jpeg(image[r * size : (r + 1) * size, c * size : (c + 1) * size])
+            storage.put(_tile_key(level_key, r, c), data)
+            total += len(data)
+    return {"size": size, "rows": rows, "cols": cols, "bytes": total}
+
+
 def _jpeg(image: np.ndarray) -> bytes:
     ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
     if not ok:
@@ -332,13 +363,15 @@ def _compute(inputs: dict[str, Any], ctx: jobs.JobContext) -> dict[str, Any]:
         )
         seams = pano.seam_difference(p.image, p.labels)
         levels = []
+        tile_size = int(params.get("tile_size") or DEFAULT_TILE_SIZE)
         for level, w in enumerate(params["level_widths"]):
             img = pano.resize_level(p.image, int(w))
             data = _jpeg(img)
             key = _key(inputs["tour_id"], st.capture_id, level)
             ctx.storage.put(key, data)
             levels.append({"width": img.shape[1], "height": img.shape[0], "key": key,
-                           "bytes": len(data)})  # fmt: skip
+                           "bytes": len(data),
+                           "tiles": _store_tiles(ctx.storage, img, key, tile_size)})  # fmt: skip
         results.append(
             {
                 "capture_id": st.capture_id,
@@ -461,6 +494,11 @@ def station_dict(st: TourStation, frame: str, mapping: AxisMapping, n: int) -> d
                 "height": lv["height"],
                 "bytes": lv["bytes"],
                 "url": f"{base}/panorama.jpg?level={i}",
+                "tiles": (
+                    {**lv["tiles"], "url_template": f"{base}/tiles/{i}/{{row}}/{{col}}.jpg"}
+                    if lv.get("tiles")
+                    else None
+                ),
             }
             for i, lv in enumerate(st.levels)
         ],  # fmt: skip
@@ -518,6 +556,22 @@ def panorama_key(session: Session, tour_id: int, index: int, level: int) -> str:
     if not 0 <= level < len(st.levels):
         raise InvalidInput(f"level must be within 0..{len(st.levels) - 1}", field="level")
     return st.levels[level]["key"]
+
+
+def tile_key(session: Session, tour_id: int, index: int, level: int, row: int, col: int) -> str:
+    """The storage key of one tile of a station's panorama level (422 naming the field)."""
+    st = get_station(session, tour_id, index)
+    if not 0 <= level < len(st.levels):
+        raise InvalidInput(f"level must be within 0..{len(st.levels) - 1}", field="level")
+    tiles = st.levels[level].get("tiles")
+    if not tiles:
+        raise InvalidInput(
+            f"level {level} is one image (no tiles): GET its panorama.jpg", field="level"
+        )
+    for name, value, n in (("row", row, tiles["rows"]), ("col", col, tiles["cols"])):
+        if not 0 <= value < n:
+            raise InvalidInput(f"{name} must be within 0..{n - 1}", field=name)
+    return _tile_key(st.levels[level]["key"], row, col)
 
 
 # --------------------------------------------------------------------------- mark anomaly

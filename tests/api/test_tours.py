@@ -57,8 +57,11 @@ def _tour(api, scene, **body):
     return out
 
 
+TILE = 112  # not a divisor of the width: the last column is narrower
+
+
 def test_a_tour_orders_its_stations_along_the_chainage(api, scene):
-    accepted = _tour(api, scene, name="Outflow walk")
+    accepted = _tour(api, scene, name="Outflow walk", tile_size=TILE)
     tour_id = accepted["tour"]["id"]
     assert accepted["job"]["kind"] == "tour.build"
     tour = api.get(f"/tours/{tour_id}?frame=wcs", role="viewer").get_json()
@@ -87,6 +90,7 @@ def test_a_tour_orders_its_stations_along_the_chainage(api, scene):
     assert listed["items"][0]["n_stations"] == 3
     # one scene (rendering and registering captures is the slow part) for these too
     check_the_panorama_jpeg(api, tour)
+    check_the_tiles(api, tour)
     check_unity_frame(api, tour)
     check_bad_panorama_and_mark_requests(api, tour)
 
@@ -98,6 +102,37 @@ def check_the_panorama_jpeg(api, tour):
     assert img.shape == (WIDTH // 2, WIDTH, 3)
     # the middle row (the rig's horizon) is lining, the tunnel's far ends are not seen
     assert img[WIDTH // 4].mean() > 40
+
+
+def _jpeg(r):
+    return cv2.imdecode(np.frombuffer(r.data, np.uint8), cv2.IMREAD_COLOR).astype(np.float64)
+
+
+def check_the_tiles(api, tour):
+    """Level 0 also comes as tiles (issue 16 §2 "full size and tiles"): laid side by side
+    they are the full panorama, up to JPEG's re-encoding."""
+    level = tour["stations"][1]["levels"][0]
+    t = level["tiles"]
+    assert t["size"] == TILE and t["rows"] == 2 and t["cols"] == 3  # 256×128 in 112 px
+    full = _jpeg(fetch(api, level["url"]))
+    mosaic = np.zeros_like(full)
+    for row in range(t["rows"]):
+        for col in range(t["cols"]):
+            r = fetch(api, t["url_template"].format(row=row, col=col))
+            assert r.status_code == 200 and r.mimetype == "image/jpeg"
+            tile = _jpeg(r)
+            h = min(TILE, full.shape[0] - row * TILE)
+            w = min(TILE, full.shape[1] - col * TILE)
+            assert tile.shape == (h, w, 3)
+            mosaic[row * TILE : row * TILE + h, col * TILE : col * TILE + w] = tile
+    assert np.abs(mosaic - full).mean() < 2.0  # 0..255
+    base = f"/tours/{tour['id']}/stations/1/tiles"
+    for path, field in ((f"{base}/0/2/0.jpg", "row"), (f"{base}/0/0/3.jpg", "col"),
+                        (f"{base}/4/0/0.jpg", "level")):  # fmt: skip
+        r = api.get(path, role="viewer")
+        assert r.status_code == 422 and r.get_json()["errors"][0]["field"] == field, path
+    assert api.get(f"{base}/0/0/0.jpg", role=None).status_code == 401
+    assert api.get(f"/tours/{tour['id']}/stations/9/tiles/0/0/0.jpg").status_code == 404
 
 
 def check_unity_frame(api, tour):
@@ -218,6 +253,8 @@ def bare_site(api):
         ({"capture_ids": [1], "method": "best"}, "method"),
         ({"capture_ids": [1], "sphere_radius_m": -1}, "sphere_radius_m"),
         ({"capture_ids": [1], "colour": "red"}, "colour"),
+        ({"capture_ids": [1], "tile_size": 100}, "tile_size"),  # not a multiple of 16
+        ({"capture_ids": [1], "tile_size": 32}, "tile_size"),
         ({"capture_ids": "1"}, "capture_ids"),
     ],
 )

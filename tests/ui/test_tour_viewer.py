@@ -35,7 +35,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Any:
                         width=640 if big else 160, height=512 if big else 128)  # fmt: skip
         tour = tours.create_tour(
             session, app.extensions["jobs"], ids["site_id"], capture_ids=ids["capture_ids"],
-            width=4096 if big else 512, name="Outflow tunnel walk",
+            width=4096 if big else 1024, name="Outflow tunnel walk",
         )  # fmt: skip
         live.site_id, live.tour_id = ids["site_id"], tour.id  # type: ignore[attr-defined]
     try:
@@ -52,6 +52,12 @@ pytestmark = pytest.mark.usefixtures("patient_expect")  # fixtures in tests/ui/c
 def _open(page: Any, server: Any) -> None:
     page.goto(f"{server.url}/admin/tours/{server.tour_id}")
     expect(page.locator("#tour-root")).to_have_attribute("data-loaded-index", "0")
+    expect(page.locator("#tour-root")).to_have_attribute("data-loaded-level", "0")
+    # the smallest level (512 wide) was shown first, then the full 1024 over it
+    levels = page.evaluate("window.avregTour.tour.stations[0].levels.map((l) => l.width)")
+    assert levels == ([4096, 2048, 512] if os.environ.get("AVREG_SCREENSHOTS") == "1"
+                      else [1024, 512])  # fmt: skip
+    assert page.evaluate("window.avregTour.loads") == [len(levels) - 1, 0]
 
 
 def test_the_tunnel_page_links_the_tour(server, page_as):

@@ -29,7 +29,7 @@ const DEG = Math.PI / 180;
 
 const state = {
   tour: null, index: 0, lon: 0, lat: 0, fov: 75, marking: false, level: null,
-  loadedIndex: null, pins: [], annotations: [], marks: [],
+  loadedIndex: null, loads: [], pins: [], annotations: [], marks: [],
 };
 window.avregTour = state; // for tests and the curious
 
@@ -203,8 +203,8 @@ function hop(index) {
     if (Math.hypot(...d) > 1e-6) state.lon = Math.atan2(d[1], d[0]) / DEG;
   }
   const level = chooseLevel(st);
-  state.level = level;
   root.dataset.loadedIndex = "";
+  root.dataset.loadedLevel = "";
   document.getElementById("station-label").textContent =
     `Station ${st.index + 1} of ${state.tour.stations.length} · chainage ${metres(st.chainage_m, 2)} m`;
   document.getElementById("prev-station").disabled = st.neighbours.previous === null;
@@ -213,17 +213,30 @@ function hop(index) {
   buildPins();
   showFacts(st);
   showStrip();
-  loader.load(level.url, (texture) => {
+  // the smallest level first, for a quick display, then the chosen one over it
+  const quick = st.levels[st.levels.length - 1];
+  const steps = quick.level === level.level ? [level] : [quick, level];
+  state.level = null;
+  state.loads = [];
+  const show = (k) => loader.load(steps[k].url, (texture) => {
     if (station() !== st) { texture.dispose(); return; }
     texture.colorSpace = THREE.SRGBColorSpace;
     if (material.map) material.map.dispose();
     material.map = texture;
     material.color.set(0xffffff);
     material.needsUpdate = true;
+    state.level = steps[k]; // marks are pixels of the level on screen
+    state.loads.push(steps[k].level);
     state.loadedIndex = st.index;
     root.dataset.loadedIndex = String(st.index);
+    root.dataset.loadedLevel = String(steps[k].level);
     render();
-  }, undefined, () => { statusLine.textContent = `The panorama of station ${st.index + 1} could not be loaded.`; });
+    if (k + 1 < steps.length) show(k + 1);
+  }, undefined, () => {
+    if (station() !== st) return;
+    statusLine.textContent = `The panorama of station ${st.index + 1} could not be loaded.`;
+  });
+  show(0);
   render();
 }
 
@@ -279,7 +292,7 @@ function click(e) {
 // ---- marking ----------------------------------------------------------------------------------
 async function mark(worldDir) {
   const st = station();
-  const level = state.level;
+  const level = state.level || st.levels[0]; // pixels of any level name the same direction
   const { u, v } = pixelOfWorldDirection(worldDir, level.width, level.height);
   const result = document.getElementById("mark-result");
   const errors = document.getElementById("mark-errors");
