@@ -6,10 +6,14 @@ unfiltered SGBM, in the same run, on the same rectified pairs.
    around the 25 mm spall at chainage 87 m; sequential pairs (each camera with the previous
    capture: the paper's pairs). Per method: median |depth error| / depth over the points it
    keeps, the share of "lining pixels" reconstructed (reference-image pixels whose lining
-   point the other camera sees, that got a depth), the share of points off by > 5 %.
+   point the other camera sees, whose rectified pixel got a depth), the share of points off
+   by > 5 %; for ours, the stage that lost each lining pixel; an oracle matcher (every
+   rectified pixel valid) gives the ceiling of each coverage measure.
 2. Ours fused over every capture (1 cm voxels, best confidence kept) and put through the
-   point-cloud job's own compute (fit, deviation, defects): radius error against the true
-   3.5 m, and the defect found nearest the placed spall.
+   point-cloud job's own compute (fit, deviation, defects) with the dense job's settings,
+   for each pair mode (sequential with the previous capture, and also the one before;
+   neighbours; both): radius error against the true 3.5 m, the fused points' distance to
+   the true lining, and whether a defect lands on the placed spall (and how many elsewhere).
 3. Middlebury's motorcycle pair (`skimage.data.stereo_motorcycle`, ships in the wheel):
    bad-pixel rate at 2 px over the pixels with finite ground truth (scikit-image's copy has
    no separate non-occlusion mask; inf marks the unknown/occluded pixels): invalid estimates
@@ -17,8 +21,9 @@ unfiltered SGBM, in the same run, on the same rectified pairs.
 4. Throughput: points per CPU second (time.process_time, this process) of ours.
 
 Targets: median depth error ≤ 0.5 %, ≥ 90 % of lining pixels reconstructed, radius within
-2 mm, the spall found. Writes the "Dense reconstruction (t16a)" section of bench/RESULTS.md.
-BENCH_DENSE_SIZE (e.g. "640x512"), BENCH_DENSE_CAPTURES (default 21) shorten the run.
+2 mm, the spall found. Writes the "Dense reconstruction (issue 16 §1)" section of
+bench/RESULTS.md, with paper 000's own figures beside ours. BENCH_DENSE_SIZE (default
+"320x256"; "640x512" costs about 5× the CPU), BENCH_DENSE_CAPTURES (default 21).
 """
 
 from __future__ import annotations
@@ -66,6 +71,28 @@ METHODS = {
 }
 
 
+LOSS_STAGES = {  # why a lining pixel got no depth (the stage that dropped it)
+    "outside": "outside the rectified window",
+    "sgbm": "SGBM: no match / uniqueness / image border",
+    "lr_check": "left-right check",
+    "refine": "sub-pixel refinement left the search range",
+    "score": "ZNCC score",
+    "speckle": "speckle filter",
+    "range": "resampled border, depth range",
+}
+
+
+def _rectified_position(rect, K):
+    """(u, v) in the rectified reference view of every source pixel centre (OpenCV pixel
+    centres: the house K shifted by −½ px), through R₁ and the new camera P₁."""
+    w, h = rect.source_size
+    cols, rows = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    rays = np.stack([cols, rows, np.ones_like(cols)], -1) @ np.linalg.inv(stereo.opencv_K(K)).T
+    rr = rays @ rect.R1.T
+    P = rect.P1
+    return P[0, 0] * rr[..., 0] / rr[..., 2] + P[0, 2], P[1, 1] * rr[..., 1] / rr[..., 2] + P[1, 2]
+
+
 def evaluate_pair(ca, i, cb, j, params, matcher):
     R1, t1 = ca.cam_from_world(i)
     R2, t2 = cb.cam_from_world(j)
@@ -92,18 +119,45 @@ def evaluate_pair(ca, i, cb, j, params, matcher):
         uv = (xo @ oth.K[ocam].T)[:, :2] / xo[:, 2:3]
     w, h = ref.sizes[rcam]
     seen = (xo[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    # reconstructed: the rectified pixel a lining pixel lands on has a depth
+    u, v = _rectified_position(rect, ref.K[rcam])
+    ui, vi = np.round(u).astype(int).ravel(), np.round(v).astype(int).ravel()
+    rw, rh = rect.size
+    inside = (ui >= 0) & (ui < rw) & (vi >= 0) & (vi < rh)
+    uc, vc = np.clip(ui, 0, rw - 1), np.clip(vi, 0, rh - 1)
+    got = inside & ok[vc, uc]
+    stage = pc.disparity.stage
+    losses = {}
+    if stage is not None:
+        st = (stage.T if rect.vertical else stage)[vc, uc]
+        lost = seen & ~got
+        losses["outside"] = int((lost & ~inside).sum())
+        for code, name in stereo.STAGE_NAMES.items():
+            losses[name] = int((lost & inside & (st == code)).sum())
+        losses["range"] = int((lost & inside & (st == stereo.STAGE_KEPT)).sum())
+    # the earlier measure: source pixels hit by a valid rectified pixel's rounded map
+    # position; a rotated or rescaled rectification leaves source pixels unhit even with
+    # every rectified pixel valid (its ceiling, ORACLE below, is under 90 %)
     covered = np.zeros(w * h, dtype=bool)
     sx = np.round(rect.maps1[0][ok]).astype(int)
     sy = np.round(rect.maps1[1][ok]).astype(int)
-    inside = (sx >= 0) & (sx < w) & (sy >= 0) & (sy < h)
-    covered[sy[inside] * w + sx[inside]] = True
+    hit = (sx >= 0) & (sx < w) & (sy >= 0) & (sy < h)
+    covered[sy[hit] * w + sx[hit]] = True
     return {
         "err": err,
         "lining": int(seen.sum()),
+        "reconstructed": int((got & seen).sum()),
         "covered": int((covered & seen).sum()),
+        "losses": losses,
         "n_points": int(ok.sum()),
         "cpu": cpu,
     }
+
+
+def oracle_matcher(left, right, params):
+    """Every rectified pixel valid (a constant disparity): the ceiling of a coverage measure."""
+    d = np.full(left.shape[:2], float(params.min_disparity + 1), np.float32)
+    return stereo.Disparity(d, np.full_like(d, 5.0), d, {})
 
 
 def synthetic(width: int, height: int, n_captures: int, spacing: float) -> tuple[list, dict]:
@@ -116,50 +170,80 @@ def synthetic(width: int, height: int, n_captures: int, spacing: float) -> tuple
     render_cpu = time.process_time() - t0
     rows = []
     eval_caps = caps[n_captures // 2 - 1 : n_captures // 2 + 2]  # 3 captures at the spall
-    for name, (params, matcher) in METHODS.items():
-        errs, lining, covered, npts, cpu = [], 0, 0, 0, 0.0
+    methods = {**METHODS, "oracle (every rectified pixel valid)": (stereo.StereoParams(),
+                                                                  oracle_matcher)}  # fmt: skip
+    for name, (params, matcher) in methods.items():
+        errs, lining, got, covered, npts, cpu, losses = [], 0, 0, 0, 0, 0.0, {}
         for ca, cb in zip(eval_caps, eval_caps[1:], strict=False):
             for i in range(7):
                 r = evaluate_pair(ca, i, cb, i, params, matcher)
                 errs.append(r["err"])
                 lining += r["lining"]
+                got += r["reconstructed"]
                 covered += r["covered"]
                 npts += r["n_points"]
                 cpu += r["cpu"]
+                for k, v in r["losses"].items():
+                    losses[k] = losses.get(k, 0) + v
         e = np.concatenate(errs)
         rows.append(
             {
                 "method": name,
+                "oracle": matcher is oracle_matcher,
                 "median_err_pct": 100 * float(np.median(e)),
                 "p90_err_pct": 100 * float(np.percentile(e, 90)),
                 "gross_pct": 100 * float((e > 0.05).mean()),
-                "lining_pct": 100 * covered / max(lining, 1),
+                "lining_pct": 100 * got / max(lining, 1),
+                "covered_pct": 100 * covered / max(lining, 1),
+                "losses_pct": {k: 100 * v / max(lining, 1) for k, v in losses.items()},
                 "points": npts,
                 "pts_per_cpu_s": npts / cpu if cpu else math.nan,
             }
         )
-    # ours over the whole series, fused, through the point-cloud job's compute
+    # ours over the whole series, fused, through the point-cloud job's compute, per pair mode
     series = [
         [dense.View(k, i, c.K[i], *c.cam_from_world(i), c.sizes[i]) for i in range(7)]
         for k, c in enumerate(caps)
     ]
-    c0 = time.process_time()
-    result = dense.reconstruct_series(
-        series, [c.images for c in caps], dense.DenseParams(pairs="sequential")
-    )
-    fuse_cpu = time.process_time() - c0
-    fit = _fit(result)
-    fit.update(
-        n_captures=n_captures,
-        render_cpu_s=render_cpu,
-        series_cpu_s=fuse_cpu,
-        counts=result.counts,
-        stations=(stations[0], stations[-1]),
-    )
-    return rows, fit
+    fits = []
+    for mode, steps in PAIR_MODES:
+        params = dataclasses.replace(dense.DenseParams(), pairs=mode, sequential_steps=steps)
+        c0 = time.process_time()
+        result = dense.reconstruct_series(series, [c.images for c in caps], params)
+        fuse_cpu = time.process_time() - c0
+        fit = _fit(result, params.cell_m)
+        fit.update(
+            pairs=mode + (f" (steps {', '.join(map(str, steps))})" if mode != "neighbours" else ""),
+            n_captures=n_captures,
+            series_cpu_s=fuse_cpu,
+            counts=result.counts,
+            stations=(stations[0], stations[-1]),
+            cell_m=params.cell_m,
+            point_err_mm=_point_errors(result.points),
+        )
+        fits.append(fit)
+    return rows, {"render_cpu_s": render_cpu, "fits": fits}
 
 
-def _fit(result) -> dict:
+PAIR_MODES = (
+    ("sequential", (1,)),
+    ("sequential", (1, 2)),
+    ("neighbours", (1,)),
+    ("both", (1,)),
+)
+
+
+def _point_errors(points: np.ndarray) -> tuple[float, float, float]:
+    """Median, p90, p99 |distance to the true lining| (mm) of the fused points."""
+    from services.inspection.rig_render import TunnelModel
+
+    model = TunnelModel()
+    s, theta, rho = model.surface_coords(SPALL[0], points)
+    e = np.abs((rho - model.radius_m) * 1000.0 - model.deviation_mm(s, theta))
+    return tuple(float(np.percentile(e, q)) for q in (50, 90, 99))
+
+
+def _fit(result, cell_m=None) -> dict:
     from services.photos.storage import LocalStorage
 
     with tempfile.TemporaryDirectory(prefix="bench-dense-") as tmp:
@@ -177,7 +261,9 @@ def _fit(result) -> dict:
         inputs = {
             "id": 0,
             "source_key": "dense.las",
-            "params": point_clouds.check_params({"min_confidence": 2.0, "pipeline": "memory"}),
+            "params": point_clouds.check_params(
+                {"min_confidence": 2.0, "pipeline": "memory", "cell_m": cell_m}
+            ),
             "n_points": len(result.points),
         }
         out = point_clouds._compute(inputs, store, lambda f, s=None: None)
@@ -187,7 +273,9 @@ def _fit(result) -> dict:
     from services.inspection.rig_render import TunnelModel
 
     model = TunnelModel()
-    found = None
+    truth = model.defects[0]
+    half_deg = math.degrees(truth.width_m / 2 / model.radius_m)
+    found, n_false = None, 0
     for d in out["defects"]:
         X = axis_point + d["chainage_m"] * direction
         s, _, _ = model.surface_coords(SPALL[0], X[None, :])
@@ -197,13 +285,19 @@ def _fit(result) -> dict:
             abs((360 - d["angle_deg"] - SPALL[1] + 180) % 360 - 180),
         )
         cand = {"d_chainage_m": float(s[0] - SPALL[0]), "d_angle_deg": da, **d}
-        if found is None or abs(cand["d_chainage_m"]) < abs(found["d_chainage_m"]):
+        # found: a spall (outward) centred inside the placed one's footprint
+        on = d["kind"] == "spall" and abs(cand["d_chainage_m"]) <= truth.length_m / 2
+        on &= da <= half_deg
+        if not on:
+            n_false += 1
+        elif found is None or d["area_m2"] > found["area_m2"]:
             found = cand
     return {
         "radius_m": summary["radius"],
         "radius_err_mm": 1000 * (summary["radius"] - 3.5),
         "n_used": out["n_used"],
         "defects": len(out["defects"]),
+        "false_defects": n_false,
         "spall": found,
     }
 
@@ -238,16 +332,18 @@ def middlebury() -> list[dict]:
 
 
 def main() -> None:
-    size = os.environ.get("BENCH_DENSE_SIZE", "640x512")
+    size = os.environ.get("BENCH_DENSE_SIZE", "320x256")
     width, height = (int(v) for v in size.lower().split("x"))
     n_captures = int(os.environ.get("BENCH_DENSE_CAPTURES", "21"))
     spacing = float(os.environ.get("BENCH_DENSE_SPACING_M", "0.5"))
     load = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
-    rows, fit = synthetic(width, height, n_captures, spacing)
+    rows, syn = synthetic(width, height, n_captures, spacing)
     mb = middlebury()
     load_after = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+    ours = next(r for r in rows if r["method"].startswith("ours"))
+    oracle = next(r for r in rows if r["oracle"])
     lines = [
-        f"`.venv/bin/python bench/dense.py` (BENCH_DENSE_SIZE={size}, "
+        f"`nice -n 10 .venv/bin/python bench/dense.py` (BENCH_DENSE_SIZE={size}, "
         f"BENCH_DENSE_CAPTURES={n_captures}, spacing {spacing} m); load before: `{load}`; "
         f"after: `{load_after}`. Times are CPU seconds of this process (time.process_time).",
         "",
@@ -255,37 +351,73 @@ def main() -> None:
         "(targets: median ≤ 0.5 %, lining ≥ 90 %)",
         "",
         "| method | median depth err % | p90 % | points off > 5 % | lining px reconstructed % "
-        "| points | points / CPU s |",
-        "|---|---|---|---|---|---|---|",
+        "| (earlier measure %) | points | points / CPU s |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
+        if r["oracle"]:
+            continue
         lines.append(
             f"| {r['method']} | {r['median_err_pct']:.3f} | {r['p90_err_pct']:.2f} | "
-            f"{r['gross_pct']:.2f} | {r['lining_pct']:.1f} | {r['points']:,} | "
-            f"{r['pts_per_cpu_s']:,.0f} |"
+            f"{r['gross_pct']:.2f} | {r['lining_pct']:.1f} | {r['covered_pct']:.1f} | "
+            f"{r['points']:,} | {r['pts_per_cpu_s']:,.0f} |"
         )
-    sp = fit["spall"]
-    c = fit["counts"]
     lines += [
         "",
-        f"### Fused site cloud: {fit['n_captures']} captures, chainage "
-        f"{fit['stations'][0]:.1f}–{fit['stations'][1]:.1f} m, sequential pairs, 1 cm voxels "
-        "(targets: radius within 2 mm, the spall found)",
+        "Lining pixels: reference-image pixels whose lining point the other camera sees "
+        "(exact depth). Reconstructed: the rectified pixel such a pixel lands on (through "
+        "R₁ and P₁) has a depth. The earlier measure counted instead the source pixels that "
+        "a valid rectified pixel's *rounded* map position hits; a rotated or rescaled "
+        "rectification leaves some source pixels unhit even when every rectified pixel is "
+        f"valid: with an oracle matcher (every rectified pixel valid) it reaches only "
+        f"{oracle['covered_pct']:.1f} % (the new measure: {oracle['lining_pct']:.1f} %), so "
+        "it could not reach the 90 % target whatever the matcher.",
         "",
-        "| pairs | points before fusion | after | stereo CPU s | points / CPU s | fitted radius m "
-        "| radius error mm | defects | spall: Δchainage m, Δangle °, peak mm (truth 25) |",
-        "|---|---|---|---|---|---|---|---|---|",
-        f"| {c['n_pairs']} | {c['n_points_raw']:,} | {c['n_points']:,} | {c['stereo_cpu_s']:.1f} | "
-        f"{c['points_per_cpu_s']:,.0f} | {fit['radius_m']:.4f} | {fit['radius_err_mm']:+.2f} | "
-        f"{fit['defects']} | "
-        + (
-            f"{sp['d_chainage_m']:+.2f}, {sp['d_angle_deg']:.1f}, {sp['peak_mm']:.1f} ({sp['kind']})"
-            if sp
-            else "not found"
+        "Where ours loses lining pixels (share of all lining pixels, the first stage that "
+        "dropped each):",
+        "",
+        "| stage | lost % |",
+        "|---|---|",
+    ]
+    for k, label in LOSS_STAGES.items():
+        lines.append(f"| {label} | {ours['losses_pct'].get(k, 0.0):.2f} |")
+    lines += [
+        f"| **reconstructed** | **{ours['lining_pct']:.2f}** |",
+        "",
+        f"### Fused site cloud: {n_captures} captures, chainage "
+        f"{syn['fits'][0]['stations'][0]:.1f}–{syn['fits'][0]['stations'][1]:.1f} m, 1 cm "
+        "voxels, through the point-cloud job's own compute (targets: radius within 2 mm, "
+        "the spall found)",
+        "",
+        "| pairs | pairs used | points before fusion | after | stereo CPU s | points / CPU s "
+        "| point error median / p90 / p99 mm | fitted radius m | radius error mm | defects "
+        "(false) | spall: Δchainage m, Δangle °, peak mm (truth 25), area m² |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for fit in syn["fits"]:
+        sp, c, pe = fit["spall"], fit["counts"], fit["point_err_mm"]
+        lines.append(
+            f"| {fit['pairs']} | {c['n_pairs']} | {c['n_points_raw']:,} | {c['n_points']:,} | "
+            f"{c['stereo_cpu_s']:.1f} | {c['points_per_cpu_s']:,.0f} | "
+            f"{pe[0]:.1f} / {pe[1]:.1f} / {pe[2]:.1f} | {fit['radius_m']:.4f} | "
+            f"{fit['radius_err_mm']:+.2f} | {fit['defects']} ({fit['false_defects']}) | "
+            + (
+                f"found: {sp['d_chainage_m']:+.2f}, {sp['d_angle_deg']:.1f}, "
+                f"{sp['peak_mm']:.1f}, {sp['area_m2']:.2f}"
+                if sp
+                else "**not found**"
+            )
+            + " |"
         )
-        + " |",
+    cell = syn["fits"][0]["cell_m"]
+    lines += [
         "",
-        f"Rendering the {fit['n_captures']} captures took {fit['render_cpu_s']:.1f} CPU s.",
+        f"The cloud job ran with the dense job's own settings: min_confidence 2, cell_m "
+        f"{cell} (`DenseParams.cell_m`). Found: a spall-kind defect centred inside the placed "
+        "spall's footprint (±0.8 m along, ±9° around); false: every other defect. True "
+        "spall: 1.6 m × 1.1 m (an ellipse, 1.38 m²), 25 mm deep.",
+        "",
+        f"Rendering the {n_captures} captures took {syn['render_cpu_s']:.1f} CPU s.",
         "",
         "### Middlebury motorcycle (scikit-image copy, 741×500, 64 disparities), bad pixels > 2 px",
         "",
@@ -297,15 +429,33 @@ def main() -> None:
             f"| {r['method']} | {r['bad2_all_pct']:.2f} | {r['bad2_kept_pct']:.2f} | "
             f"{r['density_pct']:.1f} | {r['cpu_s']:.2f} |"
         )
+    f_px = (width / 2) / math.tan(math.radians(45.0))  # render_rig_capture's 90° HFoV
     lines += [
         "",
-        "Paper 000's figures for comparison: 402 M points for the Blue Mountain tunnel, "
-        "10 mm/px at 3 m, 2.31 px mean reprojection error; it gives no depth error or "
-        "density for its SGM.",
-    ]
+        PAPER_000.format(
+            w=width, h=height, mp=7 * width * height / 1e6, n=n_captures,
+            length=spacing * (n_captures - 1), mm_px=3250.0 / f_px, f=f_px,
+        ),
+    ]  # fmt: skip
     body = "\n".join(lines)
     print(body)
-    write_section("Dense reconstruction (t16a)", body, machine_description())
+    write_section("Dense reconstruction (issue 16 §1)", body, machine_description())
+
+
+PAPER_000 = """### Paper 000's figures beside ours
+
+What paper 000 (TunnelCAM, `../shared/seeds/000_*.txt`) reports, quoted, and ours:
+
+| | paper 000 (Blue Mountain Dam outflow tunnel) | ours (synthetic rig above) |
+|---|---|---|
+| data | "A total of 7504 images were captured across the 7 cameras during the imaging of the 300m Blue Mountain Dam tunnel"; 7 × 42.2 MP, "a total resolution of 294 Megapixels" | 7 cameras × {w}×{h} ({mp:.2f} MP a capture), {n} captures over {length:.0f} m |
+| pairs | "For every camera we combine the frame with the frame from the previous capture to form a stereo pair" | `sequential` (the same), `neighbours`, `both`; table above |
+| points | "a total dense point cloud point count of 402 million points" | the fused cloud's "after" column ({length:.0f} m of tunnel) |
+| resolution | "3.77 millimeters per pixel at a focal distance of 10 meters"; "a spatial resolution of 10mm/px at 3m" | {mm_px:.0f} mm/px at 3.25 m (f = {f:.0f} px) |
+| alignment | "an average re-projection error of 2.31 pix"; against LiDAR "on the order of 0.17m" (its table's total 0.176784 m, 2.691 px) | exact poses (synthetic): no alignment error |
+| deviation | "Deviation is in the range of 0-5cm" (its Fig. 9) | radius error and spall above |
+| depth error, density, timings | not given | tables above |
+"""
 
 
 if __name__ == "__main__":

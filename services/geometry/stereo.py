@@ -10,7 +10,11 @@ intrinsic and extrinsic camera parameters to 3D world points").
    matched transposed, so SGBM always searches along rows. Cameras are swapped when needed
    so the second one lies at +x (+y): disparities are then positive.
 2. Disparity by OpenCV's semi-global block matching (Hirschmüller's SGM with a block cost;
-   its P1, P2 penalties, uniqueness ratio, speckle filter exposed in `StereoParams`).
+   its P1, P2 penalties, uniqueness ratio, speckle filter exposed in `StereoParams`), on
+   locally normalised images (`normalise_window`: (I − μ_w)/σ_w, 8 bits at ±4 σ): SGBM's
+   cost compares raw intensities, so two captures' exposure and the rig's LED fall-off
+   differences would otherwise cost matches (on the synthetic rig this halves the LR
+   check's rejections and the score filter's, issue 16 §1).
 3. Filters: left–right consistency (the right view's disparity by matching the mirrored
    pair, |d_L(x) − d_R(x − d_L)| ≤ `lr_max_diff_px`), SGBM's uniqueness ratio, speckles
    (`cv2.filterSpeckles` on the final map), and a minimum matching score.
@@ -48,7 +52,7 @@ class StereoParams:
     max_depth_m: float = 10.0
     max_disparities: int = 512
     min_disparity: int = 0
-    block_size: int = 5
+    block_size: int = 7
     p1: int | None = None
     p2: int | None = None
     uniqueness_ratio: int = 10  # %; 0 = off
@@ -63,12 +67,17 @@ class StereoParams:
     min_score: float = 0.5  # minimum ZNCC of a kept match
     refine_iterations: int = 3  # sub-pixel refinement (0: SGBM's parabola alone)
     alpha: float = 1.0  # stereoRectify: 1 keeps every source pixel (the rest is masked)
+    # px; > 0: SGBM matches locally normalised images (zero mean, unit deviation in this
+    # window), so the cameras' exposure, vignetting and LED fall-off differences cancel
+    normalise_window: int = 9
 
     @staticmethod
     def unfiltered(base: StereoParams | None = None) -> StereoParams:
-        """The same SGBM with every filter off (the benchmark's peer)."""
+        """The same SGBM on the images as they are, with every filter off (the benchmark's
+        peer)."""
         return replace(
             base or StereoParams(),
+            normalise_window=0,
             uniqueness_ratio=0,
             speckle_window=0,
             disp12_max_diff=-1,
@@ -86,6 +95,8 @@ class StereoParams:
             raise GeometryError("block_size must be odd, 1…31")
         if self.mode not in ("sgbm", "hh", "3way"):
             raise GeometryError("mode must be sgbm, hh or 3way")
+        if self.normalise_window < 0 or (self.normalise_window and self.normalise_window % 2 == 0):
+            raise GeometryError("normalise_window must be 0 (off) or odd")
         if self.score_window < 3 or self.score_window % 2 == 0:
             raise GeometryError("score_window must be odd and at least 3")
         if self.p1 is not None and self.p2 is not None and self.p2 <= self.p1:
@@ -261,6 +272,11 @@ def _normalised(image: np.ndarray, window: int) -> np.ndarray:
     return (a - m) / sd
 
 
+def _to_u8(z: np.ndarray) -> np.ndarray:
+    """A normalised image (zero mean, unit deviation) as 8 bits: ±4 σ over 0…255."""
+    return np.clip(np.round(z * 32.0 + 128.0), 0, 255).astype(np.uint8)
+
+
 def refine_subpixel(
     left: np.ndarray, right: np.ndarray, disp: np.ndarray, window: int, iterations: int
 ) -> np.ndarray:
@@ -315,15 +331,23 @@ def zncc_at(left: np.ndarray, right: np.ndarray, disp: np.ndarray, window: int) 
     return np.clip(np.nan_to_num(z, nan=-1.0), -1.0, 1.0)
 
 
+# Why a pixel has no disparity (`Disparity.stage`): the first filter that dropped it.
+STAGE_KEPT, STAGE_SGBM, STAGE_LR, STAGE_REFINE, STAGE_SCORE, STAGE_SPECKLE = range(6)
+STAGE_NAMES = {STAGE_SGBM: "sgbm", STAGE_LR: "lr_check", STAGE_REFINE: "refine",
+               STAGE_SCORE: "score", STAGE_SPECKLE: "speckle"}  # fmt: skip
+
+
 @dataclass
 class Disparity:
     """The reference view's disparity (px, INVALID where filtered), the confidence (0…10),
-    the raw SGBM disparity, and the counts of each filter."""
+    the raw SGBM disparity, the counts of each filter and, per pixel, the stage that
+    dropped it (STAGE_*; None from a matcher that does not say)."""
 
     disparity: np.ndarray  # (h, w) float32, in the matched orientation
     confidence: np.ndarray  # (h, w) float32
     raw: np.ndarray
     counts: dict = field(default_factory=dict)
+    stage: np.ndarray | None = None  # (h, w) uint8
 
 
 def _padded(sgbm: cv2.StereoSGBM, left: np.ndarray, right: np.ndarray, pad: int) -> np.ndarray:
@@ -338,18 +362,22 @@ def match(left: np.ndarray, right: np.ndarray, params: StereoParams) -> Disparit
     params.check()
     gl, gr = _grey(left), _grey(right)
     sgbm = _sgbm(params)
+    ml, mr = gl, gr
+    if params.normalise_window:
+        ml, mr = (_to_u8(_normalised(g, params.normalise_window)) for g in (gl, gr))
     # SGBM leaves the first min + num disparity columns empty whatever their match: pad on
     # the left so those columns are matched too (a match into the padding is no match)
     pad = params.min_disparity + params.num_disparities
-    raw = _padded(sgbm, gl, gr, pad)
+    raw = _padded(sgbm, ml, mr, pad)
     no_match = params.min_disparity - 1.0
     valid = raw > no_match + 0.5
     counts = {"pixels": int(raw.size), "sgbm_valid": int(valid.sum())}
     disp = np.where(valid, raw, INVALID).astype(np.float32)
+    stage = np.where(valid, STAGE_KEPT, STAGE_SGBM).astype(np.uint8)
     lr_resid = np.zeros_like(disp)
     if params.lr_check:
         # the right view's disparity: match the mirrored pair (right becomes the left)
-        rl = _padded(sgbm, gr[:, ::-1], gl[:, ::-1], pad)
+        rl = _padded(sgbm, mr[:, ::-1], ml[:, ::-1], pad)
         right_disp = rl[:, ::-1]
         h, w = disp.shape
         xr = np.arange(w)[None, :] - np.round(np.where(valid, disp, 0)).astype(int)
@@ -360,11 +388,18 @@ def match(left: np.ndarray, right: np.ndarray, params: StereoParams) -> Disparit
         lr_resid = np.abs(disp - back)
         keep = inside & (back > no_match + 0.5) & (lr_resid <= params.lr_max_diff_px)
         disp[~keep] = INVALID
+        stage[valid & ~keep] = STAGE_LR
         counts["lr_rejected"] = int((valid & ~keep).sum())
     disp = refine_subpixel(gl, gr, disp, params.score_window, params.refine_iterations)
+    # the refinement may walk a match off the search range (below the minimum disparity)
+    off = (stage == STAGE_KEPT) & (disp < params.min_disparity)
+    disp[off] = INVALID
+    stage[off] = STAGE_REFINE
+    counts["refine_rejected"] = int(off.sum())
     score = zncc_at(gl, gr, disp, params.score_window)
     low = (disp > INVALID) & (score < params.min_score)
     disp[low] = INVALID
+    stage[low] = STAGE_SCORE
     counts["score_rejected"] = int(low.sum())
     if params.speckle_window > 0:
         fixed = np.round(np.where(disp > INVALID, disp, -16.0) * 16).astype(np.int16)
@@ -372,13 +407,14 @@ def match(left: np.ndarray, right: np.ndarray, params: StereoParams) -> Disparit
         cv2.filterSpeckles(fixed, -16, params.speckle_window, params.speckle_range * 16)
         speck = before & (fixed < 0)
         disp[speck] = INVALID
+        stage[speck] = STAGE_SPECKLE
         counts["speckle_rejected"] = int(speck.sum())
     ok = disp > INVALID
     conf = np.where(
         ok, 10.0 * np.maximum(score, 0.0) * np.exp(-0.5 * np.minimum(lr_resid, 10.0) ** 2), 0.0
     ).astype(np.float32)
     counts["valid"] = int(ok.sum())
-    return Disparity(disparity=disp, confidence=conf, raw=raw, counts=counts)
+    return Disparity(disparity=disp, confidence=conf, raw=raw, counts=counts, stage=stage)
 
 
 @dataclass

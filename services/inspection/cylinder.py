@@ -329,6 +329,9 @@ def _subsample(X: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
     return X[np.unique(rng.integers(0, len(X), k))]
 
 
+AMBIGUOUS_SPREAD = 2.0  # PCA's largest / second variance under this: the axis is not clear
+
+
 def initial_cylinder(
     X: np.ndarray,
     rng: np.random.Generator,
@@ -347,19 +350,30 @@ def initial_cylinder(
     if n < 20:
         raise InvalidInput(f"a cylinder needs at least 20 points, got {n}", field="file")
     if init_direction is None:
-        centroid, d0, _ = pca_axis(X, rng)
+        centroid, d0, spread = pca_axis(X, rng)
+        starts = [d0]
+        if spread < AMBIGUOUS_SPREAD:
+            # a section not much longer than the tunnel is wide (or seen unevenly around, as
+            # a ring rig's stereo sees it): the largest spread may run across the tunnel, so
+            # every principal direction is tried and the tightest fit (least σ) kept
+            D = np.asarray(_subsample(X, 200_000, rng), dtype=np.float64) - centroid
+            _, evecs = np.linalg.eigh(D.T @ D / len(D))
+            starts = [canonical_direction(evecs[:, k]) for k in (2, 1, 0)]
     else:
         centroid = np.asarray(_subsample(X, 50_000, rng), dtype=np.float64).mean(axis=0)
-        d0 = canonical_direction(init_direction)
-    cyl = mlesac(
-        _subsample(X, mlesac_points, rng),
-        centroid,
-        d0,
-        rng,
-        n_hypotheses=n_hypotheses,
-        score_points=score_points,
-    )
-    return irls(_subsample(X, irls_points, rng), cyl)
+        starts = [canonical_direction(init_direction)]
+    fits = []
+    for d0 in starts:
+        cyl = mlesac(
+            _subsample(X, mlesac_points, rng),
+            centroid,
+            d0,
+            rng,
+            n_hypotheses=n_hypotheses,
+            score_points=score_points,
+        )
+        fits.append(irls(_subsample(X, irls_points, rng), cyl))
+    return min(fits, key=lambda fit: fit[1])
 
 
 def refine_cylinder(

@@ -43,6 +43,8 @@ from services.inspection.rigs import get_rig, model_of
 
 JOB_KIND = "dense.reconstruct"
 PAIR_MODES = ("sequential", "neighbours", "both")
+FUSION_MODES = ("confidence", "precision")
+MAX_SEQUENTIAL_STEPS = 4
 DEPTH_PNG_MM = 1.0  # the depth PNG's unit: one 16-bit step per millimetre
 
 
@@ -51,12 +53,18 @@ class DenseParams:
     """The job's settings: which pairs, the SGBM and filter settings, the fusion."""
 
     pairs: str = "both"
+    sequential_steps: tuple[int, ...] = (1,)  # pair each view with the captures this far back
+    fusion: str = "confidence"  # confidence | precision: what the voxel fusion keeps the best of
     min_overlap: float = 0.3
     min_baseline_m: float = 0.05
     max_angle_deg: float = 60.0
     depth_guess_m: float = 3.0
     voxel_m: float = 0.01
     min_confidence: float = 2.0
+    # the unrolled grid's cell (m) when the cloud is processed: the defect job's automatic
+    # cell holds ~6 points, whose median keeps too much of a stereo cloud's depth noise
+    # (about 1 % of the depth per point) beside a 15 mm tolerance; None: the automatic one
+    cell_m: float | None = 0.05
     stereo: StereoParams = StereoParams()
 
     @classmethod
@@ -75,9 +83,30 @@ class DenseParams:
         unknown = sorted(set(data) - top)
         if unknown:
             raise InvalidInput(f"unknown parameter {unknown[0]!r}", field="params")
-        out = cls(stereo=stereo, **data)
+        steps = data.pop("sequential_steps", (1,))
+        if (
+            not isinstance(steps, list | tuple)
+            or not steps
+            or len(steps) > MAX_SEQUENTIAL_STEPS
+            or any(isinstance(k, bool) or not isinstance(k, int) for k in steps)
+            or any(not 1 <= k <= MAX_SEQUENTIAL_STEPS for k in steps)
+            or len(set(steps)) != len(steps)
+        ):
+            raise InvalidInput(
+                f"sequential_steps must be distinct integers in 1…{MAX_SEQUENTIAL_STEPS}",
+                field="params.sequential_steps",
+            )
+        out = cls(stereo=stereo, sequential_steps=tuple(sorted(steps)), **data)
+        if out.fusion not in FUSION_MODES:
+            raise InvalidInput("fusion must be confidence or precision", field="params.fusion")
         if out.pairs not in PAIR_MODES:
             raise InvalidInput("pairs must be sequential, neighbours or both", field="params.pairs")
+        if out.cell_m is not None and (
+            isinstance(out.cell_m, bool)
+            or not isinstance(out.cell_m, int | float)
+            or not (math.isfinite(out.cell_m) and 0.005 <= out.cell_m <= 1.0)
+        ):
+            raise InvalidInput("cell_m must be null or 0.005…1 m", field="params.cell_m")
         for name in ("min_baseline_m", "depth_guess_m", "voxel_m"):
             v = getattr(out, name)
             if not (math.isfinite(v) and v > 0):
@@ -91,6 +120,7 @@ class DenseParams:
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["sgbm"] = d.pop("stereo")
+        d["sequential_steps"] = list(self.sequential_steps)
         return d
 
 
@@ -128,9 +158,10 @@ def choose_pairs(series: list[list[View]], params: DenseParams) -> list[tuple[Vi
     of one capture) kept by overlap, baseline and the angle between the optical axes."""
     cands: list[tuple[View, View]] = []
     if params.pairs in ("sequential", "both"):
-        for prev, cur in zip(series, series[1:], strict=False):
-            for a, b in zip(prev, cur, strict=True):
-                cands.append((a, b))
+        for step in params.sequential_steps:
+            for prev, cur in zip(series, series[step:], strict=False):
+                for a, b in zip(prev, cur, strict=True):
+                    cands.append((a, b))
     if params.pairs in ("neighbours", "both"):
         for views in series:
             for i, a in enumerate(views):
@@ -191,7 +222,7 @@ def reconstruct_series(
             "params.min_overlap",
             field="params",
         )
-    pts, cols, confs, pair_rows = [], [], [], []
+    pts, cols, confs, ranks, pair_rows = [], [], [], [], []
     cpu0 = time.process_time()
     for k, (a, b, ov) in enumerate(chosen):
         if report:
@@ -210,6 +241,14 @@ def reconstruct_series(
         pts.append(X[keep])
         cols.append(pc.colors[keep][:, ::-1])  # BGR → RGB
         confs.append(pc.confidence[keep])
+        if params.fusion == "precision":
+            # a depth's relative error is σ_d / d for a disparity error σ_d (z = f·b/d): of
+            # two equally confident observations the one of larger disparity is the better
+            xs, ys = pc.pixels[keep].T.astype(int)
+            disp_px = pc.rect.P1[0, 0] * pc.rect.baseline_m / pc.depth[ys, xs]
+            ranks.append(pc.confidence[keep] * disp_px)
+        else:
+            ranks.append(pc.confidence[keep])
         row = _pair_row(k, a, b, ov, baseline=pc.rect.baseline_m)
         row.update(
             reference=f"{ref.capture}:{ref.camera}",
@@ -226,9 +265,10 @@ def reconstruct_series(
     points = np.concatenate(pts) if pts else np.zeros((0, 3))
     colors = np.concatenate(cols) if cols else np.zeros((0, 3), np.uint8)
     conf = np.concatenate(confs) if confs else np.zeros(0, np.float32)
+    rank = np.concatenate(ranks) if ranks else np.zeros(0, np.float32)
     if report:
         report(len(chosen) / (len(chosen) + 1), "fusion")
-    keep = voxel_fuse(points, conf, params.voxel_m) if len(points) else np.zeros(0, int)
+    keep = voxel_fuse(points, rank, params.voxel_m) if len(points) else np.zeros(0, int)
     counts = {
         "n_pairs": len(chosen),
         "n_pairs_failed": sum(1 for r in pair_rows if r.get("error")),
@@ -407,6 +447,7 @@ def _compute(inputs: dict[str, Any], ctx: jobs.JobContext) -> dict[str, Any]:
         "site_id": inputs["site_id"],
         "rig_name": inputs["rig_name"],
         "min_confidence": params.min_confidence,
+        "cell_m": params.cell_m,
         "pairs": result.pairs,
         "counts": result.counts,
     }
@@ -429,7 +470,10 @@ def _store(session: Session, outputs: dict[str, Any], ctx: jobs.JobContext) -> d
                 size=len(data),
                 sha256=hashlib.sha256(data).hexdigest(),
                 name=f"Dense reconstruction {recon.id} ({outputs['rig_name']})",
-                params={"min_confidence": outputs["min_confidence"]},
+                params={
+                    "min_confidence": outputs["min_confidence"],
+                    "cell_m": outputs.get("cell_m"),
+                },
                 created_by=recon.created_by,
             )
         recon.point_cloud_id = pc.id

@@ -129,3 +129,29 @@ def test_bad_inputs():
             np.eye(3),
             np.array([-0.1, 0, 0]),
         )
+
+
+def test_normalised_matching_survives_an_exposure_and_fall_off_difference():
+    """Issue 16 §1: the second view 0.6× as bright with a fall-off across it (another
+    capture's exposure, the rig's LEDs): on locally normalised images SGBM still matches
+    nearly every pixel at the right disparity (bench/dense.py measures the gain on the rig),
+    and the per-pixel stage map accounts for every lost pixel, with and without."""
+    left = _texture(240, 160, seed=4)
+    shift = 6.6
+    right = cv2.warpAffine(left, np.float32([[1, 0, -shift], [0, 1, 0]]), (240, 160))
+    ramp = np.linspace(1.0, 0.45, 240)[None, :]
+    right = np.clip(right.astype(np.float64) * 0.6 * ramp + 12, 0, 255).astype(np.uint8)
+    core = np.s_[20:-20, 40:-20]
+    kept = {}
+    for w in (0, 9):
+        d = stereo.match(left, right, stereo.StereoParams(num_disparities=16, normalise_window=w))
+        ok = d.disparity[core] > stereo.INVALID
+        kept[w] = ok.mean()
+        # every dropped pixel names the stage that dropped it, and the counts agree
+        assert np.array_equal(d.stage == stereo.STAGE_KEPT, d.disparity > stereo.INVALID)
+        assert (d.stage == stereo.STAGE_LR).sum() == d.counts["lr_rejected"]
+        assert (d.stage == stereo.STAGE_SCORE).sum() == d.counts["score_rejected"]
+        assert (d.stage == stereo.STAGE_REFINE).sum() == d.counts["refine_rejected"]
+        if w:
+            assert abs(np.median(d.disparity[core][ok]) - shift) < 0.1
+    assert kept[9] > 0.95
