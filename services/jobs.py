@@ -117,6 +117,12 @@ class Stages:
     compute: Callable[[Any, JobContext], Any]
     store: Callable[[Session, Any, JobContext], dict[str, Any]]
 
+    def run_now(self, session: Session, storage: Any, payload: dict[str, Any]) -> dict[str, Any]:
+        """The three stages in the caller's session and process, with no job row and no
+        progress (scripts: the demo loaders); flushes, the caller commits."""
+        ctx = JobContext(storage=storage, config={})
+        return self.store(session, self.compute(self.prepare(session, payload, ctx), ctx), ctx)
+
 
 _HANDLERS: dict[str, Handler | Stages] = {}
 

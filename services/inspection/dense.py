@@ -351,9 +351,7 @@ def start(
 def run_now(session: Session, storage: Any, dense_id: int) -> DenseReconstruction:
     """The job's three stages in this transaction, and the cloud processed at once (for
     scripts: the demo; `start(queue=None)` first). Flushes."""
-    ctx = jobs.JobContext(storage, {})
-    inputs = _prepare(session, {"dense_id": dense_id}, ctx)
-    _store(session, _compute(inputs, ctx), ctx)
+    STAGES.run_now(session, storage, {"dense_id": dense_id})
     recon = get_dense(session, dense_id)
     if recon.point_cloud_id is not None:
         point_clouds.process_point_cloud(session, storage, recon.point_cloud_id)
@@ -485,7 +483,7 @@ def _store(session: Session, outputs: dict[str, Any], ctx: jobs.JobContext) -> d
     return {"dense_id": recon.id, "point_cloud_id": recon.point_cloud_id, **outputs["counts"]}
 
 
-jobs.staged(JOB_KIND, jobs.Stages(prepare=_prepare, compute=_compute, store=_store))
+STAGES = jobs.staged(JOB_KIND, jobs.Stages(prepare=_prepare, compute=_compute, store=_store))
 
 
 def get_dense(session: Session, dense_id: int) -> DenseReconstruction:

@@ -188,9 +188,7 @@ def create_tour(
 
 def build_now(session: Session, storage: Any, tour_id: int) -> Tour:
     """Stitch a tour in this process and unit of work (the demo loader; no job queue)."""
-    ctx = jobs.JobContext(storage=storage, config={})
-    inputs = _prepare(session, {"tour_id": tour_id}, ctx)
-    _store(session, _compute(inputs, ctx), ctx)
+    build_tour.run_now(session, storage, {"tour_id": tour_id})
     return get_tour(session, tour_id)
 
 
