@@ -408,6 +408,10 @@ class SgbmParamsIn(In):
     lr_max_diff_px: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] | None = None
     score_window: int | None = Field(None, ge=3, le=31)
     min_score: Annotated[float, Field(ge=-1, le=1, allow_inf_nan=False)] | None = None
+    refine_iterations: int | None = Field(None, ge=0, le=10, description="0: SGBM's parabola")
+    normalise_window: int | None = Field(
+        None, ge=0, le=63, description="px, odd: SGBM on locally normalised images; 0 = off"
+    )
 
 
 class DenseParamsIn(In):
@@ -420,6 +424,17 @@ class DenseParamsIn(In):
     depth_guess_m: Positive | None = None
     voxel_m: Annotated[float, Field(gt=0, le=10, allow_inf_nan=False)] | None = None
     min_confidence: Annotated[float, Field(ge=0, le=10, allow_inf_nan=False)] | None = None
+    sequential_steps: list[Annotated[int, Field(ge=1, le=4, strict=True)]] | None = Field(
+        None, min_length=1, max_length=4,
+        description="captures back a sequential pair reaches: [1] the paper's, [1, 2] also "
+        "the one before (twice the baseline)",
+    )  # fmt: skip
+    fusion: Literal["confidence", "precision"] | None = Field(
+        None, description="what a voxel keeps the best of: confidence, or confidence × disparity"
+    )
+    cell_m: Annotated[float, Field(ge=0.005, le=1, allow_inf_nan=False)] | Literal[
+        "auto"
+    ] | None = Field(None, description="the cloud job's grid cell, m (0.05); auto: its own")
     sgbm: SgbmParamsIn | None = None
 
 

@@ -83,6 +83,8 @@ class DenseParams:
         unknown = sorted(set(data) - top)
         if unknown:
             raise InvalidInput(f"unknown parameter {unknown[0]!r}", field="params")
+        if data.get("cell_m") == "auto":  # the API's name for the cloud job's own cell
+            data["cell_m"] = None
         steps = data.pop("sequential_steps", (1,))
         if (
             not isinstance(steps, list | tuple)

@@ -25,7 +25,8 @@ def test_dense_job_builds_the_site_cloud(api, backend):
     stations = tuple(84.0 + step * k for k in range(n))
     rig, captures, renders = registered_captures(api, stations=stations, width=96, height=72)
     r = api.post(
-        f"/rigs/{rig['id']}/dense", json={"params": {"pairs": "sequential", "voxel_m": 0.05}}
+        f"/rigs/{rig['id']}/dense",
+        json={"params": {"pairs": "sequential", "voxel_m": 0.05, "fusion": "precision"}},
     )
     assert r.status_code == 202, r.get_json()
     dense_id = r.get_json()["id"]
@@ -56,6 +57,9 @@ def test_dense_job_builds_the_site_cloud(api, backend):
     pc = api.get(f"/point-clouds/{out['point_cloud_id']}", role="viewer").get_json()
     assert pc["status"] == "done", pc
     assert pc["has_confidence"] and pc["has_color"]
+    # with the dense job's settings: its confidence threshold and grid cell
+    assert out["params"]["fusion"] == "precision" and out["params"]["cell_m"] == 0.05
+    assert pc["params"]["min_confidence"] == 2.0 and pc["params"]["cell_m"] == 0.05
     assert abs(pc["fit"]["radius"] - 3.5) < 0.05
 
 
@@ -73,6 +77,7 @@ def test_dense_bad_inputs(api):
         ({"params": {"sequential_steps": [0]}}, "params.sequential_steps"),
         ({"params": {"sequential_steps": [1, 1]}}, "params.sequential_steps"),
         ({"params": {"sequential_steps": 2}}, "params.sequential_steps"),
+        ({"params": {"sequential_steps": [5]}}, "params.sequential_steps"),
         ({"params": {"sequential_steps": [True]}}, "params.sequential_steps"),
         ({"params": {"fusion": "mean"}}, "params.fusion"),
         ({"params": {"cell_m": 0}}, "params.cell_m"),
