@@ -261,9 +261,7 @@ def main() -> None:
     write_section("360° panoramas (issue 16 §2)", body, machine)
 
 
-COVERAGE_NOTE = (
-    'Coverage: a 7-camera ring of 90°×77° views (vertical half-FoV 38.7°) cannot see the two caps around the tunnel axis (the rig\'s ±z). Without parallax, the ring sees 61.1 % of the sphere\'s solid angle, which is 72.3 % of an equirectangular image\'s pixels (a Monte Carlo over 400,000 directions; the band passes through the panorama\'s poles, where pixels are densest). The measured 70.0 % is that geometric limit, less the rig\'s tilt and roll, so stitching cannot improve it. Only a camera looking along the axis would fill the caps: paper 000\'s rig has "two offset rows of three cameras and one upward-facing camera".'
-)
+COVERAGE_NOTE = "Coverage: a 7-camera ring of 90°×77° views (vertical half-FoV 38.7°) cannot see the two caps around the tunnel axis (the rig's ±z). Without parallax, the ring sees 61.1 % of the sphere's solid angle, which is 72.3 % of an equirectangular image's pixels (a Monte Carlo over 400,000 directions; the band passes through the panorama's poles, where pixels are densest). The measured 70.0 % is that geometric limit, less the rig's tilt and roll, so stitching cannot improve it. Only a camera looking along the axis would fill the caps: paper 000's rig has \"two offset rows of three cameras and one upward-facing camera\"."
 
 
 if __name__ == "__main__":

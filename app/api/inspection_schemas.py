@@ -432,9 +432,9 @@ class DenseParamsIn(In):
     fusion: Literal["confidence", "precision"] | None = Field(
         None, description="what a voxel keeps the best of: confidence, or confidence × disparity"
     )
-    cell_m: Annotated[float, Field(ge=0.005, le=1, allow_inf_nan=False)] | Literal[
-        "auto"
-    ] | None = Field(None, description="the cloud job's grid cell, m (0.05); auto: its own")
+    cell_m: (
+        Annotated[float, Field(ge=0.005, le=1, allow_inf_nan=False)] | Literal["auto"] | None
+    ) = Field(None, description="the cloud job's grid cell, m (0.05); auto: its own")
     sgbm: SgbmParamsIn | None = None
 
 

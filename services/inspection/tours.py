@@ -153,8 +153,10 @@ def create_tour(
         pano.sphere_surface(sphere_radius_m)
     except GeometryError as exc:
         raise InvalidInput(exc.message, field=exc.field) from exc
-    if isinstance(tile_size, bool) or not isinstance(tile_size, int) or not (
-        MIN_TILE_SIZE <= tile_size <= MAX_TILE_SIZE and tile_size % 16 == 0
+    if (
+        isinstance(tile_size, bool)
+        or not isinstance(tile_size, int)
+        or not (MIN_TILE_SIZE <= tile_size <= MAX_TILE_SIZE and tile_size % 16 == 0)
     ):
         raise InvalidInput(
             f"tile_size must be a multiple of 16 in {MIN_TILE_SIZE}…{MAX_TILE_SIZE}",
