@@ -410,6 +410,25 @@ def main() -> None:
             + " |"
         )
     cell = syn["fits"][0]["cell_m"]
+    default = next(f for f in syn["fits"] if f["pairs"].split(" ")[0] == dense.DenseParams.pairs
+                   and (dense.DenseParams.pairs == "neighbours"
+                        or f"steps {', '.join(map(str, dense.DenseParams.sequential_steps))})"
+                        in f["pairs"]))  # fmt: skip
+
+    def verdict(ok: bool) -> str:
+        return "**met**" if ok else "**NOT met**"
+
+    lines += [
+        "",
+        f"Targets, ours (default pairs: {default['pairs']}): median depth error ≤ 0.5 %: "
+        f"{verdict(ours['median_err_pct'] <= 0.5)} ({ours['median_err_pct']:.3f} %); ≥ 90 % "
+        f"of lining pixels: {verdict(ours['lining_pct'] >= 90)} ({ours['lining_pct']:.1f} %); "
+        f"radius within 2 mm: {verdict(abs(default['radius_err_mm']) <= 2)} "
+        f"({default['radius_err_mm']:+.2f} mm); the spall found: "
+        f"{verdict(default['spall'] is not None)}"
+        + (f", with {default['false_defects']} other defects" if default["spall"] else "")
+        + ".",
+    ]
     lines += [
         "",
         f"The cloud job ran with the dense job's own settings: min_confidence 2, cell_m "
@@ -449,8 +468,8 @@ What paper 000 (TunnelCAM, `../shared/seeds/000_*.txt`) reports, quoted, and our
 | | paper 000 (Blue Mountain Dam outflow tunnel) | ours (synthetic rig above) |
 |---|---|---|
 | data | "A total of 7504 images were captured across the 7 cameras during the imaging of the 300m Blue Mountain Dam tunnel"; 7 × 42.2 MP, "a total resolution of 294 Megapixels" | 7 cameras × {w}×{h} ({mp:.2f} MP a capture), {n} captures over {length:.0f} m |
-| pairs | "For every camera we combine the frame with the frame from the previous capture to form a stereo pair" | `sequential` (the same), `neighbours`, `both`; table above |
-| points | "a total dense point cloud point count of 402 million points" | the fused cloud's "after" column ({length:.0f} m of tunnel) |
+| pairs | "For every camera we combine the frame with the frame from the previous capture to form a stereo pair" | `sequential` steps 1 (the same), steps 1, 2 (also the capture before: the default), `neighbours`, `both`; table above |
+| points | "a total dense point cloud point count of 402 million points" (for the 300 m tunnel: 1.34 M a metre) | the fused cloud's "after" column ({length:.0f} m of tunnel) |
 | resolution | "3.77 millimeters per pixel at a focal distance of 10 meters"; "a spatial resolution of 10mm/px at 3m" | {mm_px:.0f} mm/px at 3.25 m (f = {f:.0f} px) |
 | alignment | "an average re-projection error of 2.31 pix"; against LiDAR "on the order of 0.17m" (its table's total 0.176784 m, 2.691 px) | exact poses (synthetic): no alignment error |
 | deviation | "Deviation is in the range of 0-5cm" (its Fig. 9) | radius error and spall above |

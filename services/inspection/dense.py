@@ -52,8 +52,11 @@ DEPTH_PNG_MM = 1.0  # the depth PNG's unit: one 16-bit step per millimetre
 class DenseParams:
     """The job's settings: which pairs, the SGBM and filter settings, the fusion."""
 
-    pairs: str = "both"
-    sequential_steps: tuple[int, ...] = (1,)  # pair each view with the captures this far back
+    # bench/dense.py, fused cloud per pair mode: sequential with the previous capture and the
+    # one before gives the smallest point error and the fewest false defects (both: 1.4×
+    # the median point error; neighbours: 2.8×, and the radius 2.9 mm off)
+    pairs: str = "sequential"
+    sequential_steps: tuple[int, ...] = (1, 2)  # pair each view with the captures this far back
     fusion: str = "confidence"  # confidence | precision: what the voxel fusion keeps the best of
     min_overlap: float = 0.3
     min_baseline_m: float = 0.05
@@ -85,7 +88,7 @@ class DenseParams:
             raise InvalidInput(f"unknown parameter {unknown[0]!r}", field="params")
         if data.get("cell_m") == "auto":  # the API's name for the cloud job's own cell
             data["cell_m"] = None
-        steps = data.pop("sequential_steps", (1,))
+        steps = data.pop("sequential_steps", cls.sequential_steps)
         if (
             not isinstance(steps, list | tuple)
             or not steps
@@ -333,7 +336,10 @@ def start(
     if not rows:
         raise InvalidInput("no capture of this rig has all its photos yet", field="capture_ids")
     if options.pairs == "sequential" and len(rows) < 2:
-        raise InvalidInput("sequential pairs need at least two captures", field="params.pairs")
+        raise InvalidInput(
+            "sequential pairs need at least two captures (pairs: neighbours for one)",
+            field="params.pairs",
+        )
     recon = DenseReconstruction(
         rig_id=rig.id,
         capture_ids=[c.id for c in rows],

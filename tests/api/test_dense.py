@@ -26,7 +26,14 @@ def test_dense_job_builds_the_site_cloud(api, backend):
     rig, captures, renders = registered_captures(api, stations=stations, width=96, height=72)
     r = api.post(
         f"/rigs/{rig['id']}/dense",
-        json={"params": {"pairs": "sequential", "voxel_m": 0.05, "fusion": "precision"}},
+        json={
+            "params": {
+                "pairs": "sequential",
+                "sequential_steps": [1],
+                "voxel_m": 0.05,
+                "fusion": "precision",
+            }
+        },
     )
     assert r.status_code == 202, r.get_json()
     dense_id = r.get_json()["id"]
