@@ -438,6 +438,10 @@ def main() -> None:
         "",
         f"Rendering the {n_captures} captures took {syn['render_cpu_s']:.1f} CPU s.",
         "",
+        "Notes from the t16 session (2026-12-17; the runs they name, kept by every run):",
+        "",
+        NOTES_T16,
+        "",
         "### Middlebury motorcycle (scikit-image copy, 741×500, 64 disparities), bad pixels > 2 px",
         "",
         "| method | bad2 all % (invalid = bad) | bad2 kept % | density % | CPU s |",
@@ -460,6 +464,8 @@ def main() -> None:
     print(body)
     write_section("Dense reconstruction (issue 16 §1)", body, machine_description())
 
+
+NOTES_T16 = "`pairs` default, by the fused-cloud table of the 13:11 UTC run at 320×256: `sequential` with steps 1 and 2 has the lowest point error (13.9 / 47.8 / 147.3 mm), the fewest false defects (779) and a +0.80 mm radius, for 36.5 stereo CPU s; `sequential` alone (the paper's) 15.2 mm and 1,248 false defects for 21.7 s; `both` 19.2 mm and 1,272 (its neighbour pairs add noise: `neighbours` alone is 39.1 mm and +2.87 mm, NOT within 2 mm). The default is now `sequential`, `sequential_steps` [1, 2] (it was `both`).\n\n640×512 (a separate run, `/tmp` script over the same 21 stations, 12:25–12:45 UTC, load 12–18; not part of this bench): rendering 62.2 CPU s (16.3 at 320×256), stereo 136.3 CPU s for sequential steps 1 (21.7), 39.8 M points before fusion, 13.0 M after; the fused points' error 11.3 / 34.9 / 86.4 mm (median / p90 / p99, against 15.2 / 51.9 / 159.7 at 320×256), radius +0.52 mm, and with the automatic cell 23,964 defects, the spall not found. Its run with `cell_m` 0.05 was stopped unfinished to free the machine for this bench. So 4× the pixels cost 4–6× the CPU and cut the point noise by a quarter only: the noise is mostly the matcher's (≈ 0.1 px of disparity), not the sampling.\n\nWhat did not help (320×256, the 14 pairs at the spall, same measure): `uniqueness_ratio` 5 (86.3 % before the normalisation), `mode` hh (86.5 %), `min_score` 0.3 (87.5 %, gross errors 0.70 → 0.98 %), `lr_max_diff_px` 1.5 (85.7 %); more sub-pixel refinement made it worse (10 iterations: median error 1.98 %; a ZNCC parabola instead of Lucas–Kanade: median 0.404 %, p90 1.65 % against 1.44 %); no refinement biases the radius (−2.45 mm fused). Normalised images were the one large gain (85.7 → 91.7 %, the LR check's losses 4.25 → 1.06 %), block 7 a small one (→ 92.1 %)."
 
 PAPER_000 = """### Paper 000's figures beside ours
 
