@@ -59,3 +59,23 @@ def test_the_quick_start_says_how_to_choose_the_port():
     assert "AVREG_BIND" in quick
     assert "${AVREG_BIND:-127.0.0.1:8000}" in quick  # the curl examples follow it
     assert "make demo\nmake test\n" in quick  # the two commands, unchanged
+
+
+def test_no_merge_conflict_markers_in_tracked_text():
+    # A merge once committed README.md with its <<<<<<< / ======= / >>>>>>> lines (found by
+    # the next session); git ls-files is the set CI checks out.
+    import subprocess
+
+    files = subprocess.run(
+        ["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, check=True
+    ).stdout.split(b"\0")
+    marker = re.compile(rb"^(<{7} |>{7} |={7}$)", re.M)
+    suffixes = {".py", ".md", ".js", ".css", ".html", ".txt", ".toml", ".conf", ".cfg", ".lua"}
+    found = [
+        name.decode()
+        for name in files
+        if name
+        and Path(name.decode()).suffix in suffixes
+        and marker.search((ROOT / name.decode()).read_bytes())
+    ]
+    assert found == []
