@@ -224,6 +224,42 @@ class Chunk:
 
 
 @dataclass
+class RawChunk:
+    """One block of LAS/LAZ points as stored: integer coordinates (world = X × scale +
+    offset), 16-bit colour channels; what a streamed range needs, with no (m, 3) float64
+    array (issue 17: the range pass touches every point of the cloud)."""
+
+    X: np.ndarray  # (m,) int32, and Y, Z
+    Y: np.ndarray
+    Z: np.ndarray
+    scales: np.ndarray  # (3,) float64
+    offsets: np.ndarray  # (3,) float64
+    rgb16: tuple[np.ndarray, np.ndarray, np.ndarray] | None  # (m,) uint16 each
+    confidence: np.ndarray | None  # (m,) float32
+    intensity: np.ndarray | None  # (m,) uint16
+
+    def __len__(self) -> int:
+        return len(self.X)
+
+    def local_columns(self, offset: np.ndarray) -> list[np.ndarray]:
+        """x, y, z minus `offset` as float64 columns of the float32 local values: the very
+        numbers `_iter_las` then `Collector`/the range pass make ((X·s + o) − offset, rounded
+        to float32), column by column."""
+        return [
+            (((c * self.scales[j]) + self.offsets[j]) - offset[j]).astype(np.float32).astype(
+                np.float64
+            )
+            for j, c in enumerate((self.X, self.Y, self.Z))
+        ]
+
+    def colors(self) -> np.ndarray | None:
+        """(m, 3) uint8 as `Chunk.colors` (16-bit channels above 255 shifted down)."""
+        if self.rgb16 is None:
+            return None
+        return np.stack([_to_uint8(c) for c in self.rgb16], axis=1)
+
+
+@dataclass
 class ChunkSource:
     """A cloud read chunk by chunk: `chunks()` may be called again for another pass.
     `offset` is known from the header (LAS) or fixed from the first chunk (`local_offset`)."""
@@ -263,6 +299,14 @@ class ChunkSource:
             yield from _iter_las(
                 self.path, fmt, self.chunk_points, blocks, coordinates_only=coordinates_only
             )
+
+    def raw_chunks(self, start: int, stop: int) -> Iterator[RawChunk]:
+        """The points `[start, stop)` of a LAS/LAZ file as stored (`RawChunk`), decoding
+        only the dimensions the range pass uses (coordinates, colour, intensity, extra
+        bytes: lazrs' selective decompression skips the rest)."""
+        if self.info.format not in ("las", "laz"):
+            raise ValueError("raw chunks come from LAS/LAZ files only")
+        yield from _iter_las_raw(self.path, self.info, self.chunk_points, start, stop)
 
     @property
     def seekable(self) -> bool:
@@ -491,6 +535,46 @@ def _las_blocks(
         at = stop
 
 
+def _iter_las_raw(
+    path: Path, info: CloudInfo, chunk_points: int, start: int, stop: int
+) -> Iterator[RawChunk]:
+    import laspy
+
+    fmt = info.format
+    backend = laspy.LazBackend.Lazrs if fmt == "laz" else None
+    kwargs: dict[str, Any] = {}
+    if fmt == "laz":
+        sel = laspy.DecompressionSelection
+        want = sel.XY_RETURNS_CHANNEL | sel.Z | sel.ALL_EXTRA_BYTES
+        if info.has_color:
+            want |= sel.RGB
+        if info.has_intensity:
+            want |= sel.INTENSITY
+        kwargs["decompression_selection"] = want
+    with laspy.open(path, laz_backend=backend, **kwargs) as reader:
+        header = reader.header
+        conf = _confidence_name([d.name for d in header.point_format.extra_dimensions])
+        scales = np.asarray(header.scales, dtype=np.float64)
+        offsets = np.asarray(header.offsets, dtype=np.float64)
+        try:
+            for chunk in _las_blocks(reader, fmt, [(start, stop)], chunk_points):
+                a = chunk.array
+                yield RawChunk(
+                    a["X"],
+                    a["Y"],
+                    a["Z"],
+                    scales,
+                    offsets,
+                    (a["red"], a["green"], a["blue"]) if info.has_color else None,
+                    np.asarray(chunk[conf], dtype=np.float32) if conf else None,
+                    a["intensity"] if info.has_intensity else None,
+                )
+        except InvalidInput:
+            raise
+        except Exception as exc:  # noqa: BLE001  (truncated or corrupt point data)
+            raise _bad(f"the {fmt.upper()} point data cannot be read: {exc}") from exc
+
+
 # ------------------------------------------------------------------------------ E57
 
 
@@ -716,6 +800,13 @@ def write_ply(
             np.savetxt(f, rows.tolist(), fmt=fmt)
 
 
+# The export's LAS 1.4 point format: 2 (x, y, z, intensity, colour) or 0 (no colour). It
+# carries no GPS time, returns or classification (none is known here), so the 1.4-only
+# formats 7/6 would only add bytes the LAZ coder must still code for every point: format 2
+# takes 20 % less CPU to compress (issue 17, bench/RESULTS.md) for the same file size.
+EXPORT_POINT_FORMAT = {True: 2, False: 0}
+
+
 def write_las(
     path: Path,
     xyz_local: np.ndarray,
@@ -733,7 +824,9 @@ def write_las(
     chunks."""
     import laspy
 
-    header = laspy.LasHeader(point_format=7 if colors is not None else 6, version="1.4")
+    header = laspy.LasHeader(
+        point_format=EXPORT_POINT_FORMAT[colors is not None], version="1.4"
+    )
     header.offsets = np.asarray(offset, dtype=np.float64)
     header.scales = np.array([scale] * 3)
     extras = dict(extra or {})
@@ -764,7 +857,8 @@ class LasWriter:
     """A LAS 1.4 / LAZ file written chunk by chunk (the streamed export): the same layout as
     `write_las`, records appended with `write(...)`; LAZ chunks compress on every core unless
     `parallel=False`. A LAZ file's chunks hold LAZ_CHUNK_POINTS points each (the last one
-    fewer), so files of whole chunks can be joined (`join_las`)."""
+    fewer), so files of whole chunks can be joined (`join_las`). `point_format`: the export's
+    (EXPORT_POINT_FORMAT) unless given."""
 
     def __init__(
         self,
@@ -778,11 +872,13 @@ class LasWriter:
         compress: bool = False,
         scale: float = 0.0001,
         parallel: bool = True,
+        point_format: int | None = None,
     ) -> None:
         import laspy
 
         self.scale = scale
-        self.header = laspy.LasHeader(point_format=7 if colors else 6, version="1.4")
+        fmt = EXPORT_POINT_FORMAT[bool(colors)] if point_format is None else point_format
+        self.header = laspy.LasHeader(point_format=fmt, version="1.4")
         self.header.offsets = np.asarray(offset, dtype=np.float64)
         self.header.scales = np.array([scale] * 3)
         names = dict(extra)
@@ -800,36 +896,73 @@ class LasWriter:
         self._writer = laspy.open(
             path, mode="w", header=self.header, do_compress=compress, laz_backend=backend
         )
+        self._format = self._writer.header.point_format
+        self._dtype = self._format.dtype()
+        self._gps = "gps_time" in self._dtype.names
         self.n = 0
 
     def write(
         self,
-        xyz_local: np.ndarray,
+        xyz_local: np.ndarray | None = None,
         *,
+        xyz_int: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
         colors: np.ndarray | None = None,
+        rgb16: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
         confidence: np.ndarray | None = None,
         intensity: np.ndarray | None = None,
         extra: dict[str, np.ndarray] | None = None,
     ) -> None:
+        """Append points: local float32 coordinates (X = rint(x / scale)) or the integer
+        coordinates themselves (`xyz_int`, in this file's scale and offset); colour as
+        (m, 3) uint8 (× 257) or 16-bit channels (`rgb16`). The record is built in place, one
+        array, and handed to the writer as it is."""
         import laspy
 
-        m = len(xyz_local)
+        m = len(xyz_local) if xyz_int is None else len(xyz_int[0])
         if m == 0:
             return
-        rec = laspy.ScaleAwarePointRecord.zeros(m, header=self.header)
-        local = np.asarray(xyz_local, dtype=np.float64)
-        rec.X, rec.Y, rec.Z = (np.rint(local[:, j] / self.scale).astype(np.int32) for j in range(3))
-        if colors is not None:
+        rec = np.zeros(m, self._dtype)
+        if xyz_int is not None:
+            rec["X"], rec["Y"], rec["Z"] = xyz_int
+        else:
+            local = np.asarray(xyz_local, dtype=np.float64)
+            for j, c in enumerate("XYZ"):
+                rec[c] = np.rint(local[:, j] / self.scale)
+        if rgb16 is not None:
+            rec["red"], rec["green"], rec["blue"] = rgb16
+        elif colors is not None:
             for j, c in enumerate(("red", "green", "blue")):
-                rec[c] = colors[:, j].astype(np.uint16) * 257
+                np.multiply(colors[:, j], 257, out=rec[c], dtype=np.uint16)
         if confidence is not None:
             rec["confidence"] = confidence
         if intensity is not None:
-            rec.intensity = intensity
+            rec["intensity"] = intensity
         for name, a in (extra or {}).items():
             rec[name] = a
-        self._writer.write_points(rec)
+        points = laspy.PackedPointRecord(rec, self._format)
+        self._grow(points)
+        self._writer.point_writer.write_points(points)
         self.n += m
+
+    def _grow(self, points: Any) -> None:
+        """The header's bounds, counts and extra-byte ranges, as laspy's `LasHeader.grow`
+        keeps them; without its np.unique over the return numbers (this writer never sets
+        them: every point counts under return 0, which LAS does not tally)."""
+        h = self._writer.header
+        a = points.array
+        h.x_max = max(h.x_max, a["X"].max() * h.x_scale + h.x_offset)
+        h.y_max = max(h.y_max, a["Y"].max() * h.y_scale + h.y_offset)
+        h.z_max = max(h.z_max, a["Z"].max() * h.z_scale + h.z_offset)
+        h.x_min = min(h.x_min, a["X"].min() * h.x_scale + h.x_offset)
+        h.y_min = min(h.y_min, a["Y"].min() * h.y_scale + h.y_offset)
+        h.z_min = min(h.z_min, a["Z"].min() * h.z_scale + h.z_offset)
+        if self._gps:
+            h.max_gps_time = max(h.max_gps_time, 0.0)
+            h.min_gps_time = min(h.min_gps_time, 0.0)
+        h.point_count += len(a)
+        vlrs = h.vlrs.get("ExtraBytesVlr")
+        if vlrs:
+            vlrs[0].grow(points)
 
     def close(self) -> None:
         self._writer.close()

@@ -265,6 +265,93 @@ def tile_file(tile_dir: Path, tile: int, rng_index: int) -> Path:
     return tile_dir / f"{tile}-{rng_index}.bin"
 
 
+@dataclass
+class _Block:
+    """One chunk of a range as the range pass uses it: the local coordinates as float64
+    columns (of the float32 local values, as every path computes them), the export's integer
+    coordinates when the source's can be carried over, colour, confidence, intensity."""
+
+    cols: list[np.ndarray]
+    xyz_int: tuple[np.ndarray, np.ndarray, np.ndarray] | None
+    colors: np.ndarray | None  # (m, 3) uint8
+    rgb16: tuple[np.ndarray, np.ndarray, np.ndarray] | None  # the export's 16-bit channels
+    confidence: np.ndarray | None
+    intensity: np.ndarray | None
+
+
+def _shift_units(source_scales: np.ndarray, source_offsets: np.ndarray, offset: np.ndarray,
+                 scale: float) -> np.ndarray | None:
+    """The export's X − the source's X, when that is one integer per axis (same scale, the
+    offsets whole steps apart): the export then carries the source's integers over, exactly
+    the numbers rint(local / scale) gives while |local| < 1 km (float32 keeps < 0.31 of a
+    0.1 mm step there) and exact beyond; else None (rint of the local values)."""
+    if not np.allclose(source_scales, scale, rtol=1e-12, atol=0):
+        return None
+    steps = (source_offsets - offset) / scale
+    if not np.allclose(steps, np.rint(steps), rtol=0, atol=1e-6) or np.any(np.abs(steps) > 2**30):
+        return None
+    return np.rint(steps).astype(np.int64)
+
+
+def _blocks(
+    source: point_io.ChunkSource, start: int, stop: int, offset: np.ndarray, scale: float,
+    chunk_points: int,
+) -> Any:
+    """The range's chunks as `_Block`s: LAS/LAZ straight from their stored records (no
+    (m, 3) float64 array, the integers carried over), other formats from `Chunk`s."""
+    if source.info.format in ("las", "laz"):
+        raw_source = point_io.ChunkSource(
+            source.path, source.info, source.header_offset, min(chunk_points, source.chunk_points)
+        )
+        shift = None
+        for raw in raw_source.raw_chunks(start, stop):
+            if shift is None:
+                shift = _shift_units(raw.scales, raw.offsets, offset, scale)
+                shift = False if shift is None else shift
+            cols = raw.local_columns(offset)
+            if shift is not False:
+                xyz_int = tuple(
+                    (c + np.int32(d)) if d else c for c, d in zip((raw.X, raw.Y, raw.Z), shift)
+                )
+            else:
+                xyz_int = tuple(np.rint(c / scale).astype(np.int32) for c in cols)
+            colors = raw.colors()
+            rgb16 = None
+            if colors is not None:
+                rgb16 = tuple(colors[:, j].astype(np.uint16) * np.uint16(257) for j in range(3))
+            yield _Block(cols, xyz_int, colors, rgb16, raw.confidence, raw.intensity)
+        return
+    for chunk in source.chunks(start, stop):
+        local = (chunk.xyz - offset).astype(np.float32)
+        cols = [local[:, j].astype(np.float64) for j in range(3)]
+        xyz_int = tuple(np.rint(c / scale).astype(np.int32) for c in cols)
+        yield _Block(cols, xyz_int, chunk.colors, None, chunk.confidence, chunk.intensity)
+
+
+def _range_stats(
+    fit: tunnel.TunnelFit, coords: tunnel.Coordinates, use: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`tunnel.segment_stats` of the points in `use` (all when None), without copying them
+    out first."""
+    if use is None:
+        return tunnel.segment_stats(fit, coords)
+    k = len(fit.segments)
+    if k > 1:
+        return tunnel.segment_stats(fit, _subset(coords, use))
+    thr = fit.segments[0].fit.inlier_threshold * 1000
+    dev = coords.deviation_mm
+    inl = (np.abs(dev) < thr) & use
+    d = dev[inl].astype(np.float64)
+    return (
+        np.array([np.count_nonzero(use)], np.int64),
+        np.array([np.count_nonzero(inl)], np.int64),
+        np.array([float(np.dot(d, d))]),
+    )
+
+
+RANGE_CHUNK_POINTS = 250_000  # points a range worker holds at once (5 LAZ chunks)
+
+
 def coordinate_range(
     source: point_io.ChunkSource,
     fit: tunnel.TunnelFit,
@@ -277,10 +364,12 @@ def coordinate_range(
     export_path: Path | None,
     *,
     compress: bool = False,
+    chunk_points: int = RANGE_CHUNK_POINTS,
 ) -> dict[str, Any]:
-    """Pass 2 over one range, chunk by chunk: coordinates; the fit's statistics; the range's
-    export part; its lining points' records in `tile_file(tile_dir, t, index)` (TILE_DTYPE),
-    for the tiles it has points in. Returns the statistics and the points per tile."""
+    """Pass 2 over one range, chunk by chunk (at most `chunk_points` points): coordinates;
+    the fit's statistics; the range's export part; its lining points' records in
+    `tile_file(tile_dir, t, index)` (TILE_DTYPE), for the tiles it has points in. Returns
+    the statistics and the points per tile."""
     tile_dir.mkdir(parents=True, exist_ok=True)
     k = len(fit.segments)
     n_seg = np.zeros(k, np.int64)
@@ -289,11 +378,14 @@ def coordinate_range(
     cell, cell_deg = plan["cell_m"], plan["cell_deg"]
     n_along, n_around, cpt = plan["n_along"], plan["n_around"], plan["cells_per_tile"]
     n_tiles = plan["n_tiles"]
+    tile_type = np.int16 if n_tiles < 2**15 else np.int32  # int16 sorts by radix: O(n)
     max_dev = plan["max_deviation_mm"]
+    min_conf = params["min_confidence"]
     files: dict[int, Any] = {}
     counts = np.zeros(n_tiles, np.int64)
     writer = None
     has_color = source.info.has_color
+    scale = 0.0001
     start, stop = rng_range
     n = 0
     try:
@@ -306,30 +398,35 @@ def coordinate_range(
                 intensity=source.info.has_intensity,
                 extra=_EXTRA,
                 compress=compress,
+                scale=scale,
                 parallel=False,  # the ranges keep the cores busy
             )
-        for chunk in source.chunks(start, stop):
-            n += len(chunk)
-            local = (chunk.xyz - offset).astype(np.float32)
-            coords = tunnel.coordinates(local, fit)
-            use = _use_mask(chunk, params["min_confidence"])
-            sub = coords if use is None else _subset(coords, use)
-            a, b, c = tunnel.segment_stats(fit, sub)
+        for blk in _blocks(source, start, stop, offset, scale, chunk_points):
+            m = len(blk.cols[0])
+            n += m
+            coords = tunnel.coordinates_of_columns(blk.cols, fit)
+            blk.cols = []  # the columns are done with: free them before the record is built
+            use = None
+            if min_conf is not None and blk.confidence is not None:
+                use = blk.confidence >= float(min_conf)  # paper 000: threshold c
+            a, b, c = _range_stats(fit, coords, use)
             n_seg += a
             n_in += b
             sq += c
             if writer is not None:
                 writer.write(
-                    local,
-                    colors=chunk.colors,
-                    confidence=chunk.confidence,
-                    intensity=chunk.intensity,
+                    xyz_int=blk.xyz_int,
+                    colors=blk.colors if blk.rgb16 is None else None,
+                    rgb16=blk.rgb16,
+                    confidence=blk.confidence,
+                    intensity=blk.intensity,
                     extra={
                         "deviation_mm": coords.deviation_mm,
                         "chainage_m": coords.chainage,
                         "angle_deg": coords.angle_deg,
                     },
                 )
+            blk.xyz_int = blk.rgb16 = None
             # the same cells as unroll.build_grid
             keep = np.abs(coords.deviation_mm) < max_dev
             if use is not None:
@@ -338,18 +435,19 @@ def coordinate_range(
             keep &= (ci >= 0) & (ci < n_along)
             pick = np.flatnonzero(keep)
             ci = ci[pick]
-            tile = ci // cpt
-            order = np.argsort(tile.astype(np.int32), kind="stable")
-            pick, ci, tile = pick[order], ci[order], tile[order]
-            rec = np.empty(len(pick), TILE_DTYPE)
-            rec["ci"] = ci
-            ang = coords.angle_deg[pick]
+            tile = (ci // cpt).astype(tile_type)
+            order = np.argsort(tile, kind="stable")
+            sel = pick[order]
+            tile = tile[order]
+            rec = np.empty(len(sel), TILE_DTYPE)
+            rec["ci"] = ci[order]
+            ang = coords.angle_deg[sel]
             rec["ai"] = np.floor(ang / cell_deg).astype(np.int64) % n_around
-            rec["ch"] = coords.chainage[pick]
+            rec["ch"] = coords.chainage[sel]
             rec["ang"] = ang
-            rec["dev"] = coords.deviation_mm[pick]
-            if has_color and chunk.colors is not None:
-                rec["rgb"] = chunk.colors[pick]
+            rec["dev"] = coords.deviation_mm[sel]
+            if has_color and blk.colors is not None:
+                rec["rgb"] = blk.colors[sel]
             else:
                 rec["rgb"] = 0
             bounds = np.searchsorted(tile, np.arange(n_tiles + 1))

@@ -376,6 +376,7 @@ def write_tunnel_las(
             intensity=False,
             extra={},
             compress=compress,
+            point_format=7,  # a scanner's LAS 1.4 layout, as before (the bench's input)
         ) as writer:
             drawn: list[Any] = []
             for i, m in enumerate(sizes):

@@ -279,29 +279,56 @@ def coordinates(X: np.ndarray, fit: TunnelFit) -> Coordinates:
     out = Coordinates(
         np.empty(n), np.empty(n, np.float32), np.empty(n, np.float32), np.empty(n, np.int16)
     )
-    segs = fit.segments
-    k = len(segs)
-    P = np.array([s.fit.cylinder.point for s in segs])
-    D = np.array([s.direction for s in segs])
-    R = np.array([s.fit.cylinder.radius for s in segs])
-    S = np.array([s.start for s in segs])
-    C0 = np.array([s.chainage_start for s in segs])
-    # rows d, crown, d × crown: orthonormal, so |q|² − (q·d)² = (q·c)² + (q·r)²
-    frames = np.array([np.stack([s.direction, *crown_and_right(s.direction)]) for s in segs])
-    start_chainage = C0 + np.einsum("ij,ij->i", P - S, D)  # chainage of P on each segment
-    # Boundaries between consecutive segments: bisector planes through the joint.
-    M = np.array([(segs[i].end + segs[i + 1].start) / 2 for i in range(k - 1)]).reshape(-1, 3)
-    Nrm = np.array(
-        [(D[i] + D[i + 1]) / np.linalg.norm(D[i] + D[i + 1]) for i in range(k - 1)]
-    ).reshape(-1, 3)
-    mn = np.einsum("ij,ij->i", M, Nrm)  # the joint planes: x·N = M·N
+    frames = _SegmentFrames(fit)
     for i in range(0, n, CHUNK):
         # float64 columns: products of (n, 3) by 3 × 3 are slow in BLAS, columns are not
         cols = [np.asarray(X[i : i + CHUNK, j], dtype=np.float64) for j in range(3)]
+        frames.fill(cols, out, i)
+    return out
+
+
+def coordinates_of_columns(cols: list[np.ndarray], fit: TunnelFit) -> Coordinates:
+    """`coordinates` of one block given as its three float64 columns (local metres: a
+    streamed range's chunk, which never builds the (n, 3) array); the same numbers."""
+    n = len(cols[0])
+    out = Coordinates(
+        np.empty(n), np.empty(n, np.float32), np.empty(n, np.float32), np.empty(n, np.int16)
+    )
+    _SegmentFrames(fit).fill(cols, out, 0)
+    return out
+
+
+class _SegmentFrames:
+    """Each segment's axis point, frame (rows d, crown, d × crown), radius and start
+    chainage, and the bisector planes at the joints, for `coordinates`."""
+
+    def __init__(self, fit: TunnelFit) -> None:
+        segs = fit.segments
+        self.fit = fit
+        self.k = k = len(segs)
+        self.P = P = np.array([s.fit.cylinder.point for s in segs])
+        D = np.array([s.direction for s in segs])
+        self.R = np.array([s.fit.cylinder.radius for s in segs])
+        S = np.array([s.start for s in segs])
+        C0 = np.array([s.chainage_start for s in segs])
+        # rows d, crown, d × crown: orthonormal, so |q|² − (q·d)² = (q·c)² + (q·r)²
+        self.frames = np.array([np.stack([s.direction, *crown_and_right(s.direction)]) for s in segs])
+        self.start_chainage = C0 + np.einsum("ij,ij->i", P - S, D)  # chainage of P on each segment
+        # Boundaries between consecutive segments: bisector planes through the joint.
+        M = np.array([(segs[i].end + segs[i + 1].start) / 2 for i in range(k - 1)]).reshape(-1, 3)
+        self.Nrm = np.array(
+            [(D[i] + D[i + 1]) / np.linalg.norm(D[i] + D[i + 1]) for i in range(k - 1)]
+        ).reshape(-1, 3)
+        self.mn = np.einsum("ij,ij->i", M, self.Nrm)  # the joint planes: x·N = M·N
+
+    def fill(self, cols: list[np.ndarray], out: Coordinates, i: int) -> None:
+        """The coordinates of the block `cols` (three float64 columns) into out[i : i + m]."""
+        k, P, R, frames, fit = self.k, self.P, self.R, self.frames, self.fit
+        Nrm, mn = self.Nrm, self.mn
         m = len(cols[0])
         if k == 1:
             groups: list[tuple[int, Any]] = [(0, slice(0, m))]
-            idx = np.zeros(m, dtype=np.int64)
+            idx: Any = 0
         else:
             # the section along the reference axis, then the bisector planes at the joints
             rp, rd = fit.reference.point, fit.reference.direction
@@ -327,14 +354,13 @@ def coordinates(X: np.ndarray, fit: TunnelFit) -> Coordinates:
             )
             rho = np.sqrt(across * across + right * right)
             dev[sel] = (rho - R[g]) * 1000.0
-            chain[sel] = along + start_chainage[g]
+            chain[sel] = along + self.start_chainage[g]
             a = np.arctan2(right, across)
             a *= 180.0 / math.pi
             a[a < 0] += 360.0
             angle[sel] = a
         out.segment[i : i + m] = idx
-    out.angle_deg[out.angle_deg >= 360.0] = 0.0
-    return out
+        angle[angle >= 360.0] = 0.0
 
 
 def segment_stats(fit: TunnelFit, coords: Coordinates) -> tuple[np.ndarray, ...]:
