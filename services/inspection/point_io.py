@@ -984,6 +984,24 @@ _HDR_COUNT = 247  # u64, then 15 × u64 by return
 
 
 def _copy_range(src: Any, dst: Any, start: int, length: int) -> None:
+    """`length` bytes of `src` from `start` appended to `dst`: in the kernel where it can
+    (os.copy_file_range: no trip through Python's buffers for the export's gigabytes), else
+    read and written in 16 MiB blocks."""
+    if hasattr(os, "copy_file_range"):
+        dst.flush()
+        at, out_at, left = start, dst.tell(), length
+        try:
+            while left > 0:
+                done = os.copy_file_range(src.fileno(), dst.fileno(), left, at, out_at)
+                if done == 0:
+                    raise _bad("a part of the export ends early")
+                at, out_at, left = at + done, out_at + done, left - done
+            dst.seek(out_at)
+            return
+        except OSError:
+            # another file system or a kernel without it: copy the rest by hand
+            dst.seek(out_at)
+            start, length = at, left
     src.seek(start)
     left = length
     while left > 0:
@@ -1019,78 +1037,135 @@ def join_las(parts: list[Path], out: Path) -> int:
     summed, the point records (LAS) or the compressed chunks and their chunk table (LAZ, every
     part but the last made of whole LAZ_CHUNK_POINTS chunks: LAZ 1.4 chunks are decoded
     independently, so they can be moved as they are). Returns the number of points."""
-    import laspy
-    import lazrs
+    with LasJoin(out) as joined:
+        for part in parts:
+            joined.add(part)
+    return joined.total
 
-    heads = []
-    for part in parts:
+
+class LasJoin:
+    """`join_las` part by part: `add` appends each part as soon as it is written (in order),
+    so the export is joined while later ranges still run; `close` writes the header's
+    counts, bounds and extra-byte ranges and the LAZ chunk table."""
+
+    def __init__(self, out: Path) -> None:
+        self.out = Path(out)
+        self.dst: Any = None
+        self.first: dict[str, Any] | None = None  # the first part with points (its header)
+        self.header = bytearray()
+        self.raw: list[bytes] = []
+        self.last_n = 0
+        self.total = 0
+        self.mins: list[np.ndarray] = []
+        self.maxs: list[np.ndarray] = []
+        self.table: list[tuple[int, int]] = []
+        self.empty: Path | None = None  # a part with no point (the header if all are so)
+
+    @staticmethod
+    def _head(part: Path) -> dict[str, Any]:
+        import laspy
+        import lazrs
+
         with laspy.open(part) as reader:
             h = reader.header
-            n = int(h.point_count)
             if h.number_of_evlrs:
                 raise ValueError(f"{part}: EVLRs are not joined")
             vlr = h.vlrs.get("LasZipVlr")
-            heads.append(
-                {
-                    "path": part,
-                    "n": n,
-                    "start": int(h.offset_to_point_data),
-                    "mins": np.asarray(h.mins, np.float64),
-                    "maxs": np.asarray(h.maxs, np.float64),
-                    "laz": bool(vlr),
-                    "vlr": lazrs.LazVlr(vlr[0].record_data_bytes()) if vlr else None,
-                }
-            )
-    heads = [h for h in heads if h["n"] > 0] or heads[:1]
-    if not heads:
-        raise ValueError("nothing to join")
-    first = heads[0]
-    raw = []
-    for h in heads:
-        with open(h["path"], "rb") as f:
-            raw.append(f.read(h["start"]))
-    header = bytearray(raw[0])
-    for at, code in _extra_stats_at(raw[0]):  # each extra dimension's min and max
-        lo = min(struct.unpack_from("<" + code, r, at)[0] for r in raw)
-        hi = max(struct.unpack_from("<" + code, r, at + 24)[0] for r in raw)
-        struct.pack_into("<" + code, header, at, lo)
-        struct.pack_into("<" + code, header, at + 24, hi)
-    laz = first["laz"]
-    for h in heads[:-1]:
-        if laz and h["n"] % LAZ_CHUNK_POINTS:
-            raise ValueError(f"{h['path']}: {h['n']} points are not whole LAZ chunks")
-    total = sum(h["n"] for h in heads)
-    mins = np.min([h["mins"] for h in heads], axis=0)
-    maxs = np.max([h["maxs"] for h in heads], axis=0)
-    legacy = struct.unpack_from("<I", header, _HDR_LEGACY_COUNT)[0]
-    struct.pack_into("<I", header, _HDR_LEGACY_COUNT, total if legacy and total < 1 << 32 else 0)
-    struct.pack_into("<5I", header, _HDR_LEGACY_COUNT + 4, *([0] * 5))
-    struct.pack_into(
-        "<6d", header, _HDR_BOUNDS, maxs[0], mins[0], maxs[1], mins[1], maxs[2], mins[2]
-    )
-    struct.pack_into("<QI", header, _HDR_EVLRS, 0, 0)
-    struct.pack_into("<Q", header, _HDR_COUNT, total)
-    struct.pack_into("<15Q", header, _HDR_COUNT + 8, *([0] * 15))
-    with open(out, "wb") as dst:
-        dst.write(header)
-        if not laz:
-            for h in heads:
-                with open(h["path"], "rb") as src:
-                    record = (os.path.getsize(h["path"]) - h["start"]) // max(h["n"], 1)
-                    _copy_range(src, dst, h["start"], h["n"] * record)
-            return total
-        dst.write(struct.pack("<q", -1))  # the chunk table's offset, patched below
-        table: list[tuple[int, int]] = []
-        for h in heads:
-            with open(h["path"], "rb") as src:
+            return {
+                "path": part,
+                "n": int(h.point_count),
+                "start": int(h.offset_to_point_data),
+                "mins": np.asarray(h.mins, np.float64),
+                "maxs": np.asarray(h.maxs, np.float64),
+                "laz": bool(vlr),
+                "vlr": lazrs.LazVlr(vlr[0].record_data_bytes()) if vlr else None,
+            }
+
+    def add(self, part: Path) -> None:
+        import lazrs
+
+        h = self._head(Path(part))
+        if h["n"] == 0:
+            self.empty = self.empty or h["path"]
+            return
+        with open(h["path"], "rb") as src:
+            raw = src.read(h["start"])
+        if self.first is None:
+            self.first = h
+            self.header = bytearray(raw)
+            self.dst = open(self.out, "wb")  # noqa: SIM115  (closed in close())
+            self.dst.write(self.header)
+            if h["laz"]:
+                self.dst.write(struct.pack("<q", -1))  # the chunk table's offset, patched
+        elif h["laz"] and self.last_n % LAZ_CHUNK_POINTS:
+            raise ValueError(f"a part of {self.last_n} points is not whole LAZ chunks")
+        self.raw.append(raw)
+        with open(h["path"], "rb") as src:
+            if not self.first["laz"]:
+                record = (os.path.getsize(h["path"]) - h["start"]) // max(h["n"], 1)
+                _copy_range(src, self.dst, h["start"], h["n"] * record)
+            else:
                 src.seek(h["start"])
                 chunks = lazrs.read_chunk_table(src, h["vlr"])
                 src.seek(h["start"])
                 (table_at,) = struct.unpack("<q", src.read(8))
-                _copy_range(src, dst, h["start"] + 8, table_at - h["start"] - 8)
-            table += [(int(c), int(b)) for c, b in chunks]
-        table_offset = dst.tell()
-        lazrs.write_chunk_table(dst, table, first["vlr"])
-        dst.seek(first["start"])
-        dst.write(struct.pack("<q", table_offset))
-    return total
+                _copy_range(src, self.dst, h["start"] + 8, table_at - h["start"] - 8)
+                self.table += [(int(c), int(b)) for c, b in chunks]
+        self.last_n = h["n"]
+        self.total += h["n"]
+        self.mins.append(h["mins"])
+        self.maxs.append(h["maxs"])
+
+    def close(self) -> int:
+        import lazrs
+
+        if self.first is None:  # no part has a point: the empty part as it is
+            if self.empty is None:
+                raise ValueError("nothing to join")
+            self.out.write_bytes(Path(self.empty).read_bytes())
+            return 0
+        header, raw, total, dst = self.header, self.raw, self.total, self.dst
+        for at, code in _extra_stats_at(raw[0]):  # each extra dimension's min and max
+            lo = min(struct.unpack_from("<" + code, r, at)[0] for r in raw)
+            hi = max(struct.unpack_from("<" + code, r, at + 24)[0] for r in raw)
+            struct.pack_into("<" + code, header, at, lo)
+            struct.pack_into("<" + code, header, at + 24, hi)
+        mins = np.min(self.mins, axis=0)
+        maxs = np.max(self.maxs, axis=0)
+        legacy = struct.unpack_from("<I", header, _HDR_LEGACY_COUNT)[0]
+        struct.pack_into(
+            "<I", header, _HDR_LEGACY_COUNT, total if legacy and total < 1 << 32 else 0
+        )
+        struct.pack_into("<5I", header, _HDR_LEGACY_COUNT + 4, *([0] * 5))
+        struct.pack_into(
+            "<6d", header, _HDR_BOUNDS, maxs[0], mins[0], maxs[1], mins[1], maxs[2], mins[2]
+        )
+        struct.pack_into("<QI", header, _HDR_EVLRS, 0, 0)
+        struct.pack_into("<Q", header, _HDR_COUNT, total)
+        struct.pack_into("<15Q", header, _HDR_COUNT + 8, *([0] * 15))
+        try:
+            if self.first["laz"]:
+                table_offset = dst.tell()
+                lazrs.write_chunk_table(dst, self.table, self.first["vlr"])
+                dst.seek(len(header))
+                dst.write(struct.pack("<q", table_offset))
+            dst.seek(0)
+            dst.write(header)
+        finally:
+            dst.close()
+            self.dst = None
+        return total
+
+    def abort(self) -> None:
+        if self.dst is not None:
+            self.dst.close()
+            self.dst = None
+
+    def __enter__(self) -> LasJoin:
+        return self
+
+    def __exit__(self, exc_type: Any, *exc: object) -> None:
+        if exc_type is None:
+            self.total = self.close() if self.dst is not None or self.first is None else 0
+        else:
+            self.abort()

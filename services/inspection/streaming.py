@@ -42,6 +42,7 @@ import math
 import os
 import time
 from collections.abc import Callable
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -706,6 +707,10 @@ def _timed(fn: Callable[..., dict], *args: Any) -> dict:
     return out
 
 
+def _timed_call(call: tuple) -> dict:
+    return _timed(*call)
+
+
 def _reduce_job(
     paths: list[str], plan: dict[str, Any], tile: int, has_color: bool
 ) -> dict[str, Any]:
@@ -737,6 +742,13 @@ class _Runner:
         if self.pool is None:
             return [_timed(*c) for c in calls]
         return self.pool.starmap(_timed, calls, chunksize=1)
+
+    def imap(self, fn: Callable[..., dict], args: list[tuple]) -> Any:
+        """`starmap`, each result as soon as it and those before it are done."""
+        calls = [(fn, *a) for a in args]
+        if self.pool is None:
+            return (_timed(*c) for c in calls)
+        return self.pool.imap(_timed_call, calls, chunksize=1)
 
     def close(self) -> None:
         if self.pool is not None:
@@ -843,16 +855,18 @@ def process_file(
             )
             for i, r in enumerate(plan["ranges"])
         ]
-        ranges = runner.starmap(
-            _coordinate_range_compressed if compress else coordinate_range, args
-        )
+        fn = _coordinate_range_compressed if compress else coordinate_range
+        ranges = []
+        # the export is joined range by range as they finish (in order), while the workers
+        # go on with the later ones: only the last parts are left to join at the end
+        with point_io.LasJoin(export_path) if export_path is not None else _nothing() as joined:
+            for res, a in zip(runner.imap(fn, args), args, strict=True):
+                ranges.append(res)
+                if joined is not None:
+                    joined.add(a[-1])
+                    a[-1].unlink()
         worker_rss(ranges)
         range_cpu = cpu_of(ranges)
-        if export_path is not None:
-            parts_paths = [a[-1] for a in args]
-            point_io.join_las(parts_paths, export_path)
-            for pp in parts_paths:
-                pp.unlink()
         timer.add(
             "deviation + chainage/angle + export (ranges)",
             time.perf_counter() - t,
@@ -903,6 +917,11 @@ def process_file(
         "worker_rss_mb": rss[0] if workers > 1 else None,  # the largest worker's own peak
         "info": source.info,
     }
+
+
+@contextmanager
+def _nothing() -> Any:
+    yield None
 
 
 def _coordinate_range_compressed(*args: Any) -> dict[str, Any]:

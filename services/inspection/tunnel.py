@@ -34,6 +34,9 @@ from services.inspection.cylinder import (
 )
 
 AXIS_MODES = ("auto", "straight", "piecewise")
+# points per block of `coordinates`: its float64 temporaries (about 120 bytes a point) stay
+# near 30 MB whatever the cloud (issue 17: the streamed fit's 2 M-point sample)
+COORD_CHUNK = 1 << 18
 _Z = np.array([0.0, 0.0, 1.0])
 
 
@@ -269,7 +272,7 @@ class Coordinates:
 
 
 def coordinates(X: np.ndarray, fit: TunnelFit) -> Coordinates:
-    """Chainage, angle from the crown and deviation of every point (chunks of CHUNK).
+    """Chainage, angle from the crown and deviation of every point (blocks of COORD_CHUNK).
 
     Per segment, one 3 × 3 product gives a point's frame coordinates (along the axis d, along
     the crown c, along d × c): the chainage is the first plus the segment's start, the
@@ -280,9 +283,9 @@ def coordinates(X: np.ndarray, fit: TunnelFit) -> Coordinates:
         np.empty(n), np.empty(n, np.float32), np.empty(n, np.float32), np.empty(n, np.int16)
     )
     frames = _SegmentFrames(fit)
-    for i in range(0, n, CHUNK):
+    for i in range(0, n, COORD_CHUNK):
         # float64 columns: products of (n, 3) by 3 × 3 are slow in BLAS, columns are not
-        cols = [np.asarray(X[i : i + CHUNK, j], dtype=np.float64) for j in range(3)]
+        cols = [np.asarray(X[i : i + COORD_CHUNK, j], dtype=np.float64) for j in range(3)]
         frames.fill(cols, out, i)
     return out
 
