@@ -25,6 +25,9 @@ from services.errors import InvalidInput
 
 # Points processed per chunk in passes over big clouds (float64 temporaries of ~100 MB).
 CHUNK = 1 << 21
+# row-wise passes (residuals) in smaller blocks: ~100 bytes of float64 temporaries a point,
+# so a 2 M-point streamed sample's residuals take ~25 MB at once, not ~200 (issue 17)
+ROW_CHUNK = 1 << 18
 
 
 @dataclass(frozen=True)
@@ -76,12 +79,13 @@ def _frame(cyl: Cylinder) -> tuple[np.ndarray, np.ndarray]:
 
 
 def residuals(points: np.ndarray, cylinder: Cylinder) -> np.ndarray:
-    """Signed point-to-cylinder distance (n,) in metres, in chunks (any float dtype in)."""
+    """Signed point-to-cylinder distance (n,) in metres, in chunks (any float dtype in) of
+    ROW_CHUNK points: each row's own numbers, so the chunk only bounds the temporaries."""
     out = np.empty(len(points), dtype=np.float64)
     B, pB = _frame(cylinder)
-    for i in range(0, len(points), CHUNK):
-        Q = np.asarray(points[i : i + CHUNK], dtype=np.float64) @ B - pB
-        out[i : i + CHUNK] = np.hypot(Q[:, 0], Q[:, 1]) - cylinder.radius
+    for i in range(0, len(points), ROW_CHUNK):
+        Q = np.asarray(points[i : i + ROW_CHUNK], dtype=np.float64) @ B - pB
+        out[i : i + ROW_CHUNK] = np.hypot(Q[:, 0], Q[:, 1]) - cylinder.radius
     return out
 
 

@@ -347,7 +347,7 @@ def _compute_streamed(
 
     params = inputs["params"]
     with _local_copy(storage, inputs["source_key"]) as path:
-        source = point_io.open_chunks(path)
+        source = point_io.open_chunks(path, chunk_points=streaming.STREAM_CHUNK_POINTS)
         report(0.0, "sample")
         t0 = time.perf_counter()
         first = streaming.sample_pass(source, params)

@@ -246,11 +246,19 @@ class RawChunk:
         numbers `_iter_las` then `Collector`/the range pass make ((X·s + o) − offset, rounded
         to float32), column by column."""
         return [
-            (((c * self.scales[j]) + self.offsets[j]) - offset[j]).astype(np.float32).astype(
-                np.float64
-            )
+            (((c * self.scales[j]) + self.offsets[j]) - offset[j])
+            .astype(np.float32)
+            .astype(np.float64)
             for j, c in enumerate((self.X, self.Y, self.Z))
         ]
+
+    def local_float32(self, offset: np.ndarray) -> np.ndarray:
+        """(m, 3) float32 local coordinates: the numbers of `local_columns`, as `Chunk`s give
+        them ((X·s + o) − offset, then float32)."""
+        out = np.empty((len(self.X), 3), np.float32)
+        for j, c in enumerate((self.X, self.Y, self.Z)):
+            out[:, j] = ((c * self.scales[j]) + self.offsets[j]) - offset[j]
+        return out
 
     def colors(self) -> np.ndarray | None:
         """(m, 3) uint8 as `Chunk.colors` (16-bit channels above 255 shifted down)."""
@@ -300,13 +308,18 @@ class ChunkSource:
                 self.path, fmt, self.chunk_points, blocks, coordinates_only=coordinates_only
             )
 
-    def raw_chunks(self, start: int, stop: int) -> Iterator[RawChunk]:
-        """The points `[start, stop)` of a LAS/LAZ file as stored (`RawChunk`), decoding
-        only the dimensions the range pass uses (coordinates, colour, intensity, extra
-        bytes: lazrs' selective decompression skips the rest)."""
+    def raw_chunks(
+        self, blocks: list[tuple[int, int]], *, coordinates_only: bool = False
+    ) -> Iterator[RawChunk]:
+        """The points of the ranges `blocks` of a LAS/LAZ file as stored (`RawChunk`),
+        decoding only the dimensions used (coordinates, colour, intensity, extra bytes;
+        `coordinates_only`: coordinates and extra bytes — lazrs' selective decompression
+        skips the rest)."""
         if self.info.format not in ("las", "laz"):
             raise ValueError("raw chunks come from LAS/LAZ files only")
-        yield from _iter_las_raw(self.path, self.info, self.chunk_points, start, stop)
+        yield from _iter_las_raw(
+            self.path, self.info, self.chunk_points, blocks, coordinates_only=coordinates_only
+        )
 
     @property
     def seekable(self) -> bool:
@@ -536,19 +549,26 @@ def _las_blocks(
 
 
 def _iter_las_raw(
-    path: Path, info: CloudInfo, chunk_points: int, start: int, stop: int
+    path: Path,
+    info: CloudInfo,
+    chunk_points: int,
+    blocks: list[tuple[int, int]],
+    *,
+    coordinates_only: bool = False,
 ) -> Iterator[RawChunk]:
     import laspy
 
     fmt = info.format
     backend = laspy.LazBackend.Lazrs if fmt == "laz" else None
     kwargs: dict[str, Any] = {}
+    color = info.has_color and not coordinates_only
+    intensity = info.has_intensity and not coordinates_only
     if fmt == "laz":
         sel = laspy.DecompressionSelection
         want = sel.XY_RETURNS_CHANNEL | sel.Z | sel.ALL_EXTRA_BYTES
-        if info.has_color:
+        if color:
             want |= sel.RGB
-        if info.has_intensity:
+        if intensity:
             want |= sel.INTENSITY
         kwargs["decompression_selection"] = want
     with laspy.open(path, laz_backend=backend, **kwargs) as reader:
@@ -557,7 +577,7 @@ def _iter_las_raw(
         scales = np.asarray(header.scales, dtype=np.float64)
         offsets = np.asarray(header.offsets, dtype=np.float64)
         try:
-            for chunk in _las_blocks(reader, fmt, [(start, stop)], chunk_points):
+            for chunk in _las_blocks(reader, fmt, blocks, chunk_points):
                 a = chunk.array
                 yield RawChunk(
                     a["X"],
@@ -565,9 +585,9 @@ def _iter_las_raw(
                     a["Z"],
                     scales,
                     offsets,
-                    (a["red"], a["green"], a["blue"]) if info.has_color else None,
+                    (a["red"], a["green"], a["blue"]) if color else None,
                     np.asarray(chunk[conf], dtype=np.float32) if conf else None,
-                    a["intensity"] if info.has_intensity else None,
+                    a["intensity"] if intensity else None,
                 )
         except InvalidInput:
             raise
@@ -824,9 +844,7 @@ def write_las(
     chunks."""
     import laspy
 
-    header = laspy.LasHeader(
-        point_format=EXPORT_POINT_FORMAT[colors is not None], version="1.4"
-    )
+    header = laspy.LasHeader(point_format=EXPORT_POINT_FORMAT[colors is not None], version="1.4")
     header.offsets = np.asarray(offset, dtype=np.float64)
     header.scales = np.array([scale] * 3)
     extras = dict(extra or {})

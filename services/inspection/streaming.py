@@ -53,6 +53,10 @@ from services.errors import InvalidInput
 from services.inspection import point_io, tunnel, unroll
 
 SAMPLE_POINTS = 2_000_000
+# points a process of the streamed pipeline holds at once (5 LAZ chunks): its chunk's arrays
+# (~250 bytes a point with the LAZ records in and out) stay near 60 MB (issue 17: 10 M points
+# in ≤ 1 GB for the main process and 2 workers together)
+STREAM_CHUNK_POINTS = 250_000
 # the sample pass reads every point of clouds up to SAMPLE_READ × the sample; of bigger LAS,
 # LAZ and PLY clouds, every s-th block of LAZ_CHUNK_POINTS points (at least SAMPLE_READ × the
 # sample), so its cost stops growing with the cloud; the counts are then estimates and the
@@ -120,7 +124,9 @@ class Timer:
         self.stages[name] = {"wall_s": wall, "cpu_s": cpu, "points": points}
 
 
-def _use_mask(chunk: point_io.Chunk, min_confidence: float | None) -> np.ndarray | None:
+def _use_mask(
+    chunk: point_io.Chunk | point_io.RawChunk, min_confidence: float | None
+) -> np.ndarray | None:
     if min_confidence is None or chunk.confidence is None:
         return None
     return chunk.confidence >= float(min_confidence)  # paper 000: threshold c
@@ -175,16 +181,22 @@ def sample_range(
     n = n_use = 0
     start, stop = rng_range
     need_conf = params["min_confidence"] is not None
+    blocks = [(start, stop)]
     if stride > 1:
         z = point_io.LAZ_CHUNK_POINTS
-        chunks = source.blocks(
-            [(a, min(a + z, stop)) for a in range(start, stop, z * stride)],
-            coordinates_only=True,
-        )
+        blocks = [(a, min(a + z, stop)) for a in range(start, stop, z * stride)]
+    if source.info.format in ("las", "laz"):
+        # the stored records: no (m, 3) float64 array, the same float32 local values
+        chunks: Any = source.raw_chunks(blocks, coordinates_only=True)
+    elif stride > 1:
+        chunks = source.blocks(blocks, coordinates_only=True)
     else:
         chunks = source.chunks(start, stop, coordinates_only=True)
     for chunk in chunks:
-        local = (chunk.xyz - offset).astype(np.float32)
+        if isinstance(chunk, point_io.RawChunk):
+            local = chunk.local_float32(offset)
+        else:
+            local = (chunk.xyz - offset).astype(np.float32)
         use = _use_mask(chunk, params["min_confidence"]) if need_conf else None
         res.add(local if use is None else local[use])
         n += len(chunk)
@@ -280,8 +292,9 @@ class _Block:
     intensity: np.ndarray | None
 
 
-def _shift_units(source_scales: np.ndarray, source_offsets: np.ndarray, offset: np.ndarray,
-                 scale: float) -> np.ndarray | None:
+def _shift_units(
+    source_scales: np.ndarray, source_offsets: np.ndarray, offset: np.ndarray, scale: float
+) -> np.ndarray | None:
     """The export's X − the source's X, when that is one integer per axis (same scale, the
     offsets whole steps apart): the export then carries the source's integers over, exactly
     the numbers rint(local / scale) gives while |local| < 1 km (float32 keeps < 0.31 of a
@@ -295,7 +308,11 @@ def _shift_units(source_scales: np.ndarray, source_offsets: np.ndarray, offset: 
 
 
 def _blocks(
-    source: point_io.ChunkSource, start: int, stop: int, offset: np.ndarray, scale: float,
+    source: point_io.ChunkSource,
+    start: int,
+    stop: int,
+    offset: np.ndarray,
+    scale: float,
     chunk_points: int,
 ) -> Any:
     """The range's chunks as `_Block`s: LAS/LAZ straight from their stored records (no
@@ -305,14 +322,15 @@ def _blocks(
             source.path, source.info, source.header_offset, min(chunk_points, source.chunk_points)
         )
         shift = None
-        for raw in raw_source.raw_chunks(start, stop):
+        for raw in raw_source.raw_chunks([(start, stop)]):
             if shift is None:
                 shift = _shift_units(raw.scales, raw.offsets, offset, scale)
                 shift = False if shift is None else shift
             cols = raw.local_columns(offset)
             if shift is not False:
                 xyz_int = tuple(
-                    (c + np.int32(d)) if d else c for c, d in zip((raw.X, raw.Y, raw.Z), shift)
+                    (c + np.int32(d)) if d else c
+                    for c, d in zip((raw.X, raw.Y, raw.Z), shift, strict=True)
                 )
             else:
                 xyz_int = tuple(np.rint(c / scale).astype(np.int32) for c in cols)
@@ -350,9 +368,6 @@ def _range_stats(
     )
 
 
-RANGE_CHUNK_POINTS = 250_000  # points a range worker holds at once (5 LAZ chunks)
-
-
 def coordinate_range(
     source: point_io.ChunkSource,
     fit: tunnel.TunnelFit,
@@ -365,7 +380,7 @@ def coordinate_range(
     export_path: Path | None,
     *,
     compress: bool = False,
-    chunk_points: int = RANGE_CHUNK_POINTS,
+    chunk_points: int = STREAM_CHUNK_POINTS,
 ) -> dict[str, Any]:
     """Pass 2 over one range, chunk by chunk (at most `chunk_points` points): coordinates;
     the fit's statistics; the range's export part; its lining points' records in
@@ -771,7 +786,7 @@ def process_file(
     export_path: Path | None = None,
     compress: bool = False,
     workers: int = 1,
-    chunk_points: int = point_io.CHUNK_POINTS,
+    chunk_points: int = STREAM_CHUNK_POINTS,
     sample_points: int = SAMPLE_POINTS,
     range_points: int = RANGE_POINTS,
     report: Callable[[float, str | None], None] | None = None,

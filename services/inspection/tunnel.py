@@ -22,7 +22,6 @@ import numpy as np
 
 from services.errors import InvalidInput
 from services.inspection.cylinder import (
-    CHUNK,
     Cylinder,
     CylinderFit,
     basis,
@@ -246,10 +245,10 @@ def _fit_piecewise(
 def residuals_free_chainage(X: np.ndarray, cyl: Cylinder) -> np.ndarray:
     """Chainage (n,) of each point along a cylinder's axis from its axis point, metres."""
     out = np.empty(len(X))
-    for i in range(0, len(X), CHUNK):
-        out[i : i + CHUNK] = (np.asarray(X[i : i + CHUNK], dtype=np.float64) - cyl.point) @ (
-            cyl.direction
-        )
+    for i in range(0, len(X), COORD_CHUNK):
+        out[i : i + COORD_CHUNK] = (
+            np.asarray(X[i : i + COORD_CHUNK], dtype=np.float64) - cyl.point
+        ) @ (cyl.direction)
     return out
 
 
@@ -315,7 +314,9 @@ class _SegmentFrames:
         S = np.array([s.start for s in segs])
         C0 = np.array([s.chainage_start for s in segs])
         # rows d, crown, d × crown: orthonormal, so |q|² − (q·d)² = (q·c)² + (q·r)²
-        self.frames = np.array([np.stack([s.direction, *crown_and_right(s.direction)]) for s in segs])
+        self.frames = np.array(
+            [np.stack([s.direction, *crown_and_right(s.direction)]) for s in segs]
+        )
         self.start_chainage = C0 + np.einsum("ij,ij->i", P - S, D)  # chainage of P on each segment
         # Boundaries between consecutive segments: bisector planes through the joint.
         M = np.array([(segs[i].end + segs[i + 1].start) / 2 for i in range(k - 1)]).reshape(-1, 3)
