@@ -671,9 +671,12 @@ def merge_tiles(
         co = np.argsort(cell_lab, kind="stable")
         cell_lab, cell_val = cell_lab[co], cell_val[co]
         cb = np.searchsorted(cell_lab, np.arange(n + 2))
-        from scipy import ndimage
-
-        extreme = ndimage.maximum(sign * medz, labels, index=np.arange(1, n + 1))
+        # each region's largest cell median (the peak when no cell holds 3 points): over the
+        # labelled cells only (ndimage.maximum sorts the labels of the whole grid)
+        lab_at = np.flatnonzero(flat_labels)
+        extreme_all = np.full(n + 1, -np.inf)
+        np.maximum.at(extreme_all, flat_labels[lab_at], (sign * medz).ravel()[lab_at])
+        extreme = extreme_all[1:]
         for r in range(1, n + 1):
             k = int(npts[r])
             if sizes[r] < min_cells or k < min_points:

@@ -240,16 +240,24 @@ def find_defects(
 
 def _diverging(values: np.ndarray, scale: float) -> np.ndarray:
     """Blue (−scale, inward) → white (0) → red (+scale, outward); NaN → dark grey."""
-    t = np.clip(np.nan_to_num(values, nan=0.0) / scale, -1.0, 1.0)
-    rgb = np.empty(values.shape + (3,), np.float64)
-    pos = t >= 0
-    # white to red for t > 0, white to blue for t < 0
-    rgb[..., 0] = np.where(pos, 1.0, 1.0 + t)
-    rgb[..., 1] = 1.0 - np.abs(t) * 0.85
-    rgb[..., 2] = np.where(pos, 1.0 - t, 1.0)
-    rgb[pos, 1] = 1.0 - t[pos] * 0.85
-    out = (rgb * 255).astype(np.uint8)
-    out[np.isnan(values)] = (60, 60, 60)
+    out = np.empty(values.shape + (3,), np.uint8)
+    flat_in = values.reshape(-1)
+    flat_out = out.reshape(-1, 3)
+    # in blocks of rows' worth of cells: a streamed cloud's grid has ~19 M cells, whose
+    # float64 (n, 3) image alone took 450 MB (issue 17); the same numbers block by block
+    step = 1 << 20
+    for i in range(0, len(flat_in), step):
+        v = flat_in[i : i + step]
+        t = np.clip(np.nan_to_num(v, nan=0.0) / scale, -1.0, 1.0)
+        pos = t >= 0
+        # white to red for t > 0, white to blue for t < 0
+        o = flat_out[i : i + step]
+        # each channel in t's own dtype, then × 255 in float64 (as the (n, 3) float64 image
+        # did) and truncated to uint8
+        o[:, 0] = np.where(pos, 1.0, 1.0 + t).astype(np.float64) * 255
+        o[:, 1] = (1.0 - np.abs(t) * 0.85).astype(np.float64) * 255
+        o[:, 2] = np.where(pos, 1.0 - t, 1.0).astype(np.float64) * 255
+        o[np.isnan(v)] = (60, 60, 60)
     return out
 
 
