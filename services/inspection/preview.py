@@ -26,6 +26,7 @@ from services.inspection.tunnel import crown_and_right
 
 DEFAULT_PREVIEW_POINTS = 20_000
 MAX_PREVIEW_POINTS = 200_000
+PREVIEW_CHUNK_POINTS = 1_000_000  # points of the export held at once
 _EXTRA = ("deviation_mm", "chainage_m", "angle_deg")
 
 
@@ -43,48 +44,86 @@ def preview(
     """Every k-th lining point (|deviation| ≤ the cloud's max_deviation_mm, confidence ≥
     its min_confidence when it has one), at most
     `max_points`, positions relative to `origin` (WCS metres) to keep them float32-exact in
-    the browser. Deterministic: the same cloud and limit give the same sample."""
+    the browser. Deterministic: the same cloud and limit give the same sample. The export is
+    read twice in chunks of PREVIEW_CHUNK_POINTS (bounded memory, whatever its size)."""
     if not 1 <= max_points <= MAX_PREVIEW_POINTS:
         raise InvalidInput(f"max_points must lie in [1, {MAX_PREVIEW_POINTS}]", field="max_points")
     import laspy
 
     pc = _done(session, point_cloud_id)
     key = point_clouds.export_key(session, pc.id)
-    with point_clouds._local_copy(storage, key) as path:
-        las = laspy.read(str(path))
-    names = {d.name for d in las.point_format.extra_dimensions}
-    missing = [n for n in _EXTRA if n not in names]
-    if missing:
-        raise NotFound(f"point cloud {pc.id}'s export has no {missing[0]}: process it again")
-    dev = np.asarray(las["deviation_mm"], dtype=np.float64)
     params = pc.params or {}
     limit = float(params.get("max_deviation_mm") or 150.0)
-    keep = np.isfinite(dev) & (np.abs(dev) <= limit)
-    if params.get("min_confidence") is not None and "confidence" in names:
-        # the points the fit used (paper 000's confidence threshold), as the job chose them
-        keep &= np.asarray(las["confidence"], dtype=np.float64) >= float(params["min_confidence"])
-    lining = np.flatnonzero(keep)
-    step = max(1, math.ceil(len(lining) / max_points))
-    idx = lining[::step][:max_points]
-    xyz = np.stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)], axis=1)[idx]
-    origin = np.floor(xyz.min(axis=0)) if len(idx) else np.zeros(3)
+    min_conf = params.get("min_confidence")
+    with point_clouds._local_copy(storage, key) as path, laspy.open(str(path)) as reader:
+        fmt = reader.header.point_format
+        names = {d.name for d in fmt.extra_dimensions}
+        missing = [n for n in _EXTRA if n not in names]
+        if missing:
+            raise NotFound(f"point cloud {pc.id}'s export has no {missing[0]}: process it again")
+        use_conf = min_conf is not None and "confidence" in names
+        with_rgb = bool(pc.has_color) and "red" in fmt.dimension_names
+
+        def lining(points: Any) -> np.ndarray:
+            dev = np.asarray(points["deviation_mm"], dtype=np.float64)
+            keep = np.isfinite(dev) & (np.abs(dev) <= limit)
+            if use_conf:
+                # the points the fit used (paper 000's confidence threshold), as the job did
+                conf = np.asarray(points["confidence"], dtype=np.float64)
+                keep &= conf >= float(min_conf)
+            return keep
+
+        # two passes chunk by chunk (issue 17: an export of 402 M points is never held):
+        # the lining points' count gives the step, the second pass takes every step-th
+        n_lining = 0
+        for points in reader.chunk_iterator(PREVIEW_CHUNK_POINTS):
+            n_lining += int(np.count_nonzero(lining(points)))
+        step = max(1, math.ceil(n_lining / max_points))
+        parts: dict[str, list[np.ndarray]] = {k: [] for k in ("xyz", "rgb", *_EXTRA)}
+        seen = 0  # lining points before this chunk
+        reader.seek(0)
+        for points in reader.chunk_iterator(PREVIEW_CHUNK_POINTS):
+            idx = np.flatnonzero(lining(points))
+            # the lining points whose running number is a multiple of step
+            first = (-seen) % step
+            pick = idx[first::step]
+            seen += len(idx)
+            if not len(pick):
+                continue
+            parts["xyz"].append(
+                np.stack([np.asarray(points[c], dtype=np.float64)[pick] for c in "xyz"], axis=1)
+            )
+            for name in _EXTRA:
+                parts[name].append(np.asarray(points[name], dtype=np.float64)[pick])
+            if with_rgb:
+                parts["rgb"].append(
+                    np.stack([np.asarray(points[c])[pick] for c in ("red", "green", "blue")], 1)
+                )
+    got = {k: np.concatenate(v) if v else None for k, v in parts.items()}
+    xyz = got["xyz"][:max_points] if got["xyz"] is not None else np.zeros((0, 3))
+    m = len(xyz)
+    origin = np.floor(xyz.min(axis=0)) if m else np.zeros(3)
     local = xyz - origin
+
+    def col(name: str) -> np.ndarray:
+        v = got[name]
+        return v[:m] if v is not None else np.zeros(0)
+
     out: dict[str, Any] = {
         "point_cloud_id": pc.id,
         "n_points": int(pc.n_points),
-        "n_lining": int(len(lining)),
-        "n_returned": int(len(idx)),
+        "n_lining": n_lining,
+        "n_returned": m,
         "step": int(step),
         "origin": [float(v) for v in origin],
         "positions": np.round(local, 4).ravel().tolist(),
-        "deviation_mm": np.round(dev[idx], 2).tolist(),
-        "chainage_m": np.round(np.asarray(las["chainage_m"], dtype=np.float64)[idx], 4).tolist(),
-        "angle_deg": np.round(np.asarray(las["angle_deg"], dtype=np.float64)[idx], 3).tolist(),
+        "deviation_mm": np.round(col("deviation_mm"), 2).tolist(),
+        "chainage_m": np.round(col("chainage_m"), 4).tolist(),
+        "angle_deg": np.round(col("angle_deg"), 3).tolist(),
         "colors": None,
     }
-    if pc.has_color and "red" in las.point_format.dimension_names:
-        rgb = np.stack([np.asarray(las.red), np.asarray(las.green), np.asarray(las.blue)], axis=1)
-        rgb = rgb[idx]
+    if with_rgb:
+        rgb = got["rgb"][:m] if got["rgb"] is not None else np.zeros((0, 3), np.uint16)
         if rgb.size and rgb.max() > 255:
             rgb = rgb // 257
         out["colors"] = rgb.astype(np.uint8).ravel().tolist()

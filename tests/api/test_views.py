@@ -153,3 +153,17 @@ def test_trajectory_list_and_frame_pictures(api):
     assert api.get(f"{base}/2.png", role="viewer").status_code == 404
     r = api.get(f"{base}/0.png?view=depth", role="viewer")
     assert r.status_code == 422 and "view" in _fields(r)
+
+
+def test_preview_reads_the_export_in_chunks_with_the_same_sample(api, cloud, monkeypatch):
+    """Issue 17: the preview reads the export chunk by chunk (bounded memory); chunk borders
+    anywhere give the very sample one chunk gives (every step-th lining point)."""
+    from services.inspection import preview
+
+    url = f"/point-clouds/{cloud['id']}/preview?max_points=2500"
+    whole = api.get(url, role="viewer").get_json()
+    monkeypatch.setattr(preview, "PREVIEW_CHUNK_POINTS", 777)
+    chunked = api.get(url, role="viewer").get_json()
+    assert whole["step"] > 1 and whole["n_returned"] == chunked["n_returned"] > 0
+    for key in ("n_lining", "step", "origin", "positions", "deviation_mm", "chainage_m", "colors"):
+        assert chunked[key] == whole[key], key
