@@ -346,6 +346,16 @@ def test_point_ranges_give_the_one_range_result_and_one_export(ranged_cloud, tmp
     assert np.allclose(a.header.mins, b.header.mins) and np.allclose(a.header.maxs, b.header.maxs)
     src = laspy.read(path)
     assert np.abs(np.asarray(b.x) - np.asarray(src.x)).max() < 2e-4
+    # the range pass carries the source's integers over: the very X, Y, Z and colours the
+    # in-memory export (write_las from the float32 local cloud) writes, in point format 2
+    cloud = point_io.read_cloud(path)
+    point_io.write_las(
+        tmp_path / "mem.laz", cloud.xyz, cloud.offset, colors=cloud.colors, compress=True
+    )
+    mem = laspy.read(tmp_path / "mem.laz")
+    assert mem.header.point_format.id == b.header.point_format.id == 2
+    for dim in ("X", "Y", "Z", "red", "green", "blue"):
+        assert np.array_equal(np.asarray(mem[dim]), np.asarray(b[dim])), dim
 
 
 def test_sample_pass_reads_every_sth_chunk_of_a_big_cloud(ranged_cloud):
