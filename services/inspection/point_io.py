@@ -224,6 +224,50 @@ class Chunk:
 
 
 @dataclass
+class RawChunk:
+    """One block of LAS/LAZ points as stored: integer coordinates (world = X × scale +
+    offset), 16-bit colour channels; what a streamed range needs, with no (m, 3) float64
+    array (issue 17: the range pass touches every point of the cloud)."""
+
+    X: np.ndarray  # (m,) int32, and Y, Z
+    Y: np.ndarray
+    Z: np.ndarray
+    scales: np.ndarray  # (3,) float64
+    offsets: np.ndarray  # (3,) float64
+    rgb16: tuple[np.ndarray, np.ndarray, np.ndarray] | None  # (m,) uint16 each
+    confidence: np.ndarray | None  # (m,) float32
+    intensity: np.ndarray | None  # (m,) uint16
+
+    def __len__(self) -> int:
+        return len(self.X)
+
+    def local_columns(self, offset: np.ndarray) -> list[np.ndarray]:
+        """x, y, z minus `offset` as float64 columns of the float32 local values: the very
+        numbers `_iter_las` then `Collector`/the range pass make ((X·s + o) − offset, rounded
+        to float32), column by column."""
+        return [
+            (((c * self.scales[j]) + self.offsets[j]) - offset[j])
+            .astype(np.float32)
+            .astype(np.float64)
+            for j, c in enumerate((self.X, self.Y, self.Z))
+        ]
+
+    def local_float32(self, offset: np.ndarray) -> np.ndarray:
+        """(m, 3) float32 local coordinates: the numbers of `local_columns`, as `Chunk`s give
+        them ((X·s + o) − offset, then float32)."""
+        out = np.empty((len(self.X), 3), np.float32)
+        for j, c in enumerate((self.X, self.Y, self.Z)):
+            out[:, j] = ((c * self.scales[j]) + self.offsets[j]) - offset[j]
+        return out
+
+    def colors(self) -> np.ndarray | None:
+        """(m, 3) uint8 as `Chunk.colors` (16-bit channels above 255 shifted down)."""
+        if self.rgb16 is None:
+            return None
+        return np.stack([_to_uint8(c) for c in self.rgb16], axis=1)
+
+
+@dataclass
 class ChunkSource:
     """A cloud read chunk by chunk: `chunks()` may be called again for another pass.
     `offset` is known from the header (LAS) or fixed from the first chunk (`local_offset`)."""
@@ -263,6 +307,19 @@ class ChunkSource:
             yield from _iter_las(
                 self.path, fmt, self.chunk_points, blocks, coordinates_only=coordinates_only
             )
+
+    def raw_chunks(
+        self, blocks: list[tuple[int, int]], *, coordinates_only: bool = False
+    ) -> Iterator[RawChunk]:
+        """The points of the ranges `blocks` of a LAS/LAZ file as stored (`RawChunk`),
+        decoding only the dimensions used (coordinates, colour, intensity, extra bytes;
+        `coordinates_only`: coordinates and extra bytes — lazrs' selective decompression
+        skips the rest)."""
+        if self.info.format not in ("las", "laz"):
+            raise ValueError("raw chunks come from LAS/LAZ files only")
+        yield from _iter_las_raw(
+            self.path, self.info, self.chunk_points, blocks, coordinates_only=coordinates_only
+        )
 
     @property
     def seekable(self) -> bool:
@@ -491,6 +548,53 @@ def _las_blocks(
         at = stop
 
 
+def _iter_las_raw(
+    path: Path,
+    info: CloudInfo,
+    chunk_points: int,
+    blocks: list[tuple[int, int]],
+    *,
+    coordinates_only: bool = False,
+) -> Iterator[RawChunk]:
+    import laspy
+
+    fmt = info.format
+    backend = laspy.LazBackend.Lazrs if fmt == "laz" else None
+    kwargs: dict[str, Any] = {}
+    color = info.has_color and not coordinates_only
+    intensity = info.has_intensity and not coordinates_only
+    if fmt == "laz":
+        sel = laspy.DecompressionSelection
+        want = sel.XY_RETURNS_CHANNEL | sel.Z | sel.ALL_EXTRA_BYTES
+        if color:
+            want |= sel.RGB
+        if intensity:
+            want |= sel.INTENSITY
+        kwargs["decompression_selection"] = want
+    with laspy.open(path, laz_backend=backend, **kwargs) as reader:
+        header = reader.header
+        conf = _confidence_name([d.name for d in header.point_format.extra_dimensions])
+        scales = np.asarray(header.scales, dtype=np.float64)
+        offsets = np.asarray(header.offsets, dtype=np.float64)
+        try:
+            for chunk in _las_blocks(reader, fmt, blocks, chunk_points):
+                a = chunk.array
+                yield RawChunk(
+                    a["X"],
+                    a["Y"],
+                    a["Z"],
+                    scales,
+                    offsets,
+                    (a["red"], a["green"], a["blue"]) if color else None,
+                    np.asarray(chunk[conf], dtype=np.float32) if conf else None,
+                    a["intensity"] if intensity else None,
+                )
+        except InvalidInput:
+            raise
+        except Exception as exc:  # noqa: BLE001  (truncated or corrupt point data)
+            raise _bad(f"the {fmt.upper()} point data cannot be read: {exc}") from exc
+
+
 # ------------------------------------------------------------------------------ E57
 
 
@@ -716,6 +820,13 @@ def write_ply(
             np.savetxt(f, rows.tolist(), fmt=fmt)
 
 
+# The export's LAS 1.4 point format: 2 (x, y, z, intensity, colour) or 0 (no colour). It
+# carries no GPS time, returns or classification (none is known here), so the 1.4-only
+# formats 7/6 would only add bytes the LAZ coder must still code for every point: format 2
+# takes 20 % less CPU to compress (issue 17, bench/RESULTS.md) for the same file size.
+EXPORT_POINT_FORMAT = {True: 2, False: 0}
+
+
 def write_las(
     path: Path,
     xyz_local: np.ndarray,
@@ -733,7 +844,7 @@ def write_las(
     chunks."""
     import laspy
 
-    header = laspy.LasHeader(point_format=7 if colors is not None else 6, version="1.4")
+    header = laspy.LasHeader(point_format=EXPORT_POINT_FORMAT[colors is not None], version="1.4")
     header.offsets = np.asarray(offset, dtype=np.float64)
     header.scales = np.array([scale] * 3)
     extras = dict(extra or {})
@@ -764,7 +875,8 @@ class LasWriter:
     """A LAS 1.4 / LAZ file written chunk by chunk (the streamed export): the same layout as
     `write_las`, records appended with `write(...)`; LAZ chunks compress on every core unless
     `parallel=False`. A LAZ file's chunks hold LAZ_CHUNK_POINTS points each (the last one
-    fewer), so files of whole chunks can be joined (`join_las`)."""
+    fewer), so files of whole chunks can be joined (`join_las`). `point_format`: the export's
+    (EXPORT_POINT_FORMAT) unless given."""
 
     def __init__(
         self,
@@ -778,11 +890,13 @@ class LasWriter:
         compress: bool = False,
         scale: float = 0.0001,
         parallel: bool = True,
+        point_format: int | None = None,
     ) -> None:
         import laspy
 
         self.scale = scale
-        self.header = laspy.LasHeader(point_format=7 if colors else 6, version="1.4")
+        fmt = EXPORT_POINT_FORMAT[bool(colors)] if point_format is None else point_format
+        self.header = laspy.LasHeader(point_format=fmt, version="1.4")
         self.header.offsets = np.asarray(offset, dtype=np.float64)
         self.header.scales = np.array([scale] * 3)
         names = dict(extra)
@@ -800,36 +914,73 @@ class LasWriter:
         self._writer = laspy.open(
             path, mode="w", header=self.header, do_compress=compress, laz_backend=backend
         )
+        self._format = self._writer.header.point_format
+        self._dtype = self._format.dtype()
+        self._gps = "gps_time" in self._dtype.names
         self.n = 0
 
     def write(
         self,
-        xyz_local: np.ndarray,
+        xyz_local: np.ndarray | None = None,
         *,
+        xyz_int: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
         colors: np.ndarray | None = None,
+        rgb16: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
         confidence: np.ndarray | None = None,
         intensity: np.ndarray | None = None,
         extra: dict[str, np.ndarray] | None = None,
     ) -> None:
+        """Append points: local float32 coordinates (X = rint(x / scale)) or the integer
+        coordinates themselves (`xyz_int`, in this file's scale and offset); colour as
+        (m, 3) uint8 (× 257) or 16-bit channels (`rgb16`). The record is built in place, one
+        array, and handed to the writer as it is."""
         import laspy
 
-        m = len(xyz_local)
+        m = len(xyz_local) if xyz_int is None else len(xyz_int[0])
         if m == 0:
             return
-        rec = laspy.ScaleAwarePointRecord.zeros(m, header=self.header)
-        local = np.asarray(xyz_local, dtype=np.float64)
-        rec.X, rec.Y, rec.Z = (np.rint(local[:, j] / self.scale).astype(np.int32) for j in range(3))
-        if colors is not None:
+        rec = np.zeros(m, self._dtype)
+        if xyz_int is not None:
+            rec["X"], rec["Y"], rec["Z"] = xyz_int
+        else:
+            local = np.asarray(xyz_local, dtype=np.float64)
+            for j, c in enumerate("XYZ"):
+                rec[c] = np.rint(local[:, j] / self.scale)
+        if rgb16 is not None:
+            rec["red"], rec["green"], rec["blue"] = rgb16
+        elif colors is not None:
             for j, c in enumerate(("red", "green", "blue")):
-                rec[c] = colors[:, j].astype(np.uint16) * 257
+                np.multiply(colors[:, j], 257, out=rec[c], dtype=np.uint16)
         if confidence is not None:
             rec["confidence"] = confidence
         if intensity is not None:
-            rec.intensity = intensity
+            rec["intensity"] = intensity
         for name, a in (extra or {}).items():
             rec[name] = a
-        self._writer.write_points(rec)
+        points = laspy.PackedPointRecord(rec, self._format)
+        self._grow(points)
+        self._writer.point_writer.write_points(points)
         self.n += m
+
+    def _grow(self, points: Any) -> None:
+        """The header's bounds, counts and extra-byte ranges, as laspy's `LasHeader.grow`
+        keeps them; without its np.unique over the return numbers (this writer never sets
+        them: every point counts under return 0, which LAS does not tally)."""
+        h = self._writer.header
+        a = points.array
+        h.x_max = max(h.x_max, a["X"].max() * h.x_scale + h.x_offset)
+        h.y_max = max(h.y_max, a["Y"].max() * h.y_scale + h.y_offset)
+        h.z_max = max(h.z_max, a["Z"].max() * h.z_scale + h.z_offset)
+        h.x_min = min(h.x_min, a["X"].min() * h.x_scale + h.x_offset)
+        h.y_min = min(h.y_min, a["Y"].min() * h.y_scale + h.y_offset)
+        h.z_min = min(h.z_min, a["Z"].min() * h.z_scale + h.z_offset)
+        if self._gps:
+            h.max_gps_time = max(h.max_gps_time, 0.0)
+            h.min_gps_time = min(h.min_gps_time, 0.0)
+        h.point_count += len(a)
+        vlrs = h.vlrs.get("ExtraBytesVlr")
+        if vlrs:
+            vlrs[0].grow(points)
 
     def close(self) -> None:
         self._writer.close()
@@ -851,6 +1002,24 @@ _HDR_COUNT = 247  # u64, then 15 × u64 by return
 
 
 def _copy_range(src: Any, dst: Any, start: int, length: int) -> None:
+    """`length` bytes of `src` from `start` appended to `dst`: in the kernel where it can
+    (os.copy_file_range: no trip through Python's buffers for the export's gigabytes), else
+    read and written in 16 MiB blocks."""
+    if hasattr(os, "copy_file_range"):
+        dst.flush()
+        at, out_at, left = start, dst.tell(), length
+        try:
+            while left > 0:
+                done = os.copy_file_range(src.fileno(), dst.fileno(), left, at, out_at)
+                if done == 0:
+                    raise _bad("a part of the export ends early")
+                at, out_at, left = at + done, out_at + done, left - done
+            dst.seek(out_at)
+            return
+        except OSError:
+            # another file system or a kernel without it: copy the rest by hand
+            dst.seek(out_at)
+            start, length = at, left
     src.seek(start)
     left = length
     while left > 0:
@@ -886,78 +1055,135 @@ def join_las(parts: list[Path], out: Path) -> int:
     summed, the point records (LAS) or the compressed chunks and their chunk table (LAZ, every
     part but the last made of whole LAZ_CHUNK_POINTS chunks: LAZ 1.4 chunks are decoded
     independently, so they can be moved as they are). Returns the number of points."""
-    import laspy
-    import lazrs
+    with LasJoin(out) as joined:
+        for part in parts:
+            joined.add(part)
+    return joined.total
 
-    heads = []
-    for part in parts:
+
+class LasJoin:
+    """`join_las` part by part: `add` appends each part as soon as it is written (in order),
+    so the export is joined while later ranges still run; `close` writes the header's
+    counts, bounds and extra-byte ranges and the LAZ chunk table."""
+
+    def __init__(self, out: Path) -> None:
+        self.out = Path(out)
+        self.dst: Any = None
+        self.first: dict[str, Any] | None = None  # the first part with points (its header)
+        self.header = bytearray()
+        self.raw: list[bytes] = []
+        self.last_n = 0
+        self.total = 0
+        self.mins: list[np.ndarray] = []
+        self.maxs: list[np.ndarray] = []
+        self.table: list[tuple[int, int]] = []
+        self.empty: Path | None = None  # a part with no point (the header if all are so)
+
+    @staticmethod
+    def _head(part: Path) -> dict[str, Any]:
+        import laspy
+        import lazrs
+
         with laspy.open(part) as reader:
             h = reader.header
-            n = int(h.point_count)
             if h.number_of_evlrs:
                 raise ValueError(f"{part}: EVLRs are not joined")
             vlr = h.vlrs.get("LasZipVlr")
-            heads.append(
-                {
-                    "path": part,
-                    "n": n,
-                    "start": int(h.offset_to_point_data),
-                    "mins": np.asarray(h.mins, np.float64),
-                    "maxs": np.asarray(h.maxs, np.float64),
-                    "laz": bool(vlr),
-                    "vlr": lazrs.LazVlr(vlr[0].record_data_bytes()) if vlr else None,
-                }
-            )
-    heads = [h for h in heads if h["n"] > 0] or heads[:1]
-    if not heads:
-        raise ValueError("nothing to join")
-    first = heads[0]
-    raw = []
-    for h in heads:
-        with open(h["path"], "rb") as f:
-            raw.append(f.read(h["start"]))
-    header = bytearray(raw[0])
-    for at, code in _extra_stats_at(raw[0]):  # each extra dimension's min and max
-        lo = min(struct.unpack_from("<" + code, r, at)[0] for r in raw)
-        hi = max(struct.unpack_from("<" + code, r, at + 24)[0] for r in raw)
-        struct.pack_into("<" + code, header, at, lo)
-        struct.pack_into("<" + code, header, at + 24, hi)
-    laz = first["laz"]
-    for h in heads[:-1]:
-        if laz and h["n"] % LAZ_CHUNK_POINTS:
-            raise ValueError(f"{h['path']}: {h['n']} points are not whole LAZ chunks")
-    total = sum(h["n"] for h in heads)
-    mins = np.min([h["mins"] for h in heads], axis=0)
-    maxs = np.max([h["maxs"] for h in heads], axis=0)
-    legacy = struct.unpack_from("<I", header, _HDR_LEGACY_COUNT)[0]
-    struct.pack_into("<I", header, _HDR_LEGACY_COUNT, total if legacy and total < 1 << 32 else 0)
-    struct.pack_into("<5I", header, _HDR_LEGACY_COUNT + 4, *([0] * 5))
-    struct.pack_into(
-        "<6d", header, _HDR_BOUNDS, maxs[0], mins[0], maxs[1], mins[1], maxs[2], mins[2]
-    )
-    struct.pack_into("<QI", header, _HDR_EVLRS, 0, 0)
-    struct.pack_into("<Q", header, _HDR_COUNT, total)
-    struct.pack_into("<15Q", header, _HDR_COUNT + 8, *([0] * 15))
-    with open(out, "wb") as dst:
-        dst.write(header)
-        if not laz:
-            for h in heads:
-                with open(h["path"], "rb") as src:
-                    record = (os.path.getsize(h["path"]) - h["start"]) // max(h["n"], 1)
-                    _copy_range(src, dst, h["start"], h["n"] * record)
-            return total
-        dst.write(struct.pack("<q", -1))  # the chunk table's offset, patched below
-        table: list[tuple[int, int]] = []
-        for h in heads:
-            with open(h["path"], "rb") as src:
+            return {
+                "path": part,
+                "n": int(h.point_count),
+                "start": int(h.offset_to_point_data),
+                "mins": np.asarray(h.mins, np.float64),
+                "maxs": np.asarray(h.maxs, np.float64),
+                "laz": bool(vlr),
+                "vlr": lazrs.LazVlr(vlr[0].record_data_bytes()) if vlr else None,
+            }
+
+    def add(self, part: Path) -> None:
+        import lazrs
+
+        h = self._head(Path(part))
+        if h["n"] == 0:
+            self.empty = self.empty or h["path"]
+            return
+        with open(h["path"], "rb") as src:
+            raw = src.read(h["start"])
+        if self.first is None:
+            self.first = h
+            self.header = bytearray(raw)
+            self.dst = open(self.out, "wb")  # noqa: SIM115  (closed in close())
+            self.dst.write(self.header)
+            if h["laz"]:
+                self.dst.write(struct.pack("<q", -1))  # the chunk table's offset, patched
+        elif h["laz"] and self.last_n % LAZ_CHUNK_POINTS:
+            raise ValueError(f"a part of {self.last_n} points is not whole LAZ chunks")
+        self.raw.append(raw)
+        with open(h["path"], "rb") as src:
+            if not self.first["laz"]:
+                record = (os.path.getsize(h["path"]) - h["start"]) // max(h["n"], 1)
+                _copy_range(src, self.dst, h["start"], h["n"] * record)
+            else:
                 src.seek(h["start"])
                 chunks = lazrs.read_chunk_table(src, h["vlr"])
                 src.seek(h["start"])
                 (table_at,) = struct.unpack("<q", src.read(8))
-                _copy_range(src, dst, h["start"] + 8, table_at - h["start"] - 8)
-            table += [(int(c), int(b)) for c, b in chunks]
-        table_offset = dst.tell()
-        lazrs.write_chunk_table(dst, table, first["vlr"])
-        dst.seek(first["start"])
-        dst.write(struct.pack("<q", table_offset))
-    return total
+                _copy_range(src, self.dst, h["start"] + 8, table_at - h["start"] - 8)
+                self.table += [(int(c), int(b)) for c, b in chunks]
+        self.last_n = h["n"]
+        self.total += h["n"]
+        self.mins.append(h["mins"])
+        self.maxs.append(h["maxs"])
+
+    def close(self) -> int:
+        import lazrs
+
+        if self.first is None:  # no part has a point: the empty part as it is
+            if self.empty is None:
+                raise ValueError("nothing to join")
+            self.out.write_bytes(Path(self.empty).read_bytes())
+            return 0
+        header, raw, total, dst = self.header, self.raw, self.total, self.dst
+        for at, code in _extra_stats_at(raw[0]):  # each extra dimension's min and max
+            lo = min(struct.unpack_from("<" + code, r, at)[0] for r in raw)
+            hi = max(struct.unpack_from("<" + code, r, at + 24)[0] for r in raw)
+            struct.pack_into("<" + code, header, at, lo)
+            struct.pack_into("<" + code, header, at + 24, hi)
+        mins = np.min(self.mins, axis=0)
+        maxs = np.max(self.maxs, axis=0)
+        legacy = struct.unpack_from("<I", header, _HDR_LEGACY_COUNT)[0]
+        struct.pack_into(
+            "<I", header, _HDR_LEGACY_COUNT, total if legacy and total < 1 << 32 else 0
+        )
+        struct.pack_into("<5I", header, _HDR_LEGACY_COUNT + 4, *([0] * 5))
+        struct.pack_into(
+            "<6d", header, _HDR_BOUNDS, maxs[0], mins[0], maxs[1], mins[1], maxs[2], mins[2]
+        )
+        struct.pack_into("<QI", header, _HDR_EVLRS, 0, 0)
+        struct.pack_into("<Q", header, _HDR_COUNT, total)
+        struct.pack_into("<15Q", header, _HDR_COUNT + 8, *([0] * 15))
+        try:
+            if self.first["laz"]:
+                table_offset = dst.tell()
+                lazrs.write_chunk_table(dst, self.table, self.first["vlr"])
+                dst.seek(len(header))
+                dst.write(struct.pack("<q", table_offset))
+            dst.seek(0)
+            dst.write(header)
+        finally:
+            dst.close()
+            self.dst = None
+        return total
+
+    def abort(self) -> None:
+        if self.dst is not None:
+            self.dst.close()
+            self.dst = None
+
+    def __enter__(self) -> LasJoin:
+        return self
+
+    def __exit__(self, exc_type: Any, *exc: object) -> None:
+        if exc_type is None:
+            self.total = self.close() if self.dst is not None or self.first is None else 0
+        else:
+            self.abort()

@@ -42,6 +42,7 @@ import math
 import os
 import time
 from collections.abc import Callable
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -52,6 +53,10 @@ from services.errors import InvalidInput
 from services.inspection import point_io, tunnel, unroll
 
 SAMPLE_POINTS = 2_000_000
+# points a process of the streamed pipeline holds at once (5 LAZ chunks): its chunk's arrays
+# (~250 bytes a point with the LAZ records in and out) stay near 60 MB (issue 17: 10 M points
+# in ≤ 1 GB for the main process and 2 workers together)
+STREAM_CHUNK_POINTS = 250_000
 # the sample pass reads every point of clouds up to SAMPLE_READ × the sample; of bigger LAS,
 # LAZ and PLY clouds, every s-th block of LAZ_CHUNK_POINTS points (at least SAMPLE_READ × the
 # sample), so its cost stops growing with the cloud; the counts are then estimates and the
@@ -119,7 +124,9 @@ class Timer:
         self.stages[name] = {"wall_s": wall, "cpu_s": cpu, "points": points}
 
 
-def _use_mask(chunk: point_io.Chunk, min_confidence: float | None) -> np.ndarray | None:
+def _use_mask(
+    chunk: point_io.Chunk | point_io.RawChunk, min_confidence: float | None
+) -> np.ndarray | None:
     if min_confidence is None or chunk.confidence is None:
         return None
     return chunk.confidence >= float(min_confidence)  # paper 000: threshold c
@@ -174,16 +181,22 @@ def sample_range(
     n = n_use = 0
     start, stop = rng_range
     need_conf = params["min_confidence"] is not None
+    blocks = [(start, stop)]
     if stride > 1:
         z = point_io.LAZ_CHUNK_POINTS
-        chunks = source.blocks(
-            [(a, min(a + z, stop)) for a in range(start, stop, z * stride)],
-            coordinates_only=True,
-        )
+        blocks = [(a, min(a + z, stop)) for a in range(start, stop, z * stride)]
+    if source.info.format in ("las", "laz"):
+        # the stored records: no (m, 3) float64 array, the same float32 local values
+        chunks: Any = source.raw_chunks(blocks, coordinates_only=True)
+    elif stride > 1:
+        chunks = source.blocks(blocks, coordinates_only=True)
     else:
         chunks = source.chunks(start, stop, coordinates_only=True)
     for chunk in chunks:
-        local = (chunk.xyz - offset).astype(np.float32)
+        if isinstance(chunk, point_io.RawChunk):
+            local = chunk.local_float32(offset)
+        else:
+            local = (chunk.xyz - offset).astype(np.float32)
         use = _use_mask(chunk, params["min_confidence"]) if need_conf else None
         res.add(local if use is None else local[use])
         n += len(chunk)
@@ -265,6 +278,96 @@ def tile_file(tile_dir: Path, tile: int, rng_index: int) -> Path:
     return tile_dir / f"{tile}-{rng_index}.bin"
 
 
+@dataclass
+class _Block:
+    """One chunk of a range as the range pass uses it: the local coordinates as float64
+    columns (of the float32 local values, as every path computes them), the export's integer
+    coordinates when the source's can be carried over, colour, confidence, intensity."""
+
+    cols: list[np.ndarray]
+    xyz_int: tuple[np.ndarray, np.ndarray, np.ndarray] | None
+    colors: np.ndarray | None  # (m, 3) uint8
+    rgb16: tuple[np.ndarray, np.ndarray, np.ndarray] | None  # the export's 16-bit channels
+    confidence: np.ndarray | None
+    intensity: np.ndarray | None
+
+
+def _shift_units(
+    source_scales: np.ndarray, source_offsets: np.ndarray, offset: np.ndarray, scale: float
+) -> np.ndarray | None:
+    """The export's X − the source's X, when that is one integer per axis (same scale, the
+    offsets whole steps apart): the export then carries the source's integers over, exactly
+    the numbers rint(local / scale) gives while |local| < 1 km (float32 keeps < 0.31 of a
+    0.1 mm step there) and exact beyond; else None (rint of the local values)."""
+    if not np.allclose(source_scales, scale, rtol=1e-12, atol=0):
+        return None
+    steps = (source_offsets - offset) / scale
+    if not np.allclose(steps, np.rint(steps), rtol=0, atol=1e-6) or np.any(np.abs(steps) > 2**30):
+        return None
+    return np.rint(steps).astype(np.int64)
+
+
+def _blocks(
+    source: point_io.ChunkSource,
+    start: int,
+    stop: int,
+    offset: np.ndarray,
+    scale: float,
+    chunk_points: int,
+) -> Any:
+    """The range's chunks as `_Block`s: LAS/LAZ straight from their stored records (no
+    (m, 3) float64 array, the integers carried over), other formats from `Chunk`s."""
+    if source.info.format in ("las", "laz"):
+        raw_source = point_io.ChunkSource(
+            source.path, source.info, source.header_offset, min(chunk_points, source.chunk_points)
+        )
+        shift = None
+        for raw in raw_source.raw_chunks([(start, stop)]):
+            if shift is None:
+                shift = _shift_units(raw.scales, raw.offsets, offset, scale)
+                shift = False if shift is None else shift
+            cols = raw.local_columns(offset)
+            if shift is not False:
+                xyz_int = tuple(
+                    (c + np.int32(d)) if d else c
+                    for c, d in zip((raw.X, raw.Y, raw.Z), shift, strict=True)
+                )
+            else:
+                xyz_int = tuple(np.rint(c / scale).astype(np.int32) for c in cols)
+            colors = raw.colors()
+            rgb16 = None
+            if colors is not None:
+                rgb16 = tuple(colors[:, j].astype(np.uint16) * np.uint16(257) for j in range(3))
+            yield _Block(cols, xyz_int, colors, rgb16, raw.confidence, raw.intensity)
+        return
+    for chunk in source.chunks(start, stop):
+        local = (chunk.xyz - offset).astype(np.float32)
+        cols = [local[:, j].astype(np.float64) for j in range(3)]
+        xyz_int = tuple(np.rint(c / scale).astype(np.int32) for c in cols)
+        yield _Block(cols, xyz_int, chunk.colors, None, chunk.confidence, chunk.intensity)
+
+
+def _range_stats(
+    fit: tunnel.TunnelFit, coords: tunnel.Coordinates, use: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`tunnel.segment_stats` of the points in `use` (all when None), without copying them
+    out first."""
+    if use is None:
+        return tunnel.segment_stats(fit, coords)
+    k = len(fit.segments)
+    if k > 1:
+        return tunnel.segment_stats(fit, _subset(coords, use))
+    thr = fit.segments[0].fit.inlier_threshold * 1000
+    dev = coords.deviation_mm
+    inl = (np.abs(dev) < thr) & use
+    d = dev[inl].astype(np.float64)
+    return (
+        np.array([np.count_nonzero(use)], np.int64),
+        np.array([np.count_nonzero(inl)], np.int64),
+        np.array([float(np.dot(d, d))]),
+    )
+
+
 def coordinate_range(
     source: point_io.ChunkSource,
     fit: tunnel.TunnelFit,
@@ -277,10 +380,12 @@ def coordinate_range(
     export_path: Path | None,
     *,
     compress: bool = False,
+    chunk_points: int = STREAM_CHUNK_POINTS,
 ) -> dict[str, Any]:
-    """Pass 2 over one range, chunk by chunk: coordinates; the fit's statistics; the range's
-    export part; its lining points' records in `tile_file(tile_dir, t, index)` (TILE_DTYPE),
-    for the tiles it has points in. Returns the statistics and the points per tile."""
+    """Pass 2 over one range, chunk by chunk (at most `chunk_points` points): coordinates;
+    the fit's statistics; the range's export part; its lining points' records in
+    `tile_file(tile_dir, t, index)` (TILE_DTYPE), for the tiles it has points in. Returns
+    the statistics and the points per tile."""
     tile_dir.mkdir(parents=True, exist_ok=True)
     k = len(fit.segments)
     n_seg = np.zeros(k, np.int64)
@@ -289,11 +394,14 @@ def coordinate_range(
     cell, cell_deg = plan["cell_m"], plan["cell_deg"]
     n_along, n_around, cpt = plan["n_along"], plan["n_around"], plan["cells_per_tile"]
     n_tiles = plan["n_tiles"]
+    tile_type = np.int16 if n_tiles < 2**15 else np.int32  # int16 sorts by radix: O(n)
     max_dev = plan["max_deviation_mm"]
+    min_conf = params["min_confidence"]
     files: dict[int, Any] = {}
     counts = np.zeros(n_tiles, np.int64)
     writer = None
     has_color = source.info.has_color
+    scale = 0.0001
     start, stop = rng_range
     n = 0
     try:
@@ -306,30 +414,35 @@ def coordinate_range(
                 intensity=source.info.has_intensity,
                 extra=_EXTRA,
                 compress=compress,
+                scale=scale,
                 parallel=False,  # the ranges keep the cores busy
             )
-        for chunk in source.chunks(start, stop):
-            n += len(chunk)
-            local = (chunk.xyz - offset).astype(np.float32)
-            coords = tunnel.coordinates(local, fit)
-            use = _use_mask(chunk, params["min_confidence"])
-            sub = coords if use is None else _subset(coords, use)
-            a, b, c = tunnel.segment_stats(fit, sub)
+        for blk in _blocks(source, start, stop, offset, scale, chunk_points):
+            m = len(blk.cols[0])
+            n += m
+            coords = tunnel.coordinates_of_columns(blk.cols, fit)
+            blk.cols = []  # the columns are done with: free them before the record is built
+            use = None
+            if min_conf is not None and blk.confidence is not None:
+                use = blk.confidence >= float(min_conf)  # paper 000: threshold c
+            a, b, c = _range_stats(fit, coords, use)
             n_seg += a
             n_in += b
             sq += c
             if writer is not None:
                 writer.write(
-                    local,
-                    colors=chunk.colors,
-                    confidence=chunk.confidence,
-                    intensity=chunk.intensity,
+                    xyz_int=blk.xyz_int,
+                    colors=blk.colors if blk.rgb16 is None else None,
+                    rgb16=blk.rgb16,
+                    confidence=blk.confidence,
+                    intensity=blk.intensity,
                     extra={
                         "deviation_mm": coords.deviation_mm,
                         "chainage_m": coords.chainage,
                         "angle_deg": coords.angle_deg,
                     },
                 )
+            blk.xyz_int = blk.rgb16 = None
             # the same cells as unroll.build_grid
             keep = np.abs(coords.deviation_mm) < max_dev
             if use is not None:
@@ -338,18 +451,19 @@ def coordinate_range(
             keep &= (ci >= 0) & (ci < n_along)
             pick = np.flatnonzero(keep)
             ci = ci[pick]
-            tile = ci // cpt
-            order = np.argsort(tile.astype(np.int32), kind="stable")
-            pick, ci, tile = pick[order], ci[order], tile[order]
-            rec = np.empty(len(pick), TILE_DTYPE)
-            rec["ci"] = ci
-            ang = coords.angle_deg[pick]
+            tile = (ci // cpt).astype(tile_type)
+            order = np.argsort(tile, kind="stable")
+            sel = pick[order]
+            tile = tile[order]
+            rec = np.empty(len(sel), TILE_DTYPE)
+            rec["ci"] = ci[order]
+            ang = coords.angle_deg[sel]
             rec["ai"] = np.floor(ang / cell_deg).astype(np.int64) % n_around
-            rec["ch"] = coords.chainage[pick]
+            rec["ch"] = coords.chainage[sel]
             rec["ang"] = ang
-            rec["dev"] = coords.deviation_mm[pick]
-            if has_color and chunk.colors is not None:
-                rec["rgb"] = chunk.colors[pick]
+            rec["dev"] = coords.deviation_mm[sel]
+            if has_color and blk.colors is not None:
+                rec["rgb"] = blk.colors[sel]
             else:
                 rec["rgb"] = 0
             bounds = np.searchsorted(tile, np.arange(n_tiles + 1))
@@ -557,9 +671,12 @@ def merge_tiles(
         co = np.argsort(cell_lab, kind="stable")
         cell_lab, cell_val = cell_lab[co], cell_val[co]
         cb = np.searchsorted(cell_lab, np.arange(n + 2))
-        from scipy import ndimage
-
-        extreme = ndimage.maximum(sign * medz, labels, index=np.arange(1, n + 1))
+        # each region's largest cell median (the peak when no cell holds 3 points): over the
+        # labelled cells only (ndimage.maximum sorts the labels of the whole grid)
+        lab_at = np.flatnonzero(flat_labels)
+        extreme_all = np.full(n + 1, -np.inf)
+        np.maximum.at(extreme_all, flat_labels[lab_at], (sign * medz).ravel()[lab_at])
+        extreme = extreme_all[1:]
         for r in range(1, n + 1):
             k = int(npts[r])
             if sizes[r] < min_cells or k < min_points:
@@ -608,6 +725,10 @@ def _timed(fn: Callable[..., dict], *args: Any) -> dict:
     return out
 
 
+def _timed_call(call: tuple) -> dict:
+    return _timed(*call)
+
+
 def _reduce_job(
     paths: list[str], plan: dict[str, Any], tile: int, has_color: bool
 ) -> dict[str, Any]:
@@ -640,6 +761,13 @@ class _Runner:
             return [_timed(*c) for c in calls]
         return self.pool.starmap(_timed, calls, chunksize=1)
 
+    def imap(self, fn: Callable[..., dict], args: list[tuple]) -> Any:
+        """`starmap`, each result as soon as it and those before it are done."""
+        calls = [(fn, *a) for a in args]
+        if self.pool is None:
+            return (_timed(*c) for c in calls)
+        return self.pool.imap(_timed_call, calls, chunksize=1)
+
     def close(self) -> None:
         if self.pool is not None:
             self.pool.close()
@@ -661,7 +789,7 @@ def process_file(
     export_path: Path | None = None,
     compress: bool = False,
     workers: int = 1,
-    chunk_points: int = point_io.CHUNK_POINTS,
+    chunk_points: int = STREAM_CHUNK_POINTS,
     sample_points: int = SAMPLE_POINTS,
     range_points: int = RANGE_POINTS,
     report: Callable[[float, str | None], None] | None = None,
@@ -745,16 +873,18 @@ def process_file(
             )
             for i, r in enumerate(plan["ranges"])
         ]
-        ranges = runner.starmap(
-            _coordinate_range_compressed if compress else coordinate_range, args
-        )
+        fn = _coordinate_range_compressed if compress else coordinate_range
+        ranges = []
+        # the export is joined range by range as they finish (in order), while the workers
+        # go on with the later ones: only the last parts are left to join at the end
+        with point_io.LasJoin(export_path) if export_path is not None else _nothing() as joined:
+            for res, a in zip(runner.imap(fn, args), args, strict=True):
+                ranges.append(res)
+                if joined is not None:
+                    joined.add(a[-1])
+                    a[-1].unlink()
         worker_rss(ranges)
         range_cpu = cpu_of(ranges)
-        if export_path is not None:
-            parts_paths = [a[-1] for a in args]
-            point_io.join_las(parts_paths, export_path)
-            for pp in parts_paths:
-                pp.unlink()
         timer.add(
             "deviation + chainage/angle + export (ranges)",
             time.perf_counter() - t,
@@ -805,6 +935,11 @@ def process_file(
         "worker_rss_mb": rss[0] if workers > 1 else None,  # the largest worker's own peak
         "info": source.info,
     }
+
+
+@contextmanager
+def _nothing() -> Any:
+    yield None
 
 
 def _coordinate_range_compressed(*args: Any) -> dict[str, Any]:
