@@ -68,6 +68,11 @@ REFINED = 2  # of the hypotheses after ICP (by its inlier share) refined by movi
 INLIER_PX = 2.0
 MATCH_PX = 2.0  # px: farthest photo edge point the overlay shows as a point's match
 MAX_POINTS = 2500
+# model_edges: a silhouette against nothing whose surface faces the camera more than this
+# (|cos| of its normal with the viewing ray) is the mesh's border, not an occluding contour
+BORDER_COS = 0.5
+# `polish`: (log-gradient blur σ px, pattern-search steps px) maximising `coherence`
+POLISH_PLAN = ((3.0, (4.0, 2.0, 1.0)), (2.0, (1.0, 0.5)))
 STEP = 4  # px: one model edge point per STEP×STEP cell
 # Canny thresholds on the Sobel of the geometry image (normals × 100, log-depth × 400)
 CREASE_LOW, CREASE_HIGH = 60, 140
@@ -157,6 +162,17 @@ def model_edges(xyz: np.ndarray, R: np.ndarray, t: np.ndarray, *, max_points: in
     if len(pick) > max_points:
         pick = pick[np.linspace(0, len(pick) - 1, max_points).astype(int)]
     ys, xs, sil = ys[pick], xs[pick], sil[pick]
+    if len(xs):
+        # the mesh's own border: a silhouette against nothing (no mesh within 2 px beyond
+        # it) of a surface seen well away from grazing is where the reconstruction stops,
+        # not an occluding contour of the object (whose surface turns away from the
+        # camera there) — the photo has no edge there
+        empty = cv2.dilate((~valid).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        ray = sm[ys, xs].astype(np.float64)  # the viewing ray: the camera-frame point
+        ray /= np.maximum(np.linalg.norm(ray, axis=1, keepdims=True), 1e-12)
+        facing = np.abs(np.sum(n[ys, xs] * ray, axis=1))
+        border = sil & empty[ys, xs] & (facing > BORDER_COS)
+        ys, xs, sil = ys[~border], xs[~border], sil[~border]
     theta = 0.5 * np.arctan2(2 * sxy[ys, xs], sxx[ys, xs] - syy[ys, xs])
     normal = np.stack([np.cos(theta), np.sin(theta)], 1)
     # lift: the nearest valid pixel of the 3×3 block (the occluding side of a silhouette)
@@ -564,6 +580,14 @@ def align(grey_photo: np.ndarray, xyz: np.ndarray, K: np.ndarray, R: np.ndarray,
     best = translation_search(me, grads, K, results[0])
     R3, t3, H = refine(me, grads, K, best.R, best.t, ME_STAGES[-1:])
     best = edge_score(me, grads, K, R3, t3, H)
+    # the share is flat within ±3 px of the truth on real photos: climb the gradient
+    # orientation agreement (`coherence`, coarse to fine blur) into the truth's basin, then
+    # moving edges again, every stage, for their precision
+    R4, t4 = best.R, best.t
+    for sigma, steps in POLISH_PLAN:
+        R4, t4, _ = polish(me, grads[sigma], K, R4, t4, steps)
+    R4, t4, H = refine(me, grads, K, R4, t4)
+    best = edge_score(me, grads, K, R4, t4, H)
     runner = next((a for a in results if pose_distance_px(me, K, a, best) > 3 * INLIER_PX), None)
     n_photo = int(np.count_nonzero(levels[-1].mask))
     return Answer(best, runner, me, len(results), n_photo)
@@ -591,3 +615,58 @@ def overlay(ans: Answer, K: np.ndarray, R: np.ndarray, t: np.ndarray) -> dict[st
         "photo_match": pts(q),
         "silhouette": [bool(b) for b in me.silhouette],
     }
+
+
+def coherence(me: ModelEdges, grad: np.ndarray, K: np.ndarray, R: np.ndarray,
+              t: np.ndarray) -> float:  # fmt: skip
+    """Gradient-orientation agreement along the projected model edges: Σ|∇L·n| / Σ|∇L| of
+    the photo's log-gradient ∇L (blur of `grad`) sampled where (R, t) puts every model point,
+    n its edge normal. 1 when every photo gradient under the model edges points across them,
+    ≈ 2/π for gradients of random orientation. It needs no edge detection nor search window,
+    so it varies smoothly with the pose and peaks where the edges line up; the thresholded
+    share (`edge_score`) is flat within ±3 px of the truth on real photos (bench/localize.py)."""
+    uv = project_points(me.points_world, K, R, t).astype(np.float32) - 0.5
+    uv = np.where(np.isfinite(uv), uv, -1e4)
+    g = cv2.remap(grad, uv[:, None, :], None, cv2.INTER_LINEAR,
+                  borderMode=cv2.BORDER_CONSTANT, borderValue=0)[:, 0]  # fmt: skip
+    along = np.abs(g[:, 0] * me.normal[:, 0] + g[:, 1] * me.normal[:, 1])
+    total = float(np.sum(np.hypot(g[:, 0], g[:, 1])))
+    return float(np.sum(along) / total) if total > 1e-9 else 0.0
+
+
+def _moved(K: np.ndarray, R: np.ndarray, t: np.ndarray, k: int, step: float, centroid: np.ndarray,
+           depth: float) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Pose parameter `k` moved by `step` px of image motion (k 0–2: rotation about the camera
+    x, y axes and the optical axis; 3–5: the camera centre along its axes, by step × 1/400 of
+    the depth, turned back onto `centroid`)."""
+    if k < 3:
+        w = np.zeros(3)
+        w[k] = step / (K[1, 1], K[0, 0], 0.5 * math.hypot(K[0, 2], K[1, 2]) * 2.0)[k]
+        dR = cv2.Rodrigues(w)[0]
+        return dR @ R, dR @ t
+    dc = np.zeros(3)
+    dc[k - 3] = step * depth / 400.0
+    return move_centre(R, t, dc, centroid)
+
+
+def polish(me: ModelEdges, grad: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray,
+           steps: tuple[float, ...] = (2.0, 1.0, 0.5), rounds: int = 4):  # noqa: ANN201
+    """Pattern search of the 6 pose parameters maximising `coherence` (steps in px of image
+    motion, halving): → (R, t, coherence)."""
+    pc = me.points_world @ R.T + t
+    centroid = np.median(pc, axis=0)
+    depth = float(np.median(pc[:, 2]))
+    cur = coherence(me, grad, K, R, t)
+    for step in steps:
+        for _ in range(rounds):
+            improved = False
+            for k in range(6):
+                for sign in (1.0, -1.0):
+                    R1, t1 = _moved(K, R, t, k, sign * step, centroid, depth)
+                    c = coherence(me, grad, K, R1, t1)
+                    if c > cur + 1e-5:
+                        R, t, cur, improved = R1, t1, c, True
+                        break
+            if not improved:
+                break
+    return R, t, cur

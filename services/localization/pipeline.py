@@ -45,8 +45,9 @@ DEFAULT_DETECTOR = "auto"
 DEFAULT_ADAPTER = "none"  # of edges and template: they build their own gradient images
 DESCRIPTOR_ADAPTER = "gradient"  # of the descriptor detectors (the best of them for KAZE)
 DEFAULT_ESTIMATOR = "p3p"  # of the descriptor detectors; edges and template fit their own
-# edges' refusal thresholds, calibrated on the Sceaux photos with seeded drifts (bench)
-EDGE_MIN_SHARE, EDGE_MIN_MARGIN = 0.25, 0.02
+# edges' refusal thresholds, calibrated on the Sceaux photos with drifts of seed set 2014
+# (not the bench's 1014): the lowest share that refused the one wrong answer of 48
+EDGE_MIN_SHARE, EDGE_MIN_MARGIN = 0.22, 0.01
 
 
 @dataclass(frozen=True)
