@@ -312,12 +312,16 @@ def _real_frame(index: int):  # noqa: ANN202
     return _REAL, view, _REAL.drift(view, rng)
 
 
-# The default before this change (auto: template, then nearest-edge ICP alone), same 48 frames
-# and scoring: bench/RESULTS.md's run of 2026-12-17 06:41 UTC (its code is gone, not re-run).
+# The defaults before this change, same 48 frames and scoring (bench/RESULTS.md; their code is
+# gone, not re-run): auto with nearest-edge ICP edges (06:41 UTC), then auto with moving edges
+# and the share gate at 0.25 (10:23 UTC, load 12–26).
 REAL_PREVIOUS = (
-    "| previous default (auto with nearest-edge ICP edges), all 48 frames, run of 2026-12-17 "
+    "| auto with nearest-edge ICP edges, all 48 frames, run of 2026-12-17 "
     "06:41 UTC, not re-run | 48 | 25 (52 %) | 15 (31 %) | 0 (0.0 %) | 18.7 | 1.73 | "
-    "1.09 (p90 1.44) |"
+    "1.09 (p90 1.44) |",
+    "| auto with moving edges, no coherence climb, share ≥ 0.25, all 48 frames, run of "
+    "2026-12-17 10:23 UTC, not re-run | 48 | 24 (50 %) | 17 (35 %) | 1 (2.1 %) | 18.7 | 1.79 | "
+    "1.67 (p90 1.88) |",
 )
 # refusals off: the answer every frame gets, so the bench can apply any thresholds to it
 _OPEN = {"min_edge_share": 0.0, "min_share_margin": -1.0, "max_rotation_std_deg": 180.0,
@@ -400,7 +404,7 @@ def real_section() -> None:
     s_def = _real_stats(rows)
     lines = [
         _real_row(f"**default (auto: template, then edges), all {n} frames**", s_def),
-        REAL_PREVIOUS,
+        *REAL_PREVIOUS,
         _real_row(f"edges, refusals off, all {n} frames", _real_stats(opened)),
         _real_row(f"default, first {len(base)} frames", _real_stats(rows[: len(base)])),
         _real_row(f"template (previous default), first {len(base)} frames", _real_stats(tpl)),
@@ -412,8 +416,8 @@ def real_section() -> None:
     # the refusal thresholds' effect on the same answers
     calib = ["| min_edge_share | min_share_margin | accepted | within 2 px | accepted wrongly |",
              "|---|---|---|---|---|"]  # fmt: skip
-    for share in (0.0, 0.22, 0.23, 0.24, 0.245, 0.25, 0.255, 0.26):
-        for margin in (-1.0, 0.01, 0.02, 0.04):
+    for share in (0.0, 0.20, 0.21, 0.22, 0.23, 0.24, 0.25):
+        for margin in (-1.0, 0.0, 0.01, 0.02):
             kw = {"min_edge_share": share, "min_share_margin": margin}
             q = pl.Params(**kw)
             st = _real_stats(opened, lambda r, q=q: pl.edges_refused(
@@ -449,8 +453,13 @@ localising process's `time.process_time` (cv2.setNumThreads(1)), render not coun
 The default is `detector=auto` (template, then edges when template refuses a frame its fit
 determined: `pipeline.template_hands_over`); `method` says which answered. Edges: coarse
 oriented-chamfer hypotheses and nearest-edge ICP, then moving edges along the normals and a
-camera-centre search (services/localization/edges.py). The threshold table applies `pipeline.edges_refused` to the answers of the
-run of `detector=edges` with its refusals off (a refusal does not change the answer).
+camera-centre search, then a climb of the gradient-orientation agreement along the model edges
+(`edges.coherence`, blur 3 then 2 px) and moving edges again (services/localization/edges.py);
+silhouettes where the mesh just ends are dropped. The refusal thresholds (share ≥
+{p.min_edge_share}, margin ≥ {p.min_share_margin}) were calibrated on a separate seed set (2014,
+48 frames), not on these; the threshold table applies `pipeline.edges_refused` to the answers of
+the run of `detector=edges` with its refusals off (a refusal does not change the answer), to
+show how they fall on this seed set.
 `bench/localize.py` (LOCALIZE_BENCH_PART=real), wall time {wall / 60:.1f} min.
 
 Paper 002 on its own data: 72 % of frames localised at 1–2 px RMSE (on its inliers; no truth).

@@ -73,6 +73,7 @@ MAX_POINTS = 2500
 BORDER_COS = 0.5
 # `polish`: (log-gradient blur σ px, pattern-search steps px) maximising `coherence`
 POLISH_PLAN = ((3.0, (4.0, 2.0, 1.0)), (2.0, (1.0, 0.5)))
+POLISH_POINTS = 2500  # model points `polish` scores
 STEP = 4  # px: one model edge point per STEP×STEP cell
 # Canny thresholds on the Sobel of the geometry image (normals × 100, log-depth × 400)
 CREASE_LOW, CREASE_HIGH = 60, 140
@@ -584,8 +585,9 @@ def align(grey_photo: np.ndarray, xyz: np.ndarray, K: np.ndarray, R: np.ndarray,
     # orientation agreement (`coherence`, coarse to fine blur) into the truth's basin, then
     # moving edges again, every stage, for their precision
     R4, t4 = best.R, best.t
+    sub = _subsample(me, POLISH_POINTS)
     for sigma, steps in POLISH_PLAN:
-        R4, t4, _ = polish(me, grads[sigma], K, R4, t4, steps)
+        R4, t4, _ = polish(sub, grads[sigma], K, R4, t4, steps)
     R4, t4, H = refine(me, grads, K, R4, t4)
     best = edge_score(me, grads, K, R4, t4, H)
     runner = next((a for a in results if pose_distance_px(me, K, a, best) > 3 * INLIER_PX), None)
