@@ -70,7 +70,7 @@ MATCH_PX = 2.0  # px: farthest photo edge point the overlay shows as a point's m
 MAX_POINTS = 2500
 # model_edges: a silhouette against nothing whose surface faces the camera more than this
 # (|cos| of its normal with the viewing ray) is the mesh's border, not an occluding contour
-BORDER_COS = 0.5
+BORDER_COS = 0.8
 # `polish`: (log-gradient blur σ px, pattern-search steps px) maximising `coherence`
 POLISH_PLAN = ((3.0, (4.0, 2.0, 1.0)), (2.0, (1.0, 0.5)))
 POLISH_POINTS = 2500  # model points `polish` scores
@@ -163,17 +163,6 @@ def model_edges(xyz: np.ndarray, R: np.ndarray, t: np.ndarray, *, max_points: in
     if len(pick) > max_points:
         pick = pick[np.linspace(0, len(pick) - 1, max_points).astype(int)]
     ys, xs, sil = ys[pick], xs[pick], sil[pick]
-    if len(xs):
-        # the mesh's own border: a silhouette against nothing (no mesh within 2 px beyond
-        # it) of a surface seen well away from grazing is where the reconstruction stops,
-        # not an occluding contour of the object (whose surface turns away from the
-        # camera there) — the photo has no edge there
-        empty = cv2.dilate((~valid).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
-        ray = sm[ys, xs].astype(np.float64)  # the viewing ray: the camera-frame point
-        ray /= np.maximum(np.linalg.norm(ray, axis=1, keepdims=True), 1e-12)
-        facing = np.abs(np.sum(n[ys, xs] * ray, axis=1))
-        border = sil & empty[ys, xs] & (facing > BORDER_COS)
-        ys, xs, sil = ys[~border], xs[~border], sil[~border]
     theta = 0.5 * np.arctan2(2 * sxy[ys, xs], sxx[ys, xs] - syy[ys, xs])
     normal = np.stack([np.cos(theta), np.sin(theta)], 1)
     # lift: the nearest valid pixel of the 3×3 block (the occluding side of a silhouette)
@@ -187,6 +176,16 @@ def model_edges(xyz: np.ndarray, R: np.ndarray, t: np.ndarray, *, max_points: in
             best = np.where(better, dd, best)
             bx, by = np.where(better, xs + ox, bx), np.where(better, ys + oy, by)
     ok = np.isfinite(best)
+    # the mesh's own border: a silhouette against nothing (no mesh within 2 px beyond it) of
+    # a surface seen well away from grazing (its normal within acos(BORDER_COS) of the
+    # viewing ray, at the lifted pixel) is where the reconstruction stops, not an occluding
+    # contour of the object (whose surface turns away from the camera there): the photo has
+    # no edge there
+    empty = cv2.dilate((~valid).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    ray = cam[by, bx]  # the viewing ray: the camera-frame point
+    ray = ray / np.maximum(np.linalg.norm(ray, axis=1, keepdims=True), 1e-12)
+    facing = np.abs(np.sum(n[by, bx] * ray, axis=1))
+    ok &= ~(sil & empty[ys, xs] & (facing > BORDER_COS))
     X = xyz[by[ok], bx[ok]].astype(np.float64)
     xy = np.stack([xs[ok], ys[ok]], 1).astype(np.float64) + 0.5
     return ModelEdges(xy, X, normal[ok], sil[ok])
