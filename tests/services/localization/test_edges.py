@@ -183,3 +183,99 @@ def test_edges_without_photo_edges_refuse_and_keep_the_pose():
     r = pipeline.localize(flat, fr.render, fr.xyz, fr.K, fr.R_drift, fr.t_drift, EDGES)
     assert r.status == "insufficient_matches"
     np.testing.assert_array_equal(r.t_cam_from_world, fr.t_drift)
+
+
+def test_coherence_peaks_at_the_true_pose_of_a_synthetic_render():
+    # the gradient-orientation agreement along the model edges: highest where the edges line
+    # up, lower 4 px away in every direction and at the drifted pose, and ≈ 2/π (random
+    # orientations) on a photo of noise
+    fr = L.corridor_frame()
+    grey = cv2.cvtColor(fr.photo, cv2.COLOR_RGB2GRAY)
+    me = edges.model_edges(fr.xyz, fr.R_drift, fr.t_drift)
+    g = edges.gradients(grey, 2.0)
+    at_truth = edges.coherence(me, g, fr.K, fr.R_true, fr.t_true)
+    assert at_truth > 0.9
+    assert edges.coherence(me, g, fr.K, fr.R_drift, fr.t_drift) < at_truth - 0.03
+    for shift in ((4.0, 0.0), (-4.0, 0.0), (0.0, 4.0), (0.0, -4.0)):
+        R, t = edges.rotate_for_shift(fr.K, fr.R_true, fr.t_true, np.array(shift))
+        assert edges.coherence(me, g, fr.K, R, t) < at_truth - 0.004
+    noise = np.random.default_rng(0).uniform(0, 255, grey.shape).astype(np.uint8)
+    assert abs(edges.coherence(me, edges.gradients(noise, 2.0), fr.K, fr.R_true, fr.t_true)
+               - 2.0 / np.pi) < 0.03  # fmt: skip
+    # nothing under the edges (a flat photo): no agreement, not a division by zero
+    flat = np.full_like(grey, 90)
+    assert edges.coherence(me, edges.gradients(flat, 2.0), fr.K, fr.R_true, fr.t_true) == 0.0
+
+
+@needs_data
+@pytest.mark.parametrize("k", [0, 1, 2, 3])
+def test_coherence_tells_the_true_pose_of_a_real_photo_from_one_6_px_off(k):
+    # across the photo ↔ grey-render gap (where the thresholded share is flat within ±3 px)
+    d = _drifted(0, k)
+    v = d.view
+    grey = cv2.cvtColor(v.photo, cv2.COLOR_RGB2GRAY)
+    me = edges.model_edges(d.xyz, d.R, d.t)
+    g = edges.gradients(grey, 2.0)
+    at_truth = edges.coherence(me, g, v.K, v.R, v.t)
+    assert edges.coherence(me, g, v.K, d.R, d.t) < at_truth - 0.03
+    for shift in ((6.0, 0.0), (-6.0, 0.0), (0.0, 6.0), (0.0, -6.0)):
+        R, t = edges.rotate_for_shift(v.K, v.R, v.t, np.array(shift))
+        assert edges.coherence(me, g, v.K, R, t) < at_truth - 0.015
+
+
+@needs_data
+@pytest.mark.parametrize("k", [1, 3])
+def test_polish_climbs_back_towards_the_true_pose(k):
+    # 3.7 px off the truth (an image shift of (3, −2) px): the coherence climb of `align`
+    # lands at most 2 px from it (measured 1.34 and 0.83 px)
+    sc = sceaux.scene()
+    d = _drifted(0, k)
+    v = d.view
+    grey = cv2.cvtColor(v.photo, cv2.COLOR_RGB2GRAY)
+    me = edges.model_edges(d.xyz, d.R, d.t)
+    R, t = edges.rotate_for_shift(v.K, v.R, v.t, np.array([3.0, -2.0]))
+    before = sc.true_rmse_px(v, R, t)
+    assert before > 3.0
+    for sigma, steps in edges.POLISH_PLAN:
+        R, t, c = edges.polish(me, edges.gradients(grey, sigma), v.K, R, t, steps)
+    assert sc.true_rmse_px(v, R, t) < min(2.0, 0.6 * before)
+    assert 0.0 < c < 1.0
+
+
+def _plane(z: float, K: np.ndarray, w: int = 160, h: int = 120) -> np.ndarray:
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    return np.dstack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z,
+                      np.full(u.shape, z)]).astype(np.float32)  # fmt: skip
+
+
+def test_model_edges_drop_the_mesh_border_and_keep_occluding_contours():
+    K, R, t = _line_camera()
+    # a face-on patch of mesh ending in nothing: where the reconstruction stops, no edge of
+    # the object, so no silhouette point
+    patch = np.full((120, 160, 3), np.nan, np.float32)
+    patch[30:90, 40:120] = _plane(5.0, K)[30:90, 40:120]
+    me = edges.model_edges(patch, R, t)
+    assert not me.silhouette.any() and len(me.xy) <= 4  # (a crease point at a corner or so)
+    # the same patch in front of a wall: a depth discontinuity to a farther surface is an
+    # occluding contour, kept
+    front = _plane(8.0, K)
+    front[30:90, 40:120] = patch[30:90, 40:120]
+    me = edges.model_edges(front, R, t)
+    assert me.silhouette.sum() > 50
+    near = me.points_world[me.silhouette][:, 2]
+    np.testing.assert_allclose(near, 5.0, atol=1e-4)  # lifted to the occluding side
+
+
+@needs_data
+@pytest.mark.parametrize("k", [0, 1, 2, 3])
+def test_the_share_gate_accepts_the_true_pose_of_a_real_photo(k):
+    # the refusal threshold (calibrated on another seed set) lets the truth through: at the
+    # true pose the share of model edge points on a photo edge clears min_edge_share
+    d = _drifted(0, k)
+    v = d.view
+    grey = cv2.cvtColor(v.photo, cv2.COLOR_RGB2GRAY)
+    me = edges.model_edges(d.xyz, d.R, d.t)
+    grads = {edges.FINE_SIGMA: edges.gradients(grey, edges.FINE_SIGMA)}
+    share = edges.edge_score(me, grads, v.K, v.R, v.t).inlier_share
+    assert share >= pipeline.EDGE_MIN_SHARE
+    assert not pipeline.edges_refused(True, 100, share, 0.1, 1.0, pipeline.Params())
