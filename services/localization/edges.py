@@ -651,7 +651,7 @@ def _moved(K: np.ndarray, R: np.ndarray, t: np.ndarray, k: int, step: float, cen
 
 
 def polish(me: ModelEdges, grad: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray,
-           steps: tuple[float, ...] = (2.0, 1.0, 0.5), rounds: int = 4):  # noqa: ANN201
+           steps: tuple[float, ...] = (2.0, 1.0, 0.5), rounds: int = 4):  # noqa: ANN201  # fmt: skip
     """Pattern search of the 6 pose parameters maximising `coherence` (steps in px of image
     motion, halving): → (R, t, coherence)."""
     pc = me.points_world @ R.T + t
