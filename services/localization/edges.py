@@ -29,7 +29,18 @@ aligned to the photo's edges, coarse to fine, from several hypotheses:
    translation looks like a rotation, the remainder is parallax the local fit leaves) and a
    last fine stage. Refused (pipeline) when the share is low, the fit's rotation is uncertain
    (`dense.rotation_std_deg` of the Gauss–Newton Hessian: edges all parallel), or another
-   hypothesis ends at a different pose almost as well.
+   hypothesis ends at a different pose almost as well;
+7. the coherence climb: on real photos the share is flat within ±3 px of the truth (a textured
+   facade has an edge of every orientation near most model points), so moving edges settle
+   1.5–3 px off. `polish` climbs `coherence` — the gradient-orientation agreement along the
+   projected model edges, Σ|∇L·n| / Σ|∇L|, no edge detection, no window — by pattern search
+   over the 6 pose parameters on the log-gradient blurred 3 then 2 px (`POLISH_PLAN`), into
+   the truth's basin; then every moving-edges stage again for the precision (their optimum
+   from the truth stays within 0.3–1.1 px; coherence's own drifts 1–2 px).
+
+Silhouettes where the mesh just ends (against nothing, on a surface seen within
+acos(`BORDER_COS`) of face-on) are dropped in step 1: the reconstruction stops there, the
+object does not, and the photo has no edge.
 
 The result carries the photo and model edge points at the answer (`debug`), so a UI can draw
 the overlay before and after.
