@@ -29,7 +29,18 @@ aligned to the photo's edges, coarse to fine, from several hypotheses:
    translation looks like a rotation, the remainder is parallax the local fit leaves) and a
    last fine stage. Refused (pipeline) when the share is low, the fit's rotation is uncertain
    (`dense.rotation_std_deg` of the Gauss–Newton Hessian: edges all parallel), or another
-   hypothesis ends at a different pose almost as well.
+   hypothesis ends at a different pose almost as well;
+7. the coherence climb: on real photos the share is flat within ±3 px of the truth (a textured
+   facade has an edge of every orientation near most model points), so moving edges settle
+   1.5–3 px off. `polish` climbs `coherence` — the gradient-orientation agreement along the
+   projected model edges, Σ|∇L·n| / Σ|∇L|, no edge detection, no window — by pattern search
+   over the 6 pose parameters on the log-gradient blurred 3 then 2 px (`POLISH_PLAN`), into
+   the truth's basin; then every moving-edges stage again for the precision (their optimum
+   from the truth stays within 0.3–1.1 px; coherence's own drifts 1–2 px).
+
+Silhouettes where the mesh just ends (against nothing, on a surface seen within
+acos(`BORDER_COS`) of face-on) are dropped in step 1: the reconstruction stops there, the
+object does not, and the photo has no edge.
 
 The result carries the photo and model edge points at the answer (`debug`), so a UI can draw
 the overlay before and after.
@@ -68,6 +79,12 @@ REFINED = 2  # of the hypotheses after ICP (by its inlier share) refined by movi
 INLIER_PX = 2.0
 MATCH_PX = 2.0  # px: farthest photo edge point the overlay shows as a point's match
 MAX_POINTS = 2500
+# model_edges: a silhouette against nothing whose surface faces the camera more than this
+# (|cos| of its normal with the viewing ray) is the mesh's border, not an occluding contour
+BORDER_COS = 0.8
+# `polish`: (log-gradient blur σ px, pattern-search steps px) maximising `coherence`
+POLISH_PLAN = ((3.0, (4.0, 2.0, 1.0)), (2.0, (1.0, 0.5)))
+POLISH_POINTS = 2500  # model points `polish` scores
 STEP = 4  # px: one model edge point per STEP×STEP cell
 # Canny thresholds on the Sobel of the geometry image (normals × 100, log-depth × 400)
 CREASE_LOW, CREASE_HIGH = 60, 140
@@ -170,6 +187,16 @@ def model_edges(xyz: np.ndarray, R: np.ndarray, t: np.ndarray, *, max_points: in
             best = np.where(better, dd, best)
             bx, by = np.where(better, xs + ox, bx), np.where(better, ys + oy, by)
     ok = np.isfinite(best)
+    # the mesh's own border: a silhouette against nothing (no mesh within 2 px beyond it) of
+    # a surface seen well away from grazing (its normal within acos(BORDER_COS) of the
+    # viewing ray, at the lifted pixel) is where the reconstruction stops, not an occluding
+    # contour of the object (whose surface turns away from the camera there): the photo has
+    # no edge there
+    empty = cv2.dilate((~valid).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    ray = cam[by, bx]  # the viewing ray: the camera-frame point
+    ray = ray / np.maximum(np.linalg.norm(ray, axis=1, keepdims=True), 1e-12)
+    facing = np.abs(np.sum(n[by, bx] * ray, axis=1))
+    ok &= ~(sil & empty[ys, xs] & (facing > BORDER_COS))
     X = xyz[by[ok], bx[ok]].astype(np.float64)
     xy = np.stack([xs[ok], ys[ok]], 1).astype(np.float64) + 0.5
     return ModelEdges(xy, X, normal[ok], sil[ok])
@@ -564,6 +591,15 @@ def align(grey_photo: np.ndarray, xyz: np.ndarray, K: np.ndarray, R: np.ndarray,
     best = translation_search(me, grads, K, results[0])
     R3, t3, H = refine(me, grads, K, best.R, best.t, ME_STAGES[-1:])
     best = edge_score(me, grads, K, R3, t3, H)
+    # the share is flat within ±3 px of the truth on real photos: climb the gradient
+    # orientation agreement (`coherence`, coarse to fine blur) into the truth's basin, then
+    # moving edges again, every stage, for their precision
+    R4, t4 = best.R, best.t
+    sub = _subsample(me, POLISH_POINTS)
+    for sigma, steps in POLISH_PLAN:
+        R4, t4, _ = polish(sub, grads[sigma], K, R4, t4, steps)
+    R4, t4, H = refine(me, grads, K, R4, t4)
+    best = edge_score(me, grads, K, R4, t4, H)
     runner = next((a for a in results if pose_distance_px(me, K, a, best) > 3 * INLIER_PX), None)
     n_photo = int(np.count_nonzero(levels[-1].mask))
     return Answer(best, runner, me, len(results), n_photo)
@@ -591,3 +627,58 @@ def overlay(ans: Answer, K: np.ndarray, R: np.ndarray, t: np.ndarray) -> dict[st
         "photo_match": pts(q),
         "silhouette": [bool(b) for b in me.silhouette],
     }
+
+
+def coherence(me: ModelEdges, grad: np.ndarray, K: np.ndarray, R: np.ndarray,
+              t: np.ndarray) -> float:  # fmt: skip
+    """Gradient-orientation agreement along the projected model edges: Σ|∇L·n| / Σ|∇L| of
+    the photo's log-gradient ∇L (blur of `grad`) sampled where (R, t) puts every model point,
+    n its edge normal. 1 when every photo gradient under the model edges points across them,
+    ≈ 2/π for gradients of random orientation. It needs no edge detection nor search window,
+    so it varies smoothly with the pose and peaks where the edges line up; the thresholded
+    share (`edge_score`) is flat within ±3 px of the truth on real photos (bench/localize.py)."""
+    uv = project_points(me.points_world, K, R, t).astype(np.float32) - 0.5
+    uv = np.where(np.isfinite(uv), uv, -1e4)
+    g = cv2.remap(grad, uv[:, None, :], None, cv2.INTER_LINEAR,
+                  borderMode=cv2.BORDER_CONSTANT, borderValue=0)[:, 0]  # fmt: skip
+    along = np.abs(g[:, 0] * me.normal[:, 0] + g[:, 1] * me.normal[:, 1])
+    total = float(np.sum(np.hypot(g[:, 0], g[:, 1])))
+    return float(np.sum(along) / total) if total > 1e-9 else 0.0
+
+
+def _moved(K: np.ndarray, R: np.ndarray, t: np.ndarray, k: int, step: float, centroid: np.ndarray,
+           depth: float) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Pose parameter `k` moved by `step` px of image motion (k 0–2: rotation about the camera
+    x, y axes and the optical axis; 3–5: the camera centre along its axes, by step × 1/400 of
+    the depth, turned back onto `centroid`)."""
+    if k < 3:
+        w = np.zeros(3)
+        w[k] = step / (K[1, 1], K[0, 0], 0.5 * math.hypot(K[0, 2], K[1, 2]) * 2.0)[k]
+        dR = cv2.Rodrigues(w)[0]
+        return dR @ R, dR @ t
+    dc = np.zeros(3)
+    dc[k - 3] = step * depth / 400.0
+    return move_centre(R, t, dc, centroid)
+
+
+def polish(me: ModelEdges, grad: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray,
+           steps: tuple[float, ...] = (2.0, 1.0, 0.5), rounds: int = 4):  # noqa: ANN201  # fmt: skip
+    """Pattern search of the 6 pose parameters maximising `coherence` (steps in px of image
+    motion, halving): → (R, t, coherence)."""
+    pc = me.points_world @ R.T + t
+    centroid = np.median(pc, axis=0)
+    depth = float(np.median(pc[:, 2]))
+    cur = coherence(me, grad, K, R, t)
+    for step in steps:
+        for _ in range(rounds):
+            improved = False
+            for k in range(6):
+                for sign in (1.0, -1.0):
+                    R1, t1 = _moved(K, R, t, k, sign * step, centroid, depth)
+                    c = coherence(me, grad, K, R1, t1)
+                    if c > cur + 1e-5:
+                        R, t, cur, improved = R1, t1, c, True
+                        break
+            if not improved:
+                break
+    return R, t, cur
