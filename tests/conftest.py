@@ -128,6 +128,42 @@ def app(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Any]:
         db.dispose(application)
 
 
+@pytest.fixture(scope="session")
+def demo_templates(tmp_path_factory: pytest.TempPathFactory) -> Any:
+    """demo_templates(tunnel=False, timezone=..., now=...) → a folder with the demo loaded
+    by those arguments, built once per session (tests/support/templates.py)."""
+    from tests.support.templates import build_template
+
+    built: dict[tuple[tuple[str, Any], ...], Path] = {}
+
+    def template(**load_kwargs: Any) -> Path:
+        key = tuple(sorted(load_kwargs.items()))
+        if key not in built:
+            root = tmp_path_factory.mktemp("demo-template")
+            built[key] = build_template(root, _make_app, **load_kwargs)
+        return built[key]
+
+    return template
+
+
+@pytest.fixture
+def demo_app(tmp_path: Path, demo_templates: Any) -> Iterator[Any]:
+    """demo_app(**load_kwargs) → an app (the `app` fixture's config, SQLite) over a copy of
+    the demo loaded with those arguments; disposed after the test."""
+    from tests.support.templates import copy_template, sqlite_url
+
+    made: list[Any] = []
+
+    def make(**load_kwargs: Any) -> Any:
+        dest = copy_template(demo_templates(**load_kwargs), tmp_path / f"demo-{len(made)}")
+        made.append(_make_app(dest, sqlite_url(dest)))
+        return made[-1]
+
+    yield make
+    for application in made:
+        db.dispose(application)
+
+
 @pytest.fixture
 def client(app: Any) -> FlaskClient:
     return app.test_client()

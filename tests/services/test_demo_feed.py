@@ -56,6 +56,18 @@ def _load(app, *, now=T0, timezone="Europe/Lisbon"):
     return site_id
 
 
+def _loaded(request, backend="sqlite", *, now=T0):
+    """(app, demo site id) with the demo loaded at `now` in Lisbon: on SQLite a copy of the
+    session's one load with these arguments (`demo_app`, tests/support/templates.py), on
+    PostgreSQL loaded here into the `app` fixture's database."""
+    if backend == "sqlite":
+        app = request.getfixturevalue("demo_app")(tunnel=False, timezone="Europe/Lisbon", now=now)
+        with app.app_context():
+            return app, feed.demo_site_id(db.session)
+    app = request.getfixturevalue("app")
+    return app, _load(app, now=now)
+
+
 def _infer_all(session, now):
     """What the worker does: infer every photo not inferred yet, at the clock's time."""
     done = select(InferredState.photo_id)
@@ -80,8 +92,8 @@ def test_no_demo_site_is_not_found(app):
 
 
 @pytest.mark.parametrize("backend", ["sqlite"])
-def test_loaded_photos_end_fresh_with_daylight(app, backend):
-    _load(app)
+def test_loaded_photos_end_fresh_with_daylight(request, backend):
+    app, _ = _loaded(request, backend)
     with app.app_context():
         session = db.session
         cameras = list(session.scalars(select(Camera).order_by(Camera.id)))
@@ -100,8 +112,8 @@ def test_loaded_photos_end_fresh_with_daylight(app, backend):
                 assert _mean(storage().get(oldest.storage_key)) < NIGHT_MEAN_BELOW, cam.name
 
 
-def test_field_states_default_to_the_loaded_state_and_take_overrides(app, backend):
-    site_id = _load(app)
+def test_field_states_default_to_the_loaded_state_and_take_overrides(request, backend):
+    app, site_id = _loaded(request, backend)
     with app.app_context():
         session = db.session
         ids = list(session.scalars(select(Asset.id).order_by(Asset.id)))
@@ -114,8 +126,8 @@ def test_field_states_default_to_the_loaded_state_and_take_overrides(app, backen
             assert exc.value.field == "field"
 
 
-def test_a_shot_shows_the_field_state_by_day_and_night(app):
-    site_id = _load(app)
+def test_a_shot_shows_the_field_state_by_day_and_night(request):
+    app, site_id = _loaded(request)
     with app.app_context(), db.unit_of_work() as session:
         _infer_all(session, T0)
         cam = session.scalar(select(Camera).where(Camera.name == "C1"))
@@ -197,14 +209,14 @@ def _long_run(app, site_id, *, start, hours, step_s, contradict_at_s):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("backend", ["sqlite"])
-def test_hours_of_demo_time_idle_raise_nothing_a_contradiction_raises_one(app, backend):
+def test_hours_of_demo_time_idle_raise_nothing_a_contradiction_raises_one(request, backend):
     # Six hours from 16:00 in Lisbon with RUN_SLOW=1 (about 80 s of CPU), else the two hours
     # around dusk (18:00 → 20:00); a photo per camera every 14 minutes (just under the 15 min
     # staleness; the demo's feed sends one every 30 s); SCADA contradicts the field (reports
     # Disconnector 1 open while it stands closed) for the second half.
     hours = 6 if os.environ.get("RUN_SLOW") == "1" else 2
     start = T0 if hours == 6 else T0 + dt.timedelta(hours=2)
-    site_id = _load(app, now=start)
+    app, site_id = _loaded(request, backend, now=start)
     rows, before, (seen_day, seen_night), q1_id = _long_run(
         app, site_id, start=start, hours=hours, step_s=840, contradict_at_s=hours * 1800
     )
@@ -252,8 +264,8 @@ def test_hours_of_demo_time_idle_raise_nothing_a_contradiction_raises_one(app, b
         assert n_photos == 8 * (hours * 60 // 14)  # every 14 min after the start, 8 cameras
 
 
-def test_a_demo_started_again_after_a_pause_gets_fresh_photos(app):
-    site_id = _load(app)
+def test_a_demo_started_again_after_a_pause_gets_fresh_photos(request):
+    app, site_id = _loaded(request)
     later = T0 + dt.timedelta(hours=20)  # 12:00 the next day in Lisbon
     with app.app_context(), db.unit_of_work() as session:
         report = load_demo(session, storage=storage(), tunnel=False, now=later)
