@@ -18,6 +18,7 @@ from werkzeug.serving import make_server
 
 from app import create_app
 from app.extensions import db
+from tests.support.templates import copy_sqlite
 
 CHROMIUM = os.environ.get("AVREG_CHROMIUM", "/usr/bin/chromium")
 # Flags as this machine needs them: no sandbox as root, no background traffic on a closed
@@ -64,8 +65,13 @@ def _migrated_app(tmp: Path, **extra: Any) -> Any:
 
     from app.cli import alembic_config
 
+    command.upgrade(alembic_config(f"sqlite:///{tmp / 'ui.sqlite3'}"), "head")
+    return _ui_app(tmp, **extra)
+
+
+def _ui_app(tmp: Path, **extra: Any) -> Any:
+    """The browser tests' app over `tmp`/ui.sqlite3 (already migrated)."""
     url = f"sqlite:///{tmp / 'ui.sqlite3'}"
-    command.upgrade(alembic_config(url), "head")
     return create_app(
         {
             "ENV": "testing",
@@ -119,11 +125,24 @@ def create_users(app: Any) -> None:
             create_user(session, username=username, password=PASSWORD, role=role)
 
 
+@pytest.fixture(scope="session")
+def fresh_install(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A migrated database with the three users, made once per session (per xdist worker):
+    each `live_server` starts from a copy of it instead of migrating and hashing again."""
+    tmp = tmp_path_factory.mktemp("ui-fresh-install")
+    app = _migrated_app(tmp)
+    try:
+        create_users(app)
+    finally:
+        db.dispose(app)
+    return tmp / "ui.sqlite3"
+
+
 @pytest.fixture
-def live_server(tmp_path: Path) -> Iterator[LiveServer]:
+def live_server(tmp_path: Path, fresh_install: Path) -> Iterator[LiveServer]:
     """A fresh install: migrated database, three users (admin, operator, viewer), no data."""
-    app = _migrated_app(tmp_path)
-    create_users(app)
+    copy_sqlite(fresh_install, tmp_path / "ui.sqlite3")
+    app = _ui_app(tmp_path)
     server, thread, url = serve(app)
     try:
         yield LiveServer(app=app, url=url)
