@@ -29,16 +29,19 @@ import requests
 from tests.support import images
 from tests.support.servers import (
     ROOT,
-    flask_cli,
     free_port,
     kill_group,
+    migrate,
     server_env,
     wait_for_app,
     wait_for_port,
 )
 
 # serial: asserts wall-clock bounds (latency, kill/restart timing); make test runs it alone
-pytestmark = pytest.mark.serial
+pytestmark = [
+    pytest.mark.serial,
+    pytest.mark.xdist_group("latest-photo"),  # the module's servers: on one process
+]
 
 NGINX = shutil.which("nginx") or ("/usr/sbin/nginx" if Path("/usr/sbin/nginx").exists() else None)
 TTL_S = 1.0
@@ -61,7 +64,7 @@ with app.app_context(), db.unit_of_work() as s:
 
 
 def _setup(env: dict[str, str]) -> tuple[int, str, int, str]:
-    flask_cli(env, "db", "upgrade")
+    migrate(env)
     out = subprocess.run(
         [sys.executable, "-c", SETUP], cwd=ROOT, env=env, check=True, capture_output=True, text=True
     ).stdout

@@ -17,7 +17,15 @@ import sqlalchemy as sa
 
 from tests.support import images
 from tests.support.multipart import multipart
-from tests.support.servers import ROOT, flask_cli, free_port, server_env, wait_for_port
+from tests.support.servers import (
+    ROOT,
+    create_token,
+    flask_cli,
+    free_port,
+    migrate,
+    server_env,
+    wait_for_port,
+)
 
 # serial: asserts wall-clock bounds (latency, kill/restart timing); make test runs it alone
 pytestmark = pytest.mark.serial
@@ -25,12 +33,8 @@ pytestmark = pytest.mark.serial
 
 def test_kill_mid_upload_then_sweep(tmp_path: Path):
     env = server_env(tmp_path)
-    flask_cli(env, "db", "upgrade")
-    token = (
-        flask_cli(env, "tokens", "create", "--role", "admin", "--name", "t")
-        .strip()
-        .splitlines()[-1]
-    )
+    migrate(env)
+    token = create_token(env, role="admin", name="t")
     setup = (
         "from app import create_app; from app.extensions import db; from services import catalog\n"
         "app = create_app()\n"

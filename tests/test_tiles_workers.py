@@ -21,7 +21,7 @@ import pytest
 from services.inspection import point_clouds, streaming
 from services.inspection.synthetic import write_tunnel_las
 from tests.support.multipart import multipart
-from tests.support.servers import ROOT, flask_cli, gunicorn, server_env
+from tests.support.servers import ROOT, create_token, gunicorn, migrate, server_env
 
 # serial: asserts wall-clock bounds (latency, kill/restart timing); make test runs it alone
 pytestmark = pytest.mark.serial
@@ -95,8 +95,8 @@ def test_two_workers_share_the_tiles_and_a_killed_one_is_replaced(tmp_path: Path
         AVREG_JOBS_QUEUE=f"avreg-t17-tiles-{uuid.uuid4().hex[:10]}",
         **FAST,
     )
-    flask_cli(env, "db", "upgrade")
-    token = flask_cli(env, "tokens", "create", "--role", "admin", "--name", "t").splitlines()[-1]
+    migrate(env)
+    token = create_token(env, role="admin", name="t")
     db = tmp_path / "server.sqlite3"
     procs: list[subprocess.Popen[bytes]] = []
     try:

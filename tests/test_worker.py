@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.support.servers import ROOT, flask_cli, gunicorn, server_env
+from tests.support.servers import ROOT, create_token, gunicorn, migrate, server_env
 
 # serial: asserts wall-clock bounds (latency, kill/restart timing); make test runs it alone
 pytestmark = pytest.mark.serial
@@ -19,12 +19,8 @@ pytestmark = pytest.mark.serial
 
 def test_worker_process_runs_jobs(tmp_path: Path):
     env = server_env(tmp_path)
-    flask_cli(env, "db", "upgrade")
-    token = (
-        flask_cli(env, "tokens", "create", "--role", "admin", "--name", "t")
-        .strip()
-        .splitlines()[-1]
-    )
+    migrate(env)
+    token = create_token(env, role="admin", name="t")
     worker = subprocess.Popen(
         [sys.executable, "-m", "flask", "--app", "wsgi", "worker"],
         cwd=ROOT,

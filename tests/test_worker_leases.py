@@ -19,7 +19,7 @@ from typing import Any
 
 import pytest
 
-from tests.support.servers import ROOT, flask_cli, gunicorn, server_env
+from tests.support.servers import ROOT, create_token, gunicorn, migrate, server_env
 
 # serial: asserts wall-clock bounds (latency, kill/restart timing); make test runs it alone
 pytestmark = pytest.mark.serial
@@ -53,9 +53,8 @@ def worker(env: dict[str, str], log: Path) -> Iterator[subprocess.Popen[bytes]]:
 
 def _setup(tmp_path: Path, **extra: str) -> tuple[dict[str, str], str]:
     env = server_env(tmp_path, **FAST, **extra)
-    flask_cli(env, "db", "upgrade")
-    out = flask_cli(env, "tokens", "create", "--role", "admin", "--name", "t")
-    return env, out.strip().splitlines()[-1]
+    migrate(env)
+    return env, create_token(env, role="admin", name="t")
 
 
 def _client(port: int, token: str) -> Callable[..., Any]:
@@ -180,8 +179,7 @@ def test_the_worker_raises_position_mismatch_after_the_on_delay(tmp_path: Path, 
             alarms.on_inferred_state(session, inferred)
     finally:
         db.dispose(app)
-    scada = flask_cli(env, "tokens", "create", "--role", "scada", "--name", "s")
-    scada_token = scada.strip().splitlines()[-1]
+    scada_token = create_token(env, role="scada", name="s")
     with gunicorn(env, workers=1) as port, worker(env, tmp_path / "worker.log"):
         call, push = _client(port, token), _client(port, scada_token)
         push("POST", "/scada/states", [{"tag": "Q1", "state": "closed"}])

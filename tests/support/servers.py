@@ -76,6 +76,33 @@ def flask_cli(env: dict[str, str], *args: str) -> str:
     return out.stdout
 
 
+def migrate(env: dict[str, str]) -> None:
+    """What `flask db upgrade` does (app/cli.py) to `env`'s database, in this process: a
+    subprocess would import the app again, seconds of CPU per test for nothing under test."""
+    from alembic import command
+
+    from app.cli import alembic_config
+
+    command.upgrade(alembic_config(env["DATABASE_URL"]), "head")
+
+
+def create_token(env: dict[str, str], *, role: str, name: str) -> str:
+    """What `flask tokens create` does (app/cli.py) on `env`'s database, in this process;
+    returns the clear token."""
+    import sqlalchemy as sa
+    from sqlalchemy.orm import Session
+
+    from services import auth
+
+    engine = sa.create_engine(env["DATABASE_URL"])
+    try:
+        with Session(engine) as session, session.begin():
+            _, clear = auth.create_token(session, name=name, role=role)
+    finally:
+        engine.dispose()
+    return clear
+
+
 @contextmanager
 def gunicorn(env: dict[str, str], *, workers: int = 2) -> Iterator[int]:
     port = free_port()
