@@ -117,11 +117,12 @@ def test_a_new_password_ends_older_sessions(live_server, signed_in):
     assert "/admin/login" in page.url
 
 
-def test_sign_in_is_rate_limited(tmp_path, new_page):
-    from tests.ui.conftest import _migrated_app, create_users, serve
+def test_sign_in_is_rate_limited(tmp_path, new_page, fresh_install):
+    from tests.support.templates import copy_sqlite
+    from tests.ui.conftest import _ui_app, serve
 
-    app = _migrated_app(tmp_path, LOGIN_RATE_LIMIT="3 per minute")
-    create_users(app)
+    copy_sqlite(fresh_install, tmp_path / "ui.sqlite3")  # migrated, with the three users
+    app = _ui_app(tmp_path, LOGIN_RATE_LIMIT="3 per minute")
     server, thread, url = serve(app)
     try:
         page = new_page()
