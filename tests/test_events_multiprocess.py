@@ -21,6 +21,8 @@ from typing import Any
 
 import pytest
 
+from tests.support.servers import create_token, migrate
+
 ROOT = Path(__file__).resolve().parent.parent
 BIN = ROOT / ".venv" / "bin"
 REDIS_URL = os.environ.get("AVREG_TEST_REDIS_URL", "redis://127.0.0.1:6379/0")
@@ -82,33 +84,9 @@ def _run(args: list[str], env: dict[str, str]) -> str:
 
 
 def _prepare_database(env: dict[str, str]) -> str:
-    """Migrate, and return a fresh viewer token."""
-    _run([str(BIN / "flask"), "--app", "wsgi", "db", "upgrade"], env)
-    # Until every table has its migration, create what is missing from the models.
-    _run(
-        [
-            str(BIN / "python"),
-            "-c",
-            "from app import create_app; from app.extensions import db; from models import Base;"
-            "app = create_app(); Base.metadata.create_all(db.engine(app))",
-        ],
-        env,
-    )
-    out = _run(
-        [
-            str(BIN / "flask"),
-            "--app",
-            "wsgi",
-            "tokens",
-            "create",
-            "--role",
-            "viewer",
-            "--name",
-            "mp",
-        ],
-        env,
-    )
-    return out.strip().splitlines()[-1]
+    """Migrate, and return a fresh viewer token (in this process: tests/support/servers.py)."""
+    migrate(env)
+    return create_token(env, role="viewer", name="mp")
 
 
 @contextmanager
