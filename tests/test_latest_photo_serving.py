@@ -38,10 +38,7 @@ from tests.support.servers import (
 )
 
 # serial: asserts wall-clock bounds (latency, kill/restart timing); make test runs it alone
-pytestmark = [
-    pytest.mark.serial,
-    pytest.mark.xdist_group("latest-photo"),  # the module's servers: on one process
-]
+pytestmark = pytest.mark.serial
 
 NGINX = shutil.which("nginx") or ("/usr/sbin/nginx" if Path("/usr/sbin/nginx").exists() else None)
 TTL_S = 1.0
