@@ -84,6 +84,18 @@ def migrate(env: dict[str, str]) -> None:
     from app.cli import alembic_config
 
     command.upgrade(alembic_config(env["DATABASE_URL"]), "head")
+    if env["DATABASE_URL"].startswith("sqlite:"):
+        # The app's engine turns WAL on at its first connection (app/extensions.py), so the
+        # file `flask db upgrade` + `flask tokens create` leave is in WAL mode; servers started
+        # on a file still in rollback-journal mode would race to switch it.
+        import sqlalchemy as sa
+
+        engine = sa.create_engine(env["DATABASE_URL"])
+        try:
+            with engine.connect() as conn:
+                conn.exec_driver_sql("PRAGMA journal_mode=WAL")
+        finally:
+            engine.dispose()
 
 
 def create_token(env: dict[str, str], *, role: str, name: str) -> str:
