@@ -29,9 +29,9 @@ import requests
 from tests.support import images
 from tests.support.servers import (
     ROOT,
-    flask_cli,
     free_port,
     kill_group,
+    migrate,
     server_env,
     wait_for_app,
     wait_for_port,
@@ -61,7 +61,7 @@ with app.app_context(), db.unit_of_work() as s:
 
 
 def _setup(env: dict[str, str]) -> tuple[int, str, int, str]:
-    flask_cli(env, "db", "upgrade")
+    migrate(env)
     out = subprocess.run(
         [sys.executable, "-c", SETUP], cwd=ROOT, env=env, check=True, capture_output=True, text=True
     ).stdout
