@@ -271,6 +271,10 @@ def recentre(cyl: Cylinder, X: np.ndarray) -> Cylinder:
 
 
 def mad_sigma(e: np.ndarray) -> float:
+    """σ from the median absolute deviation; NaN for no residuals (a start so far off that
+    no point lies near it), said without numpy's empty-slice warning."""
+    if len(e) == 0:
+        return math.nan
     return float(1.4826 * np.median(np.abs(e - np.median(e))))
 
 
@@ -377,7 +381,19 @@ def initial_cylinder(
             score_points=score_points,
         )
         fits.append(irls(_subsample(X, irls_points, rng), cyl))
-    return min(fits, key=lambda fit: fit[1])
+    # a start across the tunnel may end with no point near it (σ NaN), or hugging a small
+    # patch with a tiny σ (a 0.4 m cylinder at σ 6 mm on the demo's dense cloud): keep the
+    # fit that most points support within one band for all (3 × the geometric mean of the
+    # fits' σ, on one sample): neither the tightest fit nor the one with the widest own band
+    finite = [fit for fit in fits if math.isfinite(fit[1]) and fit[1] > 0]
+    if not finite:
+        raise InvalidInput("too few points lie on any cylinder", field="file")
+    if len(finite) == 1:
+        return finite[0]
+    band = 3.0 * math.exp(float(np.mean(np.log([sg for _, sg in finite]))))
+    S = _subsample(X, irls_points, rng)
+    support = [int(np.count_nonzero(np.abs(residuals(S, c)) < band)) for c, _ in finite]
+    return finite[int(np.argmax(support))]
 
 
 def refine_cylinder(

@@ -198,3 +198,10 @@ def test_bad_inputs():
     with pytest.raises(InvalidInput) as exc:
         tunnel.fit_tunnel(X, np.random.default_rng(0), axis="wiggly")
     assert exc.value.field == "axis"
+
+
+def test_mad_sigma_of_no_residuals_is_nan_without_a_warning():
+    # a start across the tunnel can leave no point near it; numpy's empty-slice warning
+    # (an error under the suite's filter) failed the demo's dense fit
+    assert math.isnan(cylinder.mad_sigma(np.empty(0)))
+    assert cylinder.mad_sigma(np.array([-1.0, 0.0, 1.0])) == pytest.approx(1.4826)
