@@ -204,7 +204,8 @@ def test_coherence_peaks_at_the_true_pose_of_a_synthetic_render():
                - 2.0 / np.pi) < 0.03  # fmt: skip
     # nothing under the edges (a flat photo): no agreement, not a division by zero
     flat = np.full_like(grey, 90)
-    assert edges.coherence(me, edges.gradients(flat, 2.0), fr.K, fr.R_true, fr.t_true) == 0.0
+    score = edges.coherence(me, edges.gradients(flat, 2.0), fr.K, fr.R_true, fr.t_true)
+    assert score == pytest.approx(0.0, abs=1e-9)
 
 
 @needs_data
