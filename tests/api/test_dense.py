@@ -65,8 +65,9 @@ def test_dense_job_builds_the_site_cloud(api, backend):
     assert pc["status"] == "done", pc
     assert pc["has_confidence"] and pc["has_color"]
     # with the dense job's settings: its confidence threshold and grid cell
-    assert out["params"]["fusion"] == "precision" and out["params"]["cell_m"] == 0.05
-    assert pc["params"]["min_confidence"] == 2.0 and pc["params"]["cell_m"] == 0.05
+    assert out["params"]["fusion"] == "precision" and out["params"]["cell_m"] == pytest.approx(0.05)
+    assert pc["params"]["min_confidence"] == pytest.approx(2.0)
+    assert pc["params"]["cell_m"] == pytest.approx(0.05)
     assert abs(pc["fit"]["radius"] - 3.5) < 0.05
 
 

@@ -208,14 +208,19 @@ def test_coherence_peaks_at_the_true_pose_of_a_synthetic_render():
     assert score == pytest.approx(0.0, abs=1e-9)
 
 
+def _real_frame(k: int):
+    """Sceaux photo k drifted (seed 0): the drift, its view, the grey photo and the model
+    edges of the render at the drifted pose."""
+    d = _drifted(0, k)
+    v = d.view
+    return d, v, cv2.cvtColor(v.photo, cv2.COLOR_RGB2GRAY), edges.model_edges(d.xyz, d.R, d.t)
+
+
 @needs_data
 @pytest.mark.parametrize("k", [0, 1, 2, 3])
 def test_coherence_tells_the_true_pose_of_a_real_photo_from_one_6_px_off(k):
     # across the photo ↔ grey-render gap (where the thresholded share is flat within ±3 px)
-    d = _drifted(0, k)
-    v = d.view
-    grey = cv2.cvtColor(v.photo, cv2.COLOR_RGB2GRAY)
-    me = edges.model_edges(d.xyz, d.R, d.t)
+    d, v, grey, me = _real_frame(k)
     g = edges.gradients(grey, 2.0)
     at_truth = edges.coherence(me, g, v.K, v.R, v.t)
     assert edges.coherence(me, g, v.K, d.R, d.t) < at_truth - 0.03
@@ -230,10 +235,7 @@ def test_polish_climbs_back_towards_the_true_pose(k):
     # 3.7 px off the truth (an image shift of (3, −2) px): the coherence climb of `align`
     # lands at most 2 px from it (measured 1.34 and 0.83 px)
     sc = sceaux.scene()
-    d = _drifted(0, k)
-    v = d.view
-    grey = cv2.cvtColor(v.photo, cv2.COLOR_RGB2GRAY)
-    me = edges.model_edges(d.xyz, d.R, d.t)
+    d, v, grey, me = _real_frame(k)
     R, t = edges.rotate_for_shift(v.K, v.R, v.t, np.array([3.0, -2.0]))
     before = sc.true_rmse_px(v, R, t)
     assert before > 3.0
@@ -272,10 +274,7 @@ def test_model_edges_drop_the_mesh_border_and_keep_occluding_contours():
 def test_the_share_gate_accepts_the_true_pose_of_a_real_photo(k):
     # the refusal threshold (calibrated on another seed set) lets the truth through: at the
     # true pose the share of model edge points on a photo edge clears min_edge_share
-    d = _drifted(0, k)
-    v = d.view
-    grey = cv2.cvtColor(v.photo, cv2.COLOR_RGB2GRAY)
-    me = edges.model_edges(d.xyz, d.R, d.t)
+    d, v, grey, me = _real_frame(k)
     grads = {edges.FINE_SIGMA: edges.gradients(grey, edges.FINE_SIGMA)}
     share = edges.edge_score(me, grads, v.K, v.R, v.t).inlier_share
     assert share >= pipeline.EDGE_MIN_SHARE
