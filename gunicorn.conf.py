@@ -5,7 +5,10 @@ AVREG_WORKERS=4 AVREG_WORKER_CLASS=gthread."""
 import os
 from pathlib import Path
 
-bind = os.environ.get("AVREG_BIND", "127.0.0.1:8000")
+# One address or several, comma-separated: `unix:/run/avreg/gunicorn.sock` for the nginx on
+# this host (cheaper per request than loopback TCP: bench/RESULTS.md, issue 19), a TCP
+# address for nginx on other hosts, e.g. AVREG_BIND=unix:/run/avreg/gunicorn.sock,10.0.0.11:8000
+bind = [a.strip() for a in os.environ.get("AVREG_BIND", "127.0.0.1:8000").split(",") if a.strip()]
 workers = int(os.environ.get("AVREG_WORKERS", "2"))
 # PhotoWorker, chosen by measurement (bench/photos.py nginx, bench/RESULTS.md "Latest photo
 # against nginx (issue 19)", gthread, sync, gevent and it in one run): gthread's threads,
@@ -31,10 +34,11 @@ accesslog = None  # the app logs each request itself, structured, with its reque
 errorlog = "-"
 loglevel = os.environ.get("AVREG_GUNICORN_LOGLEVEL", "info")
 
-# Spread connections evenly over the workers (SO_REUSEPORT): VR clients keep their
-# connections alive, and without it the first worker to wake takes most of them and
-# saturates its core while the other idles.
-reuse_port = True
+# SO_REUSEPORT on the listening socket(s). Note: gunicorn's master binds each address once
+# and every worker accepts from that one inherited socket, so this does not spread
+# connections over the workers by itself (each PhotoWorker accepts in bounded batches).
+# Linux refuses SO_REUSEPORT on a unix-domain socket: off when one is bound.
+reuse_port = not any(a.startswith("unix:") for a in bind)
 
 # Prometheus multiprocess mode (GET /metrics sums every worker's and job worker's files):
 # the folder must be in the environment before any worker imports prometheus_client.

@@ -118,7 +118,8 @@ def wrk(
     env = dict(os.environ)
     if hz is not None:
         cmd += ["-s", str(ROOT / "bench" / "paced.lua")]
-        env["WRK_HZ"] = str(hz)
+        # the schedule covers the whole run (no steady window: these sections report req/s)
+        env.update(_paced_env(hz, connections, warmup_s=0, window_s=duration))
     for k, v in headers.items():
         cmd += ["-H", f"{k}: {v}"]
     out = subprocess.run([*cmd, url], check=True, capture_output=True, text=True, env=env).stdout
@@ -360,7 +361,22 @@ def main() -> None:
 # ---- issue 19: the latest photo at nginx's cost -------------------------------------------
 
 COST_S = int(os.environ.get("BENCH_COST_S", "3"))
-PACED_S = int(os.environ.get("BENCH_PACED_S", "6"))
+# Paced runs (bench/paced.lua, an open schedule): counted over a steady window of PACED_S s
+# that starts PACED_WARMUP_S s after the clients' first requests; the run lasts 1 s more.
+PACED_S = int(os.environ.get("BENCH_PACED_S", "10"))
+PACED_WARMUP_S = int(os.environ.get("BENCH_PACED_WARMUP_S", "2"))
+WRK_THREADS = 2
+# "Served in full" (issue 19): the server answered, within the steady window, at least this
+# share of the requests the schedule made due in it — the rest can only be the requests in
+# flight at the window's edges (1,600/s × a few ms) — with no error and no non-2xx/3xx;
+# and no backlog: at most BACKLOG_SHARE of them went out more than BACKLOG_MS late (every
+# connection busy), else a server catching up on earlier requests would pass.
+SERVED_IN_FULL = 0.995
+BACKLOG_MS = 10
+BACKLOG_SHARE = 0.01
+# The rule of the earlier runs: wrk's requests/s over the whole run ≥ 97 % of the offered
+# rate (its clients waited for each answer, then thought: a slower server was offered less).
+OLD_RULE_SHARE = 0.97
 REPEATS = int(os.environ.get("BENCH_REPEATS", "3"))
 # "photo" is app/gunicorn_worker.py's PhotoWorker (the default since issue 19's measurement)
 WORKER_CLASSES = os.environ.get("BENCH_WORKER_CLASSES", "photo,gthread,sync,gevent").split(",")
@@ -395,12 +411,15 @@ http {{
         }}
     }}
     # the product behind nginx: deploy/nginx/avreg-proxy.conf as deployed
+    # as deploy/nginx/avreg.conf: gunicorn's unix-domain socket (or, to compare, TCP)
     upstream avreg {{
-        server 127.0.0.1:{upstream};
+        server {upstream};
         keepalive 64;
+        keepalive_timeout 4s;
+        keepalive_requests 10000;
     }}
     upstream avreg_local {{
-        server 127.0.0.1:{upstream};
+        server {upstream};
     }}
     server {{
         listen 127.0.0.1:{proxy_port};
@@ -410,6 +429,58 @@ http {{
     }}
 }}
 """
+
+
+def _paced_env(hz: float, connections: int, *, warmup_s: float, window_s: float) -> dict[str, str]:
+    """bench/paced.lua's settings: `connections` clients × `hz` (spread over wrk's threads)."""
+    return {
+        "WRK_HZ": str(hz),
+        "WRK_CLIENTS": str(connections // WRK_THREADS),
+        "WRK_WARMUP_S": str(warmup_s),
+        "WRK_WINDOW_S": str(window_s),
+    }
+
+
+_PACED_LINE = re.compile(
+    r"^paced: due (\d+) answered (\d+) late_1ms (\d+) late_10ms (\d+) lag_max_ms ([\d.]+)$",
+    re.M,
+)
+
+
+def paced_counts(out: str, window_s: float) -> dict[str, float]:
+    """bench/paced.lua's line from wrk's output: the requests due and answered in the steady
+    window (and their rates), the requests sent more than 1 / 10 ms late, the largest lag."""
+    m = _PACED_LINE.search(out)
+    if m is None:
+        raise RuntimeError(f"no paced counts from wrk (bench/paced.lua):\n{out}")
+    due, answered, late1, late10 = (int(m.group(i)) for i in range(1, 5))
+    return {
+        "due": due,
+        "answered": answered,
+        "late_1ms": late1,
+        "late_10ms": late10,
+        "lag_max_ms": float(m.group(5)),
+        "offered_rps": due / window_s,
+        "served_rps": answered / window_s,
+    }
+
+
+def served_in_full(r: dict) -> bool:
+    """Issue 19's "served in full", on the steady window: every request due was answered
+    (≥ SERVED_IN_FULL of them: the rest are in flight at the edges), at most BACKLOG_SHARE
+    of them sent more than BACKLOG_MS late (no backlog), no error, no non-2xx/3xx answer."""
+    return (
+        r["due"] > 0
+        and r["answered"] >= SERVED_IN_FULL * r["due"]
+        and r["late_10ms"] <= BACKLOG_SHARE * r["due"]
+        and r["bad"] == 0
+        and not r["errors"]
+    )
+
+
+def served_in_full_old_rule(r: dict, offered: float) -> bool:
+    """The earlier runs' rule: wrk's requests/s ≥ 97 % of the nominal offered rate."""
+    return r["rps"] >= OLD_RULE_SHARE * offered and r["bad"] == 0 and not r["errors"]
 
 
 def group_cpu_s(pgid: int) -> float:
@@ -433,11 +504,13 @@ def wrk_counted(url: str, headers: dict[str, str], duration: int, pgids: list[in
     for _attempt in range(2):
         before = [group_cpu_s(g) for g in pgids]
         t0 = time.perf_counter()
-        cmd = ["wrk", "-t2", f"-c{CONNECTIONS}", f"-d{duration}s", "--latency", "--timeout", "5s"]
+        run_s = duration if hz is None else PACED_WARMUP_S + duration + 1
+        cmd = ["wrk", f"-t{WRK_THREADS}", f"-c{CONNECTIONS}", f"-d{run_s}s", "--latency"]
+        cmd += ["--timeout", "5s"]
         env = dict(os.environ)
         if hz is not None:
             cmd += ["-s", str(ROOT / "bench" / "paced.lua")]
-            env["WRK_HZ"] = str(hz)
+            env.update(_paced_env(hz, CONNECTIONS, warmup_s=PACED_WARMUP_S, window_s=duration))
         for k, v in headers.items():
             cmd += ["-H", f"{k}: {v}"]
         out = subprocess.run(
@@ -454,6 +527,7 @@ def wrk_counted(url: str, headers: dict[str, str], duration: int, pgids: list[in
     errors = re.search(r"Socket errors: (.*)", out)
     nan = float("nan")
     return {
+        **(paced_counts(out, duration) if hz is not None else {}),
         "n": n,
         "rps": float(re.search(r"Requests/sec:\s+([\d.]+)", out).group(1)),
         "p50": _ms(lat["50"]) if "50" in lat else nan,
@@ -500,7 +574,28 @@ def _worker_env(wc: str) -> dict[str, str]:
     return env
 
 
+def _wait_healthy(port: int, timeout_s: float = 120.0) -> None:
+    """Until /health answers 200 through `port` (nginx answers 502 while the gunicorn behind
+    it still loads the app)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
+            conn.request("GET", "/health")
+            if conn.getresponse().status == 200:
+                conn.close()
+                return
+            conn.close()
+        except OSError:
+            pass
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"nothing healthy behind 127.0.0.1:{port}")
+        time.sleep(0.3)
+
+
 def _nginx(stack, nginx_bin, tmp, name, upstream, photo_file, env):
+    """nginx with the bench's configuration; `upstream` as nginx's `server` names it
+    (`unix:/path` or `127.0.0.1:port`)."""
     ndir = tmp / name
     ndir.mkdir()
     static_port, proxy_port = free_port(), free_port()
@@ -542,25 +637,35 @@ def cost_main() -> None:
     runs: dict[str, list[dict]] = {}
     paced: dict[str, dict] = {}
     accel = {"AVREG_PHOTO_ACCEL_REDIRECT": "/internal-photos/", "AVREG_PROXY_HOPS": "1"}
+    ac0 = ACCEL_CLASSES[0]
     with contextlib.ExitStack() as stack:
-        servers = {}
+        servers = {}  # name → (port or nginx's `unix:` address, pid)
         for name, extra in [
             *((f"direct-{wc}", _worker_env(wc)) for wc in WORKER_CLASSES),
             ("flask", {"AVREG_LATEST_PHOTO_FAST_PATH": "false", "AVREG_WORKER_CLASS": "gthread"}),
+            # behind nginx as deploy/ has it: over gunicorn's unix-domain socket
             *((f"accel-{wc}", {**accel, **_worker_env(wc)}) for wc in ACCEL_CLASSES),
+            # and, to compare, the first class over loopback TCP (the recipe before)
+            (f"accel-tcp-{ac0}", {**accel, **_worker_env(ac0)}),
         ]:
-            port = free_port()
+            if name.startswith("accel-") and not name.startswith("accel-tcp-"):
+                address = f"unix:{tmp / (name + '.sock')}"
+                bind = address
+            else:
+                address = free_port()
+                bind = f"127.0.0.1:{address}"
             proc = stack.enter_context(
                 started(
                     gunicorn_cmd,
-                    {**env, **extra, "AVREG_BIND": f"127.0.0.1:{port}", "AVREG_WORKERS": "2"},
+                    {**env, **extra, "AVREG_BIND": bind, "AVREG_WORKERS": "2"},
                     tmp / f"{name}.log",
                 )
             )
-            servers[name] = (port, proc.pid)
-        for port, _ in servers.values():
-            wait_for_port(port, 90)
-            wait_for_app(port)
+            servers[name] = (address, proc.pid)
+        for address, _ in servers.values():
+            if isinstance(address, int):
+                wait_for_port(address, 90)
+                wait_for_app(address)
         first_port = servers[f"direct-{WORKER_CLASSES[0]}"][0]
         photo = upload(first_port, token, camera, data)
         photo_file = tmp / "photos" / "cameras"
@@ -581,12 +686,21 @@ def cost_main() -> None:
         )
         wait_for_port(floor_port, 60)
         nginxes = {
-            wc: _nginx(
-                stack, nginx_bin, tmp, f"nginx-{wc}", servers[f"accel-{wc}"][0], photo_file, env
+            name.removeprefix("accel-"): _nginx(
+                stack,
+                nginx_bin,
+                tmp,
+                f"nginx-{name.removeprefix('accel-')}",
+                address if isinstance(address, str) else f"127.0.0.1:{address}",
+                photo_file,
+                env,
             )
-            for wc in ACCEL_CLASSES
+            for name, (address, _) in servers.items()
+            if name.startswith("accel-")
         }
-        nginx, static_port, _ = nginxes[ACCEL_CLASSES[0]]
+        for _, _, proxy_port in nginxes.values():
+            _wait_healthy(proxy_port)
+        nginx, static_port, _ = nginxes[ac0]
         # nginx's own ETag for the reference's 304s
         conn = http.client.HTTPConnection("127.0.0.1", static_port, timeout=10)
         conn.request("GET", "/photo.jpg")
@@ -627,7 +741,7 @@ def cost_main() -> None:
                     etag,
                     [nginxes[wc][0].pid, servers[f"accel-{wc}"][1]],
                 )
-                for wc in ACCEL_CLASSES
+                for wc in [*ACCEL_CLASSES, f"tcp-{ac0}"]
             },
         }
         # every target answers the same bytes before anything is timed
@@ -707,13 +821,19 @@ def write_cost_section(
     ]
     n2, n3 = cpu("nginx/200"), cpu("nginx/304")
     names = ["nginx", "gunicorn floor", "flask route", *(f"direct-{wc}" for wc in WORKER_CLASSES)]
-    for name in [*names, *(f"behind nginx-{wc}" for wc in ACCEL_CLASSES)]:
+    behind_names = [*(f"behind nginx-{wc}" for wc in ACCEL_CLASSES), f"behind nginx-tcp-{ac0}"]
+    for name in [*names, *behind_names]:
         c2, c3 = cpu(f"{name}/200"), cpu(f"{name}/304")
         rps2 = med(r["rps"] for r in runs[f"{name}/200"])
         rps3 = med(r["rps"] for r in runs[f"{name}/304"])
-        if name.startswith("behind nginx-"):
+        if name.startswith("behind nginx-tcp-"):
+            wc = name.removeprefix("behind nginx-tcp-")
+            label = f"server behind nginx over loopback TCP (the recipe before; nginx + gunicorn {label_of(wc)})"
+        elif name.startswith("behind nginx-"):
             wc = name.removeprefix("behind nginx-")
-            label = f"server behind nginx (nginx + gunicorn {label_of(wc)})"
+            label = (
+                f"server behind nginx over a unix socket (deploy/; nginx + gunicorn {label_of(wc)})"
+            )
         elif name.startswith("direct-"):
             label = f"server direct, gunicorn {label_of(name.removeprefix('direct-'))}"
         else:
@@ -747,11 +867,13 @@ def write_cost_section(
         "latest photo without gunicorn's WSGI parsing, writing and thread hand-offs.",
         "",
         f"**Paced: {CONNECTIONS} clients × {PACED_HZ}/s = {CONNECTIONS * PACED_HZ:,} requests/s offered** "
-        f"({PACED_S} s each, bench/paced.lua; load average (1 min) "
+        f"(bench/paced.lua, an open schedule: each request is due at a time fixed in advance, "
+        f"whatever the server's latency; counted over a steady window of {PACED_S} s that starts "
+        f"{PACED_WARMUP_S} s after the first requests; load average (1 min) "
         f"{min(paced_loads):.1f}–{max(paced_loads):.1f}):",
         "",
-        "| serving | request | served req/s | median ms | p99 ms | non-2xx/3xx | socket errors | CPU µs / request |",
-        "|---|---|---|---|---|---|---|---|",
+        "| serving | request | due in the window /s | answered in it /s | answered ÷ due | sent > 10 ms late | largest lag ms | served in full | wrk req/s, whole run (old rule: ≥ 97 % of 1,600) | median ms | p99 ms | non-2xx/3xx | socket errors | CPU µs / request |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for key, r in paced.items():
         name, kind = key.split("/")
@@ -760,33 +882,65 @@ def write_cost_section(
             shown = f"direct, {label_of(name.removeprefix('direct-'))}"
         elif name.startswith("behind nginx-"):
             shown = f"behind nginx, {label_of(name.removeprefix('behind nginx-'))}"
+        offered = CONNECTIONS * PACED_HZ
         lines.append(
-            f"| {shown} | {kind} | {r['rps']:.0f} | {r['p50']:.2f} | {r['p99']:.2f} | {r['bad']} | {r['errors'] or '—'} | {sum(r['cpu_us']):.0f} |"
+            f"| {shown} | {kind} | {r['offered_rps']:.0f} | {r['served_rps']:.0f} "
+            f"| {r['answered'] / max(r['due'], 1):.2%} | {r['late_10ms']} | {r['lag_max_ms']:.1f} "
+            f"| {'yes' if served_in_full(r) else '**no**'} "
+            f"| {r['rps']:.0f} ({'yes' if served_in_full_old_rule(r, offered) else 'no'}) "
+            f"| {r['p50']:.2f} | {r['p99']:.2f} | {r['bad']} | {r['errors'] or '—'} | {sum(r['cpu_us']):.0f} |"
         )
     offered = CONNECTIONS * PACED_HZ
-    full = lambda r: r["rps"] >= 0.97 * offered and r["bad"] == 0 and not r["errors"]  # noqa: E731
+    full = served_in_full
     d2, d3 = paced[f"{first}/200"], paced[f"{first}/304"]
     b2, b3 = paced[f"{behind}/200"], paced[f"{behind}/304"]
     c2d, c3d = cpu(f"{first}/200"), cpu(f"{first}/304")
     c2b, c3b = cpu(f"{behind}/200"), cpu(f"{behind}/304")
     lines += [
         "",
-        '("served in full": ≥ 97 % of the offered rate — wrk\'s paced clients start staggered '
-        "— and no errors.)",
+        f'"Served in full": in the steady window the server answered ≥ {SERVED_IN_FULL:.1%} of the '
+        "requests due (the rest can only be the few in flight at the window's edges), at most "
+        f"{BACKLOG_SHARE:.0%} of them went out more than {BACKLOG_MS} ms late (no backlog: a "
+        "request goes out late only when every connection of its wrk thread is busy), with no "
+        "error and no non-2xx/3xx answer. The old rule's column is wrk's requests/s over the "
+        "whole run against 97 % of 1,600: with the former paced.lua each client waited for "
+        "its answer and then thought 0.5–1.5 × 31.25 ms (rounded down to whole ms), so a "
+        "server was offered 50 ÷ (think + latency + wrk's timer slack) < 1,600/s, and less "
+        "the slower it answered; the first requests also went out staggered.",
         "",
         f"Targets, for the default worker ({label_of(wc0)}):",
         "",
         "| target | direct | behind nginx |",
         "|---|---|---|",
         f"| server CPU per 200 ≤ 3 × nginx's | ×{c2d / n2:.2f} ({c2d:.0f} µs vs {n2:.0f}): {ok(c2d <= 3 * n2)} | ×{c2b / n2:.2f} ({c2b:.0f} µs, nginx's share included): {ok(c2b <= 3 * n2)} |",
-        f"| server CPU per 304 ≤ 150 µs | {c3d:.0f} µs (×{c3d / n3:.1f} nginx's): {ok(c3d <= 150)} | {c3b:.0f} µs (×{c3b / n3:.1f}): {ok(c3b <= 150)} |",
-        f"| paced 1,600/s served in full | {d2['rps']:.0f} (200), {d3['rps']:.0f} (304): {ok(full(d2) and full(d3))} | {b2['rps']:.0f}, {b3['rps']:.0f}: {ok(full(b2) and full(b3))} |",
+        f"| server CPU per 304 ≤ 150 µs | {c3d:.0f} µs (×{c3d / n3:.1f} nginx's): {ok(c3d <= 150)} | {c3b:.0f} µs (×{c3b / n3:.1f}; nginx {cpu(f'{behind}/304', 0):.0f} + gunicorn {cpu(f'{behind}/304', 1):.0f}; over TCP {cpu(f'behind nginx-tcp-{ac0}/304'):.0f}): {ok(c3b <= 150)} |",
+        f"| paced 1,600/s served in full (answered ÷ due in the steady window ≥ {SERVED_IN_FULL:.1%}, ≤ {BACKLOG_SHARE:.0%} sent > {BACKLOG_MS} ms late, no errors) "
+        f"| {d2['answered'] / max(d2['due'], 1):.2%} (200), {d3['answered'] / max(d3['due'], 1):.2%} (304): {ok(full(d2) and full(d3))} "
+        f"| {b2['answered'] / max(b2['due'], 1):.2%}, {b3['answered'] / max(b3['due'], 1):.2%}: {ok(full(b2) and full(b3))} |",
+        f"| (old rule: wrk req/s ≥ 97 % of 1,600) | {d2['rps']:.0f}, {d3['rps']:.0f}: {ok(served_in_full_old_rule(d2, offered) and served_in_full_old_rule(d3, offered))} "
+        f"| {b2['rps']:.0f}, {b3['rps']:.0f}: {ok(served_in_full_old_rule(b2, offered) and served_in_full_old_rule(b3, offered))} |",
         f"| paced p99 ≤ 20 ms (200) | {d2['p99']:.2f} ms: {ok(d2['p99'] <= 20)} | {b2['p99']:.2f} ms: {ok(b2['p99'] <= 20)} |",
         f"| paced p99 ≤ 10 ms (304) | {d3['p99']:.2f} ms: {ok(d3['p99'] <= 10)} | {b3['p99']:.2f} ms: {ok(b3['p99'] <= 10)} |",
     ]
     text = "\n".join(lines)
     print(text)
-    write_section("Latest photo against nginx (issue 19)", text, machine_description())
+    title = "Latest photo against nginx (issue 19)"
+    notes = kept_notes(title)
+    write_section(title, text + ("\n\n" + notes if notes else ""), machine_description())
+
+
+def kept_notes(title: str) -> str:
+    """The hand-written notes of the section (from its first line starting "Notes"), kept
+    when the bench rewrites the tables above them."""
+    from bench._results import RESULTS
+
+    if not RESULTS.exists():
+        return ""
+    m = re.search(rf"^## {re.escape(title)}\n(.*?)(?=^## |\Z)", RESULTS.read_text(), re.M | re.S)
+    if m is None:
+        return ""
+    at = re.search(r"^Notes\b", m.group(1), re.M)
+    return m.group(1)[at.start() :].strip() if at else ""
 
 
 def _exit_on_signal(signum: int, _frame: object) -> None:

@@ -88,3 +88,32 @@ def test_env_file_and_units_agree_with_the_app() -> None:
         in (DEPLOY / "systemd" / "avreg-web.service").read_text()
     )
     assert "flask --app wsgi worker" in (DEPLOY / "systemd" / "avreg-worker.service").read_text()
+
+
+def test_nginx_reaches_gunicorn_on_the_socket_the_unit_makes() -> None:
+    """avreg.env binds gunicorn to the unix-domain socket that avreg.conf's upstreams name,
+    in the runtime folder the web unit creates (and nginx's user may enter)."""
+    env = {}
+    for line in (DEPLOY / "avreg.env").read_text().splitlines():
+        if line.strip() and not line.lstrip().startswith("#"):
+            name, _, value = line.partition("=")
+            env[name.strip()] = value.strip()
+    binds = env["AVREG_BIND"].split(",")
+    sockets = [b.removeprefix("unix:") for b in binds if b.startswith("unix:")]
+    assert sockets == ["/run/avreg/gunicorn.sock"]
+    site = (DEPLOY / "nginx" / "avreg.conf").read_text()
+    live = [line.split("#")[0] for line in site.splitlines()]
+    servers = [  # the upstreams' `server` lines (not the `server {` blocks)
+        line.split()[1].rstrip(";")
+        for line in live
+        if line.strip().startswith("server ") and not line.strip().endswith("{")
+    ]
+    assert servers == ["unix:/run/avreg/gunicorn.sock"] * 2  # avreg and avreg_local
+    # nginx closes idle upstream connections before gunicorn's keep-alive (5 s) would
+    keepalive_timeout = next(
+        line.split()[1] for line in live if line.strip().startswith("keepalive_timeout")
+    )
+    assert float(keepalive_timeout.rstrip("s;")) < 5
+    unit = (DEPLOY / "systemd" / "avreg-web.service").read_text()
+    assert "RuntimeDirectory=avreg\n" in unit
+    assert "RuntimeDirectoryMode=0755\n" in unit

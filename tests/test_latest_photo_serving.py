@@ -8,7 +8,9 @@
 - A real nginx with deploy/nginx/avreg-proxy.conf in front of gunicorn with
   PHOTO_ACCEL_REDIRECT: the bytes come from nginx's internal location with the server's
   ETag, a 304 for If-None-Match, a 206 for a Range, and a 401 for a bad token that names no
-  internal path.
+  internal path. As deploy/ has it, nginx reaches gunicorn over its unix-domain socket
+  (AVREG_BIND names that socket and a TCP address, which the tests use directly): nginx's
+  log shows every proxied request went over the socket.
 """
 
 from __future__ import annotations
@@ -16,8 +18,10 @@ from __future__ import annotations
 import contextlib
 import os
 import shutil
+import stat
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -70,15 +74,17 @@ def _setup(env: dict[str, str]) -> tuple[int, str, int, str]:
 
 
 @contextlib.contextmanager
-def _gunicorn(env: dict[str, str], log: Path) -> Iterator[int]:
-    """A gunicorn (one worker) on a free port; the caller waits for it (`_ready`), so that
-    several start at once."""
+def _gunicorn(env: dict[str, str], log: Path, unix: Path | None = None) -> Iterator[int]:
+    """A gunicorn (one worker) on a free port, and on the unix-domain socket `unix` too
+    (AVREG_BIND with two addresses); the caller waits for it (`_ready`), so that several
+    start at once."""
     port = free_port()
+    bind = f"127.0.0.1:{port}" if unix is None else f"unix:{unix},127.0.0.1:{port}"
     with log.open("ab") as out:
         proc = subprocess.Popen(
             [sys.executable, "-m", "gunicorn", "-c", "gunicorn.conf.py", "wsgi:app"],
             cwd=ROOT,
-            env={**env, "AVREG_BIND": f"127.0.0.1:{port}", "AVREG_WORKERS": "1"},
+            env={**env, "AVREG_BIND": bind, "AVREG_WORKERS": "1"},
             stdout=out,
             stderr=subprocess.STDOUT,
             start_new_session=True,
@@ -119,9 +125,11 @@ def _latest(base: str, token: str, camera: int, **headers: str) -> requests.Resp
 
 @dataclass
 class Deployment:
-    a: str  # gunicorn A, behind nginx (PHOTO_ACCEL_REDIRECT)
+    a: str  # gunicorn A, behind nginx (PHOTO_ACCEL_REDIRECT), over TCP
     b: str  # gunicorn B, direct (sendfile)
     nginx: str
+    a_socket: Path  # A's unix-domain socket, nginx's upstream
+    nginx_log: Path
     camera: int
     admin: str
     viewer_id: int
@@ -141,21 +149,30 @@ def deployment(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Deployment]
         AVREG_PROXY_HOPS="1",
     )
     camera, admin, viewer_id, viewer = _setup(env)
+    # a short path: a unix socket's is limited to 107 bytes
+    a_socket = Path(tempfile.mkdtemp(prefix="avreg-")) / "a.sock"
     with contextlib.ExitStack() as stack:
+        stack.callback(shutil.rmtree, a_socket.parent, True)
         port_a = stack.enter_context(
-            _gunicorn({**env, "AVREG_PHOTO_ACCEL_REDIRECT": "/internal-photos/"}, tmp / "a.log")
+            _gunicorn(
+                {**env, "AVREG_PHOTO_ACCEL_REDIRECT": "/internal-photos/"}, tmp / "a.log", a_socket
+            )
         )
         port_b = stack.enter_context(_gunicorn({**env, "AVREG_PROXY_HOPS": "0"}, tmp / "b.log"))
         _ready(port_a)
         _ready(port_b)
         nginx = ""
         if NGINX is not None:
-            port = stack.enter_context(nginx_in_front(tmp / "nginx", port_a, tmp / "photos"))
+            port = stack.enter_context(
+                nginx_in_front(tmp / "nginx", f"unix:{a_socket}", tmp / "photos")
+            )
             nginx = f"http://127.0.0.1:{port}"
         yield Deployment(
             f"http://127.0.0.1:{port_a}",
             f"http://127.0.0.1:{port_b}",
             nginx,
+            a_socket,
+            tmp / "nginx" / "access.log",
             camera,
             admin,
             viewer_id,
@@ -211,18 +228,22 @@ pid {d}/nginx.pid;
 error_log {d}/error.log info;
 events {{ worker_connections 256; }}
 http {{
-    access_log {d}/access.log;
+    log_format upstream '$request_method $uri $status $upstream_addr';
+    access_log {d}/access.log upstream;
     client_body_temp_path {d}/body;
     proxy_temp_path {d}/proxy;
     fastcgi_temp_path {d}/fastcgi;
     uwsgi_temp_path {d}/uwsgi;
     scgi_temp_path {d}/scgi;
+    # as deploy/nginx/avreg.conf: gunicorn's unix-domain socket
     upstream avreg {{
-        server 127.0.0.1:{a};
+        server {a};
         keepalive 8;
+        keepalive_timeout 4s;
+        keepalive_requests 10000;
     }}
     upstream avreg_local {{
-        server 127.0.0.1:{a};
+        server {a};
     }}
     server {{
         listen 127.0.0.1:{port};
@@ -234,7 +255,8 @@ http {{
 
 
 @contextlib.contextmanager
-def nginx_in_front(folder: Path, upstream_port: int, photos: Path) -> Iterator[int]:
+def nginx_in_front(folder: Path, upstream: str, photos: Path) -> Iterator[int]:
+    """nginx with the deploy/ snippet in front of `upstream` (nginx's `server` address)."""
     assert NGINX is not None
     folder.mkdir()
     port = free_port()
@@ -242,7 +264,7 @@ def nginx_in_front(folder: Path, upstream_port: int, photos: Path) -> Iterator[i
         NGINX_CONF.format(
             user="user root;" if os.geteuid() == 0 else "",
             d=folder,
-            a=upstream_port,
+            a=upstream,
             port=port,
             photos=photos,
             snippet=ROOT / "deploy" / "nginx" / "avreg-proxy.conf",
@@ -345,3 +367,15 @@ def test_nginx_sends_the_bytes_with_the_servers_semantics(deployment: Deployment
     # the internal location cannot be asked for from outside
     r = requests.get(f"{base}{internal}", headers=_bearer(viewer), timeout=10)
     assert r.status_code == 404 and r.content != data
+    # every request nginx proxied went to gunicorn's unix-domain socket (mode 0777, as
+    # deploy/systemd/avreg-web.service says: nginx's user must reach it)
+    assert stat.S_ISSOCK(deployment.a_socket.stat().st_mode)
+    assert stat.S_IMODE(deployment.a_socket.stat().st_mode) == 0o777
+    proxied = [
+        line.split()
+        for line in deployment.nginx_log.read_text().splitlines()
+        if line.split()[3:4] != ["-"]  # answered by nginx alone (the internal 404)
+    ]
+    assert ["GET", f"/api/v1/cameras/{camera}/photos/latest", "304"] in [p[:3] for p in proxied]
+    assert len(proxied) >= 10  # uploads, 200s (their internal redirects), 304s, 401s, 404s
+    assert {p[3] for p in proxied} == {f"unix:{deployment.a_socket}"}
