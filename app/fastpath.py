@@ -29,6 +29,7 @@ on the first Flask answer). Everything else goes to Flask.
 
 from __future__ import annotations
 
+import bisect
 import itertools
 import logging
 import os
@@ -86,6 +87,8 @@ class LatestPhotoFastPath:
         self.photos = bool(flask_app.config["LATEST_PHOTO_FAST_PATH"])
         self.index: LatestIndex = flask_app.extensions["latest_index"]
         self._series: dict[tuple[str, str, int], tuple[Any, Any]] = {}
+        # the event loop's observations, summed until flush_metrics (see _defer)
+        self._pending: dict[tuple[str, str, int], list[Any]] = {}
         # nginx serves the bytes (X-Accel-Redirect) when configured and the files are local
         self.accel: str | None = flask_app.config.get("PHOTO_ACCEL_REDIRECT") or None
         if not isinstance(self.storage, LocalStorage):
@@ -168,23 +171,62 @@ class LatestPhotoFastPath:
         headers.append(("X-Request-ID", request_id))
         headers += SECURITY_HEADERS.items()  # as app/headers.py adds to every Flask answer
         elapsed = time.perf_counter() - started
-        log_access(method, path, int(status[:3]), elapsed * 1000, request_id)
-        self._observe(rule, method, int(status[:3]), elapsed)
+        code = int(status[:3])
+        log_access(method, path, code, elapsed * 1000, request_id)
+        if memory_only:
+            self._defer(rule, method, code, elapsed)
+        else:
+            self._observe(rule, method, code, elapsed)
         return status, headers, body
 
-    def _observe(self, rule: str, method: str, status: int, seconds: float) -> None:
-        """metrics.observe_request, with the labelled series looked up once per process."""
-        key = (rule, method, status)
+    def _labelled(self, key: tuple[str, str, int]) -> tuple[Any, Any]:
         series = self._series.get(key)
         if series is None:
+            rule, method, status = key
             m = metrics.instruments()
             series = (
                 m.requests.labels(rule, method, str(status)),
                 m.request_seconds.labels(rule, method),
             )
             self._series[key] = series
+        return series
+
+    def _observe(self, rule: str, method: str, status: int, seconds: float) -> None:
+        """metrics.observe_request, with the labelled series looked up once per process."""
+        series = self._labelled((rule, method, status))
         series[0].inc()
         series[1].observe(seconds)
+
+    def _defer(self, rule: str, method: str, status: int, seconds: float) -> None:
+        """`_observe`, summed in memory — a count, a sum and the histogram's bucket counts
+        per series — until `flush_metrics` writes them (prometheus_client's three locked,
+        pid-checked mmap writes per request were a fifth of the event loop's Python time
+        per latest-photo answer). Only app/gunicorn_worker.py's loop calls `respond` with
+        `memory_only`, from its one thread; it flushes every 0.25 s while busy, at least
+        once a second when idle, and on exit: /metrics may lag its inline answers by that."""
+        key = (rule, method, status)
+        pending = self._pending.get(key)
+        if pending is None:
+            bounds = self._labelled(key)[1]._upper_bounds  # ends with +Inf
+            pending = self._pending[key] = [0, 0.0, [0] * len(bounds), bounds]
+        pending[0] += 1
+        pending[1] += seconds
+        pending[2][bisect.bisect_left(pending[3], seconds)] += 1  # the first bound ≥ seconds
+
+    def flush_metrics(self) -> None:
+        """Write what `_defer` summed into the Prometheus series (the event loop's thread)."""
+        if not self._pending:
+            return
+        pending, self._pending = self._pending, {}
+        for key, (count, total, buckets, _bounds) in pending.items():
+            counter, histogram = self._labelled(key)
+            counter.inc(count)
+            # Histogram.observe's writes, n observations at once (prometheus_client's
+            # child: _sum, and _buckets per upper bound, non-cumulative)
+            histogram._sum.inc(total)
+            for i, n in enumerate(buckets):
+                if n:
+                    histogram._buckets[i].inc(n)
 
     def _for_viewer(self, token: str, lookup: Callable[[Any], Any]) -> Any:
         """`lookup(session)` for a token that may view, in one short session; None (Flask

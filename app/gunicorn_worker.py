@@ -158,6 +158,7 @@ class PhotoWorker(ThreadWorker):
             cfg.limit_request_field_size if cfg.limit_request_field_size > 0 else 8190
         )
         self._date = ""
+        self._keepalive = self.cfg.keepalive
         self._fast: Any = None
         self._accesslog = False
         super().init_process()  # loads the app, then calls run()
@@ -169,6 +170,7 @@ class PhotoWorker(ThreadWorker):
         extensions = getattr(app, "extensions", None)
         self._fast = extensions.get("latest_fast_path") if isinstance(extensions, dict) else None
         cfg = self.cfg
+        self._keepalive = cfg.keepalive  # read per answer; gunicorn's Config.__getattr__ is slow
         self._accesslog = bool(
             cfg.accesslog or cfg.logconfig or cfg.logconfig_dict or cfg.logconfig_json
         )
@@ -209,6 +211,8 @@ class PhotoWorker(ThreadWorker):
             if now >= next_sweep:  # the heartbeat (a syscall) and timeouts, 4 times a second
                 self.notify()
                 self._sweep(now)
+                if self._fast is not None:
+                    self._fast.flush_metrics()  # the inline answers' counts (fastpath._defer)
                 next_sweep = now + _SWEEP_S
                 if not self.is_parent_alive():
                     break
@@ -390,7 +394,7 @@ class PhotoWorker(ThreadWorker):
         status, headers, body = answer
         started = time.monotonic()
         self.nr += 1
-        close = environ.get("avreg.close", False) or not self.cfg.keepalive or not self.alive
+        close = environ.get("avreg.close", False) or not self._keepalive or not self.alive
         if self.nr >= self.max_requests:
             if self.alive:
                 self.log.info("Autorestarting worker after current request.")
@@ -474,7 +478,7 @@ class PhotoWorker(ThreadWorker):
         if conn.state == WRITING:
             conn.state = READING
             self.poller.modify(sock, selectors.EVENT_READ, ("conn", conn))
-        conn.deadline = time.monotonic() + self.cfg.keepalive
+        conn.deadline = time.monotonic() + self._keepalive
         if conn.buf:
             self._serve(conn)  # a pipelined request
 
@@ -659,4 +663,6 @@ class PhotoWorker(ThreadWorker):
         futures.wait(list(self.futures), timeout=max(0.0, deadline - time.monotonic()))
         for conn in list(self._conns.values()):
             self._drop(conn)
+        if self._fast is not None:
+            self._fast.flush_metrics()
         self.poller.close()

@@ -294,6 +294,64 @@ def test_fast_path_answers_exactly_like_the_full_route(api, app, camera):
     assert api.get(path, role="uploader").status_code == 403
 
 
+def test_the_event_loops_metrics_are_summed_then_written_as_observed(
+    api, app, camera, tokens, monkeypatch
+):
+    """app/gunicorn_worker.py's loop answers with `memory_only`: its request counts and
+    durations are summed in memory (fastpath._defer) and written by `flush_metrics` into the
+    same series, counts and histogram buckets as one observation each would."""
+    import time as _time
+
+    from app.fastpath import LATEST_RULE
+    from services import metrics
+
+    photo = upload(api, camera["id"], images.jpeg(seed=61)).get_json()
+    etag = f'"{photo["sha256"]}"'
+    path = f"/cameras/{camera['id']}/photos/latest"
+    assert api.get(path, role="viewer", headers={"If-None-Match": etag}).status_code == 304
+    fast = app.wsgi_app
+    monkeypatch.setattr(fast.cache, "ttl_s", 60.0)  # the tests' app caches no token
+    environ = {
+        "REQUEST_METHOD": "GET",
+        "PATH_INFO": "/api/v1" + path,
+        "QUERY_STRING": "",
+        "HTTP_AUTHORIZATION": f"Bearer {tokens['viewer']}",
+        "HTTP_IF_NONE_MATCH": etag,
+    }
+    m = metrics.instruments()
+    counter = m.requests.labels(LATEST_RULE, "GET", "304")
+    histogram = m.request_seconds.labels(LATEST_RULE, "GET")
+
+    def state():
+        return (
+            counter._value.get(),
+            sum(b.get() for b in histogram._buckets),
+            histogram._sum.get(),
+        )
+
+    fast.flush_metrics()
+    before = state()
+    answered, deadline = 0, _time.monotonic() + 10
+    while answered < 5:  # from memory once the index has caught up with the upload's event
+        assert _time.monotonic() < deadline, "the fast path never answered from memory"
+        got = fast.respond(dict(environ), memory_only=True)
+        if got is None:
+            fast.respond(dict(environ))  # loads the index (observed at once: not memory_only)
+            before = state()
+            _time.sleep(0.05)
+            continue
+        assert got[0].startswith("304")
+        answered += 1
+    assert state() == before  # summed, not written yet
+    fast.flush_metrics()
+    count, in_buckets, total = state()
+    assert count == pytest.approx(before[0] + 5)
+    assert in_buckets == pytest.approx(before[1] + 5)
+    assert 0 < total - before[2] < 5.0  # five durations, each well under a second
+    fast.flush_metrics()  # nothing pending: nothing written twice
+    assert state()[0] == pytest.approx(count)
+
+
 def test_a_large_upload_leaves_no_open_temporary_file(api, app):
     """Werkzeug spools parts over 500 kB to a temporary file; nothing may leak it (pytest
     turns the ResourceWarning of a leaked file into an error). The body is encoded here,
