@@ -27,8 +27,12 @@ UPLOADER_TOKEN_FILE = "demo_uploader_token"
 
 
 def default_url() -> str:
-    """Where gunicorn listens (gunicorn.conf.py reads the same AVREG_BIND)."""
-    return "http://" + os.environ.get("AVREG_BIND", "127.0.0.1:8000")
+    """Where gunicorn listens (gunicorn.conf.py reads the same AVREG_BIND): its first TCP
+    address (AVREG_BIND may list several, comma-separated, and `unix:` sockets, which an
+    HTTP URL cannot name: with only a socket, pass --url)."""
+    binds = [a.strip() for a in os.environ.get("AVREG_BIND", "").split(",") if a.strip()]
+    tcp = [a for a in binds if not a.startswith("unix:")]
+    return "http://" + (tcp[0] if tcp else "127.0.0.1:8000")
 
 
 def write_secret(path: Path, text: str) -> None:

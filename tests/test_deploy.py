@@ -117,3 +117,14 @@ def test_nginx_reaches_gunicorn_on_the_socket_the_unit_makes() -> None:
     unit = (DEPLOY / "systemd" / "avreg-web.service").read_text()
     assert "RuntimeDirectory=avreg\n" in unit
     assert "RuntimeDirectoryMode=0755\n" in unit
+
+
+def test_the_demo_cli_follows_the_first_tcp_address_of_avreg_bind(monkeypatch) -> None:  # noqa: ANN001
+    from app.cli_demo import default_url
+
+    monkeypatch.setenv("AVREG_BIND", "unix:/run/avreg/gunicorn.sock, 10.0.0.11:8000")
+    assert default_url() == "http://10.0.0.11:8000"
+    monkeypatch.setenv("AVREG_BIND", "127.0.0.1:8080")
+    assert default_url() == "http://127.0.0.1:8080"
+    monkeypatch.delenv("AVREG_BIND")
+    assert default_url() == "http://127.0.0.1:8000"
