@@ -11,12 +11,16 @@ paper 001 Table 3 (Δt_photo ≈ 380–450 ms per image request).
 Needs `wrk` (Debian package). Writes the "Photos and events" section of bench/RESULTS.md.
 BENCH_DURATION (s) shortens the wrk runs.
 
-`python bench/photos.py nginx` (issue 19, ~3 min): the latest photo's cost against nginx
+`python bench/photos.py nginx` (issue 19, ~6 min): the latest photo's cost against nginx
 serving the same bytes from the same file in the same run — server CPU per request (utime +
 stime of every process of the server over the run, ÷ requests) for a 200 and a 304,
-directly (gunicorn, sendfile) and behind nginx (X-Accel-Redirect: nginx's CPU counted too),
-saturating and paced (50 clients × 32/s). Writes the "Latest photo against nginx" section.
-BENCH_COST_S / BENCH_PACED_S (s per wrk run), BENCH_REPEATS (interleaved saturating repeats),
+directly (gunicorn, sendfile) and behind nginx (X-Accel-Redirect: nginx's CPU counted too;
+over gunicorn's unix-domain socket as deploy/ has it, and over loopback TCP to compare),
+saturating and paced (50 clients × 32/s on bench/paced.lua's open schedule, counted over a
+steady window: requests due against requests answered, and those sent late). Writes the
+"Latest photo against nginx" section, keeping its hand-written "Notes" paragraphs.
+BENCH_COST_S (s per saturating wrk run), BENCH_PACED_S (the paced runs' steady window, s;
+each run lasts BENCH_PACED_WARMUP_S + it + 1 s), BENCH_REPEATS (interleaved saturating repeats),
 BENCH_WORKER_CLASSES (gunicorn worker classes measured directly, default photo,gthread,sync,gevent;
 "photo" = app.gunicorn_worker.PhotoWorker), BENCH_ACCEL_CLASSES (behind nginx: photo,gthread).
 """
