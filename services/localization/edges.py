@@ -25,18 +25,20 @@ aligned to the photo's edges, coarse to fine, from several hypotheses:
    radii shrinking along `ME_STAGES`. Nearest-edge ICP stalls 1–2 px off on a textured
    facade (a nearby parallel edge wins), the strongest gradient along the normal does not;
 6. the best by `edge_score` (share of points with a photo edge of their orientation within
-   `SCORE_PX` along the normal), then a camera-centre search (`translation_search`: a drift's
-   translation looks like a rotation, the remainder is parallax the local fit leaves) and a
-   last fine stage. Refused (pipeline) when the share is low, the fit's rotation is uncertain
-   (`dense.rotation_std_deg` of the Gauss–Newton Hessian: edges all parallel), or another
-   hypothesis ends at a different pose almost as well;
+   `SCORE_PX` along the normal). Refused (pipeline) when the share is low, the fit's rotation
+   is uncertain (`dense.rotation_std_deg` of the Gauss–Newton Hessian: edges all parallel),
+   or another hypothesis ends at a different pose almost as well;
 7. the coherence climb: on real photos the share is flat within ±3 px of the truth (a textured
    facade has an edge of every orientation near most model points), so moving edges settle
    1.5–3 px off. `polish` climbs `coherence` — the gradient-orientation agreement along the
    projected model edges, Σ|∇L·n| / Σ|∇L|, no edge detection, no window — by pattern search
    over the 6 pose parameters on the log-gradient blurred 3 then 2 px (`POLISH_PLAN`), into
    the truth's basin; then every moving-edges stage again for the precision (their optimum
-   from the truth stays within 0.3–1.1 px; coherence's own drifts 1–2 px).
+   from the truth stays within 0.3–1.1 px; coherence's own drifts 1–2 px). The climb moves
+   the camera centre too (`_moved`: along each camera axis, turned back onto the scene), so
+   the coordinate search over the camera centre that ran before it (24 moving-edges fits,
+   a third of the CPU) was dropped: on the 48 Sceaux drifts of seed set 2014 it changed
+   neither the frames within 2 px (38) nor the median after (1.59 with, 1.56 px without).
 
 Silhouettes where the mesh just ends (against nothing, on a surface seen within
 acos(`BORDER_COS`) of face-on) are dropped in step 1: the reconstruction stops there, the
@@ -64,9 +66,6 @@ LEVELS = ((4, 1.0, 24.0, ROT_DOF), (2, 1.5, 12.0, ROT_DOF), (2, 1.0, 6.0, ALL_DO
 ICP_ITERATIONS = 5  # per level
 # moving edges: (log-gradient blur σ px, normal search radius px, iterations)
 ME_STAGES = ((3.0, 8, 4), (2.0, 5, 4), (1.0, 2, 5))
-SEARCH_STAGES = ((2.0, 5, 3), (1.0, 2, 4))  # of each translation hypothesis
-TRANSLATION_STEPS = (0.02, 0.01)  # × median depth: camera-centre steps searched
-SEARCH_POINTS = 1200  # model points of the translation search (all of them at the end)
 FINE_SIGMA, SCORE_RADIUS = 1.0, 3  # the score's normal search
 ORIENT_COS = 0.85  # a photo gradient counts when within ≈ 32° of the model edge's normal
 MIN_STRENGTH = 0.02  # log-intensity gradient per px: weaker is no edge
@@ -130,7 +129,13 @@ def model_edges(xyz: np.ndarray, R: np.ndarray, t: np.ndarray, *, max_points: in
     empty = ModelEdges(np.zeros((0, 2)), np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0, bool))
     if valid.sum() < 16:
         return empty
-    cam = np.where(valid[..., None], np.nan_to_num(xyz).astype(np.float64) @ R.T + t, 0.0)
+    # camera-frame XYZ, 0 where empty; per component, not a BLAS product (OpenBLAS threads
+    # a product this tall and burns several times the CPU of one core on it)
+    X0 = np.where(valid[..., None], xyz, 0.0).astype(np.float64)
+    cam = np.empty_like(X0)
+    for c in range(3):
+        cam[..., c] = (X0[..., 0] * R[c, 0] + X0[..., 1] * R[c, 1] + X0[..., 2] * R[c, 2]
+                       + t[c]) * valid  # fmt: skip
     depth = np.where(valid, cam[..., 2], np.nan)
     far = np.nanmax(depth) * 1.5
     logd = np.log(np.where(valid, np.maximum(depth, 1e-9), far))
@@ -138,18 +143,24 @@ def model_edges(xyz: np.ndarray, R: np.ndarray, t: np.ndarray, *, max_points: in
     sm = _nan_blur(cam.astype(np.float32), valid, NORMAL_BLUR)
     du = np.gradient(sm, axis=1)
     dv = np.gradient(sm, axis=0)
-    n = np.cross(du, dv)
-    n /= np.maximum(np.linalg.norm(n, axis=2, keepdims=True), 1e-12)
-    n = np.where(valid[..., None], n, 0.0)
-    geo = np.concatenate([n * 100.0, (logd * 400.0)[..., None]], axis=2).astype(np.float32)
+    n = np.empty_like(du)  # du × dv, written out (np.cross's formula, without its copies)
+    n[..., 0] = du[..., 1] * dv[..., 2] - du[..., 2] * dv[..., 1]
+    n[..., 1] = du[..., 2] * dv[..., 0] - du[..., 0] * dv[..., 2]
+    n[..., 2] = du[..., 0] * dv[..., 1] - du[..., 1] * dv[..., 0]
+    n /= np.maximum(np.sqrt(n[..., 0] ** 2 + n[..., 1] ** 2 + n[..., 2] ** 2), 1e-12)[..., None]
+    n[~valid] = 0.0
+    geo = np.empty((h, w, 4), np.float32)
+    np.multiply(n, 100.0, out=geo[..., :3])
+    geo[..., 3] = logd * 400.0
     geo = cv2.GaussianBlur(geo, (0, 0), GEO_BLUR)
-    gx = np.stack([cv2.Sobel(geo[..., c], cv2.CV_32F, 1, 0) for c in range(4)], 2)
-    gy = np.stack([cv2.Sobel(geo[..., c], cv2.CV_32F, 0, 1) for c in range(4)], 2)
+    # per channel (3 normal components, log-depth), kept apart: no stacked copies
+    gx = [cv2.Sobel(np.ascontiguousarray(geo[..., c]), cv2.CV_32F, 1, 0) for c in range(4)]
+    gy = [cv2.Sobel(np.ascontiguousarray(geo[..., c]), cv2.CV_32F, 0, 1) for c in range(4)]
     # crease edges: Canny (hysteresis, non-maximum suppression) on the normal map;
     # silhouettes: on log-depth, a jump of more than a few % of the depth
-    nx, ny = _dominant(gx[..., :3], gy[..., :3])
+    nx, ny = _dominant(gx[:3], gy[:3])
     e_n = cv2.Canny(nx, ny, CREASE_LOW, CREASE_HIGH, L2gradient=True)
-    e_d = cv2.Canny(_i16(gx[..., 3]), _i16(gy[..., 3]), DEPTH_LOW, DEPTH_HIGH, L2gradient=True)
+    e_d = cv2.Canny(_i16(gx[3]), _i16(gy[3]), DEPTH_LOW, DEPTH_HIGH, L2gradient=True)
     edges = (e_n > 0) | (e_d > 0)
     ys, xs = np.nonzero(edges)
     border = 3
@@ -159,9 +170,9 @@ def model_edges(xyz: np.ndarray, R: np.ndarray, t: np.ndarray, *, max_points: in
         return empty
     sil = e_d[ys, xs] > 0
     # structure tensor of the geometry image's gradient → the edge's normal direction
-    sxx = (gx * gx).sum(2)
-    syy = (gy * gy).sum(2)
-    sxy = (gx * gy).sum(2)
+    sxx = gx[0] * gx[0] + gx[1] * gx[1] + gx[2] * gx[2] + gx[3] * gx[3]
+    syy = gy[0] * gy[0] + gy[1] * gy[1] + gy[2] * gy[2] + gy[3] * gy[3]
+    sxy = gx[0] * gy[0] + gx[1] * gy[1] + gx[2] * gy[2] + gx[3] * gy[3]
     box = (5, 5)
     sxx, syy, sxy = (cv2.boxFilter(a, -1, box) for a in (sxx, syy, sxy))
     mag = sxx + syy
@@ -207,11 +218,16 @@ def _i16(g: np.ndarray) -> np.ndarray:
     return np.clip(g, -32000, 32000).astype(np.int16)
 
 
-def _dominant(gx: np.ndarray, gy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per pixel the gradient of the channel where it is largest (multi-channel Canny)."""
-    k = np.argmax(gx * gx + gy * gy, axis=2)[..., None]
-    return (_i16(np.take_along_axis(gx, k, 2)[..., 0]),
-            _i16(np.take_along_axis(gy, k, 2)[..., 0]))  # fmt: skip
+def _dominant(gx: list[np.ndarray], gy: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Per pixel the gradient of the channel where it is largest (multi-channel Canny; the
+    first of equals, as argmax)."""
+    bx, by = gx[0], gy[0]
+    best = gx[0] * gx[0] + gy[0] * gy[0]
+    for cx, cy in zip(gx[1:], gy[1:], strict=True):
+        m = cx * cx + cy * cy
+        more = m > best
+        bx, by, best = np.where(more, cx, bx), np.where(more, cy, by), np.maximum(m, best)
+    return _i16(bx), _i16(by)
 
 
 def photo_edges(grey: np.ndarray, sigma: float, scale: int = 1) -> PhotoEdges:
@@ -340,8 +356,15 @@ def fit_across(X: np.ndarray, normal: np.ndarray, across: np.ndarray, K: np.ndar
         X, normal, across, pc, z = X[keep], normal[keep], across[keep], pc[keep], z[keep]
     fx, fy = K[0, 0], K[1, 1]
     nu, nv = normal[:, 0] * fx, normal[:, 1] * fy
-    a = np.stack([nu / z, nv / z, -(nu * pc[:, 0] + nv * pc[:, 1]) / z**2], axis=1)
-    J = np.concatenate([np.cross(pc, a), a], axis=1)
+    x, y = pc[:, 0], pc[:, 1]
+    a0, a1 = nu / z, nv / z
+    a2 = -(nu * x + nv * y) / (z * z)
+    # J = [x_cam × a, a], written out (np.cross's own formula, without its axis shuffling)
+    J = np.empty((len(z), 6))
+    J[:, 0] = y * a2 - z * a1
+    J[:, 1] = z * a0 - x * a2
+    J[:, 2] = x * a1 - y * a0
+    J[:, 3], J[:, 4], J[:, 5] = a0, a1, a2
     c = 2.5 * scale
     r = np.abs(across)
     w = np.where(r < c, (1.0 - (r / c) ** 2) ** 2, 0.0)
@@ -468,35 +491,6 @@ def move_centre(R: np.ndarray, t: np.ndarray, step_cam: np.ndarray, centroid_cam
     return Rn, -Rn @ (C + R.T @ step_cam)
 
 
-def translation_search(me: ModelEdges, grads: dict, K: np.ndarray, best: Alignment
-                       ) -> Alignment:  # fmt: skip
-    """Coordinate search over the camera centre (module docstring 5): ± each camera axis by
-    TRANSLATION_STEPS × the median depth, the view turned back onto the scene
-    (`move_centre`), refined by moving edges, kept while the score grows. Rotation and
-    translation of a drift look alike in the image; the remainder is parallax, which the
-    local fit alone leaves a few px short."""
-    sub = _subsample(me, SEARCH_POINTS)
-    cur = edge_score(sub, grads, K, best.R, best.t, best.hessian)
-    for step in TRANSLATION_STEPS:
-        for _ in range(2):
-            improved = False
-            pc = sub.points_world @ cur.R.T + cur.t
-            centroid = np.median(pc, axis=0)
-            depth = float(np.median(pc[:, 2]))
-            for axis in range(3):
-                for sign in (1.0, -1.0):
-                    dc = np.zeros(3)
-                    dc[axis] = sign * step * depth
-                    R0, t0 = move_centre(cur.R, cur.t, dc, centroid)
-                    R1, t1, H = refine(sub, grads, K, R0, t0, SEARCH_STAGES)
-                    a = edge_score(sub, grads, K, R1, t1, H)
-                    if a.inlier_share > cur.inlier_share + 1e-3:
-                        cur, improved = a, True
-            if not improved:
-                break
-    return cur
-
-
 def _subsample(me: ModelEdges, count: int) -> ModelEdges:
     if len(me.xy) <= count:
         return me
@@ -572,7 +566,7 @@ def align(grey_photo: np.ndarray, xyz: np.ndarray, K: np.ndarray, R: np.ndarray,
     levels = [cache[(sc, sg)] for sc, sg, _, _ in LEVELS]
     truncs = tuple(lv[2] for lv in LEVELS)
     free = tuple(lv[3] for lv in LEVELS)
-    sigmas = {sg for sg, _, _ in ME_STAGES + SEARCH_STAGES} | {FINE_SIGMA}
+    sigmas = {sg for sg, _, _ in ME_STAGES} | {sg for sg, _ in POLISH_PLAN} | {FINE_SIGMA}
     grads = {sg: gradients(grey_photo, sg) for sg in sigmas}
     shifts = shift_hypotheses(me, levels[0], K, R, t)
     if not any(np.hypot(*s) < SHIFT_STEP for s in shifts):
@@ -588,9 +582,7 @@ def align(grey_photo: np.ndarray, xyz: np.ndarray, K: np.ndarray, R: np.ndarray,
         R2, t2, H = refine(me, grads, K, c.R, c.t)
         results.append(edge_score(me, grads, K, R2, t2, H))
     results.sort(key=lambda a: -a.inlier_share)
-    best = translation_search(me, grads, K, results[0])
-    R3, t3, H = refine(me, grads, K, best.R, best.t, ME_STAGES[-1:])
-    best = edge_score(me, grads, K, R3, t3, H)
+    best = results[0]
     # the share is flat within ±3 px of the truth on real photos: climb the gradient
     # orientation agreement (`coherence`, coarse to fine blur) into the truth's basin, then
     # moving edges again, every stage, for their precision
