@@ -48,6 +48,11 @@ DEFAULT_ESTIMATOR = "p3p"  # of the descriptor detectors; edges and template fit
 # edges' refusal thresholds, calibrated on the Sceaux photos with drifts of seed set 2014
 # (not the bench's 1014): the lowest share that refused the one wrong answer of 48
 EDGE_MIN_SHARE, EDGE_MIN_MARGIN = 0.22, 0.01
+# detector="auto": the template matcher's best coarse pose (dense.alignment_score at half
+# resolution) below this means the render does not look like the photo (an untextured model
+# against a real photo: at most 0.145 on the 48 Sceaux drifts of seed set 2014; every frame
+# the template localised on the synthetic walk scored ≥ 0.327): no fine stage, edges answer
+TEMPLATE_MIN_COARSE = 0.22
 
 
 @dataclass(frozen=True)
@@ -87,6 +92,10 @@ class Params:
     min_share_margin: float = EDGE_MIN_MARGIN
     # edges: the answer carries the model edge points before/after and their photo matches
     debug_edges: bool = False
+    # auto: the template matcher stops after its coarse stage and hands over to edges when
+    # its best coarse pose lines the render's edge patches up with the photo this poorly
+    # (the appearance gap of an untextured render; bench/localize.py)
+    min_coarse_alignment: float = TEMPLATE_MIN_COARSE
 
     def adapter_name(self) -> str:
         if self.adapter is not None:
@@ -115,6 +124,8 @@ class Result:
     edge_margin: float | None = None  # edges: best share − the runner-up hypothesis' share
     edges: dict[str, Any] | None = None  # edges with debug_edges: the overlay's points
     method: str | None = None  # which matcher answered (detector "auto": template or edges)
+    # template under auto: stopped after the coarse stage, the render unlike the photo
+    appearance_gap: bool = False
 
 
 # ----------------------------------------------------------------------------- validation
@@ -264,7 +275,8 @@ def _localize(
     t1 = lap("adapter", t0)
     if p.detector == "auto":
         first = _localize_template(g_photo, g_render, xyz, K, R_cam_from_world,
-                                   t_cam_from_world, p, t0, t1, lap, timings)  # fmt: skip
+                                   t_cam_from_world, p, t0, t1, lap, timings,
+                                   gap_exit=True)  # fmt: skip
         first.method = "template"
         if first.status == "ok" or not template_hands_over(first, p):
             return first
@@ -359,13 +371,16 @@ rmse_px = pose.rmse_px
 def _localize_template(
     g_photo: np.ndarray, g_render: np.ndarray, xyz: np.ndarray, K: np.ndarray,
     R_drift: np.ndarray, t_drift: np.ndarray, p: Params, t0: float, t1: float, lap: Any,
-    timings: dict[str, float],
+    timings: dict[str, float], gap_exit: bool = False,
 ) -> Result:  # fmt: skip
     """`detector="template"` (services/localization/dense.py): edge points of the render
     found in the photo coarse to fine — one coarse pose per image-shift prior, the best by
     `dense.alignment_score` — robust weighted pose fit, re-projection and re-matching in a
     ±3 px window twice. Residuals are weighted (`dense.EdgeSamples`): on an edge only the
-    part across it counts, in RMSE and inlier test alike."""
+    part across it counts, in RMSE and inlier test alike. `gap_exit` (detector "auto"):
+    refuse after the coarse stage, `appearance_gap` set, when the best coarse pose's
+    alignment score is below `min_coarse_alignment` (the fine stage cannot succeed there:
+    the render does not look like the photo)."""
     R0, tv0 = np.asarray(R_drift, float), np.asarray(t_drift, float)
     samples = dense.edge_samples(g_render, xyz, camera_center(R0, tv0))
     n = len(samples.xy)
@@ -431,6 +446,11 @@ def _localize_template(
         if fit is not None:
             candidates.append((verdict(fit), fit, shift))
     candidates.sort(key=lambda c: -c[0])
+    if gap_exit and candidates and candidates[0][0] < p.min_coarse_alignment:
+        lap("coarse", t1)
+        gap = give_up(0, 0, aligned=candidates[0][0])
+        gap.appearance_gap = True
+        return gap
     best: tuple[float, dense.Fit, np.ndarray] | None = None
     for _, fit, shift in candidates[:2]:
         predicted = project_points(samples.points_world[coarse], K, fit.R_cam_from_world,
@@ -536,7 +556,10 @@ def template_hands_over(result: Result, p: Params) -> bool:
     agreed: the appearance gap of a photo against an untextured render. A refusal because
     the visible geometry does not fix the pose (edges all parallel), or because nothing
     matched, is final: edge alignment sees the same geometry, and on the synthetic walk
-    answered such frames wrongly (bench/localize.py)."""
+    answered such frames wrongly (bench/localize.py). And when it stopped after its coarse
+    stage because the render does not look like the photo (`appearance_gap`)."""
+    if result.appearance_gap:
+        return True
     std = result.rotation_std_deg
     return result.matches >= p.min_inliers and std is not None and std <= p.max_rotation_std_deg
 

@@ -152,6 +152,29 @@ def test_auto_hands_over_to_edges_only_when_the_template_fit_fixed_the_pose():
     assert not pipeline.template_hands_over(refused(200, 0.30), p)  # parallel edges only
     assert not pipeline.template_hands_over(refused(200, None), p)
     assert not pipeline.template_hands_over(refused(p.min_inliers - 1, 0.05), p)  # nothing matched
+    # stopped after the coarse stage (the render unlike the photo): edges, whatever else
+    gap = refused(0, None)
+    gap.appearance_gap = True
+    assert pipeline.template_hands_over(gap, p)
+
+
+@pytest.mark.parametrize("index", [0, 60, 122, 180, 229])
+def test_the_appearance_gap_exit_spares_the_synthetic_walk(index):
+    # auto's cheap exit (template stops after its coarse stage when its best coarse pose
+    # lines the render up with the photo worse than min_coarse_alignment) must not fire on
+    # the synthetic walk, where the render looks like the photo: even at 1.5 × the gate the
+    # full template runs (its fine stage), so the frames it localises (0, 60, 180), the one
+    # it refuses for disagreeing matches and hands to edges (122) and the one it refuses as
+    # undetermined (229) keep their verdicts (coarse scores: ≥ 0.33 on the walk, ≤ 0.15 on
+    # real photos against untextured renders)
+    fp = _benchmark_frame(index)
+    f = fp.frame
+    strict = pipeline.Params(min_coarse_alignment=1.5 * pipeline.TEMPLATE_MIN_COARSE)
+    r = pipeline.localize(fp.photo, fp.render, fp.xyz, fp.K, f.R_drifted, f.t_drifted, strict)
+    assert "fine" in r.timings_ms
+    expected = {0: "ok", 60: "ok", 180: "ok", 122: "ok", 229: "insufficient_matches"}[index]
+    assert r.status == expected
+    assert r.method == ("edges" if index == 122 else "template")
 
 
 def test_alignment_score_is_highest_at_the_true_pose():

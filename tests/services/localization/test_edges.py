@@ -279,3 +279,24 @@ def test_the_share_gate_accepts_the_true_pose_of_a_real_photo(k):
     share = edges.edge_score(me, grads, v.K, v.R, v.t).inlier_share
     assert share >= pipeline.EDGE_MIN_SHARE
     assert not pipeline.edges_refused(True, 100, share, 0.1, 1.0, pipeline.Params())
+
+
+@needs_data
+@pytest.mark.parametrize("k", [1, 2])
+def test_auto_stops_the_template_after_its_coarse_stage_on_a_real_photo(k):
+    # an untextured render does not look like the photo: the template matcher's best coarse
+    # pose scores under min_coarse_alignment, so auto skips its fine stage and edges answer,
+    # exactly as detector=edges does (the exit saves time, it changes no answer)
+    d = _drifted(0, k)
+    v = d.view
+    tpl = pipeline.localize(v.photo, d.render, d.xyz, v.K, d.R, d.t,
+                            pipeline.Params(detector="template"))  # fmt: skip
+    assert tpl.status == "insufficient_matches" and not tpl.appearance_gap
+    assert "fine" in tpl.timings_ms
+    r = pipeline.localize(v.photo, d.render, d.xyz, v.K, d.R, d.t, pipeline.Params())
+    assert r.method == "edges"
+    assert "coarse" in r.timings_ms and "fine" not in r.timings_ms
+    e = pipeline.localize(v.photo, d.render, d.xyz, v.K, d.R, d.t, EDGES)
+    assert r.status == e.status
+    np.testing.assert_allclose(r.R_cam_from_world, e.R_cam_from_world, atol=1e-12)
+    np.testing.assert_allclose(r.t_cam_from_world, e.t_cam_from_world, atol=1e-12)
