@@ -31,9 +31,11 @@ class PoseIn(In):
 class MatchingOptions(In):
     detector: Detector | None = Field(
         None,
-        description="template (default: render edges found in the photo by NCC in windows "
-        "around their predicted places, weighted robust pose fit), or descriptors: kaze "
-        "(paper 002), sift, orb, akaze",
+        description="auto (default: template, then edges when template refuses a frame it "
+        "could not match for the appearance gap), edges (model silhouette and crease edges "
+        "aligned with the photo's), template (render edges found in the photo by NCC in "
+        "windows around their predicted places, weighted robust pose fit), or descriptors: "
+        "kaze (paper 002), sift, orb, akaze",
     )
     adapter: AdapterName | None = Field(
         None,
@@ -61,12 +63,12 @@ class MatchingOptions(In):
         None,
         description="edges: refuse when fewer than this share of the model edge points in view "
         "have a photo edge of their orientation within 1 px along their normal at the answer "
-        "(default 0.25)",
+        "(default 0.22)",
     )
     min_share_margin: Annotated[float, Field(ge=-1, le=1, allow_inf_nan=False)] | None = Field(
         None,
         description="edges: refuse when a hypothesis ending more than 6 px away scores within "
-        "this share of the best (default 0.02): the scene does not tell the poses apart",
+        "this share of the best (default 0.01): the scene does not tell the poses apart",
     )
     debug_edges: bool | None = Field(
         None,
