@@ -124,32 +124,61 @@ def match_templates(
     `predicted` (n, 2); sub-pixel by a parabola through the peak in x and in y.
     Returns positions (n, 2) (NaN where the window leaves the image) and peak scores (n,)."""
     h, w = render_rep.shape[:2]
-    out = np.full((len(xy_render), 2), np.nan)
-    scores = np.zeros(len(xy_render))
+    n = len(xy_render)
+    out = np.full((n, 2), np.nan)
+    scores = np.zeros(n)
+    if n == 0:
+        return out, scores
     size = 2 * half + 1
-    # plain floats: the loop is per point, numpy scalars would dominate it
-    for k, ((x, y), (px, py)) in enumerate(
-        zip(np.asarray(xy_render).tolist(), np.asarray(predicted).tolist(), strict=True)
-    ):
-        if not (math.isfinite(px) and math.isfinite(py)):
-            continue
-        x, y, px, py = x - 0.5, y - 0.5, px - 0.5, py - 0.5  # pixel-centre coordinates
-        xi, yi = int(round(x)), int(round(y))
-        if xi < half or yi < half or xi + half >= w or yi + half >= h:
-            continue
-        # the patch's centre moves with the point: predicted pixel of (xi, yi)
-        cx, cy = int(round(px + xi - x)), int(round(py + yi - y))
-        x0, y0 = max(cx - half - search, 0), max(cy - half - search, 0)
-        x1, y1 = min(cx + half + search + 1, w), min(cy + half + search + 1, h)
-        if x1 - x0 < size + 2 or y1 - y0 < size + 2:
-            continue
-        tpl = render_rep[yi - half : yi + half + 1, xi - half : xi + half + 1]
-        res = cv2.matchTemplate(photo_rep[y0:y1, x0:x1], tpl, cv2.TM_CCOEFF_NORMED)
-        _, peak, _, (lx, ly) = cv2.minMaxLoc(res)
-        dx, dy = _subpixel(res, lx, ly)
-        out[k] = (x0 + lx + dx + half + x - xi + 0.5, y0 + ly + dy + half + y - yi + 0.5)
-        scores[k] = peak
+    xy = np.asarray(xy_render, float).reshape(-1, 2)
+    pr = np.asarray(predicted, float).reshape(-1, 2)
+    fin = np.all(np.isfinite(pr), axis=1) & np.all(np.isfinite(xy), axis=1)
+    # the window arithmetic for every point at once (the loop below only correlates):
+    # pixel-centre coordinates; the patch's centre moves with the point (predicted pixel of
+    # (xi, yi)); rounding half to even, as Python's round
+    x, y = np.where(fin, xy[:, 0], 0.0) - 0.5, np.where(fin, xy[:, 1], 0.0) - 0.5
+    px, py = np.where(fin, pr[:, 0], 0.0) - 0.5, np.where(fin, pr[:, 1], 0.0) - 0.5
+    xi, yi = np.rint(x).astype(np.int64), np.rint(y).astype(np.int64)
+    big = 1e15  # far outside any image, still an exact int64
+    cx = np.rint(np.clip(px + xi - x, -big, big)).astype(np.int64)
+    cy = np.rint(np.clip(py + yi - y, -big, big)).astype(np.int64)
+    x0, y0 = np.maximum(cx - half - search, 0), np.maximum(cy - half - search, 0)
+    x1, y1 = np.minimum(cx + half + search + 1, w), np.minimum(cy + half + search + 1, h)
+    ok = fin & (xi >= half) & (yi >= half) & (xi + half < w) & (yi + half < h)
+    ok &= (x1 - x0 >= size + 2) & (y1 - y0 >= size + 2)
+    idx = np.flatnonzero(ok)
+    # per point: the peak (x, y), its score and its four neighbours (NaN at the map's border)
+    nb = np.full((len(idx), 7), np.nan)
+    cols = (x0[idx], x1[idx], y0[idx], y1[idx], xi[idx], yi[idx])
+    for r, (a0, a1, b0, b1, i, j) in enumerate(zip(*(c.tolist() for c in cols), strict=True)):
+        tpl = render_rep[j - half : j + half + 1, i - half : i + half + 1]
+        res = cv2.matchTemplate(photo_rep[b0:b1, a0:a1], tpl, cv2.TM_CCOEFF_NORMED)
+        _, _, _, (lx, ly) = cv2.minMaxLoc(res)
+        rh, rw = res.shape
+        row = nb[r]
+        row[0], row[1], row[2] = lx, ly, res.item(ly, lx)
+        if 0 < lx < rw - 1:
+            row[3], row[4] = res.item(ly, lx - 1), res.item(ly, lx + 1)
+        if 0 < ly < rh - 1:
+            row[5], row[6] = res.item(ly - 1, lx), res.item(ly + 1, lx)
+    b = nb[:, 2]
+    dx = _parabolas(nb[:, 3], b, nb[:, 4])
+    dy = _parabolas(nb[:, 5], b, nb[:, 6])
+    ox = x0[idx] + nb[:, 0] + dx + half + x[idx] - xi[idx] + 0.5
+    oy = y0[idx] + nb[:, 1] + dy + half + y[idx] - yi[idx] + 0.5
+    out[idx] = np.stack([ox, oy], 1)
+    scores[idx] = b
     return out, scores
+
+
+def _parabolas(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """`_parabola` of arrays: the peak offset (−0.5..0.5), 0 where a neighbour is NaN (the
+    peak on the map's border) or the three do not bend down."""
+    den = a - 2.0 * b + c
+    bends = np.isfinite(den) & (den < 0)
+    safe = np.where(bends, den, -1.0)
+    return np.where(bends, np.clip(0.5 * (np.nan_to_num(a) - np.nan_to_num(c)) / safe, -0.5,
+                                   0.5), 0.0)  # fmt: skip
 
 
 def _subpixel(res: np.ndarray, x: int, y: int) -> tuple[float, float]:
