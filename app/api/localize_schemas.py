@@ -63,7 +63,7 @@ class MatchingOptions(In):
         None,
         description="edges: refuse when fewer than this share of the model edge points in view "
         "have a photo edge of their orientation within 1 px along their normal at the answer "
-        "(default 0.22)",
+        "(default 0.225)",
     )
     min_share_margin: Annotated[float, Field(ge=-1, le=1, allow_inf_nan=False)] | None = Field(
         None,

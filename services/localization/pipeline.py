@@ -45,9 +45,10 @@ DEFAULT_DETECTOR = "auto"
 DEFAULT_ADAPTER = "none"  # of edges and template: they build their own gradient images
 DESCRIPTOR_ADAPTER = "gradient"  # of the descriptor detectors (the best of them for KAZE)
 DEFAULT_ESTIMATOR = "p3p"  # of the descriptor detectors; edges and template fit their own
-# edges' refusal thresholds, calibrated on the Sceaux photos with drifts of seed set 2014
-# (not the bench's 1014): the lowest share that refused the one wrong answer of 48
-EDGE_MIN_SHARE, EDGE_MIN_MARGIN = 0.22, 0.01
+# edges' refusal thresholds, calibrated on the Sceaux photos with drifts of seed sets 2014 and
+# 3014 (96 frames; not the bench's 1014): their 3 wrong answers had shares ≤ 0.2204, every
+# other answer ≥ 0.2296; the share gate is the middle of that gap
+EDGE_MIN_SHARE, EDGE_MIN_MARGIN = 0.225, 0.01
 # detector="auto": the template matcher's best coarse pose (dense.alignment_score at half
 # resolution) below this means the render does not look like the photo (an untextured model
 # against a real photo: at most 0.145 on the 48 Sceaux drifts of seed set 2014; every frame
