@@ -25,12 +25,19 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
+# one core means one thread: OpenBLAS would otherwise thread numpy's larger products, and
+# process_time counts every thread (set before numpy loads it)
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -104,8 +111,10 @@ def _run(job: tuple[int, dict, bool]) -> dict:
     index, kw, truth = job
     fp = _frame(index)
     f = fp.frame
+    c0 = time.process_time()
     r = pl.localize(fp.photo, fp.render, fp.xyz, fp.K, f.R_drifted, f.t_drifted, pl.Params(**kw))
-    out = {"index": index, "ok": r.status == "ok", "ms": r.elapsed_ms,
+    cpu_ms = (time.process_time() - c0) * 1000.0
+    out = {"index": index, "ok": r.status == "ok", "ms": r.elapsed_ms, "cpu_ms": cpu_ms,
            "before": r.rmse_before_px, "after": r.rmse_after_px, "inliers": r.inliers,
            "drift_deg": rotation_angle_deg(f.R_drifted, f.R_true), "drift_px": f.drift_px}  # fmt: skip
     if truth:
@@ -131,7 +140,7 @@ def evaluate(pool, indices: list[int], kw: dict, truth: bool = False) -> dict:  
         "rot": _med(ok, "rot"), "trans_cm": 100 * _med(ok, "trans"),
         "p90_rot": float(np.percentile([r["rot"] for r in ok], 90)) if ok else float("nan"),
         "wrong": sum(r["rot"] > 1.0 for r in ok),
-        "ms": _med(rows, "ms"), "inliers": _med(ok, "inliers"),
+        "ms": _med(rows, "ms"), "cpu_ms": _med(rows, "cpu_ms"), "inliers": _med(ok, "inliers"),
         "p90_ms": float(np.percentile([r["ms"] for r in rows], 90)),
     }  # fmt: skip
 
@@ -328,6 +337,29 @@ _OPEN = {"min_edge_share": 0.0, "min_share_margin": -1.0, "max_rotation_std_deg"
          "min_inlier_share": 0.0}  # fmt: skip
 
 
+# The template default of 2026-12-13 13:52 UTC (the 155 ms row of "Localization"): its code,
+# taken from git, run on the same synthetic frames in the same session beside today's
+OLD_TEMPLATE_COMMIT = "f9d1a23"
+
+
+def _old_services(commit: str) -> str | None:
+    """A temporary directory holding `services/` as of `commit` (git archive), or None when
+    there is no git history to take it from."""
+    out = tempfile.mkdtemp(prefix="localize-old-")
+    try:
+        tar = subprocess.run(["git", "-C", str(ROOT), "archive", commit, "services"],
+                             check=True, capture_output=True).stdout  # fmt: skip
+        subprocess.run(["tar", "-x", "-C", out], input=tar, check=True, capture_output=True)
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return out
+
+
+def _use_root(path: str) -> None:
+    """Pool initializer: import `services` from `path` (a fresh, spawned interpreter)."""
+    sys.path.insert(0, path)
+
+
 def _real_run(job: tuple[int, dict]) -> dict:
     import cv2
 
@@ -393,6 +425,14 @@ def real_section() -> None:
         syn = [(kw, evaluate(pool, sub, {"detector": kw}))
                for kw in (pl.DEFAULT_DETECTOR, "template", "edges")]  # fmt: skip
         loads.append(os.getloadavg()[0])
+    # the 2026-12-13 template default on the same frames, its own code (fresh interpreters)
+    old_root = _old_services(OLD_TEMPLATE_COMMIT)
+    old = None
+    if old_root is not None:
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(WORKERS, initializer=_use_root, initargs=(old_root,)) as opool:
+            old = evaluate(opool, sub, {})
+        loads.append(os.getloadavg()[0])
     wall = time.perf_counter() - t0
     p = pl.Params()
     syn_head = ("| configuration | localised | of those > 1° off | RMSE before (px, median) | "
@@ -401,6 +441,13 @@ def real_section() -> None:
                 "|---|---|---|---|---|---|---|---|---|")  # fmt: skip
     syn_lines = "\n".join(row(f"detector={kw} ({len(sub)} of the {FRAMES} synthetic frames)", st)
                           for kw, st in syn)  # fmt: skip
+    cpu_rows = [(f"detector={kw} (today's code)", st) for kw, st in syn[:2]]
+    if old is not None:
+        cpu_rows.append((f"template default of 2026-12-13 (commit {OLD_TEMPLATE_COMMIT}, its own "
+                         "code)", old))  # fmt: skip
+    cpu_lines = "\n".join(
+        f"| {name} | {st['ok']}/{st['n']} | {st['wrong']} | {st['rot']:.3f} | {st['ms']:.0f} | "
+        f"{st['cpu_ms']:.0f} |" for name, st in cpu_rows)  # fmt: skip
     s_def = _real_stats(rows)
     lines = [
         _real_row(f"**default (auto: template, then edges), all {n} frames**", s_def),
@@ -416,7 +463,7 @@ def real_section() -> None:
     # the refusal thresholds' effect on the same answers
     calib = ["| min_edge_share | min_share_margin | accepted | within 2 px | accepted wrongly |",
              "|---|---|---|---|---|"]  # fmt: skip
-    for share in (0.0, 0.20, 0.21, 0.22, 0.23, 0.24, 0.25):
+    for share in (0.0, 0.20, 0.21, 0.22, 0.225, 0.23, 0.24, 0.25):
         for margin in (-1.0, 0.0, 0.01, 0.02):
             kw = {"min_edge_share": share, "min_share_margin": margin}
             q = pl.Params(**kw)
@@ -451,15 +498,17 @@ drifted pose (`tests/support/sceaux.py`, Embree ray casting). Scored by the TRUE
 "accepted wrongly" an accepted answer > 5 px off or worse than the drift. CPU time is the
 localising process's `time.process_time` (cv2.setNumThreads(1)), render not counted.
 The default is `detector=auto` (template, then edges when template refuses a frame its fit
-determined: `pipeline.template_hands_over`); `method` says which answered. Edges: coarse
-oriented-chamfer hypotheses and nearest-edge ICP, then moving edges along the normals and a
-camera-centre search, then a climb of the gradient-orientation agreement along the model edges
-(`edges.coherence`, blur 3 then 2 px) and moving edges again (services/localization/edges.py);
+determined, or stops after its coarse stage because its best coarse pose scores under
+`min_coarse_alignment` = {p.min_coarse_alignment} — the render does not look like the photo:
+`pipeline.template_hands_over`); `method` says which answered. Edges: coarse oriented-chamfer
+hypotheses and nearest-edge ICP, then moving edges along the normals, then a climb of the
+gradient-orientation agreement along the model edges (`edges.coherence`, blur 3 then 2 px,
+rotation and camera centre) and moving edges again (services/localization/edges.py);
 silhouettes where the mesh just ends are dropped. The refusal thresholds (share ≥
-{p.min_edge_share}, margin ≥ {p.min_share_margin}) were calibrated on a separate seed set (2014,
-48 frames), not on these; the threshold table applies `pipeline.edges_refused` to the answers of
-the run of `detector=edges` with its refusals off (a refusal does not change the answer), to
-show how they fall on this seed set.
+{p.min_edge_share}, margin ≥ {p.min_share_margin}) were calibrated on separate seed sets (2014
+and 3014, 96 frames), not on these; the threshold table applies `pipeline.edges_refused` to the
+answers of the run of `detector=edges` with its refusals off (a refusal does not change the
+answer), to show how they fall on this seed set.
 `bench/localize.py` (LOCALIZE_BENCH_PART=real), wall time {wall / 60:.1f} min.
 
 Paper 002 on its own data: 72 % of frames localised at 1–2 px RMSE (on its inliers; no truth).
@@ -482,6 +531,14 @@ evenly spaced frames of its {FRAMES}, in this run:
 
 {syn_head}
 {syn_lines}
+
+The same {len(sub)} synthetic frames, wall time (the `elapsed_ms` above) against CPU time (the
+worker's `time.process_time`, one thread), today's code beside the template default the 155 ms
+row of "Localization" measured (its code taken from git, run in this session):
+
+| configuration | localised | of those > 1° off | rotation error (°, median) | ms / frame (wall, median) | CPU ms / frame (median) |
+|---|---|---|---|---|---|
+{cpu_lines}
 
 Refusal thresholds on the same answers (max_rotation_std_deg = {p.max_rotation_std_deg}° \
 throughout; the default is min_edge_share = {p.min_edge_share}, min_share_margin = \

@@ -27,7 +27,6 @@ pipeline also refuses a fit with which too few of the fine matches agree
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import cv2
