@@ -331,6 +331,22 @@ REAL_PREVIOUS = (
     "| auto with moving edges, no coherence climb, share ≥ 0.25, all 48 frames, run of "
     "2026-12-17 10:23 UTC, not re-run | 48 | 24 (50 %) | 17 (35 %) | 1 (2.1 %) | 18.7 | 1.79 | "
     "1.67 (p90 1.88) |",
+    "| auto with a camera-centre search before the coherence climb, share ≥ 0.22, all 48 "
+    "frames, run of 2026-12-17 13:14 UTC, not re-run (it started while the mesh-border fix "
+    "1dae336 was committed; the next row is that code measured again) | 48 | 45 (94 %) | "
+    "38 (79 %) | 0 (0.0 %) | 18.7 | 1.39 | 1.47 (p90 1.64) |",
+    "| the same, at commit b40e969 (before the CPU work), all 48 frames, 2026-12-17 15:05 UTC, "
+    "one frame at a time in one process with the same frames and scoring (not this script), "
+    "load 4.4–5.1 | 48 | 46 (96 %) | 37 (77 %) | 1 (2.1 %) | 18.7 | 1.50 | 1.20 (p90 1.54) |",
+)
+# the synthetic rows of the run of 2026-12-17 13:14 UTC (wall ms under load 6.8-15.5)
+REAL_SYN_PREVIOUS = (
+    "| detector=auto, run of 2026-12-17 13:14 UTC, not re-run | 41/48 (85 %) | 1 | 9.8 | 0.46 | "
+    "0.084 (p90 0.27) | 0.7 | 286 | 1045 |",
+    "| detector=template, run of 2026-12-17 13:14 UTC, not re-run | 41/48 (85 %) | 1 | 9.8 | "
+    "0.46 | 0.084 (p90 0.27) | 0.7 | 286 | 518 |",
+    "| detector=edges, run of 2026-12-17 13:14 UTC, not re-run | 42/48 (88 %) | 4 | 8.7 | 0.97 | "
+    "0.384 (p90 0.96) | 3.6 | 1032 | 1856 |",
 )
 # refusals off: the answer every frame gets, so the bench can apply any thresholds to it
 _OPEN = {"min_edge_share": 0.0, "min_share_margin": -1.0, "max_rotation_std_deg": 180.0,
@@ -441,6 +457,7 @@ def real_section() -> None:
                 "|---|---|---|---|---|---|---|---|---|")  # fmt: skip
     syn_lines = "\n".join(row(f"detector={kw} ({len(sub)} of the {FRAMES} synthetic frames)", st)
                           for kw, st in syn)  # fmt: skip
+    syn_lines += "\n" + "\n".join(REAL_SYN_PREVIOUS)
     cpu_rows = [(f"detector={kw} (today's code)", st) for kw, st in syn[:2]]
     if old is not None:
         cpu_rows.append((f"template default of 2026-12-13 (commit {OLD_TEMPLATE_COMMIT}, its own "
