@@ -102,6 +102,33 @@ def test_template_matching_is_sub_pixel():
     assert np.median(np.linalg.norm(err, axis=1)) < 0.25
 
 
+def test_template_matching_leaves_out_what_it_cannot_search():
+    # a NaN prediction, a window beyond the image, a patch over the border: NaN and score 0,
+    # the other points matched as if alone (the window arithmetic is done for all at once)
+    fr = L.corridor_frame()
+    grey = cv2.cvtColor(fr.render, cv2.COLOR_RGB2GRAY)
+    rep = dense.log_gradient(grey)
+    samples = dense.edge_samples(grey, fr.xyz, camera_center(fr.R_drift, fr.t_drift))
+    xy = np.vstack([samples.xy[:20], [[3.5, 60.5]]])  # the last: its patch leaves the image
+    predicted = xy + 1.0
+    predicted[2] = np.nan
+    predicted[5] = [1e9, -1e9]
+    m, score = dense.match_templates(rep, rep, xy, predicted, half=10, search=4)
+    for k in (2, 5, 20):
+        assert np.isnan(m[k]).all() and score[k] == 0.0
+    alone = [dense.match_templates(rep, rep, xy[k : k + 1], predicted[k : k + 1], half=10,
+                                   search=4) for k in range(20)]  # fmt: skip
+    np.testing.assert_allclose(m[:20], np.vstack([a[0] for a in alone]), atol=1e-6)
+    np.testing.assert_allclose(score[:20], np.concatenate([a[1] for a in alone]), atol=1e-6)
+    # a point matched against itself lands on itself (one on a straight edge may slide along
+    # it: the median)
+    same = np.isfinite(m[:20, 0]) & (score[:20] > 0.99)
+    assert same.sum() >= 10
+    assert np.median(np.linalg.norm(m[:20][same] - xy[:20][same], axis=1)) < 0.05
+    empty = dense.match_templates(rep, rep, np.zeros((0, 2)), np.zeros((0, 2)), half=10, search=4)
+    assert empty[0].shape == (0, 2) and empty[1].shape == (0,)
+
+
 @lru_cache(maxsize=8)
 def _benchmark_frame(index: int) -> sy.FramePair:
     """Frame `index` of bench/localize.py's 300-frame trajectory (seed 0), full size."""
