@@ -296,8 +296,9 @@ it is the distance across the edge.
         + "\n".join(lines)
         + "\n\n"
         + analysis(full, gate)
-        + "\n"
-        + load_note(loads)
+        + f"\nCPU time of the default (the worker's `time.process_time`, one thread; the ms "
+        f"column is wall time): median {full['cpu_ms']:.0f} ms per frame, p90 "
+        f"{np.percentile([r['cpu_ms'] for r in full['rows']], 90):.0f} ms.\n\n" + load_note(loads)
     )
     print(body)
     write_section("Localization", body, machine_description())
