@@ -58,6 +58,9 @@ _SCENE = None
 # Earlier defaults' full runs (bench/RESULTS.md, same data and scoring; not re-run): the rows
 # this one is measured against.
 PREVIOUS_RUNS = (
+    "| default (auto + none), all 300 frames, run of 2026-12-17 13:29 UTC (another machine: AMD "
+    "EPYC; load 3.0–6.8), not re-run | 253/300 (84 %) | 3 | 9.4 | 0.45 | 0.074 (p90 0.22) | 0.6 | "
+    "300 | 464 |",
     "| template before multi-prior search and inlier-share test, all 300 frames, run of "
     "2026-12-13 13:52 UTC | 250/300 (83 %) | 11 | 9.4 | 0.46 | 0.078 (p90 0.32) | 0.6 | 297 | 155 |",
     "| kaze + gradient + p3p (default before template), all 300 frames, run of 2026-12-13 "
