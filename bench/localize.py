@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -453,6 +454,7 @@ def real_section() -> None:
         with ctx.Pool(WORKERS, initializer=_use_root, initargs=(old_root,)) as opool:
             old = evaluate(opool, sub, {})
         loads.append(os.getloadavg()[0])
+        shutil.rmtree(old_root, ignore_errors=True)
     wall = time.perf_counter() - t0
     p = pl.Params()
     syn_head = ("| configuration | localised | of those > 1° off | RMSE before (px, median) | "
