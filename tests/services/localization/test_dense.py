@@ -102,6 +102,33 @@ def test_template_matching_is_sub_pixel():
     assert np.median(np.linalg.norm(err, axis=1)) < 0.25
 
 
+def test_template_matching_leaves_out_what_it_cannot_search():
+    # a NaN prediction, a window beyond the image, a patch over the border: NaN and score 0,
+    # the other points matched as if alone (the window arithmetic is done for all at once)
+    fr = L.corridor_frame()
+    grey = cv2.cvtColor(fr.render, cv2.COLOR_RGB2GRAY)
+    rep = dense.log_gradient(grey)
+    samples = dense.edge_samples(grey, fr.xyz, camera_center(fr.R_drift, fr.t_drift))
+    xy = np.vstack([samples.xy[:20], [[3.5, 60.5]]])  # the last: its patch leaves the image
+    predicted = xy + 1.0
+    predicted[2] = np.nan
+    predicted[5] = [1e9, -1e9]
+    m, score = dense.match_templates(rep, rep, xy, predicted, half=10, search=4)
+    for k in (2, 5, 20):
+        assert np.isnan(m[k]).all() and score[k] == 0.0
+    alone = [dense.match_templates(rep, rep, xy[k : k + 1], predicted[k : k + 1], half=10,
+                                   search=4) for k in range(20)]  # fmt: skip
+    np.testing.assert_allclose(m[:20], np.vstack([a[0] for a in alone]), atol=1e-6)
+    np.testing.assert_allclose(score[:20], np.concatenate([a[1] for a in alone]), atol=1e-6)
+    # a point matched against itself lands on itself (one on a straight edge may slide along
+    # it: the median)
+    same = np.isfinite(m[:20, 0]) & (score[:20] > 0.99)
+    assert same.sum() >= 10
+    assert np.median(np.linalg.norm(m[:20][same] - xy[:20][same], axis=1)) < 0.05
+    empty = dense.match_templates(rep, rep, np.zeros((0, 2)), np.zeros((0, 2)), half=10, search=4)
+    assert empty[0].shape == (0, 2) and empty[1].shape == (0,)
+
+
 @lru_cache(maxsize=8)
 def _benchmark_frame(index: int) -> sy.FramePair:
     """Frame `index` of bench/localize.py's 300-frame trajectory (seed 0), full size."""
@@ -152,6 +179,29 @@ def test_auto_hands_over_to_edges_only_when_the_template_fit_fixed_the_pose():
     assert not pipeline.template_hands_over(refused(200, 0.30), p)  # parallel edges only
     assert not pipeline.template_hands_over(refused(200, None), p)
     assert not pipeline.template_hands_over(refused(p.min_inliers - 1, 0.05), p)  # nothing matched
+    # stopped after the coarse stage (the render unlike the photo): edges, whatever else
+    gap = refused(0, None)
+    gap.appearance_gap = True
+    assert pipeline.template_hands_over(gap, p)
+
+
+@pytest.mark.parametrize("index", [0, 60, 122, 180, 229])
+def test_the_appearance_gap_exit_spares_the_synthetic_walk(index):
+    # auto's cheap exit (template stops after its coarse stage when its best coarse pose
+    # lines the render up with the photo worse than min_coarse_alignment) must not fire on
+    # the synthetic walk, where the render looks like the photo: even at 1.5 × the gate the
+    # full template runs (its fine stage), so the frames it localises (0, 60, 180), the one
+    # it refuses for disagreeing matches and hands to edges (122) and the one it refuses as
+    # undetermined (229) keep their verdicts (coarse scores: ≥ 0.33 on the walk, ≤ 0.15 on
+    # real photos against untextured renders)
+    fp = _benchmark_frame(index)
+    f = fp.frame
+    strict = pipeline.Params(min_coarse_alignment=1.5 * pipeline.TEMPLATE_MIN_COARSE)
+    r = pipeline.localize(fp.photo, fp.render, fp.xyz, fp.K, f.R_drifted, f.t_drifted, strict)
+    assert "fine" in r.timings_ms
+    expected = {0: "ok", 60: "ok", 180: "ok", 122: "ok", 229: "insufficient_matches"}[index]
+    assert r.status == expected
+    assert r.method == ("edges" if index == 122 else "template")
 
 
 def test_alignment_score_is_highest_at_the_true_pose():
