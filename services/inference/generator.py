@@ -179,14 +179,17 @@ def render_photo(
     points = {n: np.asarray(p, float).reshape(3) for n, p in model_keypoints.items()}
     thermal = mode == "thermal"
 
-    # sky above, ground below the horizon: the sign of the ray's world z (l = K^-T R e_z)
+    # sky above, ground below the horizon: the sign of the ray's world z (l = K^-T R e_z).
+    # Pixel centres by broadcasting a row of u against a column of v (no full meshgrid);
+    # each pixel's value is the same arithmetic as on a full grid.
     horizon_line = np.linalg.inv(K).T @ (R @ np.array([0.0, 0.0, 1.0]))
-    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    u = (np.arange(width) + 0.5)[None, :]
+    v = (np.arange(height) + 0.5)[:, None]
     hl = horizon_line
     up = (hl[0] * u + hl[1] * v + hl[2]) / np.hypot(hl[0], hl[1])  # px above the horizon
     sky = up > 0
-    vy = v / height
     if thermal:
+        vy = v / height
         bg = np.where(sky, _T_SKY + 1500.0 * vy, _T_GROUND + 800.0 * np.tanh(-up / 200.0))
         img = bg[..., None].astype(np.float64)
         colours = {
@@ -199,9 +202,14 @@ def render_photo(
     else:
         top, horizon = np.array([0.45, 0.62, 0.86]), np.array([0.82, 0.87, 0.92])
         g_near, g_far = np.array([0.30, 0.36, 0.24]), np.array([0.52, 0.55, 0.50])
-        s = np.clip(up / (0.8 * height), 0, 1)[..., None]
-        g = np.clip(-up / (0.6 * height), 0, 1)[..., None]
-        img = np.where(sky[..., None], horizon + (top - horizon) * s, g_far + (g_near - g_far) * g)
+        s = np.clip(up / (0.8 * height), 0, 1)
+        g = np.clip(-up / (0.6 * height), 0, 1)
+        # Channel by channel: horizon + (top - horizon)·s above, g_far + (g_near - g_far)·g
+        # below, the same numbers as the (h, w, 3) expression without its temporaries.
+        img = np.empty((height, width, 3))
+        d_sky, d_ground = top - horizon, g_near - g_far
+        for c in range(3):
+            img[..., c] = np.where(sky, horizon[c] + d_sky[c] * s, g_far[c] + d_ground[c] * g)
         colours = {
             "steel": np.array([0.50, 0.51, 0.52]),
             "insulator": np.array([0.42, 0.26, 0.18]),
@@ -265,11 +273,19 @@ def render_photo(
     else:
         sigma = noise if noise is not None else 0.012
         img = img * float(light)
-        # shot + read noise: relatively worse in low light
-        img = img + rng.normal(0.0, 1.0, size=img.shape) * np.sqrt(
-            sigma**2 * np.maximum(img, 0) + (0.004) ** 2
-        )
-        out = np.clip(np.round(img * 255.0), 0, 255).astype(np.uint8)
+        # shot + read noise: relatively worse in low light,
+        # img + N(0, 1) · sqrt(σ² max(img, 0) + 0.004²), in place (the same numbers; the
+        # standard normal draws are those of rng.normal(0, 1))
+        spread = np.maximum(img, 0)
+        spread *= sigma**2
+        spread += (0.004) ** 2
+        np.sqrt(spread, out=spread)
+        spread *= rng.standard_normal(size=img.shape)
+        img += spread
+        img *= 255.0
+        np.round(img, out=img)
+        np.clip(img, 0, 255, out=img)
+        out = img.astype(np.uint8)
     return GeneratedPhoto(out, mode, float(angle_deg), state_of(angle_deg), truth)
 
 
