@@ -107,13 +107,15 @@ def _sector_mask(
 
 
 def _sample(
-    fg: NDArray[np.float32], p: NDArray[np.float64], q: NDArray[np.float64], n: int = 48
-) -> float:
-    s = np.linspace(0.2, 1.0, n)[:, None]
-    pts = p + (q - p) * s
-    x = np.clip(np.round(pts[:, 0] - 0.5).astype(int), 0, fg.shape[1] - 1)
-    y = np.clip(np.round(pts[:, 1] - 0.5).astype(int), 0, fg.shape[0] - 1)
-    return float(fg[y, x].mean())
+    fg: NDArray[np.uint8], p: NDArray[np.float64], qs: NDArray[np.float64], n: int = 48
+) -> NDArray[np.float64]:
+    """Mean of `fg` at `n` points from 20 % to 100 % of the way from `p` to each of `qs`
+    (k, 2): one score per row, all rows at once."""
+    s = np.linspace(0.2, 1.0, n)[None, :, None]
+    pts = p + (qs[:, None, :] - p) * s  # (k, n, 2)
+    x = np.clip(np.round(pts[..., 0] - 0.5).astype(int), 0, fg.shape[1] - 1)
+    y = np.clip(np.round(pts[..., 1] - 0.5).astype(int), 0, fg.shape[0] - 1)
+    return np.asarray(fg[y, x].mean(axis=1), dtype=np.float64)
 
 
 def _tls(
@@ -150,7 +152,7 @@ def _measure_blade(
     step = max(1, int(round(1.0 / float(blade.thetas[1] - blade.thetas[0]))))
     idx = np.arange(0, len(blade.thetas), step)
     fg_d = cv2.dilate(fg, np.ones((3, 3), np.uint8))
-    scores = np.array([_sample(fg_d, h, tips[i]) for i in idx])
+    scores = _sample(fg_d, h, tips[idx])
     rate = float(fg_d[sector > 0].mean())  # how much of the sector is foreground anyway
     scores = (scores - rate) / max(1.0 - rate, 1e-6)
     coverage = float(scores.max())
