@@ -68,10 +68,12 @@ serve: migrate
 	$(BIN)/gunicorn -c gunicorn.conf.py wsgi:app
 
 ## Install what the tests need and run the whole suite: on every core (pytest-xdist), then the
-## tests marked `serial` (they assert wall-clock bounds) alone. Both parts always run.
+## tests marked `serial` (they assert wall-clock bounds) alone. Both parts always run. The
+## parallel part steals work (--dist worksteal) and starts the longest modules first
+## (tests/conftest.py, LONG_MODULES_FIRST), so that no worker is left alone with a long test.
 TEST_JOBS ?= $(shell n=$$(nproc 2>/dev/null || echo 2); [ $$n -gt 4 ] && n=4; echo $$n)
 test: venv-dev chromium nginx mono
-	@$(BIN)/python -m pytest -q -n $(TEST_JOBS) -m "not serial"; parallel=$$?; \
+	@$(BIN)/python -m pytest -q -n $(TEST_JOBS) --dist worksteal -m "not serial"; parallel=$$?; \
 	$(BIN)/python -m pytest -q -m serial; serial=$$?; \
 	echo "parallel part: exit $$parallel; serial part: exit $$serial"; \
 	test $$parallel -eq 0 && test $$serial -eq 0

@@ -24,6 +24,52 @@ PG_ADMIN_URL = os.environ.get(
 ROLES = ("viewer", "operator", "admin", "uploader", "scada")
 
 
+# The parallel part's longest modules (seconds of setup+call+teardown, summed per module,
+# measured with --durations on the 2-core machine; bench/RESULTS.md "Test suite"), run first
+# so that no long test starts last and leaves one worker running alone at the end (the xdist
+# tail). A module moves as a whole: its module-scoped fixtures are still made once.
+LONG_MODULES_FIRST = (
+    "tests/services/test_demo_feed.py",
+    "tests/test_cli.py",
+    "tests/ui/test_inspection_pages.py",
+    "tests/hardening/test_strict_json.py",
+    "tests/ui/test_annotations.py",
+    "tests/ui/test_scene.py",
+    "tests/api/test_openapi.py",
+    "tests/ui/test_security_headers.py",
+    "tests/ui/test_camera_page.py",
+    "tests/test_demo_cli.py",
+    "tests/ui/test_tour_viewer.py",
+    "tests/hardening/test_sessions.py",
+    "tests/ui/test_alarms.py",
+    "tests/services/localization/test_edges.py",
+    "tests/ui/test_sign_in.py",
+    "tests/ui/test_overview.py",
+    "tests/ui/test_reports.py",
+    "tests/services/photos/test_storage.py",
+    "tests/api/test_tours.py",
+    "tests/services/inference/test_geometry_and_generator.py",
+    "tests/ui/test_api_docs.py",
+)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """The modules of LONG_MODULES_FIRST first, in that order; the rest as collected (a
+    stable sort: the order within a module never changes). Every xdist worker collects the
+    same order, as xdist requires."""
+    rank = {name: i for i, name in enumerate(LONG_MODULES_FIRST)}
+    root = config.rootpath
+
+    def key(item: pytest.Item) -> int:
+        try:
+            module = item.path.relative_to(root).as_posix()
+        except ValueError:
+            return len(rank)
+        return rank.get(module, len(rank))
+
+    items.sort(key=key)
+
+
 def _pg_available() -> str | None:
     try:
         engine = sa.create_engine(PG_ADMIN_URL, connect_args={"connect_timeout": 2})
