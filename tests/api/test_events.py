@@ -173,7 +173,9 @@ def test_sse_without_a_start_begins_now(app, api):
 
 def test_sse_sends_keep_alives_when_idle(app, api):
     app.config["EVENTS_KEEPALIVE_S"] = 0.1
-    text = api.get("/events/stream?max_s=0.5", role="viewer").get_data(as_text=True)
+    # 2 s of stream for >= 2 keep-alives due every 0.1 s: a loaded machine (one measured 1 in
+    # 0.5 s at load 10) still passes, a stream that sends none still fails.
+    text = api.get("/events/stream?max_s=2", role="viewer").get_data(as_text=True)
     comments = [c for m in parse_sse(text) for c in m["comments"]]
     assert comments.count("keep-alive") >= 2
 
