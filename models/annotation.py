@@ -75,6 +75,10 @@ class Annotation(Base):
         ForeignKey("cameras.id", ondelete="SET NULL"), index=True
     )
     photo_id: Mapped[int | None] = mapped_column(ForeignKey("photos.id", ondelete="SET NULL"))
+    # a tour pin's capture photo (issue 16 §2): a rig camera's photo is no `photos` row
+    rig_photo_id: Mapped[int | None] = mapped_column(
+        ForeignKey("rig_capture_photos.id", ondelete="SET NULL")
+    )
     registration_id: Mapped[int | None] = mapped_column(
         ForeignKey("registrations.id", ondelete="SET NULL")
     )

@@ -134,7 +134,13 @@ class PixelOut(Out):
 
 
 class AnnotationPhotoOut(Out):
-    photo_id: int
+    photo_id: int | None = Field(description="a camera photo; null for a tour pin's rig photo")
+    rig_photo_id: int | None = Field(
+        None, description="a tour pin's capture photo (its rig camera's photo of the station)"
+    )
+    capture_id: int | None = None
+    camera_index: int | None = None
+    pixel: dict[str, float] | None = Field(None, description="the pin's pixel on that photo")
     url: str
     attached_by: str | None
     attached_at: dt.datetime
@@ -157,6 +163,9 @@ class AnnotationOut(Out):
     site_id: int
     camera_id: int | None
     photo_id: int | None
+    rig_photo_id: int | None = Field(
+        None, description="a tour pin: the station's capture photo that sees it best"
+    )
     registration_id: int | None
     label: str
     severity: Severity

@@ -355,6 +355,7 @@ class RigCapturePhotoIn(In):
 
 
 class RigCapturePhotoOut(Out):
+    id: int = Field(description="the rig photo's id (a tour pin's `rig_photo_id`)")
     camera_index: int
     url: str
     sha256: str

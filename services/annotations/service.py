@@ -667,6 +667,7 @@ def present(row: Annotation, frame: str, *, comments: bool = True) -> dict[str, 
         "site_id": row.site_id,
         "camera_id": row.camera_id,
         "photo_id": row.photo_id,
+        "rig_photo_id": row.rig_photo_id,
         "registration_id": row.registration_id,
         "label": row.label,
         "severity": row.severity,
@@ -696,7 +697,8 @@ def present(row: Annotation, frame: str, *, comments: bool = True) -> dict[str, 
                 "attached_at": p.attached_at,
             }
             for p in row.photos
-        ],
+        ]
+        + _rig_photo_views(row),
         "n_comments": len(row.comments),
         "created_by": row.created_by,
         "created_at": row.created_at,
@@ -707,6 +709,26 @@ def present(row: Annotation, frame: str, *, comments: bool = True) -> dict[str, 
     if comments:
         out["comments"] = [comment_dict(c) for c in row.comments]
     return out
+
+
+def _rig_photo_views(row: Annotation) -> list[dict[str, Any]]:
+    """A tour pin's capture photo among its photos (a rig photo is no `photos` row: its
+    `rig_photo_id`, its URL and the pin's pixel there, from the pin's `surface_detail`)."""
+    source = (row.surface_detail or {}).get("source") if row.rig_photo_id is not None else None
+    if not source or source.get("rig_photo_id") != row.rig_photo_id:
+        return []
+    return [
+        {
+            "photo_id": None,
+            "rig_photo_id": row.rig_photo_id,
+            "capture_id": source["capture_id"],
+            "camera_index": source["camera_index"],
+            "url": source["photo_url"],
+            "pixel": source["pixel"],
+            "attached_by": row.created_by,
+            "attached_at": row.created_at,
+        }
+    ]
 
 
 # --------------------------------------------------------------------------- reprojection

@@ -174,6 +174,7 @@ def capture_images(
 
 def photo_dict(photo: RigCapturePhoto) -> dict[str, Any]:
     return {
+        "id": photo.id,
         "camera_index": photo.camera_index,
         "url": f"/api/v1/rig-captures/{photo.rig_capture_id}/photos/{photo.camera_index}",
         "sha256": photo.sha256,

@@ -593,7 +593,7 @@ def mark_anomaly(
     """Pin pixel (u, v) of the station's panorama (level `level`'s pixels): the ray from the
     station's rig centre along that pixel's direction, cast by the annotation service onto the
     site's model or fitted cylinder. The pin remembers the tour, the station and the capture
-    photo that shows it most (its camera and pixel there)."""
+    photo that sees it best (`rig_photo_id`, its camera and the pin's pixel there)."""
     st = get_station(session, tour_id, index)
     tour = st.tour
     if not 0 <= level < len(st.levels):
@@ -626,6 +626,7 @@ def mark_anomaly(
         # Photo row, so it is named here (its camera is the rig camera's, when it has one)
         row.surface_detail["source"] = source
         row.camera_id = source["camera_id"]
+        row.rig_photo_id = source["rig_photo_id"]
     up = np.array([0.0, 0.0, 1.0]) if abs(d[2]) < 0.99 else np.array([1.0, 0.0, 0.0])
     vp = make_viewpoint(centre, d, up, _VIEW_FOV_DEG, 2.0)
     row.viewpoint = vp.to_dict()
@@ -634,34 +635,40 @@ def mark_anomaly(
 
 
 def _source_of(session: Session, st: TourStation, point: np.ndarray) -> dict[str, Any] | None:
-    """The capture camera that sees the pin best (largest feathering weight) and its pixel."""
+    """The station's capture photo that sees the pin best, and the pin's pixel there: of the
+    rig cameras the point lies in front of and inside the image of (through the capture's
+    registered pose), the one whose ray to the point is nearest its optical axis (the least
+    oblique view, nearest the principal point). None without such a camera or photo."""
     if st.capture_id is None:
         return None
     cap = session.get(RigCapture, st.capture_id)
     if cap is None:
         return None
     rig = session.get(Rig, cap.rig_id)
-    cams = _pano_cameras(rig, cap)
-    centre = np.asarray(st.position, float)
-    d = point - centre
-    dist = float(np.linalg.norm(d))
-    if dist <= 0:
+    photos = {p.camera_index: p for p in cap.photos}
+    best: tuple[float, int, np.ndarray] | None = None
+    for i, cw in enumerate(_pano_cameras(rig, cap)):
+        xc = cw.R_cam_from_world @ point + cw.t_cam_from_world
+        if not xc[2] > 0 or i not in photos:
+            continue
+        p = cw.K @ xc
+        px = p[:2] / p[2]
+        if not (0 <= px[0] <= cw.width and 0 <= px[1] <= cw.height):
+            continue
+        off_axis = math.atan2(math.hypot(xc[0], xc[1]), xc[2])
+        if best is None or off_axis < best[0]:
+            best = (off_axis, i, px)
+    if best is None:
         return None
-    u, v = pano.pixels_from_directions(d[None, :], 64, 32)
-    flat = pano.Surface((), dist)
-    src = pano.pixel_sources(cams, centre, flat, u, v, 64)
-    i = int(src.camera[0])
-    if i < 0:
-        return None
-    cw = cams[i]
-    xc = cw.R_cam_from_world @ point + cw.t_cam_from_world
-    p = cw.K @ xc
+    off_axis, i, px = best
     rc = rig.cameras[i]
     return {
         "capture_id": cap.id,
         "rig_camera": rc.name,
         "camera_index": i,
         "camera_id": rc.camera_id,
+        "rig_photo_id": photos[i].id,
         "photo_url": _photo_url(cap.id, i),
-        "pixel": {"x": float(p[0] / p[2]), "y": float(p[1] / p[2])},
+        "pixel": {"x": float(px[0]), "y": float(px[1])},
+        "off_axis_deg": math.degrees(off_axis),
     }

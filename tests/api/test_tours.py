@@ -172,6 +172,8 @@ def test_a_marked_pin_reprojects_onto_its_source_photo_within_1_px(api, app):
     )  # fmt: skip
     rng = np.random.default_rng(3)
     axis = np.asarray(render.truth["axis_direction"])
+    photos = api.get(f"/rig-captures/{st['capture_id']}", role="viewer").get_json()["photos"]
+    photo_ids = {p["camera_index"]: p["id"] for p in photos}
     marked = 0
     for _ in range(40):
         u, v = float(rng.uniform(0, WIDTH)), float(rng.uniform(0, WIDTH / 2))
@@ -205,6 +207,24 @@ def test_a_marked_pin_reprojects_onto_its_source_photo_within_1_px(api, app):
         lam = cast_rays(render.tunnel, render.station, o, ray[None, :])[0]
         assert np.linalg.norm(o + lam * ray - X) < 0.01
         assert src["photo_url"].endswith(f"/rig-captures/{st['capture_id']}/photos/{i}")
+        # the pin's photo is that capture photo (persisted: read back), the one that sees the
+        # pin best: of the cameras it lies in front of and inside, the least off-axis
+        assert a["rig_photo_id"] == photo_ids[i] == src["rig_photo_id"]
+        seeing = {}
+        for j in range(len(render.images)):
+            Rj, tj = render.cam_from_world(j)
+            xj = Rj @ X + tj
+            pj = render.K[j] @ xj
+            wj, hj = render.sizes[j]
+            if xj[2] > 0 and 0 <= pj[0] / pj[2] <= wj and 0 <= pj[1] / pj[2] <= hj:
+                seeing[j] = math.atan2(math.hypot(xj[0], xj[1]), xj[2])
+        assert i == min(seeing, key=seeing.get)
+        assert src["off_axis_deg"] == pytest.approx(math.degrees(seeing[i]), abs=0.1)
+        back = api.get(f"/annotations/{a['id']}?frame=wcs", role="viewer").get_json()
+        assert back["rig_photo_id"] == photo_ids[i] and back["photo_id"] is None
+        views = [p for p in back["photos"] if p.get("rig_photo_id") == photo_ids[i]]
+        assert len(views) == 1 and views[0]["url"] == src["photo_url"]
+        assert np.linalg.norm(true_px - [views[0]["pixel"]["x"], views[0]["pixel"]["y"]]) < 1.0
         marked += 1
     assert marked >= 6
     pins = api.get(f"/sites/{scene['site_id']}/annotations?frame=wcs", role="viewer").get_json()
