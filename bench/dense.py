@@ -206,30 +206,45 @@ def synthetic(width: int, height: int, n_captures: int, spacing: float) -> tuple
         for k, c in enumerate(caps)
     ]
     fits = []
-    for mode, steps in PAIR_MODES:
-        params = dataclasses.replace(dense.DenseParams(), pairs=mode, sequential_steps=steps)
+    for mode, steps, fusion, cells in PAIR_MODES:
+        params = dataclasses.replace(
+            dense.DenseParams(), pairs=mode, sequential_steps=steps, fusion=fusion
+        )
+        if fusion != "consistent":  # the earlier fusion, as the t16 rows ran it
+            params = dataclasses.replace(params, min_defect_area_m2=None)
         c0 = time.process_time()
         result = dense.reconstruct_series(series, [c.images for c in caps], params)
         fuse_cpu = time.process_time() - c0
-        fit = _fit(result, params.cell_m)
-        fit.update(
-            pairs=mode + (f" (steps {', '.join(map(str, steps))})" if mode != "neighbours" else ""),
-            n_captures=n_captures,
-            series_cpu_s=fuse_cpu,
-            counts=result.counts,
-            stations=(stations[0], stations[-1]),
-            cell_m=params.cell_m,
-            point_err_mm=_point_errors(result.points),
-        )
-        fits.append(fit)
+        for cell in cells:
+            fit = _fit(result, cell, params.min_defect_area_m2)
+            fit.update(
+                pairs=mode
+                + (f" (steps {', '.join(map(str, steps))})" if mode != "neighbours" else "")
+                + f", {fusion}"
+                + (f", min area {params.min_defect_area_m2} m²" if params.min_defect_area_m2 else "")
+                + (", automatic cell" if cell is None else ""),
+                n_captures=n_captures,
+                series_cpu_s=fuse_cpu,
+                counts=result.counts,
+                stations=(stations[0], stations[-1]),
+                cell_m=cell,
+                point_err_mm=_point_errors(result.points),
+                mode=mode,
+                steps=steps,
+                fusion=fusion,
+            )
+            fits.append(fit)
     return rows, {"render_cpu_s": render_cpu, "fits": fits}
 
 
+# (pairs, steps, fusion, cells): the default (consistent fusion) with the dense job's cell and
+# the automatic one; the earlier fusion (one observation per voxel by confidence) beside it
+# in the same run; the paper's pairs alone with the consistent fusion. The neighbours and
+# both rows of the t16 run are kept in the notes (neighbour pairs were 2-3x noisier).
 PAIR_MODES = (
-    ("sequential", (1,)),
-    ("sequential", (1, 2)),
-    ("neighbours", (1,)),
-    ("both", (1,)),
+    ("sequential", (1, 2), "consistent", (0.05, None)),
+    ("sequential", (1, 2), "confidence", (0.05,)),
+    ("sequential", (1,), "consistent", (0.05,)),
 )
 
 
@@ -243,7 +258,7 @@ def _point_errors(points: np.ndarray) -> tuple[float, float, float]:
     return tuple(float(np.percentile(e, q)) for q in (50, 90, 99))
 
 
-def _fit(result, cell_m=None) -> dict:
+def _fit(result, cell_m=None, min_area_m2=None) -> dict:
     from services.photos.storage import LocalStorage
 
     with tempfile.TemporaryDirectory(prefix="bench-dense-") as tmp:
@@ -262,7 +277,12 @@ def _fit(result, cell_m=None) -> dict:
             "id": 0,
             "source_key": "dense.las",
             "params": point_clouds.check_params(
-                {"min_confidence": 2.0, "pipeline": "memory", "cell_m": cell_m}
+                {
+                    "min_confidence": 2.0,
+                    "pipeline": "memory",
+                    "cell_m": cell_m,
+                    "min_defect_area_m2": min_area_m2,
+                }
             ),
             "n_points": len(result.points),
         }
@@ -389,16 +409,19 @@ def main() -> None:
         "voxels, through the point-cloud job's own compute (targets: radius within 2 mm, "
         "the spall found)",
         "",
-        "| pairs | pairs used | points before fusion | after | stereo CPU s | points / CPU s "
+        "| pairs, fusion | pairs used | points before fusion | consistent | after | stereo CPU s "
+        "| fusion CPU s | points / CPU s "
         "| point error median / p90 / p99 mm | fitted radius m | radius error mm | defects "
-        "(false) | spall: Δchainage m, Δangle °, peak mm (truth 25), area m² |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "(false) | spall: Δchainage m, Δangle °, peak mm (truth 25), area m² (truth 1.38) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for fit in syn["fits"]:
         sp, c, pe = fit["spall"], fit["counts"], fit["point_err_mm"]
         lines.append(
-            f"| {fit['pairs']} | {c['n_pairs']} | {c['n_points_raw']:,} | {c['n_points']:,} | "
-            f"{c['stereo_cpu_s']:.1f} | {c['points_per_cpu_s']:,.0f} | "
+            f"| {fit['pairs']} | {c['n_pairs']} | {c['n_points_raw']:,} | "
+            + (f"{c['n_points_consistent']:,}" if "n_points_consistent" in c else "—")
+            + f" | {c['n_points']:,} | {c['stereo_cpu_s']:.1f} | {c['fusion_cpu_s']:.1f} | "
+            f"{c['points_per_cpu_s']:,.0f} | "
             f"{pe[0]:.1f} / {pe[1]:.1f} / {pe[2]:.1f} | {fit['radius_m']:.4f} | "
             f"{fit['radius_err_mm']:+.2f} | {fit['defects']} ({fit['false_defects']}) | "
             + (
@@ -410,10 +433,12 @@ def main() -> None:
             + " |"
         )
     cell = syn["fits"][0]["cell_m"]
-    default = next(f for f in syn["fits"] if f["pairs"].split(" ")[0] == dense.DenseParams.pairs
-                   and (dense.DenseParams.pairs == "neighbours"
-                        or f"steps {', '.join(map(str, dense.DenseParams.sequential_steps))})"
-                        in f["pairs"]))  # fmt: skip
+    dp = dense.DenseParams()
+    default = next(
+        f for f in syn["fits"]
+        if (f["mode"], tuple(f["steps"]), f["fusion"], f["cell_m"])
+        == (dp.pairs, dp.sequential_steps, dp.fusion, dp.cell_m)
+    )  # fmt: skip
 
     def verdict(ok: bool) -> str:
         return "**met**" if ok else "**NOT met**"
@@ -432,11 +457,21 @@ def main() -> None:
     lines += [
         "",
         f"The cloud job ran with the dense job's own settings: min_confidence 2, cell_m "
-        f"{cell} (`DenseParams.cell_m`). Found: a spall-kind defect centred inside the placed "
+        f"{cell} (`DenseParams.cell_m`), min_defect_area_m2 {dp.min_defect_area_m2} for the "
+        "consistent fusion (none for the earlier fusion's row, as t16 ran it). Consistent: "
+        "a point is kept where at least "
+        f"{dp.min_consistent} other pairs' depth maps (the same camera, references at most "
+        f"{dp.consistency_captures} captures apart) agree within "
+        f"{100 * dp.consistency_tolerance:g} % of the depth, and moved to the "
+        "precision-weighted mean (1/σ_z², σ_z = z²σ_d/(f·b)) of the agreeing depths. Found: a spall-kind defect centred inside the placed "
         "spall's footprint (±0.8 m along, ±9° around); false: every other defect. True "
         "spall: 1.6 m × 1.1 m (an ellipse, 1.38 m²), 25 mm deep.",
         "",
         f"Rendering the {n_captures} captures took {syn['render_cpu_s']:.1f} CPU s.",
+        "",
+        "Notes from the h16 session (2026-12-17; kept by every run):",
+        "",
+        NOTES_H16,
         "",
         "Notes from the t16 session (2026-12-17; the runs they name, kept by every run):",
         "",
@@ -464,6 +499,8 @@ def main() -> None:
     print(body)
     write_section("Dense reconstruction (issue 16 §1)", body, machine_description())
 
+
+NOTES_H16 = "Before h16 (t16's 13:11 UTC run, same bench, fusion keeping one observation per 1 cm voxel by confidence, no minimum area), the fused-cloud rows were: sequential (steps 1) 9,707,022 → 7,602,155 points, error 15.2 / 51.9 / 159.7 mm, radius +0.85 mm, 1250 defects (1248 false), spall found (peak 31.9 mm, 0.92 m²); sequential (steps 1, 2) 16,853,619 → 10,462,327, 13.9 / 47.8 / 147.3 mm, +0.80 mm, 780 (779 false), spall found (29.7 mm, 0.96 m²); neighbours 147 pairs, 39.1 / 134.0 / 423.8 mm, +2.87 mm, 4997 (4979 false); both 19.2 / 80.1 / 275.5 mm, +1.24 mm, 1275 (1272 false). With the automatic cell: 25,170 defects, the spall not found.\n\nWhere the false defects were (h16, the cached 273 pairs of that configuration, /tmp scripts, 15:10–15:45 UTC, load 2–10): of the 775 defects of the earlier fusion, 722 lay in the captured stretch's last 2 m at either end (chainage < 82 or > 92 m: lining that the first and last captures see alone and obliquely), half were at most 2 cells (median 0.0046 m²) and 90 % under 0.023 m². Ablations on those same pairs (5 cm cells): the earlier fusion with a minimum area of 0.02 / 0.05 / 0.1 m² alone still gives 98 / 35 / 12 false defects (regions up to 0.34 m²); the consistency check with averaging alone (min 2 agreeing pairs, 1 %) 367 false, mostly 1–2 cells (the largest 0.025 m²); both together (the default) 0 false with 0.05 m² (3 with 0.02 m²). Keeping the one best observation per voxel (the earlier fusion) makes the cloud worse than its own points: the pairs' points had a median error of 10.4 mm before fusion and 13.9 mm after, because off-surface points each occupy a voxel of their own while points on the lining share theirs."
 
 NOTES_T16 = "`pairs` default, by the fused-cloud table of the 13:11 UTC run at 320×256: `sequential` with steps 1 and 2 has the lowest point error (13.9 / 47.8 / 147.3 mm), the fewest false defects (779) and a +0.80 mm radius, for 36.5 stereo CPU s; `sequential` alone (the paper's) 15.2 mm and 1,248 false defects for 21.7 s; `both` 19.2 mm and 1,272 (its neighbour pairs add noise: `neighbours` alone is 39.1 mm and +2.87 mm, NOT within 2 mm). The default is now `sequential`, `sequential_steps` [1, 2] (it was `both`).\n\n640×512 (a separate run, `/tmp` script over the same 21 stations, 12:25–12:45 UTC, load 12–18; not part of this bench): rendering 62.2 CPU s (16.3 at 320×256), stereo 136.3 CPU s for sequential steps 1 (21.7), 39.8 M points before fusion, 13.0 M after; the fused points' error 11.3 / 34.9 / 86.4 mm (median / p90 / p99, against 15.2 / 51.9 / 159.7 at 320×256), radius +0.52 mm, and with the automatic cell 23,964 defects, the spall not found. Its run with `cell_m` 0.05 was stopped unfinished to free the machine for this bench. So 4× the pixels cost 4–6× the CPU and cut the point noise by a quarter only: the noise is mostly the matcher's (≈ 0.1 px of disparity), not the sampling.\n\nWhat did not help (320×256, the 14 pairs at the spall, same measure): `uniqueness_ratio` 5 (86.3 % before the normalisation), `mode` hh (86.5 %), `min_score` 0.3 (87.5 %, gross errors 0.70 → 0.98 %), `lr_max_diff_px` 1.5 (85.7 %); more sub-pixel refinement made it worse (10 iterations: median error 1.98 %; a ZNCC parabola instead of Lucas–Kanade: median 0.404 %, p90 1.65 % against 1.44 %); no refinement biases the radius (−2.45 mm fused). Normalised images were the one large gain (85.7 → 91.7 %, the LR check's losses 4.25 → 1.06 %), block 7 a small one (→ 92.1 %)."
 

@@ -430,8 +430,26 @@ class DenseParamsIn(In):
         description="captures back a sequential pair reaches: [1] the paper's, [1, 2] also "
         "the one before (twice the baseline)",
     )  # fmt: skip
-    fusion: Literal["confidence", "precision"] | None = Field(
-        None, description="what a voxel keeps the best of: confidence, or confidence × disparity"
+    fusion: Literal["consistent", "confidence", "precision"] | None = Field(
+        None,
+        description="consistent (default): points other pairs' depths agree with, averaged "
+        "by precision; confidence / precision: every point, a voxel keeping the best "
+        "confidence (× disparity)",
+    )
+    consistency_tolerance: Annotated[float, Field(gt=0, le=0.5, allow_inf_nan=False)] | None = (
+        Field(None, description="relative depth within which two pairs agree (0.01)")
+    )
+    min_consistent: int | None = Field(
+        None, ge=0, le=20, description="other pairs that must agree with a point (2; 0 = off)"
+    )
+    consistency_captures: int | None = Field(
+        None, ge=0, le=4, description="captures apart two pairs' reference views may be (2)"
+    )
+    disparity_sigma_px: Annotated[float, Field(gt=0, le=10, allow_inf_nan=False)] | None = (
+        Field(None, description="the matcher's disparity error, px, for the precision (0.15)")
+    )
+    min_defect_area_m2: Annotated[float, Field(ge=0, le=100, allow_inf_nan=False)] | None = (
+        Field(None, description="the cloud job's smallest defect, m² (0.05; 0: every region)")
     )
     cell_m: (
         Annotated[float, Field(ge=0.005, le=1, allow_inf_nan=False)] | Literal["auto"] | None

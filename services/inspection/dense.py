@@ -6,10 +6,27 @@ stereo pair"), and within a capture the neighbouring cameras of the ring; a cand
 when its frustums overlap (`overlap`: the share of the reference view's pixel grid that,
 put at `depth_guess_m`, lands in the other view) and its baseline is long enough. Each pair is
 rectified from the rig's calibration and the capture poses (`cv2.stereoRectify`), matched by
-SGBM, filtered, triangulated and coloured (services/geometry/stereo.py). The points of every
-pair are fused in voxels keeping the observation of highest confidence, written as a LAS
-cloud of the rig's site (colour, confidence) and processed by the ordinary point-cloud job
-(fit, deviation, defects: services/inspection/point_clouds.py).
+SGBM, filtered, triangulated and coloured (services/geometry/stereo.py).
+
+Fusion (`fusion: "consistent"`, the default): multi-view geometric consistency as in
+COLMAP's fusion (Schönberger et al. 2016, §4.4: a depth is kept where other views' depths
+agree) with the agreeing depths averaged. Every point of a pair is projected into the
+rectified reference view of each other pair whose reference is the same camera at most
+`consistency_captures` captures away; where that pair's depth map has a depth z_q within
+`consistency_tolerance` · z of the point's own depth z there, it agrees. A point is kept when
+at least `min_consistent` other pairs agree, and moved to the precision-weighted mean of its
+own and the agreeing depths (each along its own pair's ray): with a disparity error σ_d a
+pair's depth error is σ_z = z²·σ_d / (f·b) (z = f·b/d), so its weight is 1/σ_z² and the mean's
+precision is (Σ 1/σ_z²)^−½ (carried per point in the LAS file as `precision_mm`). The points
+are then thinned in `voxel_m` voxels keeping the most precise. Points seen by one pair alone
+(the ends of a series, single wrong matches) go: one observation cannot be told from an
+error. `fusion: "confidence"` / `"precision"` keep the earlier fusion (every point, one per
+voxel by confidence or confidence × disparity).
+
+The cloud (colour, confidence) is written as LAS of the rig's site and processed by the
+ordinary point-cloud job (fit, deviation, defects: services/inspection/point_clouds.py) with
+`min_defect_area_m2` (0.05): a stereo cloud's errors are correlated over the matcher's block,
+so regions smaller than a few blocks are not reported (an uploaded cloud keeps every region).
 
 The job is staged (services/jobs.py): `prepare` reads the captures, `compute` runs with no
 transaction open (reporting progress per pair) and writes the PNGs and the LAS file to fixed
@@ -43,7 +60,7 @@ from services.inspection.rigs import get_rig, model_of
 
 JOB_KIND = "dense.reconstruct"
 PAIR_MODES = ("sequential", "neighbours", "both")
-FUSION_MODES = ("confidence", "precision")
+FUSION_MODES = ("consistent", "confidence", "precision")
 MAX_SEQUENTIAL_STEPS = 4
 DEPTH_PNG_MM = 1.0  # the depth PNG's unit: one 16-bit step per millimetre
 
@@ -57,7 +74,18 @@ class DenseParams:
     # the median point error; neighbours: 2.8×, and the radius 2.9 mm off)
     pairs: str = "sequential"
     sequential_steps: tuple[int, ...] = (1, 2)  # pair each view with the captures this far back
-    fusion: str = "confidence"  # confidence | precision: what the voxel fusion keeps the best of
+    # consistent: multi-view consistency and precision-weighted means (module docstring);
+    # confidence | precision: every point, one per voxel by confidence (× disparity)
+    fusion: str = "consistent"
+    consistency_tolerance: float = 0.01  # relative depth: 3 cm at 3 m (~2 σ of a 0.5 m pair)
+    min_consistent: int = 2  # other pairs that must agree with a point
+    consistency_captures: int = 2  # how many captures apart two pairs' references may be
+    # px: the matcher's disparity error, for the points' precision only (the weights' ratio
+    # does not depend on it); bench/dense.py: the 0.5 m pairs' median depth error of 13 mm
+    # at 3.25 m is σ_z ≈ 19 mm, σ_d = σ_z·f·b/z² ≈ 0.15 px
+    disparity_sigma_px: float = 0.15
+    # the cloud job's minimum defect area (m²): four 7 px SGBM blocks at 2 cm/px is 0.08 m²
+    min_defect_area_m2: float | None = 0.05
     min_overlap: float = 0.3
     min_baseline_m: float = 0.05
     max_angle_deg: float = 60.0
@@ -103,7 +131,27 @@ class DenseParams:
             )
         out = cls(stereo=stereo, sequential_steps=tuple(sorted(steps)), **data)
         if out.fusion not in FUSION_MODES:
-            raise InvalidInput("fusion must be confidence or precision", field="params.fusion")
+            raise InvalidInput(
+                "fusion must be consistent, confidence or precision", field="params.fusion"
+            )
+        if not _number(out.consistency_tolerance) or not 0 < out.consistency_tolerance <= 0.5:
+            raise InvalidInput(
+                "consistency_tolerance must be in (0, 0.5]", field="params.consistency_tolerance"
+            )
+        for name, hi in (("min_consistent", 20), ("consistency_captures", MAX_SEQUENTIAL_STEPS)):
+            v = getattr(out, name)
+            if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= hi:
+                raise InvalidInput(f"{name} must be an integer in 0…{hi}", field=f"params.{name}")
+        if not _number(out.disparity_sigma_px) or not 0 < out.disparity_sigma_px <= 10:
+            raise InvalidInput(
+                "disparity_sigma_px must be in (0, 10]", field="params.disparity_sigma_px"
+            )
+        if out.min_defect_area_m2 is not None and (
+            not _number(out.min_defect_area_m2) or not 0 <= out.min_defect_area_m2 <= 100
+        ):
+            raise InvalidInput(
+                "min_defect_area_m2 must be null or 0…100 m²", field="params.min_defect_area_m2"
+            )
         if out.pairs not in PAIR_MODES:
             raise InvalidInput("pairs must be sequential, neighbours or both", field="params.pairs")
         if out.cell_m is not None and (
@@ -114,11 +162,11 @@ class DenseParams:
             raise InvalidInput("cell_m must be null or 0.005…1 m", field="params.cell_m")
         for name in ("min_baseline_m", "depth_guess_m", "voxel_m"):
             v = getattr(out, name)
-            if not (math.isfinite(v) and v > 0):
+            if not (_number(v) and v > 0):
                 raise InvalidInput(f"{name} must be a positive number", field=f"params.{name}")
-        if not 0.0 <= out.min_overlap <= 1.0:
+        if not _number(out.min_overlap) or not 0.0 <= out.min_overlap <= 1.0:
             raise InvalidInput("min_overlap must be in [0, 1]", field="params.min_overlap")
-        if not 0.0 < out.max_angle_deg <= 120.0:
+        if not _number(out.max_angle_deg) or not 0.0 < out.max_angle_deg <= 120.0:
             raise InvalidInput("max_angle_deg must be in (0, 120]", field="params.max_angle_deg")
         return out
 
@@ -127,6 +175,10 @@ class DenseParams:
         d["sgbm"] = d.pop("stereo")
         d["sequential_steps"] = list(self.sequential_steps)
         return d
+
+
+def _number(v: Any) -> bool:
+    return not isinstance(v, bool) and isinstance(v, int | float) and math.isfinite(v)
 
 
 @dataclass(frozen=True)
@@ -208,6 +260,96 @@ class DenseResult:
     confidence: np.ndarray  # (n,)
     pairs: list[dict]
     counts: dict
+    precision_m: np.ndarray | None = None  # (n,) the depth's 1-σ (consistent fusion)
+
+
+@dataclass
+class PairDepth:
+    """One pair's points and what the consistency check needs of it: its reference view (the
+    capture and camera), the map world → rectified reference frame (x_rect = M·(X − origin)
+    + m), the rectified camera (fx, fy, cx, cy), the depth map (rectified z, NaN: none) and
+    f·b (z = f·b / disparity)."""
+
+    ref: tuple[int, int]
+    M: np.ndarray
+    m: np.ndarray
+    cam: tuple[float, float, float, float]
+    depth: np.ndarray
+    fb: float
+    points: np.ndarray  # (n, 3) world, minus the series origin
+    colors: np.ndarray
+    confidence: np.ndarray
+
+
+def _sigma(z: np.ndarray, fb: float, sigma_d: float) -> np.ndarray:
+    """Depth error of a disparity error σ_d: z = f·b/d, so σ_z = z²·σ_d / (f·b)."""
+    return z * z * (sigma_d / fb)
+
+
+def consistent_fusion(
+    pairs: list[PairDepth], params: DenseParams
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
+    """Geometric consistency across pairs and precision-weighted means (module docstring):
+    (points minus the origin, colours, confidence, precision σ (m), counts)."""
+    tol = params.consistency_tolerance
+    sd = params.disparity_sigma_px
+    out_x, out_c, out_f, out_s = [], [], [], []
+    n_in = n_seen_any = 0
+    for ip, p in enumerate(pairs):
+        X = p.points
+        n_in += len(X)
+        z_own = X @ p.M[2] + p.m[2]
+        sw = 1.0 / _sigma(z_own, p.fb, sd) ** 2
+        shift = np.zeros_like(X)
+        agree = np.zeros(len(X), np.int32)
+        seen = np.zeros(len(X), bool)
+        for iq, q in enumerate(pairs):
+            if iq == ip or q.ref[1] != p.ref[1]:
+                continue
+            if abs(q.ref[0] - p.ref[0]) > params.consistency_captures:
+                continue
+            xr = X @ q.M.T + q.m
+            z = xr[:, 2]
+            fx, fy, cx, cy = q.cam
+            h, w = q.depth.shape
+            with np.errstate(divide="ignore", invalid="ignore"):
+                u = np.rint(fx * xr[:, 0] / z + cx)
+                v = np.rint(fy * xr[:, 1] / z + cy)
+            idx = np.flatnonzero((z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h))
+            dq = q.depth[v[idx].astype(np.intp), u[idx].astype(np.intp)]
+            zi = z[idx]
+            has = np.isfinite(dq)
+            seen[idx[has]] = True
+            delta = dq - zi
+            ok = has & (np.abs(np.where(has, delta, 0.0)) <= tol * zi)
+            idx, delta, zi = idx[ok], delta[ok], zi[ok]
+            agree[idx] += 1
+            wq = 1.0 / _sigma(zi, q.fb, sd) ** 2
+            # q's depth of this point moves it along q's ray: rectified z by delta is
+            # (x_rect / z) · delta in q's rectified frame, Mᵀ of that in the world
+            ray = (xr[idx] / zi[:, None]) @ q.M
+            shift[idx] += (wq * delta)[:, None] * ray
+            sw[idx] += wq
+        n_seen_any += int(seen.sum())
+        good = agree >= params.min_consistent
+        out_x.append(X[good] + shift[good] / sw[good, None])
+        out_c.append(p.colors[good])
+        out_f.append(p.confidence[good])
+        out_s.append(1.0 / np.sqrt(sw[good]))
+    cat = (lambda xs, shape, dt: np.concatenate(xs) if xs else np.zeros(shape, dt))  # noqa: E731
+    X = cat(out_x, (0, 3), np.float64)
+    counts = {
+        "n_points_checked": n_in,
+        "n_points_seen_by_another_pair": n_seen_any,
+        "n_points_consistent": int(len(X)),
+    }
+    return (
+        X,
+        cat(out_c, (0, 3), np.uint8),
+        cat(out_f, (0,), np.float32),
+        cat(out_s, (0,), np.float64),
+        counts,
+    )
 
 
 def reconstruct_series(
@@ -218,8 +360,8 @@ def reconstruct_series(
     report: Any = None,
     on_pair: Any = None,
 ) -> DenseResult:
-    """Every chosen pair matched and triangulated into world points, fused in voxels.
-    `on_pair(k, pair_cloud)` sees each pair (the job stores its PNGs there)."""
+    """Every chosen pair matched and triangulated into world points, fused (module
+    docstring). `on_pair(k, pair_cloud, row)` sees each pair (the job stores its PNGs)."""
     chosen = choose_pairs(series, params)
     if not chosen:
         raise InvalidInput(
@@ -227,11 +369,13 @@ def reconstruct_series(
             "params.min_overlap",
             field="params",
         )
-    pts, cols, confs, ranks, pair_rows = [], [], [], [], []
+    origin = np.floor(series[0][0].centre)  # world coordinates are UTM-sized
+    depths: list[PairDepth] = []
+    ranks, pair_rows = [], []
     cpu0 = time.process_time()
     for k, (a, b, ov) in enumerate(chosen):
         if report:
-            report(k / (len(chosen) + 1), f"pair {k + 1}/{len(chosen)}")
+            report(k / (len(chosen) + 2), f"pair {k + 1}/{len(chosen)}")
         R = b.R @ a.R.T
         t = b.t - R @ a.t
         img_a, img_b = images[a.capture][a.camera], images[b.capture][b.camera]
@@ -241,16 +385,28 @@ def reconstruct_series(
             pair_rows.append(_pair_row(k, a, b, ov, error=str(exc)))
             continue
         ref = b if pc.rect.swapped else a
-        X = pc.points_cam @ ref.R + ref.centre  # world (x_cam = R·X + t)
+        X = pc.points_cam @ ref.R + (ref.centre - origin)  # world (x_cam = R·X + t)
         keep = pc.confidence >= params.min_confidence
-        pts.append(X[keep])
-        cols.append(pc.colors[keep][:, ::-1])  # BGR → RGB
-        confs.append(pc.confidence[keep])
+        P1 = pc.rect.P1
+        M = pc.rect.R1 @ ref.R
+        depths.append(
+            PairDepth(
+                ref=(ref.capture, ref.camera),
+                M=M,
+                m=pc.rect.R1 @ (ref.t + ref.R @ origin),
+                cam=(float(P1[0, 0]), float(P1[1, 1]), float(P1[0, 2]), float(P1[1, 2])),
+                depth=np.where(pc.confidence_map >= params.min_confidence, pc.depth, np.nan),
+                fb=float(P1[0, 0] * pc.rect.baseline_m),
+                points=X[keep],
+                colors=pc.colors[keep][:, ::-1],  # BGR → RGB
+                confidence=pc.confidence[keep],
+            )
+        )
         if params.fusion == "precision":
             # a depth's relative error is σ_d / d for a disparity error σ_d (z = f·b/d): of
             # two equally confident observations the one of larger disparity is the better
             xs, ys = pc.pixels[keep].T.astype(int)
-            disp_px = pc.rect.P1[0, 0] * pc.rect.baseline_m / pc.depth[ys, xs]
+            disp_px = P1[0, 0] * pc.rect.baseline_m / pc.depth[ys, xs]
             ranks.append(pc.confidence[keep] * disp_px)
         else:
             ranks.append(pc.confidence[keep])
@@ -267,22 +423,45 @@ def reconstruct_series(
         if on_pair:
             on_pair(k, pc, row)
     cpu = time.process_time() - cpu0
-    points = np.concatenate(pts) if pts else np.zeros((0, 3))
-    colors = np.concatenate(cols) if cols else np.zeros((0, 3), np.uint8)
-    conf = np.concatenate(confs) if confs else np.zeros(0, np.float32)
-    rank = np.concatenate(ranks) if ranks else np.zeros(0, np.float32)
+    n_raw = sum(len(d.points) for d in depths)
+    extra: dict[str, Any] = {}
+    precision = None
     if report:
-        report(len(chosen) / (len(chosen) + 1), "fusion")
+        report((len(chosen) + 0.5) / (len(chosen) + 2), "consistency")
+    c1 = time.process_time()
+    if params.fusion == "consistent":
+        points, colors, conf, precision, extra = consistent_fusion(depths, params)
+        rank = 1.0 / precision if len(precision) else np.zeros(0)
+    else:
+        points = np.concatenate([d.points for d in depths]) if depths else np.zeros((0, 3))
+        colors = (
+            np.concatenate([d.colors for d in depths]) if depths else np.zeros((0, 3), np.uint8)
+        )
+        conf = np.concatenate([d.confidence for d in depths]) if depths else np.zeros(0, np.float32)
+        rank = np.concatenate(ranks) if ranks else np.zeros(0, np.float32)
+    del depths
+    if report:
+        report((len(chosen) + 1) / (len(chosen) + 2), "fusion")
     keep = voxel_fuse(points, rank, params.voxel_m) if len(points) else np.zeros(0, int)
+    fusion_cpu = time.process_time() - c1
     counts = {
         "n_pairs": len(chosen),
         "n_pairs_failed": sum(1 for r in pair_rows if r.get("error")),
-        "n_points_raw": int(len(points)),
+        "n_points_raw": int(n_raw),
+        **extra,
         "n_points": int(len(keep)),
         "stereo_cpu_s": round(cpu, 3),
-        "points_per_cpu_s": round(len(points) / cpu, 1) if cpu > 0 else None,
+        "fusion_cpu_s": round(fusion_cpu, 3),
+        "points_per_cpu_s": round(n_raw / cpu, 1) if cpu > 0 else None,
     }
-    return DenseResult(points[keep], colors[keep], conf[keep], pair_rows, counts)
+    return DenseResult(
+        points[keep] + origin,
+        colors[keep],
+        conf[keep],
+        pair_rows,
+        counts,
+        precision[keep] if precision is not None else None,
+    )
 
 
 def _pair_row(k: int, a: View, b: View, ov: float, **extra: Any) -> dict:
@@ -445,6 +624,11 @@ def _compute(inputs: dict[str, Any], ctx: jobs.JobContext) -> dict[str, Any]:
             offset,
             colors=result.colors,
             confidence=result.confidence.astype(np.float32),
+            extra=(
+                {"precision_mm": (result.precision_m * 1000.0).astype(np.float32)}
+                if result.precision_m is not None
+                else None
+            ),
             compress=False,
         )
         storage.put_file(_key(dense_id, "dense.las"), path)
@@ -454,6 +638,7 @@ def _compute(inputs: dict[str, Any], ctx: jobs.JobContext) -> dict[str, Any]:
         "rig_name": inputs["rig_name"],
         "min_confidence": params.min_confidence,
         "cell_m": params.cell_m,
+        "min_defect_area_m2": params.min_defect_area_m2,
         "pairs": result.pairs,
         "counts": result.counts,
     }
@@ -479,6 +664,7 @@ def _store(session: Session, outputs: dict[str, Any], ctx: jobs.JobContext) -> d
                 params={
                     "min_confidence": outputs["min_confidence"],
                     "cell_m": outputs.get("cell_m"),
+                    "min_defect_area_m2": outputs.get("min_defect_area_m2"),
                 },
                 created_by=recon.created_by,
             )

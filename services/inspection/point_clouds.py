@@ -47,6 +47,8 @@ DEFAULT_PARAMS: dict[str, Any] = {
     "tile_length_m": None,
     "export_format": "las",
     "range_points": None,
+    # defects smaller than this (m²) are dropped (None: none are); the dense job sets it
+    "min_defect_area_m2": None,
 }
 LAYERS = ("deviation", "rgb")
 PIPELINES = ("auto", "memory", "tiles")
@@ -102,6 +104,11 @@ def check_params(params: dict[str, Any]) -> dict[str, Any]:
         raise InvalidInput("tile_length_m must be positive", field="tile_length_m")
     if out["range_points"] is not None and not 50_000 <= int(out["range_points"]) <= 10**9:
         raise InvalidInput("range_points must lie in [50000, 1e9]", field="range_points")
+    area = out["min_defect_area_m2"]
+    if area is not None and (
+        isinstance(area, bool) or not isinstance(area, int | float) or not 0 <= area <= 100
+    ):
+        raise InvalidInput("min_defect_area_m2 must lie in [0, 100] m²", field="min_defect_area_m2")
     if out["export_format"] not in EXPORT_FORMATS:
         raise InvalidInput("export_format must be las or laz", field="export_format")
     return out
@@ -292,6 +299,7 @@ def _compute(
         coords.deviation_mm,
         tolerance_mm=tolerance,
     )
+    defects = unroll.drop_small(defects, params["min_defect_area_m2"])
     timings["deviation_unroll_s"] = time.perf_counter() - t2
     report(0.7, "images")
     prefix = f"pointclouds/{inputs['id']}"
@@ -636,6 +644,7 @@ def _merge_compute(inputs: dict[str, Any], storage: Any) -> dict[str, Any]:
         with _local_copy(storage, f"{prefix}/tiles/{t}.npz") as path:
             results.append(streaming.load_tile_result(path))
     grid, defects = streaming.merge_tiles(plan, results, has_color=bool(plan["has_color"]))
+    defects = unroll.drop_small(defects, plan.get("min_defect_area_m2"))
     del results
     tolerance = float(plan["tolerance_mm"])
     layers = {}

@@ -271,6 +271,7 @@ def plan_grid(
         "length_m": summary["length_m"],
         "max_deviation_mm": max_dev,
         "tolerance_mm": float(params["tolerance_mm"]),
+        "min_defect_area_m2": params.get("min_defect_area_m2"),
     }
 
 

@@ -235,6 +235,16 @@ def find_defects(
     return out
 
 
+def drop_small(defects: list[dict], min_area_m2: float | None) -> list[dict]:
+    """The defects of at least `min_area_m2` (None: all). A dense stereo cloud's depth errors
+    are correlated over the matcher's block (a 7 px block is ~14 cm on the lining at the
+    synthetic rig's 2 cm/px), so a region smaller than a few blocks cannot be told from one
+    bad match; a laser cloud's errors are not, and its default keeps every region."""
+    if min_area_m2 is None:
+        return defects
+    return [d for d in defects if d["area_m2"] >= float(min_area_m2)]
+
+
 # ------------------------------------------------------------------------------ images
 
 
