@@ -221,7 +221,11 @@ def synthetic(width: int, height: int, n_captures: int, spacing: float) -> tuple
                 pairs=mode
                 + (f" (steps {', '.join(map(str, steps))})" if mode != "neighbours" else "")
                 + f", {fusion}"
-                + (f", min area {params.min_defect_area_m2} m²" if params.min_defect_area_m2 else "")
+                + (
+                    f", min area {params.min_defect_area_m2} m²"
+                    if params.min_defect_area_m2
+                    else ""
+                )
                 + (", automatic cell" if cell is None else ""),
                 n_captures=n_captures,
                 series_cpu_s=fuse_cpu,

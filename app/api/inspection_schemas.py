@@ -445,11 +445,11 @@ class DenseParamsIn(In):
     consistency_captures: int | None = Field(
         None, ge=0, le=4, description="captures apart two pairs' reference views may be (2)"
     )
-    disparity_sigma_px: Annotated[float, Field(gt=0, le=10, allow_inf_nan=False)] | None = (
-        Field(None, description="the matcher's disparity error, px, for the precision (0.15)")
+    disparity_sigma_px: Annotated[float, Field(gt=0, le=10, allow_inf_nan=False)] | None = Field(
+        None, description="the matcher's disparity error, px, for the precision (0.15)"
     )
-    min_defect_area_m2: Annotated[float, Field(ge=0, le=100, allow_inf_nan=False)] | None = (
-        Field(None, description="the cloud job's smallest defect, m² (0.05; 0: every region)")
+    min_defect_area_m2: Annotated[float, Field(ge=0, le=100, allow_inf_nan=False)] | None = Field(
+        None, description="the cloud job's smallest defect, m² (0.05; 0: every region)"
     )
     cell_m: (
         Annotated[float, Field(ge=0.005, le=1, allow_inf_nan=False)] | Literal["auto"] | None

@@ -14,11 +14,13 @@ agree) with the agreeing depths averaged. Every point of a pair is projected int
 rectified reference view of each other pair whose reference is the same camera at most
 `consistency_captures` captures away; where that pair's depth map has a depth z_q within
 `consistency_tolerance` · z of the point's own depth z there, it agrees. A point is kept when
-at least `min_consistent` other pairs agree, and moved to the precision-weighted mean of its
-own and the agreeing depths (each along its own pair's ray): with a disparity error σ_d a
-pair's depth error is σ_z = z²·σ_d / (f·b) (z = f·b/d), so its weight is 1/σ_z² and the mean's
-precision is (Σ 1/σ_z²)^−½ (carried per point in the LAS file as `precision_mm`). The points
-are then thinned in `voxel_m` voxels keeping the most precise. Points seen by one pair alone
+at least `min_consistent` other pairs agree (all of them where fewer could: a single
+capture's neighbour pairs; a pair with none is kept unchecked), and moved to the
+precision-weighted mean of its own and the agreeing depths (each along its own pair's ray):
+with a disparity error σ_d a pair's depth error is σ_z = z²·σ_d / (f·b) (z = f·b/d), so its
+weight is 1/σ_z² and the mean's precision is (Σ 1/σ_z²)^−½ (carried per point in the LAS
+file as `precision_mm`). The points are then thinned in `voxel_m` voxels keeping the most
+precise. Points seen by one pair alone
 (the ends of a series, single wrong matches) go: one observation cannot be told from an
 error. `fusion: "confidence"` / `"precision"` keep the earlier fusion (every point, one per
 voxel by confidence or confidence × disparity).
@@ -294,7 +296,7 @@ def consistent_fusion(
     tol = params.consistency_tolerance
     sd = params.disparity_sigma_px
     out_x, out_c, out_f, out_s = [], [], [], []
-    n_in = n_seen_any = 0
+    n_in = n_seen_any = n_short = 0
     for ip, p in enumerate(pairs):
         X = p.points
         n_in += len(X)
@@ -303,11 +305,13 @@ def consistent_fusion(
         shift = np.zeros_like(X)
         agree = np.zeros(len(X), np.int32)
         seen = np.zeros(len(X), bool)
+        n_cand = 0
         for iq, q in enumerate(pairs):
             if iq == ip or q.ref[1] != p.ref[1]:
                 continue
             if abs(q.ref[0] - p.ref[0]) > params.consistency_captures:
                 continue
+            n_cand += 1
             xr = X @ q.M.T + q.m
             z = xr[:, 2]
             fx, fy, cx, cy = q.cam
@@ -331,17 +335,22 @@ def consistent_fusion(
             shift[idx] += (wq * delta)[:, None] * ray
             sw[idx] += wq
         n_seen_any += int(seen.sum())
-        good = agree >= params.min_consistent
+        # a pair with fewer candidates than min_consistent (a single capture's neighbour
+        # pairs) needs them all; one with none cannot be checked and is kept as it is
+        good = agree >= min(params.min_consistent, n_cand)
+        if n_cand < params.min_consistent:
+            n_short += len(X)
         out_x.append(X[good] + shift[good] / sw[good, None])
         out_c.append(p.colors[good])
         out_f.append(p.confidence[good])
         out_s.append(1.0 / np.sqrt(sw[good]))
-    cat = (lambda xs, shape, dt: np.concatenate(xs) if xs else np.zeros(shape, dt))  # noqa: E731
+    cat = lambda xs, shape, dt: np.concatenate(xs) if xs else np.zeros(shape, dt)  # noqa: E731
     X = cat(out_x, (0, 3), np.float64)
     counts = {
         "n_points_checked": n_in,
         "n_points_seen_by_another_pair": n_seen_any,
         "n_points_consistent": int(len(X)),
+        "n_points_with_fewer_candidates": n_short,
     }
     return (
         X,

@@ -68,6 +68,9 @@ def test_dense_job_builds_the_site_cloud(api, backend):
     assert out["params"]["fusion"] == "precision" and out["params"]["cell_m"] == pytest.approx(0.05)
     assert pc["params"]["min_confidence"] == pytest.approx(2.0)
     assert pc["params"]["cell_m"] == pytest.approx(0.05)
+    # and its minimum defect area (an uploaded cloud's is null: every region)
+    assert out["params"]["min_defect_area_m2"] == pytest.approx(0.05)
+    assert pc["params"]["min_defect_area_m2"] == pytest.approx(0.05)
     assert abs(pc["fit"]["radius"] - 3.5) < 0.05
 
 
@@ -88,6 +91,9 @@ def test_dense_bad_inputs(api):
         ({"params": {"sequential_steps": [5]}}, "params.sequential_steps"),
         ({"params": {"sequential_steps": [True]}}, "params.sequential_steps"),
         ({"params": {"fusion": "mean"}}, "params.fusion"),
+        ({"params": {"min_consistent": -1}}, "params.min_consistent"),
+        ({"params": {"consistency_tolerance": 0}}, "params.consistency_tolerance"),
+        ({"params": {"min_defect_area_m2": -0.5}}, "params.min_defect_area_m2"),
         ({"params": {"cell_m": 0}}, "params.cell_m"),
         ({"params": {"cell_m": "5 cm"}}, "params.cell_m"),
         ({"capture_ids": [capture["id"] + 1000]}, "capture_ids.0"),

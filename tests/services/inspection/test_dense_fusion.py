@@ -140,8 +140,7 @@ def test_the_fused_cloud_of_a_rendered_section_finds_the_spall_and_no_false_defe
     reported (before the consistent fusion: ~800 false defects on this section)."""
     stations = [SPALL_CHAINAGE - 1.5 + 0.5 * k for k in range(7)]
     caps = [
-        render_rig_capture(station=s, seed=k, width=320, height=256)
-        for k, s in enumerate(stations)
+        render_rig_capture(station=s, seed=k, width=320, height=256) for k, s in enumerate(stations)
     ]
     series = [
         [dense.View(k, i, c.K[i], *c.cam_from_world(i), c.sizes[i]) for i in range(7)]
@@ -161,7 +160,8 @@ def test_the_fused_cloud_of_a_rendered_section_finds_the_spall_and_no_false_defe
     half_deg = math.degrees(truth.width_m / 2 / model.radius_m)
     found, false = [], []
     for d in defects:
-        s, _, _ = model.surface_coords(SPALL_CHAINAGE, (axis_point + d["chainage_m"] * direction)[None])
+        centre = axis_point + d["chainage_m"] * direction
+        s, _, _ = model.surface_coords(SPALL_CHAINAGE, centre[None])
         da = min(
             abs((d["angle_deg"] - SPALL_ANGLE + 180) % 360 - 180),
             abs((360 - d["angle_deg"] - SPALL_ANGLE + 180) % 360 - 180),
