@@ -14,8 +14,9 @@ agree) with the agreeing depths averaged. Every point of a pair is projected int
 rectified reference view of each other pair whose reference is the same camera at most
 `consistency_captures` captures away; where that pair's depth map has a depth z_q within
 `consistency_tolerance` · z of the point's own depth z there, it agrees. A point is kept when
-at least `min_consistent` other pairs agree (all of them where fewer could: a single
-capture's neighbour pairs; a pair with none is kept unchecked), and moved to the
+at least `min_consistent` other pairs agree (where fewer other pairs have a depth there:
+all of those, and at least one; a pair with no candidate at all is kept unchecked), and
+moved to the
 precision-weighted mean of its own and the agreeing depths (each along its own pair's ray):
 with a disparity error σ_d a pair's depth error is σ_z = z²·σ_d / (f·b) (z = f·b/d), so its
 weight is 1/σ_z² and the mean's precision is (Σ 1/σ_z²)^−½ (carried per point in the LAS
@@ -304,7 +305,7 @@ def consistent_fusion(
         sw = 1.0 / _sigma(z_own, p.fb, sd) ** 2
         shift = np.zeros_like(X)
         agree = np.zeros(len(X), np.int32)
-        seen = np.zeros(len(X), bool)
+        seen = np.zeros(len(X), np.int32)
         n_cand = 0
         for iq, q in enumerate(pairs):
             if iq == ip or q.ref[1] != p.ref[1]:
@@ -323,7 +324,7 @@ def consistent_fusion(
             dq = q.depth[v[idx].astype(np.intp), u[idx].astype(np.intp)]
             zi = z[idx]
             has = np.isfinite(dq)
-            seen[idx[has]] = True
+            seen[idx[has]] += 1
             delta = dq - zi
             ok = has & (np.abs(np.where(has, delta, 0.0)) <= tol * zi)
             idx, delta, zi = idx[ok], delta[ok], zi[ok]
@@ -334,12 +335,13 @@ def consistent_fusion(
             ray = (xr[idx] / zi[:, None]) @ q.M
             shift[idx] += (wq * delta)[:, None] * ray
             sw[idx] += wq
-        n_seen_any += int(seen.sum())
-        # a pair with fewer candidates than min_consistent (a single capture's neighbour
-        # pairs) needs them all; one with none cannot be checked and is kept as it is
-        good = agree >= min(params.min_consistent, n_cand)
-        if n_cand < params.min_consistent:
-            n_short += len(X)
+        n_seen_any += int((seen > 0).sum())
+        # where fewer other pairs have a depth there than min_consistent (sparse captures,
+        # a single capture's neighbour pairs), all of those must agree, and at least one;
+        # a pair with no candidate at all cannot be checked and is kept as it is
+        need = np.maximum(np.minimum(seen, params.min_consistent), min(1, params.min_consistent))
+        good = agree >= need if n_cand else np.ones(len(X), bool)
+        n_short += int(((seen < params.min_consistent) & good).sum()) if n_cand else len(X)
         out_x.append(X[good] + shift[good] / sw[good, None])
         out_c.append(p.colors[good])
         out_f.append(p.confidence[good])
@@ -350,7 +352,7 @@ def consistent_fusion(
         "n_points_checked": n_in,
         "n_points_seen_by_another_pair": n_seen_any,
         "n_points_consistent": int(len(X)),
-        "n_points_with_fewer_candidates": n_short,
+        "n_points_kept_on_fewer_views": n_short,
     }
     return (
         X,
