@@ -61,6 +61,14 @@ def test_consistent_points_are_kept_and_moved_to_the_precision_weighted_mean():
     params2 = dataclasses.replace(params, min_consistent=2)
     X2, *_ = dense.consistent_fusion([a, b, c, far, other_cam], params2)
     assert len(X2) == 0
+    # where one other pair alone has a depth (sparse captures), that one suffices; a pair
+    # with no candidate at all is kept unchecked
+    X4, *_, counts4 = dense.consistent_fusion([a, b], params2)
+    assert len(X4) == 100 * 100 and counts4["n_points_kept_on_fewer_views"] == 100 * 100
+    X5, *_ = dense.consistent_fusion([a, c], params2)
+    assert len(X5) == 0
+    X6, *_ = dense.consistent_fusion([a, other_cam], params2)
+    assert len(X6) == 100 * 100 and np.allclose(X6[:, 2], 3.0)
     # with c within the tolerance as well, both agree and every point stays
     c_close = _toy_pair((2, 0), 2.98, fb=20.0, points=False)
     X3, *_ = dense.consistent_fusion([a, b, c_close], params2)
