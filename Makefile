@@ -71,9 +71,7 @@ serve: migrate
 ## tests marked `serial` (they assert wall-clock bounds) alone. Both parts always run. The
 ## parallel part steals work (--dist worksteal) and starts the longest modules first
 ## (tests/conftest.py, LONG_MODULES_FIRST), so that no worker is left alone with a long test.
-## One worker more than cores: the parallel part's test processes keep only about one core
-## busy on average (they wait on browsers, servers and streams), so a third worker fills it.
-TEST_JOBS ?= $(shell n=$$(nproc 2>/dev/null || echo 2); n=$$((n + 1)); [ $$n -gt 5 ] && n=5; echo $$n)
+TEST_JOBS ?= $(shell n=$$(nproc 2>/dev/null || echo 2); [ $$n -gt 4 ] && n=4; echo $$n)
 test: venv-dev chromium nginx mono
 	@$(BIN)/python -m pytest -q -n $(TEST_JOBS) --dist worksteal -m "not serial"; parallel=$$?; \
 	$(BIN)/python -m pytest -q -m serial; serial=$$?; \
