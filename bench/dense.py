@@ -45,7 +45,7 @@ sys.path.insert(0, str(ROOT))
 
 from bench._results import machine_description, write_section  # noqa: E402
 from services.geometry import stereo  # noqa: E402
-from services.inspection import dense, point_clouds, point_io  # noqa: E402
+from services.inspection import dense, point_clouds  # noqa: E402
 from services.inspection.rig_render import cast_rays, render_rig_capture  # noqa: E402
 
 SPALL = (87.0, 60.0)  # chainage, angle of synthetic.BLUE_MOUNTAIN_DEFECTS[0]
@@ -267,15 +267,8 @@ def _fit(result, cell_m=None, min_area_m2=None) -> dict:
 
     with tempfile.TemporaryDirectory(prefix="bench-dense-") as tmp:
         store = LocalStorage(Path(tmp) / "store")
-        offset = np.floor(result.points.min(axis=0))
         path = Path(tmp) / "dense.las"
-        point_io.write_las(
-            path,
-            (result.points - offset).astype(np.float32),
-            offset,
-            colors=result.colors,
-            confidence=result.confidence.astype(np.float32),
-        )
+        dense.write_fused_las(path, result)
         store.put_file("dense.las", path)
         inputs = {
             "id": 0,

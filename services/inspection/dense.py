@@ -626,22 +626,9 @@ def _compute(inputs: dict[str, Any], ctx: jobs.JobContext) -> dict[str, Any]:
         row["b"]["capture_id"] = inputs["captures"][row["b"]["capture"]]["id"]
     if len(result.points) < 10:
         raise InvalidInput("stereo found fewer than 10 points: nothing to fuse", field="params")
-    offset = np.floor(result.points.min(axis=0))
     with tempfile.TemporaryDirectory(prefix="dense-") as tmp:
         path = Path(tmp) / "dense.las"
-        point_io.write_las(
-            path,
-            (result.points - offset).astype(np.float32),
-            offset,
-            colors=result.colors,
-            confidence=result.confidence.astype(np.float32),
-            extra=(
-                {"precision_mm": (result.precision_m * 1000.0).astype(np.float32)}
-                if result.precision_m is not None
-                else None
-            ),
-            compress=False,
-        )
+        write_fused_las(path, result)
         storage.put_file(_key(dense_id, "dense.las"), path)
     return {
         "id": dense_id,
@@ -653,6 +640,25 @@ def _compute(inputs: dict[str, Any], ctx: jobs.JobContext) -> dict[str, Any]:
         "pairs": result.pairs,
         "counts": result.counts,
     }
+
+
+def write_fused_las(path: Path, result: DenseResult, compress: bool = False) -> None:
+    """The fused cloud as the point-cloud job reads it: LAS, offset to the whole metre below
+    its lowest point, colour, confidence, and `precision_mm` where the fusion gave one."""
+    offset = np.floor(result.points.min(axis=0))
+    point_io.write_las(
+        path,
+        (result.points - offset).astype(np.float32),
+        offset,
+        colors=result.colors,
+        confidence=result.confidence.astype(np.float32),
+        extra=(
+            {"precision_mm": (result.precision_m * 1000.0).astype(np.float32)}
+            if result.precision_m is not None
+            else None
+        ),
+        compress=compress,
+    )
 
 
 def _store(session: Session, outputs: dict[str, Any], ctx: jobs.JobContext) -> dict[str, Any]:

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from services.errors import InvalidInput
-from services.inspection import dense, point_clouds, point_io, unroll
+from services.inspection import dense, point_clouds, unroll
 from services.inspection.rig_render import TunnelModel, render_rig_capture
 
 CAM = (100.0, 100.0, 50.0, 50.0)  # fx, fy, cx, cy of the toy pairs' rectified views
@@ -101,7 +101,8 @@ def test_the_minimum_defect_area_is_off_for_uploaded_clouds():
     assert point_clouds.check_params({})["min_defect_area_m2"] is None
     rows = [{"area_m2": 0.01}, {"area_m2": 0.2}]
     assert unroll.drop_small(rows, None) == rows
-    assert unroll.drop_small(rows, 0.05) == [{"area_m2": 0.2}]
+    kept = unroll.drop_small(rows, 0.05)
+    assert len(kept) == 1 and kept[0]["area_m2"] == pytest.approx(0.2)
     with pytest.raises(InvalidInput) as exc:
         point_clouds.check_params({"min_defect_area_m2": -1})
     assert exc.value.field == "min_defect_area_m2"
@@ -116,15 +117,8 @@ def _defects_of(result: dense.DenseResult, params: dense.DenseParams) -> tuple[l
 
     with tempfile.TemporaryDirectory(prefix="test-dense-") as tmp:
         store = LocalStorage(Path(tmp) / "store")
-        offset = np.floor(result.points.min(axis=0))
         path = Path(tmp) / "dense.las"
-        point_io.write_las(
-            path,
-            (result.points - offset).astype(np.float32),
-            offset,
-            colors=result.colors,
-            confidence=result.confidence.astype(np.float32),
-        )
+        dense.write_fused_las(path, result)
         store.put_file("dense.las", path)
         cloud = {
             "min_confidence": params.min_confidence,

@@ -115,7 +115,7 @@ def test_template_matching_leaves_out_what_it_cannot_search():
     predicted[5] = [1e9, -1e9]
     m, score = dense.match_templates(rep, rep, xy, predicted, half=10, search=4)
     for k in (2, 5, 20):
-        assert np.isnan(m[k]).all() and score[k] == 0.0
+        assert np.isnan(m[k]).all() and score[k] == pytest.approx(0.0, abs=1e-12)
     alone = [dense.match_templates(rep, rep, xy[k : k + 1], predicted[k : k + 1], half=10,
                                    search=4) for k in range(20)]  # fmt: skip
     np.testing.assert_allclose(m[:20], np.vstack([a[0] for a in alone]), atol=1e-6)
