@@ -179,6 +179,23 @@ class LatestPhotoFastPath:
             self._observe(rule, method, code, elapsed)
         return status, headers, body
 
+    def memory_key(self, environ: dict[str, Any]) -> tuple[str, str] | None:
+        """(Authorization, path) of a request `respond` takes as a latest-photo request, for
+        which memory (the token and the camera's photo) decides whether `memory_only`
+        answers; None for any other request. The event loop lets one request with a key
+        fill memory while the others with the same key wait (app/gunicorn_worker.py)."""
+        auth = environ.get("HTTP_AUTHORIZATION", "")
+        if (
+            not self.photos
+            or environ.get("REQUEST_METHOD") not in ("GET", "HEAD")
+            or not auth.startswith("Bearer ")
+            or "HTTP_IF_MODIFIED_SINCE" in environ
+            or environ.get("QUERY_STRING")
+        ):
+            return None
+        path = environ.get("PATH_INFO", "")
+        return (auth, path) if _PATH.match(path) is not None else None
+
     def _labelled(self, key: tuple[str, str, int]) -> tuple[Any, Any]:
         series = self._series.get(key)
         if series is None:

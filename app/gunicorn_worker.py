@@ -32,6 +32,10 @@ Beyond gthread:
 - pipelined requests are answered in order (gthread waits for the socket to be readable
   again and may leave a pipelined request unanswered until more bytes arrive).
 Both errors are problem+json with the security headers, as the app's own.
+- latest-photo requests that miss memory together (a token not verified in the last
+  AUTH_CACHE_TTL_S, a photo not loaded) with the same token and path: one goes to the pool
+  and fills memory, the others wait for it (at most AVREG_MISS_WAIT_S, default 1 s) and are
+  answered from memory (`_wait`, `_release`).
 
 Shutdown: SIGTERM (gunicorn's graceful stop) stops accepting, finishes the answers being
 written and the requests in the thread pool within `graceful_timeout`, closes idle
@@ -79,7 +83,10 @@ _FIELDS = re.compile(rb"(?:[!#$%&'*+.^`|~0-9A-Za-z-]+:[\t\x20-\x7e\x80-\xff]*\r\
 _TARGET = re.compile(rb"/[!$&'()*+,\-./0-9:;=?@A-Z_a-z~]*\Z")  # origin-form, no "%" or "#"
 _REFUSED = ("HTTP_CONTENT_LENGTH", "HTTP_TRANSFER_ENCODING", "HTTP_EXPECT", "HTTP_UPGRADE")
 
-READING, WRITING, POOLED = 0, 1, 2
+READING, WRITING, POOLED, WAITING = 0, 1, 2, 3
+# A latest-photo request that misses memory while another one with the same token and path is
+# being answered by the pool waits for it (then is answered from memory) at most this long.
+WAIT_S = float(os.environ.get("AVREG_MISS_WAIT_S", "1"))
 _SLUGS = {431: "header-fields-too-large", 408: "request-timeout"}
 
 
@@ -107,6 +114,8 @@ class Conn:
         "timeout",
         "initialized",
         "cfg",
+        "resolving",
+        "no_wait",
     )
 
     def __init__(self, cfg: Any, sock: socket.socket, client: Any, server: Any) -> None:
@@ -128,6 +137,8 @@ class Conn:
         self.parser: Any = None
         self.timeout: float | None = None
         self.initialized = True
+        self.resolving: Any = None  # the miss this connection's pooled request fills
+        self.no_wait = False  # the next miss goes to the pool (it has waited once)
 
     def close(self) -> None:
         if self.file is not None:
@@ -161,6 +172,9 @@ class PhotoWorker(ThreadWorker):
         self._keepalive = self.cfg.keepalive
         self._fast: Any = None
         self._accesslog = False
+        # misses being filled by one pooled request: key → (since, connections waiting)
+        self._waiting: dict[Any, tuple[float, list[Conn]]] = {}
+        self._handoffs: Any = None
         super().init_process()  # loads the app, then calls run()
 
     # ---- the loop ------------------------------------------------------------------------
@@ -169,6 +183,9 @@ class PhotoWorker(ThreadWorker):
         app = self.wsgi
         extensions = getattr(app, "extensions", None)
         self._fast = extensions.get("latest_fast_path") if isinstance(extensions, dict) else None
+        from services import metrics
+
+        self._handoffs = metrics.instruments().photo_worker_handoffs
         cfg = self.cfg
         self._keepalive = cfg.keepalive  # read per answer; gunicorn's Config.__getattr__ is slow
         self._accesslog = bool(
@@ -287,6 +304,9 @@ class PhotoWorker(ThreadWorker):
                     self.log.exception("fast path failed in the event loop")
                     answer = None
             if answer is None:
+                if environ is not None and self._wait(conn, environ):
+                    return
+                self._handoffs.labels("pooled").inc()
                 self._to_pool(conn)
                 return
             del buf[: end + 4]
@@ -529,6 +549,49 @@ class PhotoWorker(ThreadWorker):
         elapsed = dt.timedelta(seconds=time.monotonic() - started)
         self.log.access(resp, req, environ, elapsed)
 
+    # ---- one request fills memory for the others ------------------------------------------
+
+    def _wait(self, conn: Conn, environ: dict[str, Any]) -> bool:
+        """A latest-photo request that memory could not answer (its token not verified in
+        the last AUTH_CACHE_TTL_S, or its camera's photo not loaded): the first goes to the
+        pool, which reads the database and fills memory; the others with the same token and
+        path that arrive meanwhile wait for it (True), then are answered from memory
+        (`_release`). Without this, 50 VR clients polling a worker that has just started,
+        or whose cached token has just expired, each take a pool thread and a database read
+        at once, and every answer of the worker waits behind them."""
+        key = self._fast.memory_key(environ)
+        if key is None:
+            return False
+        if conn.no_wait:
+            conn.no_wait = False
+            return False
+        waiting = self._waiting.get(key)
+        if waiting is None:
+            self._waiting[key] = (time.monotonic(), [])
+            conn.resolving = key
+            return False
+        waiting[1].append(conn)
+        conn.state = WAITING
+        self.poller.unregister(conn.sock)
+        self._handoffs.labels("waited").inc()
+        return True
+
+    def _release(self, key: Any) -> None:
+        """The request filling `key` is done (or took over WAIT_S): serve those waiting for
+        it; one that misses again goes to the pool itself."""
+        waiting = self._waiting.pop(key, None)
+        if waiting is None:
+            return
+        for conn in waiting[1]:
+            if self._conns.get(conn.fd) is not conn:
+                continue
+            conn.state = READING
+            conn.no_wait = True
+            conn.deadline = time.monotonic() + self._keepalive
+            self.poller.register(conn.sock, selectors.EVENT_READ, ("conn", conn))
+            self._serve(conn)
+            conn.no_wait = False
+
     # ---- the thread pool -----------------------------------------------------------------
 
     def _to_pool(self, conn: Conn) -> None:
@@ -596,15 +659,18 @@ class PhotoWorker(ThreadWorker):
             pass
         while self._returned:
             conn, keep = self._returned.popleft()
+            resolved, conn.resolving = conn.resolving, None
             if not keep or not self.alive:
                 self._drop(conn)
-                continue
-            conn.state = READING
-            conn.sock.setblocking(False)
-            conn.deadline = time.monotonic() + self.cfg.keepalive
-            self.poller.register(conn.sock, selectors.EVENT_READ, ("conn", conn))
-            if conn.buf:
-                self._serve(conn)
+            else:
+                conn.state = READING
+                conn.sock.setblocking(False)
+                conn.deadline = time.monotonic() + self.cfg.keepalive
+                self.poller.register(conn.sock, selectors.EVENT_READ, ("conn", conn))
+                if conn.buf:
+                    self._serve(conn)
+            if resolved is not None:
+                self._release(resolved)
         while self.futures and self.futures[0].done():
             self.futures.popleft()
         if len(self.futures) > 1024:
@@ -624,6 +690,9 @@ class PhotoWorker(ThreadWorker):
     def _sweep(self, now: float) -> None:
         """Close idle keep-alive connections (after `keepalive` s) and answer 408 to heads
         still incomplete after AVREG_HEADER_TIMEOUT_S."""
+        for key, (since, _) in list(self._waiting.items()):
+            if now - since > WAIT_S:  # the pool is slow: those waiting go to it themselves
+                self._release(key)
         for conn in list(self._conns.values()):
             if conn.state != READING:
                 continue
@@ -645,6 +714,8 @@ class PhotoWorker(ThreadWorker):
             with contextlib.suppress(KeyError, ValueError):
                 self.poller.unregister(listener)
             listener.close()
+        for key in list(self._waiting):  # their requests are read: answer them
+            self._release(key)
         deadline = time.monotonic() + self.cfg.graceful_timeout
         for conn in list(self._conns.values()):
             if conn.state == READING and not conn.buf:

@@ -50,6 +50,7 @@ class Instruments:
     job_seconds: Any
     job_wait_seconds: Any
     event_lag_seconds: Any
+    photo_worker_handoffs: Any
 
 
 _lock = threading.Lock()
@@ -115,6 +116,14 @@ def instruments() -> Instruments:
                     "avreg_event_fanout_lag_seconds",
                     "Event fan-out lag: its commit to its SSE message written to a client.",
                     buckets=LAG_BUCKETS,
+                    registry=reg,
+                ),
+                photo_worker_handoffs=Counter(
+                    "avreg_photo_worker_handoffs",
+                    "Requests PhotoWorker's event loop did not answer from memory at once: "
+                    "pooled (to the thread pool and the full app), waited (behind another "
+                    "request with the same token and path that the pool was answering).",
+                    ["outcome"],
                     registry=reg,
                 ),
             )

@@ -93,6 +93,7 @@ def servers(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Servers]:
         AVREG_HEADER_TIMEOUT_S=str(HEAD_TIMEOUT_S),
         AVREG_EVENTS_KEEPALIVE_S="0.5",  # a closed event stream frees its thread soon
         AVREG_EVENTS_NOTIFIER="table",
+        AVREG_MISS_WAIT_S="10",  # the cold-token test holds the pool for a while
     )
     camera, admin, _, viewer = _setup(env)
     with (tmp / "servers.log").open("ab") as log, contextlib.ExitStack() as stack:
@@ -353,6 +354,71 @@ def test_a_revoked_token_is_refused_at_once_by_the_worker(servers: Servers) -> N
     )
     assert gone.status_code == 200, gone.text
     assert _exchange(s.worker, _request(latest, token))[0].split(" ")[1] == "401"
+
+
+def _handoffs(port: int) -> dict[str, float]:
+    text = requests.get(f"http://127.0.0.1:{port}/metrics", timeout=10).text
+    out = {"pooled": 0.0, "waited": 0.0}
+    for line in text.splitlines():
+        if line.startswith("avreg_photo_worker_handoffs_total{"):
+            name, value = line.rsplit(" ", 1)
+            out[name.split('outcome="')[1].split('"')[0]] = float(value)
+    return out
+
+
+def test_a_cold_token_is_read_once_for_many_connections(servers: Servers) -> None:
+    """24 VR clients ask at once with a token the worker has not verified yet (after a
+    restart, or when its cached verification has just expired): one request goes to the
+    pool and reads the database; the others wait for it and are answered from memory
+    (without that, each took a pool thread and a database read, and every answer of the
+    worker queued behind them)."""
+    s = servers
+    made = requests.post(
+        f"http://127.0.0.1:{s.gthread}/api/v1/tokens",
+        json={"name": "headsets", "role": "viewer"},
+        headers={"Authorization": f"Bearer {s.admin}"},
+        timeout=10,
+    )
+    assert made.status_code == 201, made.text
+    token = made.json()["token"]
+    latest = f"/api/v1/cameras/{s.camera}/photos/latest"
+    raw = _request(latest, token)
+    # the photo is in the worker's memory (another token read it): only the token is cold
+    assert _exchange(s.worker, _request(latest, s.viewer))[0] == "HTTP/1.1 200 OK"
+    before = _handoffs(s.worker)
+    # both pool threads held by event streams: the first request's database read waits
+    # until every request has arrived (the streams end on their next keep-alive, 0.5 s)
+    streams = []
+    for _ in range(2):
+        sock = _connect(s.worker)
+        sock.sendall(_request("/api/v1/events/stream", s.viewer, Accept="text/event-stream"))
+        reader = Reader(sock)
+        while b"\r\n\r\n" not in reader.buf:
+            assert reader._fill()
+        streams.append(sock)
+    socks = [_connect(s.worker) for _ in range(24)]
+    try:
+        for sock in socks:
+            sock.sendall(raw)
+        time.sleep(0.3)
+        for sock in streams:
+            sock.close()
+        answers = [Reader(sock).answer() for sock in socks]
+    finally:
+        for sock in socks + streams:
+            sock.close()
+    assert all(a[0] == "HTTP/1.1 200 OK" and a[2] == s.data for a in answers)
+    after = _handoffs(s.worker)
+    # less the two streams and the second /metrics request itself
+    pooled = after["pooled"] - before["pooled"] - 3
+    waited = after["waited"] - before["waited"]
+    assert pooled == pytest.approx(1), (pooled, waited)
+    assert waited == pytest.approx(23), (pooled, waited)
+    # and the loop answers the token from memory from now on
+    before = _handoffs(s.worker)
+    assert _exchange(s.worker, raw)[0] == "HTTP/1.1 200 OK"
+    after = _handoffs(s.worker)
+    assert after["pooled"] - before["pooled"] - 1 == pytest.approx(0)
 
 
 def test_sigterm_stops_gracefully(servers: Servers) -> None:
