@@ -215,15 +215,17 @@ def synthetic(width: int, height: int, n_captures: int, spacing: float) -> tuple
         c0 = time.process_time()
         result = dense.reconstruct_series(series, [c.images for c in caps], params)
         fuse_cpu = time.process_time() - c0
+        min_area = dense.min_defect_area(params, result.counts)
         for cell in cells:
-            fit = _fit(result, cell, params.min_defect_area_m2)
+            fit = _fit(result, cell, min_area)
             fit.update(
                 pairs=mode
                 + (f" (steps {', '.join(map(str, steps))})" if mode != "neighbours" else "")
                 + f", {fusion}"
                 + (
-                    f", min area {params.min_defect_area_m2} m²"
-                    if params.min_defect_area_m2
+                    f", min area {min_area:.3g} m²"
+                    + (" (auto)" if params.min_defect_area_m2 == "auto" else "")
+                    if min_area
                     else ""
                 )
                 + (", automatic cell" if cell is None else ""),
@@ -292,7 +294,7 @@ def _fit(result, cell_m=None, min_area_m2=None) -> dict:
     model = TunnelModel()
     truth = model.defects[0]
     half_deg = math.degrees(truth.width_m / 2 / model.radius_m)
-    found, n_false = None, 0
+    found, n_false, largest = None, 0, None
     for d in out["defects"]:
         X = axis_point + d["chainage_m"] * direction
         s, _, _ = model.surface_coords(SPALL[0], X[None, :])
@@ -307,6 +309,7 @@ def _fit(result, cell_m=None, min_area_m2=None) -> dict:
         on &= da <= half_deg
         if not on:
             n_false += 1
+            largest = max(largest or 0.0, float(d["area_m2"]))
         elif found is None or d["area_m2"] > found["area_m2"]:
             found = cand
     return {
@@ -315,6 +318,7 @@ def _fit(result, cell_m=None, min_area_m2=None) -> dict:
         "n_used": out["n_used"],
         "defects": len(out["defects"]),
         "false_defects": n_false,
+        "largest_false_m2": largest,
         "spall": found,
     }
 
@@ -454,7 +458,8 @@ def main() -> None:
     lines += [
         "",
         f"The cloud job ran with the dense job's own settings: min_confidence 2, cell_m "
-        f"{cell} (`DenseParams.cell_m`), min_defect_area_m2 {dp.min_defect_area_m2} for the "
+        f"{cell} (`DenseParams.cell_m`), min_defect_area_m2 {dp.min_defect_area_m2} (auto: "
+        f"{dense.AUTO_DEFECT_BLOCKS:g} matcher blocks at the pairs' ground sample) for the "
         "consistent fusion (none for the earlier fusion's row, as t16 ran it). Consistent: "
         "a point is kept where at least "
         f"{dp.min_consistent} other pairs' depth maps (the same camera, references at most "

@@ -448,8 +448,12 @@ class DenseParamsIn(In):
     disparity_sigma_px: Annotated[float, Field(gt=0, le=10, allow_inf_nan=False)] | None = Field(
         None, description="the matcher's disparity error, px, for the precision (0.15)"
     )
-    min_defect_area_m2: Annotated[float, Field(ge=0, le=100, allow_inf_nan=False)] | None = Field(
-        None, description="the cloud job's smallest defect, m² (0.05; 0: every region)"
+    min_defect_area_m2: (
+        Annotated[float, Field(ge=0, le=100, allow_inf_nan=False)] | Literal["auto"] | None
+    ) = Field(
+        None,
+        description="the cloud job's smallest defect, m² (0: every region); auto (default): "
+        "4 matcher blocks at the pairs' ground sample (counts.ground_sample_mm)",
     )
     cell_m: (
         Annotated[float, Field(ge=0.005, le=1, allow_inf_nan=False)] | Literal["auto"] | None

@@ -28,8 +28,13 @@ voxel by confidence or confidence × disparity).
 
 The cloud (colour, confidence) is written as LAS of the rig's site and processed by the
 ordinary point-cloud job (fit, deviation, defects: services/inspection/point_clouds.py) with
-`min_defect_area_m2` (0.05): a stereo cloud's errors are correlated over the matcher's block,
-so regions smaller than a few blocks are not reported (an uploaded cloud keeps every region).
+`min_defect_area_m2`: a stereo cloud's errors are correlated over the matcher's block, so
+regions smaller than a few blocks are not reported (an uploaded cloud keeps every region). Its
+default `"auto"` is `AUTO_DEFECT_BLOCKS` = 4 blocks on the lining: 4 × (block_size × g)², with
+g the ground sample (m per px) the pairs saw, the median over pairs of their median depth ÷
+rectified focal (`counts.ground_sample_mm`). On the synthetic rig at 320×256 (18 mm/px) that is
+0.065 m²; at the demo's 192×144 (31 mm/px) 0.18 m², where the fixed 0.05 m² it replaces was
+about one block and let block-sized errors through (bench/dense_sizes.py).
 
 The job is staged (services/jobs.py): `prepare` reads the captures, `compute` runs with no
 transaction open (reporting progress per pair) and writes the PNGs and the LAS file to fixed
@@ -65,6 +70,8 @@ JOB_KIND = "dense.reconstruct"
 PAIR_MODES = ("sequential", "neighbours", "both")
 FUSION_MODES = ("consistent", "confidence", "precision")
 MAX_SEQUENTIAL_STEPS = 4
+# `min_defect_area_m2: "auto"`: this many matcher blocks (block_size² px) on the lining
+AUTO_DEFECT_BLOCKS = 4.0
 DEPTH_PNG_MM = 1.0  # the depth PNG's unit: one 16-bit step per millimetre
 
 
@@ -87,8 +94,9 @@ class DenseParams:
     # does not depend on it); bench/dense.py: the 0.5 m pairs' median depth error of 13 mm
     # at 3.25 m is σ_z ≈ 19 mm, σ_d = σ_z·f·b/z² ≈ 0.15 px
     disparity_sigma_px: float = 0.15
-    # the cloud job's minimum defect area (m²): four 7 px SGBM blocks at 2 cm/px is 0.08 m²
-    min_defect_area_m2: float | None = 0.05
+    # the cloud job's minimum defect area (m²); "auto": AUTO_DEFECT_BLOCKS matcher blocks at
+    # the pairs' ground sample (module docstring); None: every region
+    min_defect_area_m2: float | str | None = "auto"
     min_overlap: float = 0.3
     min_baseline_m: float = 0.05
     max_angle_deg: float = 60.0
@@ -149,11 +157,11 @@ class DenseParams:
             raise InvalidInput(
                 "disparity_sigma_px must be in (0, 10]", field="params.disparity_sigma_px"
             )
-        if out.min_defect_area_m2 is not None and (
-            not _number(out.min_defect_area_m2) or not 0 <= out.min_defect_area_m2 <= 100
-        ):
+        area = out.min_defect_area_m2
+        if area is not None and area != "auto" and (not _number(area) or not 0 <= area <= 100):
             raise InvalidInput(
-                "min_defect_area_m2 must be null or 0…100 m²", field="params.min_defect_area_m2"
+                'min_defect_area_m2 must be "auto", null or 0…100 m²',
+                field="params.min_defect_area_m2",
             )
         if out.pairs not in PAIR_MODES:
             raise InvalidInput("pairs must be sequential, neighbours or both", field="params.pairs")
@@ -178,6 +186,19 @@ class DenseParams:
         d["sgbm"] = d.pop("stereo")
         d["sequential_steps"] = list(self.sequential_steps)
         return d
+
+
+def min_defect_area(params: DenseParams, counts: dict[str, Any]) -> float | None:
+    """The cloud job's minimum defect area (m²) for these settings and this reconstruction:
+    the number given, None (every region), or for `"auto"` AUTO_DEFECT_BLOCKS matcher blocks
+    at the pairs' ground sample (`counts["ground_sample_mm"]`; None without one)."""
+    if params.min_defect_area_m2 != "auto":
+        return params.min_defect_area_m2
+    g = counts.get("ground_sample_mm")
+    if g is None or not math.isfinite(g) or g <= 0:
+        return None
+    block_m = params.stereo.block_size * g / 1000.0
+    return round(min(AUTO_DEFECT_BLOCKS * block_m * block_m, 100.0), 5)
 
 
 def _number(v: Any) -> bool:
@@ -422,6 +443,9 @@ def reconstruct_series(
         else:
             ranks.append(pc.confidence[keep])
         row = _pair_row(k, a, b, ov, baseline=pc.rect.baseline_m)
+        valid = pc.depth[np.isfinite(pc.depth)]
+        if len(valid):  # the lining's metres per rectified pixel, at the pair's median depth
+            row["ground_sample_mm"] = round(float(np.median(valid)) / float(P1[0, 0]) * 1000, 3)
         row.update(
             reference=f"{ref.capture}:{ref.camera}",
             vertical=bool(pc.rect.vertical),
@@ -465,6 +489,9 @@ def reconstruct_series(
         "fusion_cpu_s": round(fusion_cpu, 3),
         "points_per_cpu_s": round(n_raw / cpu, 1) if cpu > 0 else None,
     }
+    samples = [r["ground_sample_mm"] for r in pair_rows if "ground_sample_mm" in r]
+    if samples:
+        counts["ground_sample_mm"] = round(float(np.median(samples)), 3)
     return DenseResult(
         points[keep] + origin,
         colors[keep],
@@ -626,6 +653,7 @@ def _compute(inputs: dict[str, Any], ctx: jobs.JobContext) -> dict[str, Any]:
         row["b"]["capture_id"] = inputs["captures"][row["b"]["capture"]]["id"]
     if len(result.points) < 10:
         raise InvalidInput("stereo found fewer than 10 points: nothing to fuse", field="params")
+    result.counts["min_defect_area_m2"] = min_defect_area(params, result.counts)
     with tempfile.TemporaryDirectory(prefix="dense-") as tmp:
         path = Path(tmp) / "dense.las"
         write_fused_las(path, result)
@@ -636,7 +664,7 @@ def _compute(inputs: dict[str, Any], ctx: jobs.JobContext) -> dict[str, Any]:
         "rig_name": inputs["rig_name"],
         "min_confidence": params.min_confidence,
         "cell_m": params.cell_m,
-        "min_defect_area_m2": params.min_defect_area_m2,
+        "min_defect_area_m2": result.counts["min_defect_area_m2"],
         "pairs": result.pairs,
         "counts": result.counts,
     }

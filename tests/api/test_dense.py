@@ -68,9 +68,15 @@ def test_dense_job_builds_the_site_cloud(api, backend):
     assert out["params"]["fusion"] == "precision" and out["params"]["cell_m"] == pytest.approx(0.05)
     assert pc["params"]["min_confidence"] == pytest.approx(2.0)
     assert pc["params"]["cell_m"] == pytest.approx(0.05)
-    # and its minimum defect area (an uploaded cloud's is null: every region)
-    assert out["params"]["min_defect_area_m2"] == pytest.approx(0.05)
-    assert pc["params"]["min_defect_area_m2"] == pytest.approx(0.05)
+    # and its minimum defect area (an uploaded cloud's is null: every region): "auto", four
+    # matcher blocks at the pairs' ground sample (96 px over 90°: f 48 px, ~3 m: ~65 mm/px)
+    assert out["params"]["min_defect_area_m2"] == "auto"
+    g = out["counts"]["ground_sample_mm"]
+    assert 45 < g < 90
+    assert all(p["ground_sample_mm"] > 0 for p in out["pairs"] if p.get("n_points"))
+    area = out["counts"]["min_defect_area_m2"]
+    assert area == pytest.approx(4 * (7 * g / 1000) ** 2, rel=1e-3)
+    assert pc["params"]["min_defect_area_m2"] == pytest.approx(area)
     assert abs(pc["fit"]["radius"] - 3.5) < 0.05
 
 
@@ -94,6 +100,7 @@ def test_dense_bad_inputs(api):
         ({"params": {"min_consistent": -1}}, "params.min_consistent"),
         ({"params": {"consistency_tolerance": 0}}, "params.consistency_tolerance"),
         ({"params": {"min_defect_area_m2": -0.5}}, "params.min_defect_area_m2"),
+        ({"params": {"min_defect_area_m2": "large"}}, "params.min_defect_area_m2"),
         ({"params": {"cell_m": 0}}, "params.cell_m"),
         ({"params": {"cell_m": "5 cm"}}, "params.cell_m"),
         ({"capture_ids": [capture["id"] + 1000]}, "capture_ids.0"),

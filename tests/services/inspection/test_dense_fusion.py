@@ -97,6 +97,29 @@ def test_bad_fusion_parameters_name_their_field(key, value):
     assert exc.value.field == f"params.{key}"
 
 
+def test_the_automatic_minimum_defect_area_scales_with_the_ground_sample():
+    """Four matcher blocks on the lining: at 20 mm/px a 7 px block is 14 cm and the area
+    0.0784 m²; at 34 mm/px 0.2266 m²; the area goes with the square of the ground sample
+    and of the block."""
+    auto = dense.DenseParams()
+    assert auto.min_defect_area_m2 == "auto"
+    assert dense.min_defect_area(auto, {"ground_sample_mm": 20.0}) == pytest.approx(0.0784)
+    assert dense.min_defect_area(auto, {"ground_sample_mm": 34.0}) == pytest.approx(0.22658)
+    wide = dense.DenseParams.from_dict({"sgbm": {"block_size": 9}})
+    assert dense.min_defect_area(wide, {"ground_sample_mm": 20.0}) == pytest.approx(0.1296)
+    # no pair measured a depth: no minimum can be derived, every region is kept
+    assert dense.min_defect_area(auto, {}) is None
+    # a number or null given is used as it is
+    fixed = dense.DenseParams.from_dict({"min_defect_area_m2": 0.2})
+    assert dense.min_defect_area(fixed, {"ground_sample_mm": 20.0}) == pytest.approx(0.2)
+    off = dense.DenseParams.from_dict({"min_defect_area_m2": None})
+    assert dense.min_defect_area(off, {"ground_sample_mm": 20.0}) is None
+    assert (
+        dense.DenseParams.from_dict({"min_defect_area_m2": "auto"}).to_dict()["min_defect_area_m2"]
+        == "auto"
+    )
+
+
 def test_the_minimum_defect_area_is_off_for_uploaded_clouds():
     assert point_clouds.check_params({})["min_defect_area_m2"] is None
     rows = [{"area_m2": 0.01}, {"area_m2": 0.2}]
@@ -123,7 +146,7 @@ def _defects_of(result: dense.DenseResult, params: dense.DenseParams) -> tuple[l
         cloud = {
             "min_confidence": params.min_confidence,
             "cell_m": params.cell_m,
-            "min_defect_area_m2": params.min_defect_area_m2,
+            "min_defect_area_m2": dense.min_defect_area(params, result.counts),
             "pipeline": "memory",
         }
         inputs = {
