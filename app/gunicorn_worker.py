@@ -174,6 +174,9 @@ class PhotoWorker(ThreadWorker):
         self._accesslog = False
         # misses being filled by one pooled request: key → (since, connections waiting)
         self._waiting: dict[Any, tuple[float, list[Conn]]] = {}
+        # keys whose misses memory did not fill (a bad token, bytes in S3): key → until when
+        # their misses go to the pool without waiting
+        self._unfillable: dict[Any, float] = {}
         self._handoffs: Any = None
         super().init_process()  # loads the app, then calls run()
 
@@ -565,6 +568,11 @@ class PhotoWorker(ThreadWorker):
         if conn.no_wait:
             conn.no_wait = False
             return False
+        until = self._unfillable.get(key)
+        if until is not None:
+            if time.monotonic() < until:
+                return False
+            del self._unfillable[key]
         waiting = self._waiting.get(key)
         if waiting is None:
             self._waiting[key] = (time.monotonic(), [])
@@ -578,7 +586,9 @@ class PhotoWorker(ThreadWorker):
 
     def _release(self, key: Any) -> None:
         """The request filling `key` is done (or took over WAIT_S): serve those waiting for
-        it; one that misses again goes to the pool itself."""
+        it; one that misses again goes to the pool itself, and so do the key's misses for the
+        next WAIT_S (memory cannot answer them: a refused token, a photo whose bytes are not
+        a local file, an index not yet following events)."""
         waiting = self._waiting.pop(key, None)
         if waiting is None:
             return
@@ -590,6 +600,10 @@ class PhotoWorker(ThreadWorker):
             conn.deadline = time.monotonic() + self._keepalive
             self.poller.register(conn.sock, selectors.EVENT_READ, ("conn", conn))
             self._serve(conn)
+            if not conn.no_wait:  # it missed again: `_wait` consumed the flag
+                if len(self._unfillable) >= _HEADS:
+                    self._unfillable.clear()
+                self._unfillable[key] = time.monotonic() + WAIT_S
             conn.no_wait = False
 
     # ---- the thread pool -----------------------------------------------------------------

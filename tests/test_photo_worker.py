@@ -366,6 +366,37 @@ def _handoffs(port: int) -> dict[str, float]:
     return out
 
 
+def _hold_pool(s: Servers) -> list[socket.socket]:
+    """Both pool threads of the worker held by event streams (each ends on its next
+    keep-alive, 0.5 s, after its socket closes)."""
+    streams = []
+    for _ in range(2):
+        sock = _connect(s.worker)
+        sock.sendall(_request("/api/v1/events/stream", s.viewer, Accept="text/event-stream"))
+        reader = Reader(sock)
+        while b"\r\n\r\n" not in reader.buf:
+            assert reader._fill()
+        streams.append(sock)
+    return streams
+
+
+def _burst(s: Servers, raw: bytes, n: int, hold: bool) -> list[tuple[str, list, bytes]]:
+    """`n` connections send `raw` at once; with `hold`, while the pool is held, so that the
+    first request's pool answer comes after every request has arrived."""
+    streams = _hold_pool(s) if hold else []
+    socks = [_connect(s.worker) for _ in range(n)]
+    try:
+        for sock in socks:
+            sock.sendall(raw)
+        time.sleep(0.3 if hold else 0)
+        for sock in streams:
+            sock.close()
+        return [Reader(sock).answer() for sock in socks]
+    finally:
+        for sock in socks + streams:
+            sock.close()
+
+
 def test_a_cold_token_is_read_once_for_many_connections(servers: Servers) -> None:
     """24 VR clients ask at once with a token the worker has not verified yet (after a
     restart, or when its cached verification has just expired): one request goes to the
@@ -386,27 +417,8 @@ def test_a_cold_token_is_read_once_for_many_connections(servers: Servers) -> Non
     # the photo is in the worker's memory (another token read it): only the token is cold
     assert _exchange(s.worker, _request(latest, s.viewer))[0] == "HTTP/1.1 200 OK"
     before = _handoffs(s.worker)
-    # both pool threads held by event streams: the first request's database read waits
-    # until every request has arrived (the streams end on their next keep-alive, 0.5 s)
-    streams = []
-    for _ in range(2):
-        sock = _connect(s.worker)
-        sock.sendall(_request("/api/v1/events/stream", s.viewer, Accept="text/event-stream"))
-        reader = Reader(sock)
-        while b"\r\n\r\n" not in reader.buf:
-            assert reader._fill()
-        streams.append(sock)
-    socks = [_connect(s.worker) for _ in range(24)]
-    try:
-        for sock in socks:
-            sock.sendall(raw)
-        time.sleep(0.3)
-        for sock in streams:
-            sock.close()
-        answers = [Reader(sock).answer() for sock in socks]
-    finally:
-        for sock in socks + streams:
-            sock.close()
+    # the pool held: the first request's database read waits until every request arrived
+    answers = _burst(s, raw, 24, hold=True)
     assert all(a[0] == "HTTP/1.1 200 OK" and a[2] == s.data for a in answers)
     after = _handoffs(s.worker)
     # less the two streams and the second /metrics request itself
@@ -419,6 +431,24 @@ def test_a_cold_token_is_read_once_for_many_connections(servers: Servers) -> Non
     assert _exchange(s.worker, raw)[0] == "HTTP/1.1 200 OK"
     after = _handoffs(s.worker)
     assert after["pooled"] - before["pooled"] - 1 == pytest.approx(0)
+
+
+def test_misses_memory_cannot_fill_stop_waiting(servers: Servers) -> None:
+    """A token the database refuses: the requests that waited for the first are then refused
+    by Flask (401) each, and the next misses of that token go to the pool at once instead of
+    waiting again (memory cannot answer them; the same holds for bytes in S3)."""
+    s = servers
+    raw = _request(f"/api/v1/cameras/{s.camera}/photos/latest", "avr_not-a-token-of-ours")
+    before = _handoffs(s.worker)
+    answers = _burst(s, raw, 12, hold=True)
+    assert [a[0].split(" ")[1] for a in answers] == ["401"] * 12
+    mid = _handoffs(s.worker)
+    assert mid["waited"] - before["waited"] == pytest.approx(11)
+    answers = _burst(s, raw, 12, hold=False)
+    assert [a[0].split(" ")[1] for a in answers] == ["401"] * 12
+    after = _handoffs(s.worker)
+    assert after["waited"] - mid["waited"] == pytest.approx(0)
+    assert after["pooled"] - mid["pooled"] - 1 == pytest.approx(12)  # less its /metrics
 
 
 def test_sigterm_stops_gracefully(servers: Servers) -> None:
