@@ -7,8 +7,15 @@ discontinuities). Those are read off the XYZ map, not the render's shading, lift
 aligned to the photo's edges, coarse to fine, from several hypotheses:
 
 1. model edges: Canny on the XYZ map's camera-frame normals and log-depth (the render's grey
-   values are not used), each sampled pixel lifted to the world point of its nearer side, with
-   its image normal direction (structure tensor of the geometry image);
+   values are not used), with its image normal direction (structure tensor of the geometry
+   image), each sampled pixel placed on the edge to a sub-pixel offset and lifted to 3D
+   there (`SUBPIXEL_MODEL`): the XYZ map samples the mesh at pixel centres, so a
+   silhouette's edge lies between its near and far pixel centres and a crease between two
+   pixels; the offset is the vertex of a parabola through the geometry gradient (log-depth
+   for silhouettes, normals for creases) at −1, 0, +1 px along the normal (the sub-pixel
+   edge detector of Devernay 1995), and the 3D point is the ray through that position at
+   the depth of the nearest pixel of the 3×3 block (the occluding side). Lifting the pixel
+   itself put silhouettes 0.5–1.5 px and creases about 0.9 px (median) off the edge;
 2. photo edges, coarse: Canny of the blurred grey photo at quarter and half resolution
    (`LEVELS`), split into `BINS` orientation bins mod 180°; per bin the distance transform
    of the photo edges of that bin and its two neighbours, with the nearest edge pixel
@@ -22,7 +29,11 @@ aligned to the photo's edges, coarse to fine, from several hypotheses:
 5. fine fit of the `REFINED` best: moving edges (RAPID; Harris 1990, Drummond & Cipolla
    2002: `normal_search`) — along each point's normal the strongest photo log-gradient
    pointing that way, to a sub-pixel offset, then the same Gauss–Newton step, over blurs and
-   radii shrinking along `ME_STAGES`. Nearest-edge ICP stalls 1–2 px off on a textured
+   radii shrinking along `ME_STAGES`. The edge is chosen on the log-gradient (contrast
+   invariant) and placed on the peak of the blurred linear intensity's gradient
+   (`edge_gradients`, `SUBPIXEL_PHOTO`): the log-gradient's peak across a step sits toward
+   its dark side (0.1–0.5 px for a 3–10× contrast at a photo's own blur), the linear one's
+   on the step. Nearest-edge ICP stalls 1–2 px off on a textured
    facade (a nearby parallel edge wins), the strongest gradient along the normal does not;
 6. the best by `edge_score` (share of points with a photo edge of their orientation within
    `SCORE_PX` along the normal). Refused (pipeline) when the share is low, the fit's rotation
@@ -31,7 +42,8 @@ aligned to the photo's edges, coarse to fine, from several hypotheses:
 7. the coherence climb: on real photos the share is flat within ±3 px of the truth (a textured
    facade has an edge of every orientation near most model points), so moving edges settle
    1.5–3 px off. `polish` climbs `coherence` — the gradient-orientation agreement along the
-   projected model edges, Σ|∇L·n| / Σ|∇L|, no edge detection, no window — by pattern search
+   projected model edges, Σ|∇L·n| / Σ|∇L| per orientation of the edges (vertical and
+   horizontal apart, then a weighted mean), no edge detection, no window — by pattern search
    over the 6 pose parameters on the log-gradient blurred 3 then 2 px (`POLISH_PLAN`), into
    the truth's basin; then every moving-edges stage again for the precision (their optimum
    from the truth stays within 0.3–1.1 px; coherence's own drifts 1–2 px). The climb moves
@@ -90,6 +102,16 @@ CREASE_LOW, CREASE_HIGH = 60, 140
 DEPTH_LOW, DEPTH_HIGH = 60, 120
 NORMAL_BLUR, GEO_BLUR = 1.0, 0.6  # px: the XYZ map before normals, the geometry image
 PHOTO_PERCENTILE, PHOTO_LOW = 80.0, 0.4  # photo Canny: high = this percentile of |∇|
+SUBPIXEL_MODEL = True  # model edge points at the sub-pixel edge (else at the near pixel's centre)
+SUBPIXEL_PHOTO = True  # photo edges placed on the linear gradient's peak (else the log's)
+# `coherence`: its ratio per orientation of the model edge normals (bins of 180° / this),
+# averaged with weights (gradient mass of the bin) ** COHERENCE_POWER — 1 is one ratio over
+# all points (before), 0 the plain mean: edges of one orientation, the most numerous, hide
+# less of the misalignment of the others. 0.75: of 0, ¼, ½, ¾ and 1 the smallest at which the
+# climb from 3.7 px off on Sceaux photo 00001 stays in the truth's basin
+# (test_polish_climbs_back_towards_the_true_pose; ½ and below end 3.3 px off there)
+COHERENCE_BINS = 2
+COHERENCE_POWER = 0.75
 
 
 @dataclass(frozen=True)
@@ -121,9 +143,10 @@ def _nan_blur(img: np.ndarray, valid: np.ndarray, sigma: float) -> np.ndarray:
     return out / np.maximum(w, 1e-6)[..., None]
 
 
-def model_edges(xyz: np.ndarray, R: np.ndarray, t: np.ndarray, *, max_points: int = MAX_POINTS,
-                step: int = STEP) -> ModelEdges:  # fmt: skip
-    """Silhouette and crease edge points of the XYZ map seen from (R, t) (module docstring 1)."""
+def model_edges(xyz: np.ndarray, R: np.ndarray, t: np.ndarray, *, K: np.ndarray | None = None,
+                max_points: int = MAX_POINTS, step: int = STEP) -> ModelEdges:  # fmt: skip
+    """Silhouette and crease edge points of the XYZ map seen from (R, t) (module docstring 1);
+    `K` places the sub-pixel points (None: read off the XYZ map's own rays)."""
     h, w = xyz.shape[:2]
     valid = np.all(np.isfinite(xyz), axis=2)
     empty = ModelEdges(np.zeros((0, 2)), np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0, bool))
@@ -208,9 +231,66 @@ def model_edges(xyz: np.ndarray, R: np.ndarray, t: np.ndarray, *, max_points: in
     ray = ray / np.maximum(np.linalg.norm(ray, axis=1, keepdims=True), 1e-12)
     facing = np.abs(np.sum(n[by, bx] * ray, axis=1))
     ok &= ~(sil & empty[ys, xs] & (facing > BORDER_COS))
-    X = xyz[by[ok], bx[ok]].astype(np.float64)
-    xy = np.stack([xs[ok], ys[ok]], 1).astype(np.float64) + 0.5
-    return ModelEdges(xy, X, normal[ok], sil[ok])
+    xy = np.stack([xs, ys], 1).astype(np.float64) + 0.5
+    if SUBPIXEL_MODEL:
+        # the edge between two pixel centres, not at the near one (module docstring 1):
+        # the peak of the geometry gradient along the normal, to a parabola (log-depth for
+        # silhouettes, normals for creases), and the point lifted there at the near side's
+        # depth: the lifted pixel's camera-frame z along the ray through the sub-pixel
+        # position (a silhouette's edge lies ≈ 0.5 px outward of its near pixel's centre)
+        strength = [np.sqrt(gx[3] ** 2 + gy[3] ** 2),
+                    np.sqrt(sum(gx[c] ** 2 + gy[c] ** 2 for c in range(3)))]  # fmt: skip
+        # a crease pixel next to a depth edge is that silhouette's echo in the normals
+        # (smoothed across the jump): placed on the depth jump too
+        by_depth = sil | (cv2.dilate(e_d, np.ones((3, 3), np.uint8))[ys, xs] > 0)
+        frac = np.zeros(len(xs))
+        for k, img in enumerate(strength):
+            sel = by_depth == (k == 0)
+            if sel.any():
+                frac[sel] = _peak_offset(img, xs[sel], ys[sel], normal[sel])
+        xy = xy + frac[:, None] * normal
+        if K is None:
+            K = _intrinsics_of(cam, valid)
+        z = cam[by, bx, 2]
+        ray = np.stack([(xy[:, 0] - K[0, 2]) / K[0, 0], (xy[:, 1] - K[1, 2]) / K[1, 1],
+                        np.ones(len(xy))], 1)  # fmt: skip
+        X = (ray * z[:, None] - t) @ R  # world from camera: Rᵀ(x_cam − t)
+        X = X[ok]
+    else:
+        X = xyz[by[ok], bx[ok]].astype(np.float64)
+    return ModelEdges(xy[ok], X, normal[ok], sil[ok])
+
+
+def _intrinsics_of(cam: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """K of the pinhole camera an XYZ map was cast with, from its rays: per pixel centre
+    (u, v), x/z = (u − cx)/fx and y/z = (v − cy)/fy (least squares on ≤ 4,000 pixels)."""
+    ys, xs = np.nonzero(valid)
+    k = np.linspace(0, len(xs) - 1, min(len(xs), 4000)).astype(int)
+    ys, xs = ys[k], xs[k]
+    z = cam[ys, xs, 2]
+    K = np.eye(3)
+    for axis, pix in ((0, xs), (1, ys)):
+        A = np.stack([cam[ys, xs, axis] / z, np.ones(len(z))], 1)
+        (f, c), *_ = np.linalg.lstsq(A, pix + 0.5, rcond=None)
+        K[axis, axis], K[axis, 2] = f, c
+    return K
+
+
+def _peak_offset(img: np.ndarray, xs: np.ndarray, ys: np.ndarray, normal: np.ndarray,
+                 limit: float = 1.0) -> np.ndarray:  # fmt: skip
+    """Sub-pixel offset (px, along `normal`) of the maximum of `img` through the pixels
+    (xs, ys): the vertex of the parabola through the samples (bilinear) at −1, 0, +1 px
+    along the normal; 0 where they do not peak, clipped to ±`limit`."""
+    offs = np.array([-1.0, 0.0, 1.0], np.float32)
+    base = np.stack([xs, ys], 1).astype(np.float32)
+    maps = base[:, None, :] + offs[None, :, None] * normal[:, None, :].astype(np.float32)
+    s = cv2.remap(np.ascontiguousarray(img, dtype=np.float32), maps, None, cv2.INTER_LINEAR,
+                  borderMode=cv2.BORDER_REPLICATE)  # fmt: skip
+    a, b, c = s[:, 0].astype(np.float64), s[:, 1].astype(np.float64), s[:, 2].astype(np.float64)
+    den = a - 2.0 * b + c
+    peak = den < -1e-9
+    v = 0.5 * (a - c) / np.where(peak, den, -1.0)
+    return np.where(peak, np.clip(v, -limit, limit), 0.0)
 
 
 def _i16(g: np.ndarray) -> np.ndarray:
@@ -393,6 +473,19 @@ def gradients(grey: np.ndarray, sigma: float) -> np.ndarray:
     return np.dstack([gx, cv2.Sobel(f, cv2.CV_32F, 0, 1, scale=0.125)])
 
 
+def edge_gradients(grey: np.ndarray, sigma: float) -> np.ndarray:
+    """`gradients` (channels 0–1) and the gradient of the blurred linear intensity (2–3):
+    the log-gradient's peak across a step sits toward its dark side (0.1–0.5 px for a 3–10×
+    contrast at the photo's own blur), the linear one's on the step, so `normal_search`
+    picks the edge on the first and places it on the second."""
+    out = np.empty(grey.shape[:2] + (4,), np.float32)
+    out[..., :2] = gradients(grey, sigma)
+    f = cv2.GaussianBlur(grey.astype(np.float32), (0, 0), sigma)
+    out[..., 2] = cv2.Sobel(f, cv2.CV_32F, 1, 0, scale=0.125)
+    out[..., 3] = cv2.Sobel(f, cv2.CV_32F, 0, 1, scale=0.125)
+    return out
+
+
 def normal_search(me: ModelEdges, grad: np.ndarray, K: np.ndarray,
                   R: np.ndarray, t: np.ndarray, radius: int):  # noqa: ANN201  # fmt: skip
     """Moving edges (RAPID; Harris 1990, Drummond & Cipolla 2002): along each projected
@@ -420,10 +513,22 @@ def normal_search(me: ModelEdges, grad: np.ndarray, K: np.ndarray,
     den = a - 2.0 * b + c
     safe = np.where(np.abs(den) > 1e-9, den, 1.0)
     frac = np.where(np.abs(den) > 1e-9, np.clip(0.5 * (a - c) / safe, -0.5, 0.5), 0.0)
+    at = offs[kk] + frac
+    if grad.shape[2] == 4 and SUBPIXEL_PHOTO:
+        # the edge chosen on the log-gradient, placed on the linear gradient's peak: the
+        # largest of its samples next to the log peak, to a parabola (`edge_gradients`)
+        lin = np.abs(sxy[..., 2] * n[:, None, 0] + sxy[..., 3] * n[:, None, 1])
+        near = np.stack([lin[rows, kk - 1], lin[rows, kk], lin[rows, kk + 1]], 1)
+        j = np.clip(kk + np.argmax(near, axis=1) - 1, 1, len(offs) - 2)
+        a, b, c = lin[rows, j - 1], lin[rows, j], lin[rows, j + 1]
+        den = a - 2.0 * b + c
+        peak = den < -1e-9
+        v = np.clip(0.5 * (a - c) / np.where(peak, den, -1.0), -0.5, 0.5)
+        at = np.where(peak, offs[j] + v, at)
     h, w = grad2.shape[:2]
     inside = fin & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] < w) & (uv[:, 1] < h)
     interior = inside & (k > 0) & (k < len(offs) - 1)
-    return uv, offs[kk] + frac, resp[rows, k], interior, inside
+    return uv, at, resp[rows, k], interior, inside
 
 
 def refine(me: ModelEdges, grads: dict[float, np.ndarray], K: np.ndarray,
@@ -556,7 +661,7 @@ class Answer:
 def align(grey_photo: np.ndarray, xyz: np.ndarray, K: np.ndarray, R: np.ndarray,
           t: np.ndarray) -> Answer:  # fmt: skip
     """Steps 1–6 of the module docstring (no refusal: that is the caller's)."""
-    me = model_edges(xyz, R, t)
+    me = model_edges(xyz, R, t, K=K)
     if len(me.xy) < 12:
         return Answer(None, None, me, 0)
     cache: dict[tuple[int, float], PhotoEdges] = {}
@@ -567,7 +672,9 @@ def align(grey_photo: np.ndarray, xyz: np.ndarray, K: np.ndarray, R: np.ndarray,
     truncs = tuple(lv[2] for lv in LEVELS)
     free = tuple(lv[3] for lv in LEVELS)
     sigmas = {sg for sg, _, _ in ME_STAGES} | {sg for sg, _ in POLISH_PLAN} | {FINE_SIGMA}
-    grads = {sg: gradients(grey_photo, sg) for sg in sigmas}
+    grads = {sg: edge_gradients(grey_photo, sg) for sg in sigmas}
+    # the coherence climb reads the log-gradient alone (contiguous, half the samples)
+    log_grads = {sg: np.ascontiguousarray(grads[sg][..., :2]) for sg, _ in POLISH_PLAN}
     shifts = shift_hypotheses(me, levels[0], K, R, t)
     if not any(np.hypot(*s) < SHIFT_STEP for s in shifts):
         shifts.append(np.zeros(2))
@@ -589,7 +696,7 @@ def align(grey_photo: np.ndarray, xyz: np.ndarray, K: np.ndarray, R: np.ndarray,
     R4, t4 = best.R, best.t
     sub = _subsample(me, POLISH_POINTS)
     for sigma, steps in POLISH_PLAN:
-        R4, t4, _ = polish(sub, grads[sigma], K, R4, t4, steps)
+        R4, t4, _ = polish(sub, log_grads[sigma], K, R4, t4, steps)
     R4, t4, H = refine(me, grads, K, R4, t4)
     best = edge_score(me, grads, K, R4, t4, H)
     runner = next((a for a in results if pose_distance_px(me, K, a, best) > 3 * INLIER_PX), None)
@@ -625,17 +732,34 @@ def coherence(me: ModelEdges, grad: np.ndarray, K: np.ndarray, R: np.ndarray,
               t: np.ndarray) -> float:  # fmt: skip
     """Gradient-orientation agreement along the projected model edges: Σ|∇L·n| / Σ|∇L| of
     the photo's log-gradient ∇L (blur of `grad`) sampled where (R, t) puts every model point,
-    n its edge normal. 1 when every photo gradient under the model edges points across them,
-    ≈ 2/π for gradients of random orientation. It needs no edge detection nor search window,
-    so it varies smoothly with the pose and peaks where the edges line up; the thresholded
-    share (`edge_score`) is flat within ±3 px of the truth on real photos (bench/localize.py)."""
+    n its edge normal, per orientation of n (`COHERENCE_BINS`, `COHERENCE_POWER`) and
+    averaged. 1 when every
+    photo gradient under the model edges points across them, ≈ 2/π for gradients of random
+    orientation. It needs no edge detection nor search window, so it varies smoothly with
+    the pose and peaks where the edges line up; the thresholded share (`edge_score`) is flat
+    within ±3 px of the truth on real photos (bench/localize.py). Per orientation: a point
+    moved off its edge mostly loses weight from both sums, so in one ratio over all points
+    the most numerous orientation (the facade's verticals) hides a misalignment across the
+    others (the synthetic corridor with sub-pixel model edges: 4 px down scored within
+    0.0027 of the truth in one ratio, 0.0067 below it per orientation)."""
     uv = project_points(me.points_world, K, R, t).astype(np.float32) - 0.5
     uv = np.where(np.isfinite(uv), uv, -1e4)
     g = cv2.remap(grad, uv[:, None, :], None, cv2.INTER_LINEAR,
                   borderMode=cv2.BORDER_CONSTANT, borderValue=0)[:, 0]  # fmt: skip
     along = np.abs(g[:, 0] * me.normal[:, 0] + g[:, 1] * me.normal[:, 1])
-    total = float(np.sum(np.hypot(g[:, 0], g[:, 1])))
-    return float(np.sum(along) / total) if total > 1e-9 else 0.0
+    # per orientation bin of the normals (COHERENCE_BINS, centred on 0°: normals along x,
+    # then y), bins of at least 5 % of the points, their ratios averaged with weights
+    # (bin's Σ|∇L|) ** COHERENCE_POWER
+    nb = COHERENCE_BINS
+    b = np.floor(np.mod(np.arctan2(me.normal[:, 1], me.normal[:, 0]), math.pi) / math.pi * nb
+                 + 0.5).astype(int) % nb  # fmt: skip
+    num = np.bincount(b, along, nb)
+    den = np.bincount(b, np.hypot(g[:, 0], g[:, 1]), nb)
+    use = (den > 1e-9) & (np.bincount(b, None, nb) >= 0.05 * len(b))
+    if not use.any():
+        return 0.0
+    wb = den[use] ** COHERENCE_POWER
+    return float(np.sum(wb * num[use] / den[use]) / np.sum(wb))
 
 
 def _moved(K: np.ndarray, R: np.ndarray, t: np.ndarray, k: int, step: float, centroid: np.ndarray,

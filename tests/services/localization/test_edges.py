@@ -91,6 +91,84 @@ def test_normal_search_finds_a_step_edge_to_a_tenth_of_a_pixel():
     assert np.all(strength < edges.MIN_STRENGTH)
 
 
+@pytest.mark.parametrize(("dark", "bright"), [(30.0, 200.0), (200.0, 30.0), (60.0, 180.0)])
+def test_normal_search_places_a_strong_step_on_the_step(dark, bright):
+    # a strong step (3-7× contrast) blurred as a photo's optics blur it: the log-gradient's
+    # peak sits 0.2-0.4 px toward the dark side; edge_gradients places it on the linear
+    # gradient's peak, on the step
+    K, R, t = _line_camera()
+    x_edge = 90.0
+    xs = np.arange(160) + 0.5
+    img = np.where(xs < x_edge, dark, bright)[None, :].repeat(120, 0)
+    img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.8)
+    u0 = np.array([87.5, 88.0, 91.0, 92.6])
+    v0 = np.array([30.0, 50.0, 70.0, 90.0])
+    X = np.stack([(u0 - K[0, 2]) / K[0, 0], (v0 - K[1, 2]) / K[1, 1], np.ones(4)], 1) * 5.0
+    me = edges.ModelEdges(np.stack([u0, v0], 1), X, np.tile([1.0, 0.0], (4, 1)),
+                          np.zeros(4, bool))  # fmt: skip
+    uv, off, strength, interior, _ = edges.normal_search(
+        me, edges.edge_gradients(img, 1.0), K, R, t, 4
+    )
+    assert interior.all() and np.all(strength > edges.MIN_STRENGTH)
+    np.testing.assert_allclose(uv[:, 0] + off, x_edge, atol=0.05)
+    # the log-gradient alone: off toward the dark side by ≥ 0.15 px
+    uv, off, *_ = edges.normal_search(me, edges.gradients(img, 1.0), K, R, t, 4)
+    toward_dark = (uv[:, 0] + off - x_edge) * np.sign(bright - dark)
+    assert np.all(toward_dark < -0.15)
+
+
+def _cast(z: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """The XYZ map (camera = world frame) of depths `z` (h, w) at the pixel centres."""
+    h, w = z.shape
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    return np.dstack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z,
+                      z]).astype(np.float32)  # fmt: skip
+
+
+@pytest.mark.parametrize("given_k", [True, False])
+def test_model_edges_lie_on_the_sub_pixel_edge_of_a_box(given_k):
+    K, R, t = _line_camera()
+    # a box face in front of a wall, its right side ending at x = 100 px exactly (the rays
+    # through pixel centres 99.5 and 100.5 hit the box and the wall): the lifted silhouette
+    # points project onto x = 100, at the box's depth; the near pixel's centre is ≥ 0.5 px in
+    z = np.full((120, 160), 8.0)
+    z[30:90, 40:100] = 5.0
+    me = edges.model_edges(_cast(z, K), R, t, K=K if given_k else None)
+    uv = project_points(me.points_world, K, R, t)
+    right = me.silhouette & (np.abs(me.normal[:, 0]) > 0.95) & (uv[:, 0] > 90)
+    right &= (uv[:, 1] > 35) & (uv[:, 1] < 85)
+    assert right.sum() >= 8
+    np.testing.assert_allclose(uv[right, 0], 100.0, atol=0.1)
+    np.testing.assert_allclose(me.points_world[right, 2], 5.0, atol=1e-4)
+    # a ridge (two planes meeting at x = 100.3 px, a crease): on it within 0.1 px
+    u = np.arange(160) + 0.5
+    a = (u - K[0, 2]) / K[0, 0]
+    z0, slope = 6.0, 0.4
+    xc = (100.3 - K[0, 2]) / K[0, 0] * z0
+    ridge = np.where(a * z0 > xc, (z0 - slope * xc) / (1 - slope * a),
+                     (z0 + slope * xc) / (1 + slope * a))[None, :].repeat(120, 0)  # fmt: skip
+    me = edges.model_edges(_cast(ridge, K), R, t, K=K if given_k else None)
+    uv = project_points(me.points_world, K, R, t)
+    crease = ~me.silhouette & (np.abs(me.normal[:, 0]) > 0.95) & (uv[:, 1] > 10)
+    crease &= uv[:, 1] < 110
+    assert crease.sum() >= 8
+    np.testing.assert_allclose(uv[crease, 0], 100.3, atol=0.1)
+
+
+def test_model_edges_at_pixel_centres_are_off_the_edge(monkeypatch):
+    # without the sub-pixel placement (the earlier lifting, to the nearest pixel's centre)
+    # the same silhouette is ≥ 0.3 px inside the box: what the test above guards against
+    K, R, t = _line_camera()
+    monkeypatch.setattr(edges, "SUBPIXEL_MODEL", False)
+    z = np.full((120, 160), 8.0)
+    z[30:90, 40:100] = 5.0
+    me = edges.model_edges(_cast(z, K), R, t, K=K)
+    uv = project_points(me.points_world, K, R, t)
+    right = me.silhouette & (np.abs(me.normal[:, 0]) > 0.95) & (uv[:, 0] > 90)
+    right &= (uv[:, 1] > 35) & (uv[:, 1] < 85)
+    assert right.sum() >= 8 and np.all(uv[right, 0] <= 100.0 - 0.3)
+
+
 def test_fit_across_recovers_a_pose_from_across_edge_offsets_only():
     rng = np.random.default_rng(3)
     K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
@@ -206,6 +284,43 @@ def test_coherence_peaks_at_the_true_pose_of_a_synthetic_render():
     flat = np.full_like(grey, 90)
     score = edges.coherence(me, edges.gradients(flat, 2.0), fr.K, fr.R_true, fr.t_true)
     assert score == pytest.approx(0.0, abs=1e-9)
+
+
+def _grid_scene(K: np.ndarray):  # noqa: ANN202
+    """A photo of four vertical steps and one horizontal one on noise, and model edge points
+    on them (camera = world frame, depth 5): 200 on the verticals, 20 on the horizontal."""
+    rng = np.random.default_rng(5)
+    img = np.full((120, 160), 90.0)
+    for x in (30, 60, 90, 120):
+        img[:, x:] += 25.0 if x % 60 else -25.0
+    img[70:, :] += 30.0
+    img = np.clip(img + rng.normal(0, 3.0, img.shape), 0, 255).astype(np.uint8)
+    uv = [(x, v) for x in (30.0, 60.0, 90.0, 120.0) for v in np.linspace(10, 110, 50)]
+    uv += [(u, 70.0) for u in np.linspace(35, 115, 20)]
+    uv = np.array(uv)
+    normal = np.array([[1.0, 0.0]] * 200 + [[0.0, 1.0]] * 20)
+    X = np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1],
+                  np.ones(len(uv))], 1) * 5.0  # fmt: skip
+    return img, edges.ModelEdges(uv, X, normal, np.zeros(len(uv), bool))
+
+
+@pytest.mark.parametrize("bins", [2, 1])
+def test_coherence_sees_the_few_edges_of_another_orientation(bins, monkeypatch):
+    # 6 px down, the verticals still line up (they slide along themselves) and only the 20
+    # horizontal points leave their edge: per orientation the agreement falls by ≈ 0.028;
+    # one ratio over all points (bins = 1, before) by a third of that (≈ 0.009), as the
+    # off-edge points also lose their weight in it
+    monkeypatch.setattr(edges, "COHERENCE_BINS", bins)
+    K, R, t = _line_camera()
+    img, me = _grid_scene(K)
+    g = edges.gradients(img, 2.0)
+    at_truth = edges.coherence(me, g, K, R, t)
+    R1, t1 = edges.rotate_for_shift(K, R, t, np.array([0.0, 6.0]))
+    drop = at_truth - edges.coherence(me, g, K, R1, t1)
+    if bins == 2:
+        assert at_truth > 0.9 and drop > 0.02
+    else:
+        assert 0.0 < drop < 0.012
 
 
 def _real_frame(k: int):
