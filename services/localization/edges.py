@@ -52,6 +52,14 @@ aligned to the photo's edges, coarse to fine, from several hypotheses:
    a third of the CPU) was dropped: on the 48 Sceaux drifts of seed set 2014 it changed
    neither the frames within 2 px (38) nor the median after (1.59 with, 1.56 px without).
 
+Precision (issue 14 §1; Sceaux seed sets 2014 and 3014): started at the TRUE pose, the fine
+path (steps 7 then 5) ended a median 1.47 / 1.44 px off the truth with pixel-lifted model
+points, the log-gradient's peak and one coherence ratio; 1.14 / 1.02 px with the sub-pixel
+model and photo edges and coherence per orientation. From the truth, the last moving-edges
+stage alone (σ 1 px, ±2 px) holds 0.36–0.49 px, the whole of `ME_STAGES` ends 0.94 px off
+(blur 3 px merges parallel edges) and the coherence climb 1.3 px off: what remains is the
+optimum of those two, not the search.
+
 Silhouettes where the mesh just ends (against nothing, on a surface seen within
 acos(`BORDER_COS`) of face-on) are dropped in step 1: the reconstruction stops there, the
 object does not, and the photo has no edge.

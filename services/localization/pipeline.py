@@ -47,7 +47,9 @@ DESCRIPTOR_ADAPTER = "gradient"  # of the descriptor detectors (the best of them
 DEFAULT_ESTIMATOR = "p3p"  # of the descriptor detectors; edges and template fit their own
 # edges' refusal thresholds, calibrated on the Sceaux photos with drifts of seed sets 2014 and
 # 3014 (96 frames; not the bench's 1014): their 3 wrong answers had shares ≤ 0.2204, every
-# other answer ≥ 0.2296; the share gate is the middle of that gap
+# other answer ≥ 0.2296; the share gate is the middle of that gap. Re-checked after the
+# sub-pixel model and photo edges (edges.py steps 1 and 5) on seed sets 2014–5014 (192
+# frames, refusals off): 2 wrong answers, shares 0.2021 and 0.2118; every right one ≥ 0.2284
 EDGE_MIN_SHARE, EDGE_MIN_MARGIN = 0.225, 0.01
 # detector="auto": the template matcher's best coarse pose (dense.alignment_score at half
 # resolution) below this means the render does not look like the photo (an untextured model
