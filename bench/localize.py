@@ -343,6 +343,11 @@ REAL_PREVIOUS = (
     "| the same, at commit b40e969 (before the CPU work), all 48 frames, 2026-12-17 15:05 UTC, "
     "one frame at a time in one process with the same frames and scoring (not this script), "
     "load 4.4–5.1 | 48 | 46 (96 %) | 37 (77 %) | 1 (2.1 %) | 18.7 | 1.50 | 1.20 (p90 1.54) |",
+    "| default before the sub-pixel edges (commit 6def27d: pixel-lifted model edges, the "
+    "log-gradient's peak, one coherence ratio), all 48 frames, run of 2026-12-17 15:52 UTC, "
+    "not re-run | 48 | 43 (90 %) | 35 (73 %) | 0 (0.0 %) | 18.7 | 1.54 | 0.94 (p90 1.04) |",
+    "| edges, refusals off, the same code and run (15:52 UTC), not re-run | 48 | 48 (100 %) | "
+    "36 (75 %) | 4 (8.3 %) | 18.7 | 1.66 | 0.71 (p90 0.83) |",
 )
 # the synthetic rows of the run of 2026-12-17 13:14 UTC (wall ms under load 6.8-15.5)
 REAL_SYN_PREVIOUS = (
@@ -352,6 +357,8 @@ REAL_SYN_PREVIOUS = (
     "0.46 | 0.084 (p90 0.27) | 0.7 | 286 | 518 |",
     "| detector=edges, run of 2026-12-17 13:14 UTC, not re-run | 42/48 (88 %) | 4 | 8.7 | 0.97 | "
     "0.384 (p90 0.96) | 3.6 | 1032 | 1856 |",
+    "| detector=edges before the sub-pixel edges (commit 6def27d), run of 2026-12-17 15:52 UTC, "
+    "not re-run | 41/48 (85 %) | 4 | 8.8 | 0.97 | 0.348 (p90 0.82) | 2.9 | 1035 | 1502 |",
 )
 # refusals off: the answer every frame gets, so the bench can apply any thresholds to it
 _OPEN = {"min_edge_share": 0.0, "min_share_margin": -1.0, "max_rotation_std_deg": 180.0,
