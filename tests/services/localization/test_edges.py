@@ -348,7 +348,8 @@ def test_coherence_tells_the_true_pose_of_a_real_photo_from_one_6_px_off(k):
 @pytest.mark.parametrize("k", [1, 3])
 def test_polish_climbs_back_towards_the_true_pose(k):
     # 3.7 px off the truth (an image shift of (3, −2) px): the coherence climb of `align`
-    # lands at most 2 px from it (measured 1.34 and 0.83 px)
+    # lands at most 2 px from it (measured 0.69 and 1.07 px; 1.34 and 0.83 before the
+    # sub-pixel edges and per-orientation coherence)
     sc = sceaux.scene()
     d, v, grey, me = _real_frame(k)
     R, t = edges.rotate_for_shift(v.K, v.R, v.t, np.array([3.0, -2.0]))
