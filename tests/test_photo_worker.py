@@ -103,17 +103,21 @@ def servers(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Servers]:
             wait_for_port(port, 60)
             wait_for_app(port)
         data = images.jpeg(seed=19)
-        made = requests.post(
-            f"http://127.0.0.1:{g}/api/v1/tokens",
-            json={"name": "cam", "role": "uploader"},
-            headers={"Authorization": f"Bearer {admin}"},
-            timeout=10,
-        )
-        assert made.status_code == 201, made.text
-        uploader = made.json()["token"]
+        uploader = _make_token(g, admin, "cam", "uploader")["token"]
         photo = _upload(f"http://127.0.0.1:{g}", admin, camera, data)
         time.sleep(0.3)  # the worker's table follower hears of the photo
         yield Servers(g, w, worker_proc, camera, admin, viewer, uploader, photo, data)
+
+
+def _make_token(port: int, admin: str, name: str, role: str) -> dict:
+    made = requests.post(
+        f"http://127.0.0.1:{port}/api/v1/tokens",
+        json={"name": name, "role": role},
+        headers={"Authorization": f"Bearer {admin}"},
+        timeout=10,
+    )
+    assert made.status_code == 201, made.text
+    return made.json()  # type: ignore[no-any-return]
 
 
 def _connect(port: int) -> socket.socket:
@@ -299,21 +303,28 @@ def test_odd_heads_go_to_gunicorns_parser(servers: Servers) -> None:
         assert w[2] == g[2], text
 
 
+def _hold_pool(s: Servers) -> list[socket.socket]:
+    """Both pool threads of the worker held by event streams (each ends on its next
+    keep-alive, 0.5 s, after its socket closes)."""
+    streams = []
+    for _ in range(2):
+        sock = _connect(s.worker)
+        sock.sendall(_request("/api/v1/events/stream", s.viewer, Accept="text/event-stream"))
+        reader = Reader(sock)
+        while b"\r\n\r\n" not in reader.buf:
+            assert reader._fill()
+        assert reader.buf.startswith(b"HTTP/1.1 200")
+        streams.append(sock)
+    return streams
+
+
 def test_the_photo_is_answered_while_every_pool_thread_is_busy(servers: Servers) -> None:
     """The worker's pool has 2 threads; two event streams hold both. A request the loop
     answers from memory is served; gthread would queue it behind the streams."""
     s = servers
     latest = f"/api/v1/cameras/{s.camera}/photos/latest"
-    streams = []
+    streams = _hold_pool(s)
     try:
-        for _ in range(2):
-            sock = _connect(s.worker)
-            sock.sendall(_request("/api/v1/events/stream", s.viewer, Accept="text/event-stream"))
-            reader = Reader(sock)
-            while b"\r\n\r\n" not in reader.buf:
-                assert reader._fill()
-            assert reader.buf.startswith(b"HTTP/1.1 200")
-            streams.append(sock)
         t0 = time.monotonic()
         status, _, body = _exchange(s.worker, _request(latest, s.viewer))
         assert status == "HTTP/1.1 200 OK" and body == s.data
@@ -336,14 +347,8 @@ def test_a_revoked_token_is_refused_at_once_by_the_worker(servers: Servers) -> N
     s = servers
     base = f"http://127.0.0.1:{s.worker}"
     # a token of its own, cached by the worker's loop
-    made = requests.post(
-        f"{base}/api/v1/tokens",
-        json={"name": "vr", "role": "viewer"},
-        headers={"Authorization": f"Bearer {s.admin}"},
-        timeout=10,
-    )
-    assert made.status_code == 201, made.text
-    token, token_id = made.json()["token"], made.json()["id"]
+    made = _make_token(s.worker, s.admin, "vr", "viewer")
+    token, token_id = made["token"], made["id"]
     latest = f"/api/v1/cameras/{s.camera}/photos/latest"
     for _ in range(3):
         assert _exchange(s.worker, _request(latest, token))[0] == "HTTP/1.1 200 OK"
@@ -364,20 +369,6 @@ def _handoffs(port: int) -> dict[str, float]:
             name, value = line.rsplit(" ", 1)
             out[name.split('outcome="')[1].split('"')[0]] = float(value)
     return out
-
-
-def _hold_pool(s: Servers) -> list[socket.socket]:
-    """Both pool threads of the worker held by event streams (each ends on its next
-    keep-alive, 0.5 s, after its socket closes)."""
-    streams = []
-    for _ in range(2):
-        sock = _connect(s.worker)
-        sock.sendall(_request("/api/v1/events/stream", s.viewer, Accept="text/event-stream"))
-        reader = Reader(sock)
-        while b"\r\n\r\n" not in reader.buf:
-            assert reader._fill()
-        streams.append(sock)
-    return streams
 
 
 def _burst(s: Servers, raw: bytes, n: int, hold: bool) -> list[tuple[str, list, bytes]]:
@@ -404,14 +395,7 @@ def test_a_cold_token_is_read_once_for_many_connections(servers: Servers) -> Non
     (without that, each took a pool thread and a database read, and every answer of the
     worker queued behind them)."""
     s = servers
-    made = requests.post(
-        f"http://127.0.0.1:{s.gthread}/api/v1/tokens",
-        json={"name": "headsets", "role": "viewer"},
-        headers={"Authorization": f"Bearer {s.admin}"},
-        timeout=10,
-    )
-    assert made.status_code == 201, made.text
-    token = made.json()["token"]
+    token = _make_token(s.gthread, s.admin, "headsets", "viewer")["token"]
     latest = f"/api/v1/cameras/{s.camera}/photos/latest"
     raw = _request(latest, token)
     # the photo is in the worker's memory (another token read it): only the token is cold
