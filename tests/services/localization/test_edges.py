@@ -66,20 +66,30 @@ def _line_camera():  # noqa: ANN202
     return K, np.eye(3), np.zeros(3)
 
 
-def test_normal_search_finds_a_step_edge_to_a_tenth_of_a_pixel():
+STEP_X = 90.0  # px: the step of `_step_and_points`, between pixel columns 89 and 90
+
+
+def _step_and_points(dark: float, bright: float, blur: float):  # noqa: ANN202
+    """A vertical step at x = STEP_X (origin at the top-left corner) blurred by `blur` px, and
+    four model points near it (off by −2.5…+2.6 px) whose normal points across it."""
     K, R, t = _line_camera()
-    # a vertical step between pixel columns 89 and 90: at x = 90 px (origin at the top-left
-    # corner), sub-pixel on the blurred ramp. Low contrast: the log-gradient's peak sits
-    # toward the dark side of a strong step (≈ 0.3 px for 60 → 180 at these blurs)
-    x_edge = 90.0
     xs = np.arange(160) + 0.5
-    img = np.where(xs < x_edge, 100.0, 112.0)[None, :].repeat(120, 0)
-    img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 1.0)
-    u0 = np.array([87.5, 88.0, 91.0, 92.6])  # model points near the line, off by −2.5…+2.6 px
+    img = np.where(xs < STEP_X, dark, bright)[None, :].repeat(120, 0)
+    img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), blur)
+    u0 = np.array([87.5, 88.0, 91.0, 92.6])
     v0 = np.array([30.0, 50.0, 70.0, 90.0])
     X = np.stack([(u0 - K[0, 2]) / K[0, 0], (v0 - K[1, 2]) / K[1, 1], np.ones(4)], 1) * 5.0
     me = edges.ModelEdges(np.stack([u0, v0], 1), X, np.tile([1.0, 0.0], (4, 1)),
                           np.zeros(4, bool))  # fmt: skip
+    return K, R, t, img, me, X
+
+
+def test_normal_search_finds_a_step_edge_to_a_tenth_of_a_pixel():
+    # a vertical step between pixel columns 89 and 90: at x = 90 px (origin at the top-left
+    # corner), sub-pixel on the blurred ramp. Low contrast: the log-gradient's peak sits
+    # toward the dark side of a strong step (≈ 0.3 px for 60 → 180 at these blurs)
+    K, R, t, img, me, X = _step_and_points(100.0, 112.0, 1.0)
+    x_edge = STEP_X
     uv, off, strength, interior, inside = edges.normal_search(
         me, edges.gradients(img, 1.0), K, R, t, 4
     )
@@ -96,16 +106,8 @@ def test_normal_search_places_a_strong_step_on_the_step(dark, bright):
     # a strong step (3-7× contrast) blurred as a photo's optics blur it: the log-gradient's
     # peak sits 0.2-0.4 px toward the dark side; edge_gradients places it on the linear
     # gradient's peak, on the step
-    K, R, t = _line_camera()
-    x_edge = 90.0
-    xs = np.arange(160) + 0.5
-    img = np.where(xs < x_edge, dark, bright)[None, :].repeat(120, 0)
-    img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.8)
-    u0 = np.array([87.5, 88.0, 91.0, 92.6])
-    v0 = np.array([30.0, 50.0, 70.0, 90.0])
-    X = np.stack([(u0 - K[0, 2]) / K[0, 0], (v0 - K[1, 2]) / K[1, 1], np.ones(4)], 1) * 5.0
-    me = edges.ModelEdges(np.stack([u0, v0], 1), X, np.tile([1.0, 0.0], (4, 1)),
-                          np.zeros(4, bool))  # fmt: skip
+    K, R, t, img, me, _ = _step_and_points(dark, bright, 0.8)
+    x_edge = STEP_X
     uv, off, strength, interior, _ = edges.normal_search(
         me, edges.edge_gradients(img, 1.0), K, R, t, 4
     )
