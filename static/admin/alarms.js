@@ -389,6 +389,8 @@
       if (Object.keys(errors).length) return;
       const mine = append ? generation : ++generation;
       loading += 1;
+      // assistive technology (and tests) know the table is being replaced until it is
+      tbody.closest("table").setAttribute("aria-busy", "true");
       $("#alarms-error", root).hidden = true;
       try {
         const page = await avreg.api("GET", "alarms?" + apiQuery(f, append ? nextCursor : null));
@@ -427,6 +429,7 @@
         }
       } finally {
         loading -= 1;
+        if (loading === 0) tbody.closest("table").setAttribute("aria-busy", "false");
         afterChange();
       }
       // Alarms that changed while the page was on its way: read them again, fresh.

@@ -232,6 +232,8 @@ def test_mute_is_remembered_and_shelving_silences_until_unshelved(live_server, s
     assert stored.shelved_until is not None and not stored.acknowledged
     # Shelved alarms are a filter of their own.
     page.select_option("select[name=state]", "shelved")
+    # the table is re-read: the row on screen until then is the one about to be replaced
+    expect(page.locator("#alarms-table")).to_have_attribute("aria-busy", "false")
     expect(row(page, alarm.id)).to_be_visible()
     assert "state=shelved" in page.url
     row(page, alarm.id).locator("[data-action=toggle]").click()
