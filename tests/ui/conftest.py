@@ -94,12 +94,16 @@ def _static_read_whole(app: Any) -> Any:
     connection while the server drains it (its `finally` reads the socket before it closes
     the body), so a static file the browser stopped waiting for stays open and its
     ResourceWarning fails a test at random. Static files are small: read them whole here, so
-    nothing is left open whatever the browser does. (gunicorn, the product's server, closes
-    every body.)"""
+    nothing is left open whatever the browser does — every file answer (`send_file`'s
+    FileWrapper: /static/… and /favicon.ico, which a browser often drops). (gunicorn, the
+    product's server, closes every body.)"""
+    from werkzeug.wsgi import FileWrapper
 
     def wrapped(environ: dict[str, Any], start_response: Any) -> Any:
         body = app(environ, start_response)
-        if not environ.get("PATH_INFO", "").startswith("/static/"):
+        if not (
+            isinstance(body, FileWrapper) or environ.get("PATH_INFO", "").startswith("/static/")
+        ):
             return body
         try:
             return [b"".join(body)]
